@@ -1,0 +1,239 @@
+"""Rigid-body dynamics of PUMA 560 joints 2 and 3 (Eq. 1 / Eq. 6 of the paper).
+
+    tau = M(q) q'' + n(q, q')        n = Coriolis + centripetal + friction + gravity
+
+Standard DH (Corke's ``Puma560``) with joint 1 held at zero. With alpha_2 = 0 the
+axes of joints 2 and 3 are parallel (both along z_1), so the two links move in the
+plane normal to that axis and the dynamics take the closed form of a planar
+two-link arm whose centres of mass are offset inside each link:
+
+    c2 = (a2 + r2x, r2y)                              link-2 COM, in the plane, link-2 frame
+    c3 = (a3 + r3x, cos(a3) r3y - sin(a3) r3z)        link-3 COM, link-3 in-plane frame
+    I_k = n_k^T I_k n_k,  n_k = the joint axis in link k's frame: [0, sin alpha_k, cos alpha_k]
+
+    h(q3)   = a2 (c3x cos q3 - c3y sin q3)            (coupling, L . R(q3) c3)
+    M11 = I2 + m2|c2|^2 + I3 + m3 (a2^2 + |c3|^2 + 2h) + Jm2 G2^2
+    M12 = I3 + m3 (|c3|^2 + h)
+    M22 = I3 + m3 |c3|^2 + Jm3 G3^2
+    C   = (h' (2 q2' q3' + q3'^2), -h' q2'^2),  h' = dh/dq3
+    g   = g0 (m2 [R(q2) c2]_x + m3 [R(q2) L + R(q2+q3) c3]_x,  m3 [R(q2+q3) c3]_x)
+    f_i = B_i G_i^2 q_i' + |G_i| Tc_i(sign q_i')  (asymmetric Coulomb, none at q' = 0)
+
+The hot path works on Python floats (two joints: a 2x2 solve by hand is an order
+of magnitude faster than numpy's). The test suite holds this form against the
+Robotics Toolbox oracle and a recursive Newton-Euler written independently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rtcore.config import CONFIG_DIR, ConfigError, load_yaml, parse, spec
+
+DEFAULT_ROBOT_YAML = CONFIG_DIR / "puma560.yaml"
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    """One DH link with its inertial, drive and friction parameters (SI, motor side for Jm, B, Tc)."""
+
+    name: str
+    a_m: float
+    d_m: float
+    alpha_rad: float
+    mass_kg: float = spec(min=0.0)
+    com_m: tuple[float, float, float] = spec()
+    inertia_kgm2: tuple[float, float, float, float, float, float] = spec()
+    motor_inertia_kgm2: float = spec(min=0.0)
+    gear_ratio: float = spec()
+    viscous_nms_rad: float = spec(min=0.0)
+    coulomb_nm: tuple[float, float] = spec()
+
+    def _validate(self, file, key):
+        if self.gear_ratio == 0.0:
+            raise ConfigError(file, f"{key}.gear_ratio", "must not be zero")
+        if self.coulomb_nm[0] < 0.0 or self.coulomb_nm[1] > 0.0:
+            raise ConfigError(file, f"{key}.coulomb_nm", "expected [>= 0 for qd > 0, <= 0 for qd < 0]")
+        ixx, iyy, izz = self.inertia_kgm2[:3]
+        if min(ixx, iyy, izz) < 0.0:
+            raise ConfigError(file, f"{key}.inertia_kgm2", "principal moments must be >= 0")
+
+
+@dataclass(frozen=True)
+class BaseLink:
+    alpha_rad: float
+    a_m: float = 0.0
+    d_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class Payload:
+    mass_kg: float = spec(0.0, min=0.0)
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    gravity_m_s2: float = spec(min=0.0)
+    base_link: BaseLink = spec()
+    links: tuple[LinkParams, LinkParams] = spec()
+    payload: Payload = Payload()
+
+    def _validate(self, file, key):
+        if abs(math.sin(self.links[0].alpha_rad)) > 1e-12:
+            raise ConfigError(
+                file, f"{key}.links[0].alpha_rad",
+                "joints 2 and 3 must have parallel axes (alpha of link 2 = 0) for this model",
+            )
+
+    def scaled(self, *, mass_scale=(1.0, 1.0), viscous_scale=(1.0, 1.0),
+               coulomb_scale=(1.0, 1.0), payload_kg: float | None = None) -> "RobotParams":
+        """A perturbed copy: per-link mass scale (mass and inertia tensor together, as a
+        density change), per-joint friction scales, and optionally another payload mass."""
+        links = tuple(
+            dataclasses.replace(
+                lk,
+                mass_kg=lk.mass_kg * ms,
+                inertia_kgm2=tuple(v * ms for v in lk.inertia_kgm2),
+                viscous_nms_rad=lk.viscous_nms_rad * vs,
+                coulomb_nm=tuple(c * cs for c in lk.coulomb_nm),
+            )
+            for lk, ms, vs, cs in zip(self.links, mass_scale, viscous_scale, coulomb_scale)
+        )
+        payload = self.payload if payload_kg is None else dataclasses.replace(self.payload, mass_kg=payload_kg)
+        return dataclasses.replace(self, links=links, payload=payload)
+
+
+def _axis_inertia(inertia6, alpha: float) -> float:
+    """n^T I n for the joint axis n = [0, sin alpha, cos alpha] in the link frame."""
+    ixx, iyy, izz, ixy, iyz, ixz = inertia6
+    s, c = math.sin(alpha), math.cos(alpha)
+    return iyy * s * s + izz * c * c + 2.0 * iyz * s * c
+
+
+class PumaArm:
+    """M(q), n(q, q') and forward / inverse dynamics of PUMA 560 joints 2-3.
+
+    Angles in rad, velocities in rad/s, torques in N*m at the joint. Vectors are
+    length-2 sequences (joint 2, joint 3); outputs are numpy arrays of shape (2,)
+    or (2, 2). The ``*_f`` methods are the float-tuple hot path used by the loop.
+    """
+
+    def __init__(self, params: RobotParams):
+        self.params = params
+        l2, l3 = params.links
+        m2, m3 = l2.mass_kg, l3.mass_kg
+        c2x, c2y = l2.a_m + l2.com_m[0], l2.com_m[1]
+        sa3, ca3 = math.sin(l3.alpha_rad), math.cos(l3.alpha_rad)
+        c3x = l3.a_m + l3.com_m[0]
+        c3y = ca3 * l3.com_m[1] - sa3 * l3.com_m[2]
+        i2 = _axis_inertia(l2.inertia_kgm2, l2.alpha_rad)
+        i3 = _axis_inertia(l3.inertia_kgm2, l3.alpha_rad)
+        pm = params.payload.mass_kg
+        if pm > 0.0:
+            px, py, pz = params.payload.position_m
+            ppx, ppy = l3.a_m + px, ca3 * py - sa3 * pz
+            # Composite link 3: a point mass adds m d^2 about the joint; fold it into the
+            # COM and the axis inertia (parallel-axis theorem) so the formulas stay the same.
+            mt = m3 + pm
+            cx, cy = (m3 * c3x + pm * ppx) / mt, (m3 * c3y + pm * ppy) / mt
+            i3 = (i3 + m3 * ((c3x - cx) ** 2 + (c3y - cy) ** 2)
+                  + pm * ((ppx - cx) ** 2 + (ppy - cy) ** 2))
+            m3, c3x, c3y = mt, cx, cy
+        self._a2 = l2.a_m
+        self._m2, self._m3 = m2, m3
+        self._c2 = (c2x, c2y)
+        self._c3 = (c3x, c3y)
+        self._g0 = params.gravity_m_s2
+        arm2 = l2.motor_inertia_kgm2 * l2.gear_ratio ** 2
+        arm3 = l3.motor_inertia_kgm2 * l3.gear_ratio ** 2
+        c3sq = c3x * c3x + c3y * c3y
+        self._k11 = i2 + m2 * (c2x * c2x + c2y * c2y) + i3 + m3 * (l2.a_m ** 2 + c3sq) + arm2
+        self._k12 = i3 + m3 * c3sq
+        self._k22 = i3 + m3 * c3sq + arm3
+        self._visc = (l2.viscous_nms_rad * l2.gear_ratio ** 2, l3.viscous_nms_rad * l3.gear_ratio ** 2)
+        self._coul_pos = (abs(l2.gear_ratio) * l2.coulomb_nm[0], abs(l3.gear_ratio) * l3.coulomb_nm[0])
+        self._coul_neg = (abs(l2.gear_ratio) * l2.coulomb_nm[1], abs(l3.gear_ratio) * l3.coulomb_nm[1])
+
+    @classmethod
+    def from_yaml(cls, path: str | Path | None = None) -> "PumaArm":
+        """Load the parameters from YAML (None: the shipped ``config/puma560.yaml``)."""
+        path = DEFAULT_ROBOT_YAML if path is None else Path(path)
+        return cls(parse(RobotParams, load_yaml(path), file=path))
+
+    # -- float hot path ---------------------------------------------------------------
+    def mass_matrix_f(self, q2: float, q3: float) -> tuple[float, float, float]:
+        """(M11, M12, M22) of the symmetric 2x2 mass matrix, armature included."""
+        c3x, c3y = self._c3
+        h = self._a2 * (c3x * math.cos(q3) - c3y * math.sin(q3))
+        m3 = self._m3
+        return self._k11 + 2.0 * m3 * h, self._k12 + m3 * h, self._k22
+
+    def bias_torque_f(self, q2: float, q3: float, qd2: float, qd3: float) -> tuple[float, float]:
+        """n(q, q') = Coriolis/centripetal + friction + gravity, per joint, N*m."""
+        c3x, c3y = self._c3
+        c2x, c2y = self._c2
+        s3, k3 = math.sin(q3), math.cos(q3)
+        hp = -self._a2 * (c3x * s3 + c3y * k3) * self._m3
+        s2, k2 = math.sin(q2), math.cos(q2)
+        s23, k23 = math.sin(q2 + q3), math.cos(q2 + q3)
+        g3 = self._g0 * self._m3 * (k23 * c3x - s23 * c3y)
+        g2 = self._g0 * (self._m2 * (k2 * c2x - s2 * c2y) + self._m3 * k2 * self._a2) + g3
+        n2 = hp * (2.0 * qd2 * qd3 + qd3 * qd3) + g2 + self._visc[0] * qd2
+        n3 = -hp * qd2 * qd2 + g3 + self._visc[1] * qd3
+        if qd2 > 0.0:
+            n2 += self._coul_pos[0]
+        elif qd2 < 0.0:
+            n2 += self._coul_neg[0]
+        if qd3 > 0.0:
+            n3 += self._coul_pos[1]
+        elif qd3 < 0.0:
+            n3 += self._coul_neg[1]
+        return n2, n3
+
+    def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3) -> tuple[float, float]:
+        """q'' = M^-1 (tau - n), by the closed-form 2x2 inverse."""
+        m11, m12, m22 = self.mass_matrix_f(q2, q3)
+        n2, n3 = self.bias_torque_f(q2, q3, qd2, qd3)
+        r2, r3 = tau2 - n2, tau3 - n3
+        det = m11 * m22 - m12 * m12
+        return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+
+    # -- array API ----------------------------------------------------------------------
+    def mass_matrix(self, q) -> np.ndarray:
+        """M(q), shape (2, 2), kg*m^2."""
+        m11, m12, m22 = self.mass_matrix_f(float(q[0]), float(q[1]))
+        return np.array([[m11, m12], [m12, m22]])
+
+    def bias_torque(self, q, qd) -> np.ndarray:
+        """n(q, q') of Eq. 1, shape (2,), N*m."""
+        return np.array(self.bias_torque_f(float(q[0]), float(q[1]), float(qd[0]), float(qd[1])))
+
+    def gravity_torque(self, q) -> np.ndarray:
+        """Static gravity torque (n at q' = 0), shape (2,), N*m."""
+        return self.bias_torque(q, (0.0, 0.0))
+
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """tau = M(q) q'' + n(q, q'), shape (2,), N*m."""
+        m11, m12, m22 = self.mass_matrix_f(float(q[0]), float(q[1]))
+        n2, n3 = self.bias_torque_f(float(q[0]), float(q[1]), float(qd[0]), float(qd[1]))
+        a2, a3 = float(qdd[0]), float(qdd[1])
+        return np.array([m11 * a2 + m12 * a3 + n2, m12 * a2 + m22 * a3 + n3])
+
+    def forward_dynamics(self, q, qd, tau) -> np.ndarray:
+        """q'' = M^-1(q) (tau - n(q, q')), shape (2,), rad/s^2."""
+        return np.array(self.forward_dynamics_f(float(q[0]), float(q[1]), float(qd[0]), float(qd[1]),
+                                                float(tau[0]), float(tau[1])))
+
+    def viscous_coefficients(self) -> tuple[float, float]:
+        """Joint-side viscous friction B G^2 per joint, N*m*s/rad."""
+        return self._visc
+
+    def coulomb_torques(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Joint-side Coulomb friction |G| Tc: ((j2 for qd>0, j2 for qd<0), (j3 ...)), N*m."""
+        return (self._coul_pos[0], self._coul_neg[0]), (self._coul_pos[1], self._coul_neg[1])
