@@ -202,3 +202,75 @@ def to_plain(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: to_plain(v) for k, v in obj.items()}
     return obj
+
+
+# -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
+
+from rtcore.filters import KalmanTuning  # noqa: E402  (section types live beside their code)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskBudget:
+    budget_us: float = spec(gt=0.0, doc="time budget of the task per run, us")
+    every: int = spec(1, min=1, doc="run every N cycles")
+    optional: bool = spec(False, doc="may be skipped in an overrunning cycle")
+
+
+@dataclasses.dataclass(frozen=True)
+class TimingConfig:
+    tasks: dict[str, TaskBudget] = spec(doc="per-task budgets, by task name")
+    rate_hz: float = spec(1000.0, min=1.0, max=20000.0, doc="control rate")
+    cycle_budget_us: float = spec(600.0, gt=0.0, doc="optional tasks are skipped past this")
+    max_consecutive_misses: int = spec(10, min=1, doc="then: safe stop")
+    warn_interval_s: float = spec(1.0, min=0.0)
+    spin_us: float = spec(150.0, min=0.0, doc="WallClock: spin this long before each deadline")
+
+    @property
+    def period_ns(self) -> int:
+        return round(1e9 / self.rate_hz)
+
+    def _validate(self, file, key):
+        if abs(1e9 / self.rate_hz - self.period_ns) > 1e-6 * self.period_ns:
+            raise ConfigError(file, f"{key}.rate_hz", "the period must be a whole number of ns")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig:
+    state_filter: KalmanTuning = spec(doc="encoder -> (q, q', q'') Kalman filter")
+    robot: str = spec("puma560.yaml", doc="nominal robot model, relative to this file")
+    encoder_counts_per_motor_rev: int = spec(1000, min=1, doc="motor encoder resolution")
+    torque_limit_nm: tuple[float, float] = spec((90.0, 90.0), gt=0.0, doc="Eq. 7, per joint")
+    tolerance_rad: tuple[float, float] = spec((0.005, 0.0025), gt=0.0, doc="prescribed |e|, Sec. VI")
+    kp: tuple[float, float] = spec((191.4, 942.2), gt=0.0, doc="hand-set gains, 1/s^2")
+    kv: tuple[float, float] = spec((27.7, 61.4), gt=0.0, doc="hand-set gains, 1/s")
+
+
+@dataclasses.dataclass(frozen=True)
+class RtcoreConfig:
+    control: ControlConfig
+    timing: TimingConfig
+    source: str = ""
+
+    def _validate(self, file, key):
+        for name in ("read", "estimate", "control", "write", "record"):
+            if name not in self.timing.tasks:
+                raise ConfigError(file, f"{key}.timing.tasks.{name}" if key else f"timing.tasks.{name}",
+                                  "missing budget for this task")
+
+    def resolve(self, relative: str) -> Path:
+        """A path named in this config, relative to the config file's folder."""
+        base = Path(self.source).parent if self.source else CONFIG_DIR
+        return (base / relative).resolve()
+
+
+DEFAULT_CONFIG = CONFIG_DIR / "rtcore.yaml"
+
+
+def load_config(path: str | Path | None = None) -> RtcoreConfig:
+    """Load and validate the controller config (None: the shipped config/rtcore.yaml)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    data = load_yaml(path)
+    if "source" in data:
+        raise ConfigError(path, "source", "reserved key")
+    cfg = parse(RtcoreConfig, data, file=path)
+    return dataclasses.replace(cfg, source=str(path.resolve()))

@@ -174,8 +174,17 @@ class PumaArm:
         m3 = self._m3
         return self._k11 + 2.0 * m3 * h, self._k12 + m3 * h, self._k22
 
-    def bias_torque_f(self, q2: float, q3: float, qd2: float, qd3: float) -> tuple[float, float]:
-        """n(q, q') = Coriolis/centripetal + friction + gravity, per joint, N*m."""
+    def bias_torque_f(self, q2: float, q3: float, qd2: float, qd3: float,
+                      vs2: float | None = None, vs3: float | None = None) -> tuple[float, float]:
+        """n(q, q') = Coriolis/centripetal + friction + gravity, per joint, N*m.
+
+        ``vs2``, ``vs3``: the velocities whose signs select the Coulomb term (default:
+        qd itself); a controller passes the reference velocity here (see controller.py).
+        """
+        if vs2 is None:
+            vs2 = qd2
+        if vs3 is None:
+            vs3 = qd3
         c3x, c3y = self._c3
         c2x, c2y = self._c2
         s3, k3 = math.sin(q3), math.cos(q3)
@@ -186,13 +195,13 @@ class PumaArm:
         g2 = self._g0 * (self._m2 * (k2 * c2x - s2 * c2y) + self._m3 * k2 * self._a2) + g3
         n2 = hp * (2.0 * qd2 * qd3 + qd3 * qd3) + g2 + self._visc[0] * qd2
         n3 = -hp * qd2 * qd2 + g3 + self._visc[1] * qd3
-        if qd2 > 0.0:
+        if vs2 > 0.0:
             n2 += self._coul_pos[0]
-        elif qd2 < 0.0:
+        elif vs2 < 0.0:
             n2 += self._coul_neg[0]
-        if qd3 > 0.0:
+        if vs3 > 0.0:
             n3 += self._coul_pos[1]
-        elif qd3 < 0.0:
+        elif vs3 < 0.0:
             n3 += self._coul_neg[1]
         return n2, n3
 

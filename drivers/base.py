@@ -1,0 +1,105 @@
+"""Hardware-abstraction layer: one joint-IO contract, several backends.
+
+As python-can's ``BusABC.recv`` / ``_recv_internal``: the base class keeps the
+contract (state checks, validation of what goes to the drives, counters) and a
+backend fills in ``_start`` / ``_read`` / ``_write`` / ``_stop``. Backends register
+by name (``sim``, ``can``, ``replay``) and are created with ``create_backend``.
+
+The contract of ``write``: a command is a pair of finite torques within the
+limits the HAL was opened with. The base class enforces it, so no backend can
+send NaN or an out-of-limit torque whatever the caller does.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from typing import Callable
+
+from rtcore.records import Command, DriveStatus, Measurement  # noqa: F401  (the HAL's data types)
+
+
+class HalError(RuntimeError):
+    """Opening or starting a backend failed (bad interface, missing log, ...)."""
+
+
+class JointIO(abc.ABC):
+    """Read / write the two joint drives. Lifecycle: start() -> (read, write)* -> stop()."""
+
+    name = "abstract"
+
+    def __init__(self, torque_limit_nm: tuple[float, float]):
+        self.torque_limit_nm = (float(torque_limit_nm[0]), float(torque_limit_nm[1]))
+        self.started = False
+        self.rejected_commands = 0
+
+    def start(self) -> None:
+        if not self.started:
+            self._start()
+            self.started = True
+
+    def stop(self) -> None:
+        if self.started:
+            self.started = False
+            self._stop()
+
+    def read(self) -> Measurement:
+        if not self.started:
+            raise HalError(f"{self.name}: read() before start()")
+        return self._read()
+
+    def write(self, command: Command) -> None:
+        if not self.started:
+            raise HalError(f"{self.name}: write() before start()")
+        t2, t3 = command.torque_nm
+        l2, l3 = self.torque_limit_nm
+        if not (math.isfinite(t2) and math.isfinite(t3) and abs(t2) <= l2 and abs(t3) <= l3):
+            # Never forward it: the drives get zero torque, and the caller's counters show it.
+            self.rejected_commands += 1
+            command = Command((0.0, 0.0), enable=command.enable)
+        self._write(command)
+
+    def __enter__(self) -> "JointIO":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @abc.abstractmethod
+    def _start(self) -> None: ...
+
+    @abc.abstractmethod
+    def _read(self) -> Measurement: ...
+
+    @abc.abstractmethod
+    def _write(self, command: Command) -> None: ...
+
+    def _stop(self) -> None:
+        pass
+
+
+_REGISTRY: dict[str, Callable[..., JointIO]] = {}
+
+
+def register_backend(name: str):
+    def deco(factory):
+        _REGISTRY[name] = factory
+        return factory
+    return deco
+
+
+def create_backend(name: str, **kwargs) -> JointIO:
+    if name not in _REGISTRY:
+        # Backends register on import; import the known modules lazily.
+        import importlib
+        for mod in ("drivers.sim", "drivers.can.backend", "drivers.mcap_replay"):
+            try:
+                importlib.import_module(mod)
+            except ImportError:
+                pass
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise HalError(f"unknown HAL backend {name!r} (known: {', '.join(sorted(_REGISTRY))})") from None
+    return factory(**kwargs)

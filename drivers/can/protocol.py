@@ -1,0 +1,545 @@
+"""rtcore's CAN frame layout and codec: CiA 301 services + CiA 402 cyclic synchronous torque.
+
+Pure functions, no IO: every encoder returns ``(arbitration_id, data)`` and every decoder takes
+the data bytes, so a frame can be built, logged and checked without a bus. ``drivers/can/bus.py``
+turns them into python-can messages. ``config/rtcore.dbc`` describes exactly these frames
+(for the default node ids 2 and 3) and ``tests/test_can_protocol.py`` holds the two together.
+
+All multi-byte fields are little-endian (CANopen, CiA 301 §7.1.2: "Intel" byte order).
+Standard 11-bit identifiers only; the COB-IDs are the CiA 301 pre-defined connection set.
+
+====================  =========  ===  =====================================================
+message               COB-ID     DLC  payload (byte offsets)
+====================  =========  ===  =====================================================
+NMT node control      0x000        2  0: command specifier (NmtCommand), 1: node id (0 = all)
+SYNC                  0x080        1  0: sync counter 1..240 (CiA 301 object 0x1019 = 240)
+EMCY                  0x080+n      8  0-1: error code u16 (0x603F / 0x1003), 2: error register
+                                      u8 (0x1001), 3-7: manufacturer-specific (opaque)
+TPDO1  drive -> ctrl  0x180+n      8  0-3: position actual value i32 counts (0x6064),
+                                      4-5: statusword u16 (0x6041),
+                                      6-7: torque actual value i16, 0.01 N·m (0x6077)
+RPDO1  ctrl -> drive  0x200+n      5  0-1: controlword u16 (0x6040),
+                                      2-3: target torque i16, 0.01 N·m (0x6071),
+                                      4: sync counter echo u8 (0 = not tied to a SYNC)
+Heartbeat             0x700+n      1  0: NMT state (NmtState; CiA 301 §7.2.8.3.2.2)
+====================  =========  ===  =====================================================
+
+Choices and why:
+
+* Torque in 0.01 N·m, int16 (range ±327.67 N·m, resolution 0.01 N·m). CiA 402 scales 0x6071 /
+  0x6077 in per-mille of the motor rated torque (0x6076); with ±90 N·m limits that would need a
+  rated torque of at least 2.75 N·m and gives a resolution of rated/1000, and a capture could
+  not be read without knowing 0x6076. Absolute units make the DBC self-describing.
+* SYNC carries the CiA 301 sync counter (overflow value 240, counter 1..240), not a 0-byte
+  SYNC: a drive sees a lost SYNC at the next one (the issue asks drives to fault on lost
+  SYNC), a capture shows gaps, and RPDO1 echoes the counter so a drive can tell a command
+  meant for this cycle from a stale one. TPDO1 is full (8 bytes), so its freshness is by the
+  window it arrives in (after SYNC k, before SYNC k+1), as on a real synchronous TPDO.
+* Torque that cannot be represented is never wrapped: NaN/inf always raise
+  ``TorqueEncodingError``; finite values beyond ±327.67 N·m raise unless ``saturate=True``.
+  (Limiting to the arm's ±90 N·m is the controller's torque clamp, not the codec's job.)
+* Records are ``NamedTuple`` (immutable, and cheaper to build than a frozen dataclass in the
+  per-cycle path). Decoders raise ``FrameError`` (a ValueError) on a bad length or a value the
+  standard does not define; ``classify`` never raises, so unknown ids and wrong lengths can be
+  counted and ignored before any decoding.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from enum import IntEnum, IntFlag
+from functools import lru_cache
+from typing import NamedTuple
+
+# --------------------------------------------------------------------------------------------
+# Identifiers (CiA 301 pre-defined connection set)
+
+NMT_ID = 0x000
+SYNC_ID = 0x080
+EMCY_BASE = 0x080
+TPDO1_BASE = 0x180
+RPDO1_BASE = 0x200
+HEARTBEAT_BASE = 0x700
+
+DEFAULT_NODE_IDS: tuple[int, ...] = (2, 3)  # node id = joint number (PUMA joints 2 and 3)
+
+SYNC_COUNTER_MAX = 240  # CiA 301 0x1019 "synchronous counter overflow value", 2..240
+
+TORQUE_NM_PER_BIT = 0.01
+_INT16_MIN, _INT16_MAX = -0x8000, 0x7FFF
+TORQUE_MIN_NM = _INT16_MIN * TORQUE_NM_PER_BIT  # -327.68
+TORQUE_MAX_NM = _INT16_MAX * TORQUE_NM_PER_BIT  # +327.67
+
+
+class FrameError(ValueError):
+    """A frame whose length or content the protocol does not define (malformed frame)."""
+
+
+class TorqueEncodingError(ValueError):
+    """A torque that cannot be put on the wire: NaN, infinite, or out of the int16 range."""
+
+
+def _check_node(node: int) -> int:
+    # CiA 301: node ids 1..127; 0 is only the NMT broadcast address.
+    if not 1 <= node <= 127:
+        raise ValueError(f"CANopen node id must be 1..127, got {node!r}")
+    return node
+
+
+def tpdo1_id(node: int) -> int:
+    """COB-ID of TPDO1 (drive -> controller) of ``node``."""
+    return TPDO1_BASE + _check_node(node)
+
+
+def rpdo1_id(node: int) -> int:
+    """COB-ID of RPDO1 (controller -> drive) of ``node``."""
+    return RPDO1_BASE + _check_node(node)
+
+
+def emcy_id(node: int) -> int:
+    """COB-ID of the EMCY object (0x1014 default) of ``node``."""
+    return EMCY_BASE + _check_node(node)
+
+
+def heartbeat_id(node: int) -> int:
+    """COB-ID of the NMT error-control (heartbeat) object of ``node``."""
+    return HEARTBEAT_BASE + _check_node(node)
+
+
+# --------------------------------------------------------------------------------------------
+# CiA 301 enumerations
+
+
+class NmtCommand(IntEnum):
+    """NMT node-control command specifier (CiA 301 §7.2.8.3.1)."""
+
+    START = 0x01  # start remote node -> OPERATIONAL
+    STOP = 0x02  # stop remote node -> STOPPED
+    ENTER_PRE_OPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class NmtState(IntEnum):
+    """NMT state in the heartbeat byte (CiA 301 §7.2.8.3.2.2; toggle bit 7 unused)."""
+
+    BOOT_UP = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+class ErrorRegister(IntFlag):
+    """Error register, object 0x1001 (CiA 301 §7.5.2.2), sent in every EMCY."""
+
+    GENERIC = 0x01
+    CURRENT = 0x02
+    VOLTAGE = 0x04
+    TEMPERATURE = 0x08
+    COMMUNICATION = 0x10
+    DEVICE_PROFILE = 0x20
+    MANUFACTURER = 0x80
+
+
+class EmcyCode(IntEnum):
+    """The EMCY error codes the rtcore drives use (CiA 301 Table 21, CiA 402 / IEC 61800-7-201).
+
+    Any other uint16 may arrive on the bus; ``EmcyRecord.error_code`` stays a plain int.
+    """
+
+    NO_ERROR = 0x0000  # "error reset or no error": sent when a fault is cleared
+    GENERIC = 0x1000
+    HEARTBEAT = 0x8130  # "life guard error or heartbeat error"
+    PDO_LENGTH = 0x8210  # "PDO not processed due to length error"
+    SYNC_LENGTH = 0x8240  # "unexpected SYNC data length"
+    RPDO_TIMEOUT = 0x8250
+    EXCESS_TORQUE = 0x8311  # CiA 402: out-of-range target torque
+    SYNC_CONTROLLER = 0x8700  # CiA 402 "sync controller": SYNC lost
+
+
+# --------------------------------------------------------------------------------------------
+# CiA 402 controlword (0x6040) and statusword (0x6041)
+
+
+class Controlword(IntFlag):
+    """Controlword bits, object 0x6040 (CiA 402-2 §8.4.1 / IEC 61800-7-201 Table 38).
+
+    Note that QUICK_STOP is active low: the bit must be 1 for the drive to run.
+    """
+
+    SWITCH_ON = 0x0001
+    ENABLE_VOLTAGE = 0x0002
+    QUICK_STOP = 0x0004
+    ENABLE_OPERATION = 0x0008
+    FAULT_RESET = 0x0080  # acts on the 0 -> 1 edge only
+    HALT = 0x0100
+
+
+class Command(IntEnum):
+    """The device-control commands (CiA 402 Table 40) as the canonical controlword to send.
+
+    ``SWITCH_ON`` and ``DISABLE_OPERATION`` are the same bit pattern (0b0111); the drive
+    state decides which transition it is (3 or 5). ``FAULT_RESET`` acts on the rising edge of
+    bit 7, so the word before it must have bit 7 clear.
+    """
+
+    DISABLE_VOLTAGE = 0x00
+    QUICK_STOP = 0x02
+    SHUTDOWN = 0x06
+    SWITCH_ON = 0x07
+    DISABLE_OPERATION = 0x07  # alias of SWITCH_ON
+    ENABLE_OPERATION = 0x0F  # also "switch on + enable operation" from READY_TO_SWITCH_ON
+    FAULT_RESET = 0x80
+
+
+def command_from_controlword(controlword: int, previous_controlword: int = 0) -> Command | None:
+    """Decode a controlword into a CiA 402 command (Table 40), or None if it is none.
+
+    Bit 7 (fault reset) counts only on its rising edge from ``previous_controlword``; while it
+    stays set without an edge the word is not a defined command (the table has bit 7 = 0 for
+    every other command) and None is returned so the drive holds its state. Bits 4-6 and 8-15
+    (operation-mode specific, halt, manufacturer) do not select a command.
+    """
+    if controlword & 0x80:
+        return Command.FAULT_RESET if not previous_controlword & 0x80 else None
+    if not controlword & 0x02:  # 0 x x 0 x
+        return Command.DISABLE_VOLTAGE
+    if not controlword & 0x04:  # 0 x 0 1 x
+        return Command.QUICK_STOP
+    if not controlword & 0x01:  # 0 x 1 1 0
+        return Command.SHUTDOWN
+    if not controlword & 0x08:  # 0 0 1 1 1
+        return Command.SWITCH_ON
+    return Command.ENABLE_OPERATION  # 0 1 1 1 1
+
+
+class Statusword(IntFlag):
+    """Statusword bits, object 0x6041 (CiA 402-2 §8.4.2 / IEC 61800-7-201 Table 30)."""
+
+    READY_TO_SWITCH_ON = 0x0001
+    SWITCHED_ON = 0x0002
+    OPERATION_ENABLED = 0x0004
+    FAULT = 0x0008
+    VOLTAGE_ENABLED = 0x0010
+    QUICK_STOP = 0x0020  # active low: 0 = quick stop in progress
+    SWITCH_ON_DISABLED = 0x0040
+    WARNING = 0x0080
+    REMOTE = 0x0200
+    TARGET_REACHED = 0x0400
+    INTERNAL_LIMIT_ACTIVE = 0x0800
+    # Cyclic synchronous modes: bit 12 = 1 "drive follows the command value", 0 = target
+    # ignored (CiA 402-2, cyclic synchronous torque mode statusword).
+    DRIVE_FOLLOWS_COMMAND = 0x1000
+
+
+# --------------------------------------------------------------------------------------------
+# Records
+
+
+class NmtRecord(NamedTuple):
+    command: NmtCommand
+    node: int  # 0 = all nodes
+
+
+class TpdoRecord(NamedTuple):
+    """TPDO1 content: position actual value, statusword, torque actual value."""
+
+    position_counts: int
+    statusword: int
+    torque_nm: float
+
+
+class RpdoRecord(NamedTuple):
+    """RPDO1 content: controlword, target torque and the SYNC counter it answers (0 = none)."""
+
+    controlword: int
+    torque_nm: float
+    sync_counter: int
+
+
+class EmcyRecord(NamedTuple):
+    error_code: int
+    error_register: int
+    manufacturer: bytes  # 5 bytes, opaque
+
+
+# --------------------------------------------------------------------------------------------
+# Codec. Precompiled structs: the hot path is one pack/unpack per frame.
+
+_NMT = struct.Struct("<BB")
+_SYNC = struct.Struct("<B")
+_TPDO1 = struct.Struct("<iHh")
+_RPDO1 = struct.Struct("<HhB")
+_EMCY = struct.Struct("<HB5s")
+_HEARTBEAT = struct.Struct("<B")
+
+NMT_DLC = _NMT.size  # 2
+SYNC_DLC = _SYNC.size  # 1
+TPDO1_DLC = _TPDO1.size  # 8
+RPDO1_DLC = _RPDO1.size  # 5
+EMCY_DLC = _EMCY.size  # 8
+HEARTBEAT_DLC = _HEARTBEAT.size  # 1
+
+_NMT_COMMANDS = {c.value: c for c in NmtCommand}
+_NMT_STATES = {s.value: s for s in NmtState}
+
+
+def torque_to_raw(torque_nm: float, *, saturate: bool = False) -> int:
+    """N·m -> int16 in 0.01 N·m, rounded half-to-even (as cantools does).
+
+    NaN and ±inf always raise TorqueEncodingError. A finite value beyond ±327.67 N·m raises
+    too, unless ``saturate`` is true, in which case it is clamped to the int16 end.
+    """
+    if not math.isfinite(torque_nm):  # NaN or inf: never on the wire
+        raise TorqueEncodingError(f"torque is not finite: {torque_nm!r}")
+    scaled = torque_nm / TORQUE_NM_PER_BIT
+    # Range-check before rounding: a huge finite float must not overflow or wrap anywhere;
+    # float() so a numpy scalar rounds to a Python int that struct accepts.
+    raw = round(float(scaled)) if -1e6 < scaled < 1e6 else (1 << 20 if scaled > 0 else -(1 << 20))
+    if raw > _INT16_MAX or raw < _INT16_MIN:
+        if not saturate:
+            raise TorqueEncodingError(
+                f"torque {torque_nm!r} N·m outside ±{TORQUE_MAX_NM:.2f} N·m (int16, 0.01 N·m)"
+            )
+        raw = _INT16_MAX if raw > 0 else _INT16_MIN
+    return raw
+
+
+def raw_to_torque(raw: int) -> float:
+    """int16 in 0.01 N·m -> N·m (raw * 0.01, the same product cantools computes)."""
+    return raw * TORQUE_NM_PER_BIT
+
+
+def _unpack(s: struct.Struct, data: bytes, what: str) -> tuple:
+    try:
+        return s.unpack(data)
+    except struct.error:
+        raise FrameError(f"{what}: {len(data)} data bytes, expected {s.size}") from None
+
+
+def encode_nmt(command: NmtCommand | int, node: int = 0) -> tuple[int, bytes]:
+    """NMT node control (COB-ID 0x000); ``node`` 0 addresses all nodes."""
+    if command not in _NMT_COMMANDS:
+        raise ValueError(f"not an NMT command specifier: {command!r}")
+    if not 0 <= node <= 127:
+        raise ValueError(f"NMT node id must be 0..127, got {node!r}")
+    return NMT_ID, _NMT.pack(command, node)
+
+
+def decode_nmt(data: bytes) -> NmtRecord:
+    command, node = _unpack(_NMT, data, "NMT")
+    cmd = _NMT_COMMANDS.get(command)
+    if cmd is None or node > 127:
+        raise FrameError(f"NMT: undefined command 0x{command:02X} / node {node}")
+    return NmtRecord(cmd, node)
+
+
+def next_sync_counter(counter: int) -> int:
+    """The counter of the next SYNC: 1, 2, ..., 240, 1, ... (CiA 301 §7.2.5)."""
+    return 1 if counter >= SYNC_COUNTER_MAX else counter + 1
+
+
+def encode_sync(counter: int) -> tuple[int, bytes]:
+    """SYNC (COB-ID 0x080) with its sync counter, 1..240."""
+    if not 1 <= counter <= SYNC_COUNTER_MAX:
+        raise ValueError(f"sync counter must be 1..{SYNC_COUNTER_MAX}, got {counter!r}")
+    return SYNC_ID, _SYNC.pack(counter)
+
+
+def decode_sync(data: bytes) -> int:
+    """The sync counter of a SYNC frame (FrameError for 0, >240 or a wrong length)."""
+    (counter,) = _unpack(_SYNC, data, "SYNC")
+    if not 1 <= counter <= SYNC_COUNTER_MAX:
+        raise FrameError(f"SYNC: counter {counter} outside 1..{SYNC_COUNTER_MAX}")
+    return counter
+
+
+def encode_tpdo(
+    node: int, position_counts: int, statusword: int, torque_nm: float, *, saturate: bool = True
+) -> tuple[int, bytes]:
+    """TPDO1 of a drive. The drive reports what it applied, so torque saturates by default."""
+    try:
+        data = _TPDO1.pack(position_counts, statusword, torque_to_raw(torque_nm, saturate=saturate))
+    except struct.error as exc:  # position beyond int32 or statusword beyond uint16
+        raise ValueError(f"TPDO1 field out of range: {exc}") from None
+    return tpdo1_id(node), data
+
+
+def decode_tpdo(data: bytes) -> TpdoRecord:
+    position_counts, statusword, torque_raw = _unpack(_TPDO1, data, "TPDO1")
+    return TpdoRecord(position_counts, statusword, torque_raw * TORQUE_NM_PER_BIT)
+
+
+def encode_rpdo(
+    node: int,
+    controlword: int,
+    torque_nm: float,
+    sync_counter: int = 0,
+    *,
+    saturate: bool = False,
+) -> tuple[int, bytes]:
+    """RPDO1 to a drive: controlword, target torque (0.01 N·m) and the SYNC counter answered.
+
+    Strict by default: a torque that does not fit raises TorqueEncodingError rather than
+    reaching the drive as something else.
+    """
+    if not 0 <= controlword <= 0xFFFF:
+        raise ValueError(f"controlword must be uint16, got {controlword!r}")
+    if not 0 <= sync_counter <= SYNC_COUNTER_MAX:
+        raise ValueError(f"sync counter echo must be 0..{SYNC_COUNTER_MAX}, got {sync_counter!r}")
+    raw = torque_to_raw(torque_nm, saturate=saturate)
+    return rpdo1_id(node), _RPDO1.pack(controlword, raw, sync_counter)
+
+
+def decode_rpdo(data: bytes) -> RpdoRecord:
+    controlword, torque_raw, sync_counter = _unpack(_RPDO1, data, "RPDO1")
+    if sync_counter > SYNC_COUNTER_MAX:
+        raise FrameError(f"RPDO1: sync counter echo {sync_counter} > {SYNC_COUNTER_MAX}")
+    return RpdoRecord(controlword, torque_raw * TORQUE_NM_PER_BIT, sync_counter)
+
+
+def encode_emcy(
+    node: int, error_code: int, error_register: int = 0, manufacturer: bytes = bytes(5)
+) -> tuple[int, bytes]:
+    """EMCY write (CiA 301 §7.2.7): error code, error register 0x1001, 5 manufacturer bytes."""
+    if len(manufacturer) > 5:
+        raise ValueError("EMCY manufacturer-specific field is at most 5 bytes")
+    try:
+        data = _EMCY.pack(error_code, error_register, bytes(manufacturer))  # 5s zero-pads
+    except struct.error as exc:
+        raise ValueError(f"EMCY field out of range: {exc}") from None
+    return emcy_id(node), data
+
+
+def decode_emcy(data: bytes) -> EmcyRecord:
+    return EmcyRecord(*_unpack(_EMCY, data, "EMCY"))
+
+
+def encode_heartbeat(node: int, state: NmtState | int) -> tuple[int, bytes]:
+    """Heartbeat producer message (CiA 301 §7.2.8.3.2.2); BOOT_UP doubles as boot-up message."""
+    if state not in _NMT_STATES:
+        raise ValueError(f"not an NMT state: {state!r}")
+    return heartbeat_id(node), _HEARTBEAT.pack(state)
+
+
+def decode_heartbeat(data: bytes) -> NmtState:
+    (state,) = _unpack(_HEARTBEAT, data, "heartbeat")
+    nmt_state = _NMT_STATES.get(state)
+    if nmt_state is None:
+        raise FrameError(f"heartbeat: undefined NMT state 0x{state:02X}")
+    return nmt_state
+
+
+# --------------------------------------------------------------------------------------------
+# Classifier
+
+
+class MessageKind(IntEnum):
+    UNKNOWN = 0  # not one of ours: extended id, RTR, other node, other service
+    BAD_LENGTH = 1  # one of our ids with the wrong DLC
+    BUS_ERROR = 2  # an error frame reported by the interface
+    NMT = 3
+    SYNC = 4
+    EMCY = 5
+    TPDO1 = 6
+    RPDO1 = 7
+    HEARTBEAT = 8
+
+
+class Classification(NamedTuple):
+    kind: MessageKind
+    node: int  # drive node id; 0 for NMT/SYNC/unknown
+    id_kind: MessageKind  # what the id alone says (lets BAD_LENGTH be counted per message)
+
+
+_DLC = {
+    MessageKind.NMT: NMT_DLC,
+    MessageKind.SYNC: SYNC_DLC,
+    MessageKind.EMCY: EMCY_DLC,
+    MessageKind.TPDO1: TPDO1_DLC,
+    MessageKind.RPDO1: RPDO1_DLC,
+    MessageKind.HEARTBEAT: HEARTBEAT_DLC,
+}
+_UNKNOWN = Classification(MessageKind.UNKNOWN, 0, MessageKind.UNKNOWN)
+_BUS_ERROR = Classification(MessageKind.BUS_ERROR, 0, MessageKind.BUS_ERROR)
+
+
+def expected_dlc(kind: MessageKind) -> int:
+    """The data length of a message kind (KeyError for UNKNOWN/BAD_LENGTH/BUS_ERROR)."""
+    return _DLC[kind]
+
+
+def check_node_ids(nodes: tuple[int, ...]) -> tuple[int, ...]:
+    """Validate a node-id set: 1..127 each, no duplicates (CiA 301)."""
+    for n in nodes:
+        _check_node(n)
+    if len(set(nodes)) != len(nodes):
+        raise ValueError(f"duplicate node ids: {nodes!r}")
+    return tuple(nodes)
+
+
+@lru_cache(maxsize=8)
+def _id_table(nodes: tuple[int, ...]) -> dict[int, tuple[Classification, Classification]]:
+    # arbitration id -> (verdict when the DLC is right, verdict when it is wrong); built once
+    # per node set so classify is one dict lookup and one compare.
+    entries = [(NMT_ID, MessageKind.NMT, 0), (SYNC_ID, MessageKind.SYNC, 0)]
+    for n in check_node_ids(nodes):
+        entries += [
+            (emcy_id(n), MessageKind.EMCY, n),
+            (tpdo1_id(n), MessageKind.TPDO1, n),
+            (rpdo1_id(n), MessageKind.RPDO1, n),
+            (heartbeat_id(n), MessageKind.HEARTBEAT, n),
+        ]
+    return {
+        cob_id: (Classification(kind, n, kind), Classification(MessageKind.BAD_LENGTH, n, kind))
+        for cob_id, kind, n in entries
+    }
+
+
+def classify(
+    arbitration_id: int,
+    dlc: int,
+    nodes: tuple[int, ...] = DEFAULT_NODE_IDS,
+    *,
+    is_extended_id: bool = False,
+    is_remote_frame: bool = False,
+    is_error_frame: bool = False,
+) -> Classification:
+    """Which of our messages a frame is, from its id and DLC alone. Never raises.
+
+    Frames with an extended id or the RTR bit are UNKNOWN (the protocol uses neither; CiA 301
+    discourages RTR); our ids with another DLC are BAD_LENGTH.
+    """
+    if is_error_frame:
+        return _BUS_ERROR
+    if is_extended_id or is_remote_frame:
+        return _UNKNOWN
+    try:
+        entry = _id_table(nodes).get(arbitration_id)
+    except TypeError:  # a list from a config file: accept it (slow path)
+        try:
+            entry = _id_table(tuple(nodes)).get(arbitration_id)
+        except (TypeError, ValueError):
+            return _UNKNOWN
+    except ValueError:  # invalid node set (validate with check_node_ids at start-up)
+        return _UNKNOWN
+    if entry is None:
+        return _UNKNOWN
+    good = entry[0]
+    return good if dlc == _DLC[good.kind] else entry[1]
+
+
+def classify_message(msg, nodes: tuple[int, ...] = DEFAULT_NODE_IDS) -> Classification:
+    """``classify`` for a python-can ``Message`` (or anything with the same attributes).
+
+    The DLC is taken as ``len(msg.data)``: that is what a decoder will see.
+    """
+    return classify(
+        msg.arbitration_id,
+        len(msg.data),
+        nodes,
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+    )

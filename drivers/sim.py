@@ -1,0 +1,50 @@
+"""In-process simulation backend: the plant without a bus (the fast path for batch runs).
+
+Same sampling semantics as the CAN drives: a read at cycle k first lets the
+physics run one period under the torque written at cycle k-1 (zero-order hold),
+then samples the encoders, as a drive does on SYNC.
+"""
+
+from __future__ import annotations
+
+from drivers.base import Command, DriveStatus, JointIO, Measurement, register_backend
+from sim_plant.plant import Plant
+
+
+@register_backend("sim")
+class SimJointIO(JointIO):
+    name = "sim"
+
+    def __init__(self, plant: Plant, torque_limit_nm):
+        super().__init__(torque_limit_nm)
+        self.plant = plant
+        self._pending: tuple[float, float] | None = None
+        self._enabled = False
+        self._seq = 0
+
+    def _start(self) -> None:
+        self._pending = None
+        self._enabled = True
+
+    def _read(self) -> Measurement:
+        plant = self.plant
+        if self._pending is not None:
+            plant.step(self._pending)
+            self._pending = None
+        s = plant.sample()
+        self._seq += 1
+        return Measurement(
+            seq=self._seq,
+            stamp_ns=round(s.t_s * 1e9),
+            counts=s.counts,
+            position_rad=s.q_meas_rad,
+            torque_actual_nm=s.torque_actual_nm,
+            status=DriveStatus.ENABLED if self._enabled else DriveStatus.DISABLED,
+            velocity_rad_s=s.qd_rad_s if plant.sensors.ideal else None,
+            true_position_rad=s.q_rad,
+            true_velocity_rad_s=s.qd_rad_s,
+        )
+
+    def _write(self, command: Command) -> None:
+        self._enabled = command.enable
+        self._pending = command.torque_nm if command.enable else (0.0, 0.0)

@@ -1,0 +1,123 @@
+"""Wiring: scenarios, plant and backends assembled around the controller.
+
+This module and ``rtcore.cli`` are the only parts of rtcore that import
+``drivers`` and ``sim_plant`` (the design's dependency rule: the controller
+itself knows neither).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.base import create_backend
+from rtcore.clock import SimClock
+from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, parse, spec
+from rtcore.executive import RunResult
+from rtcore.loop import ControlLoop
+from rtcore.records import TraceBuffer
+from rtcore.trajectory import PathSpec, Trajectory
+from sim_plant.faults import FaultSpec
+from sim_plant.model import PumaArm
+from sim_plant.plant import Plant, PlantSpec
+from sim_plant.sensors import SensorSpec
+
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A task and a world: the path, how the real robot differs from the model, faults."""
+
+    name: str
+    duration_s: float = spec(gt=0.0)
+    description: str = ""
+    seed: int = spec(0, min=0)
+    path: PathSpec = PathSpec()
+    plant: PlantSpec = PlantSpec()
+    sensors: SensorSpec = SensorSpec()
+    faults: tuple[FaultSpec, ...] = ()
+    source: str = ""
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def load_scenario(name_or_file: str | None) -> Scenario:
+    """A shipped scenario by name (config/scenarios/NAME.yaml) or a YAML file path."""
+    name_or_file = name_or_file or "nominal"
+    p = Path(name_or_file)
+    if p.suffix not in (".yaml", ".yml"):
+        p = SCENARIO_DIR / f"{name_or_file}.yaml"
+        if not p.exists():
+            raise ConfigError(p, "", f"no scenario named {name_or_file!r} (shipped: {', '.join(scenario_names())})")
+    data = load_yaml(p)
+    if "source" in data:
+        raise ConfigError(p, "source", "reserved key")
+    return dataclasses.replace(parse(Scenario, data, file=p), source=str(p))
+
+
+def nominal_model(cfg: RtcoreConfig) -> PumaArm:
+    return PumaArm.from_yaml(cfg.resolve(cfg.control.robot))
+
+
+def rad_per_count(cfg: RtcoreConfig, model: PumaArm) -> tuple[float, float]:
+    cpr = cfg.control.encoder_counts_per_motor_rev
+    return tuple(2.0 * math.pi / (cpr * abs(lk.gear_ratio)) for lk in model.params.links)
+
+
+def build_plant(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, q0=None) -> Plant:
+    return Plant(model.params, scenario.plant, scenario.sensors, scenario.faults,
+                 1.0 / cfg.timing.rate_hz, q0 if q0 is not None else scenario.path.start_rad,
+                 counts_per_motor_rev=cfg.control.encoder_counts_per_motor_rev, seed=scenario.seed)
+
+
+def nominal_trajectory(cfg: RtcoreConfig, scenario: Scenario) -> Trajectory:
+    p = scenario.path
+    return Trajectory.nominal(p.build(), cfg.timing.rate_hz, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
+
+
+@dataclass
+class SimRun:
+    """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
+
+    cfg: RtcoreConfig
+    scenario: Scenario
+    loop: ControlLoop
+    trace: TraceBuffer
+    result: RunResult
+    wall_s: float
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self.trace.view()
+
+
+def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
+            duration_s: float | None = None, backend: str = "sim", kp=None, kv=None) -> SimRun:
+    """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace."""
+    model = nominal_model(cfg)
+    traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
+    q0 = (traj.q[0, 0], traj.q[0, 1])
+    plant = build_plant(cfg, scenario, model, q0=q0)
+    limits = cfg.control.torque_limit_nm
+    if backend == "sim":
+        hal = create_backend("sim", plant=plant, torque_limit_nm=limits)
+    else:
+        hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
+    duration = duration_s if duration_s is not None else scenario.duration_s
+    cycles = int(round(duration * cfg.timing.rate_hz))
+    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv)
+    trace = TraceBuffer(loop.layout, cycles)
+    loop.sink = trace
+    executive = loop.make_executive(SimClock())
+    t0 = time.perf_counter()
+    with hal:
+        result = executive.run(max_cycles=cycles)
+    return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)

@@ -1,0 +1,181 @@
+"""The ``rtcore`` command: simulate, plan, calibrate, replay, run the daemon, benchmark.
+
+Every sub-command validates its config once, at the start; a bad file or key
+prints one line naming it and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rtcore.config import ConfigError, load_config
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, sort_keys=False, default=float))
+
+
+def _fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
+    return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
+
+
+# -- rtcore sim ----------------------------------------------------------------------------
+def _add_sim(sub) -> None:
+    p = sub.add_parser(
+        "sim", help="run a scenario in lockstep simulation",
+        description="Run a scenario in lockstep (SimClock: no sleeping, as fast as the CPU allows) "
+                    "with the controller on the in-process plant, and report tracking and timing.")
+    p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
+                   help="shipped scenario name (config/scenarios/NAME.yaml) or a YAML file (default: nominal)")
+    p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration, s")
+    p.add_argument("--trajectory", metavar="TRAJ",
+                   help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
+    p.add_argument("--plot", metavar="PNG", help="write desired vs actual angles, error and torque")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.set_defaults(func=_cmd_sim)
+
+
+def sim_report(run) -> dict:
+    from rtcore import metrics
+
+    cfg, rows, layout = run.cfg, run.rows, run.loop.layout
+    out = {
+        "scenario": run.scenario.name,
+        "rate_hz": cfg.timing.rate_hz,
+        "cycles": int(len(rows)),
+        "duration_s": len(rows) / cfg.timing.rate_hz,
+        "stop_reason": run.result.reason.value,
+        "stop_detail": run.result.detail,
+        "tolerance_rad": list(cfg.control.tolerance_rad),
+        "kp": list(run.loop.controller.kp),
+        "kv": list(run.loop.controller.kv),
+    }
+    out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
+    stats = run.loop.executive.stats
+    out["timing"] = {
+        n: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
+            "max_us": s.time_us.hi, "budget_us": s.budget_us, "overruns": s.overruns}
+        for n, s in stats.tasks.items()
+    }
+    out["cycle_compute_us"] = stats.cycle_compute_us.summary().as_dict()
+    out["wall_time_s"] = run.wall_s
+    out["realtime_factor"] = out["duration_s"] / run.wall_s if run.wall_s > 0 else None
+    return out
+
+
+def _print_sim_summary(r: dict) -> None:
+    tol = r["tolerance_rad"]
+    print(f"scenario {r['scenario']}: {r['cycles']} cycles at {r['rate_hz']:g} Hz "
+          f"({r['duration_s']:.3f} s simulated in {r['wall_time_s']:.2f} s, "
+          f"{r['realtime_factor']:.1f}x real time), stop: {r['stop_reason']}")
+    print(f"  max |e|  {_fmt_pair(r['max_abs_error_rad'], 1e3)} mrad   tolerance {_fmt_pair(tol, 1e3)} mrad"
+          f"   -> {'inside' if r['within_tolerance'] else 'OUTSIDE'}")
+    print(f"  rms e    {_fmt_pair(r['rms_error_rad'], 1e3)} mrad")
+    print(f"  max |tau| {_fmt_pair(r['max_abs_torque_nm'])} N m, clamped cycles {r['clamped_cycles']}")
+    print("  task      median    p99     max  budget  overruns  [us]")
+    for n, s in r["timing"].items():
+        print(f"  {n:<9}{s['median_us']:7.1f}{s['p99_us']:7.1f}{s['max_us']:8.1f}{s['budget_us']:8.0f}"
+              f"{s['overruns']:10d}")
+
+
+def _cmd_sim(args) -> int:
+    from rtcore.app import load_scenario, run_sim
+    from rtcore.trajectory import Trajectory
+
+    cfg = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    traj = kp = kv = None
+    if args.trajectory:
+        traj = Trajectory.load(args.trajectory)
+        kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
+    run = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv)
+    report = sim_report(run)
+    if args.plot:
+        from rtcore.plots import tracking_figure
+
+        tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, args.plot,
+                        title=f"rtcore sim --scenario {scenario.name}",
+                        torque_limit_nm=cfg.control.torque_limit_nm)
+        report["plot"] = args.plot
+    if args.json:
+        _print_json(report)
+    else:
+        _print_sim_summary(report)
+        if args.plot:
+            print(f"  plot: {args.plot}")
+    return EXIT_OK if run.result.reason.value in ("completed", "requested") else EXIT_FAILED
+
+
+# -- rtcore demo ---------------------------------------------------------------------------
+def _add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo", help="the main job on its embedded default (what `make demo` runs)",
+        description="Run the embedded default end to end in simulation and leave its summary "
+                    "(summary.json) and figures (*.png) in --out.")
+    p.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
+    p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args) -> int:
+    from pathlib import Path
+
+    from rtcore.app import load_scenario, run_sim
+    from rtcore.plots import tracking_figure
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(args.config)
+    scenario = load_scenario("nominal")
+    run = run_sim(cfg, scenario)
+    report = sim_report(run)
+    png = out / "tracking.png"
+    tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, png,
+                    title=f"rtcore demo: scenario {scenario.name}",
+                    torque_limit_nm=cfg.control.torque_limit_nm)
+    report["plot"] = str(png)
+    (out / "summary.json").write_text(json.dumps(report, indent=2, default=float))
+    _print_sim_summary(report)
+    print(f"  summary: {out / 'summary.json'}\n  figure:  {png}")
+    return EXIT_OK if run.result.reason.value == "completed" else EXIT_FAILED
+
+
+# -- entry point ---------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rtcore",
+        description="Real-time fault-tolerant computed-torque controller for PUMA 560 joints 2-3 "
+                    "(time-optimal path tracking, NN fault estimation, fuzzy supervisor).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    _add_sim(sub)
+    _add_demo(sub)
+    for mod in ("rtcore.fault_tree_cmd",):
+        try:
+            module = __import__(mod, fromlist=["add_parser"])
+        except ImportError:
+            continue
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"rtcore: config error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("rtcore: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""Computed-torque control (Eqs. 5, 13, 14) and its reconfiguration (Eq. 27).
+
+    e   = q_r - q                                     (Eq. 15)
+    tau = M(q) (q_r'' + kv e' + kp e) + n(q, q')      (Eq. 5 = Eq. 13 with tau_cm of Eq. 14)
+    tau_r = tau - M(q) eta(q, q'; theta)              (Eq. 27, once a fault is declared)
+
+followed by a clamp to the drive limits (Eq. 7), counted per joint.
+
+The Coulomb part of n takes its sign from the reference velocity q_r', not the
+measured one: near zero speed the sign of a measured velocity flips with noise,
+and compensating friction in the measured direction is positive feedback (the arm
+is pushed on the way it happens to creep). Every other term of n uses q'.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rtcore.dynamics import DynamicsModel
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueCommand:
+    """One cycle's control output. ``tau_cmd_nm`` before the clamp, ``tau_nm`` as sent."""
+
+    tau_cmd_nm: tuple[float, float]
+    tau_nm: tuple[float, float]
+    tau_cm_nm: tuple[float, float]      # compensation torque, Eq. 14
+    clamped: tuple[bool, bool]
+    finite: bool
+
+
+class ComputedTorqueController:
+    """Eq. 5 on the nominal model, with the Eq. 27 correction term ``eta`` (rad/s^2)."""
+
+    def __init__(self, model: DynamicsModel, kp, kv, torque_limit_nm):
+        self.model = model
+        self.set_gains(kp, kv)
+        self.torque_limit_nm = (float(torque_limit_nm[0]), float(torque_limit_nm[1]))
+        self.clamp_counts = [0, 0]
+
+    def set_gains(self, kp, kv) -> None:
+        self.kp = (float(kp[0]), float(kp[1]))
+        self.kv = (float(kv[0]), float(kv[1]))
+
+    def update(self, q, qd, q_r, qd_r, qdd_r, eta=(0.0, 0.0)) -> TorqueCommand:
+        """One control step. All arguments are length-2 (joint 2, joint 3), SI units."""
+        q2, q3 = q
+        m11, m12, m22 = self.model.mass_matrix_f(q2, q3)
+        n2, n3 = self.model.bias_torque_f(q2, q3, qd[0], qd[1], qd_r[0], qd_r[1])
+        kp, kv = self.kp, self.kv
+        v2 = kv[0] * (qd_r[0] - qd[0]) + kp[0] * (q_r[0] - q2)
+        v3 = kv[1] * (qd_r[1] - qd[1]) + kp[1] * (q_r[1] - q3)
+        a2 = qdd_r[0] + v2 - eta[0]
+        a3 = qdd_r[1] + v3 - eta[1]
+        tau2 = m11 * a2 + m12 * a3 + n2
+        tau3 = m12 * a2 + m22 * a3 + n3
+        tau_cm = (m11 * v2 + m12 * v3, m12 * v2 + m22 * v3)
+        finite = math.isfinite(tau2) and math.isfinite(tau3)
+        if not finite:
+            # A NaN never reaches a drive: the loop sees finite=False and goes to a safe stop.
+            return TorqueCommand((tau2, tau3), (0.0, 0.0), tau_cm, (False, False), False)
+        lim2, lim3 = self.torque_limit_nm
+        out2 = min(max(tau2, -lim2), lim2)
+        out3 = min(max(tau3, -lim3), lim3)
+        c2, c3 = out2 != tau2, out3 != tau3
+        if c2:
+            self.clamp_counts[0] += 1
+        if c3:
+            self.clamp_counts[1] += 1
+        return TorqueCommand((tau2, tau3), (out2, out3), tau_cm, (c2, c3), True)

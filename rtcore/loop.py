@@ -1,0 +1,132 @@
+"""The controller's cycle as executive tasks: read -> estimate -> control -> write -> record.
+
+ros2_control's read / update / write, with the update split into the estimate
+and control tasks so each has its own budget. ``ControlLoop`` owns the state that
+passes between tasks; the maths lives in the filter, controller and estimator
+objects it is given. It depends on no backend: ``hal`` is anything with
+``read() -> Measurement`` and ``write(Command)``, ``sink`` anything with ``put(row)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from rtcore.config import RtcoreConfig
+from rtcore.controller import ComputedTorqueController
+from rtcore.executive import Executive, OverrunPolicy, Task
+from rtcore.filters import JointStateFilter
+from rtcore.records import Command, DriveStatus, Measurement, Mode, RecordLayout
+from rtcore.trajectory import Trajectory
+
+_NAN2 = (math.nan, math.nan)
+_ZERO2 = (0.0, 0.0)
+
+
+class ControlLoop:
+    """One controller instance on one HAL. Build, then ``make_executive(clock).run()``."""
+
+    TASK_ORDER = ("read", "estimate", "control", "write", "record")
+
+    def __init__(self, cfg: RtcoreConfig, model, hal, trajectory: Trajectory, rad_per_count,
+                 *, sink=None, kp=None, kv=None):
+        self.cfg = cfg
+        self.hal = hal
+        self.trajectory = trajectory
+        self.period_s = 1.0 / cfg.timing.rate_hz
+        if abs(trajectory.rate_hz - cfg.timing.rate_hz) > 1e-9:
+            raise ValueError(f"trajectory sampled at {trajectory.rate_hz} Hz, loop runs at {cfg.timing.rate_hz} Hz")
+        c = cfg.control
+        self.controller = ComputedTorqueController(model, kp or c.kp, kv or c.kv, c.torque_limit_nm)
+        self.state_filter = JointStateFilter(self.period_s, rad_per_count, c.state_filter)
+        self.layout = RecordLayout(self.TASK_ORDER)
+        self.sink = sink
+        self.executive: Executive | None = None
+        self.mode = Mode.NOMINAL
+        self.decision = 0
+        self.meas: Measurement | None = None
+        self.q = self.qd = self.qdd = _ZERO2
+        self.ref = (0.0,) * 6
+        self.cmd = None
+        self.eta = _ZERO2
+        self.residual = _NAN2
+        self.alarm_mask = 0
+        self.status_faults = 0
+
+    # -- tasks --------------------------------------------------------------------------
+    def _read(self, k: int) -> None:
+        m = self.hal.read()
+        self.meas = m
+        if m.status is not DriveStatus.ENABLED:
+            self.status_faults += 1
+            if m.status is DriveStatus.ENDED:
+                self.executive.request_stop(m.detail or "input ended")
+            else:
+                self.executive.request_safe_stop(f"drive status {m.status.value}: {m.detail}".rstrip(": "))
+
+    def _estimate(self, k: int) -> None:
+        m = self.meas
+        q, qd, qdd = self.state_filter.update(*m.position_rad)
+        if m.velocity_rad_s is not None:
+            # An ideal velocity sensor: use it, and the encoder angle unfiltered.
+            q, qd = m.position_rad, m.velocity_rad_s
+        else:
+            q = m.position_rad
+        self.q, self.qd, self.qdd = q, qd, qdd
+
+    def _control(self, k: int) -> None:
+        r = self.trajectory.row(k)
+        self.ref = r
+        cmd = self.controller.update(self.q, self.qd, (r[0], r[1]), (r[2], r[3]), (r[4], r[5]), self.eta)
+        self.cmd = cmd
+        if not cmd.finite:
+            self.executive.request_safe_stop(f"non-finite torque {cmd.tau_cmd_nm} at cycle {k}")
+
+    def _write(self, k: int) -> None:
+        self.hal.write(Command(self.cmd.tau_nm))
+
+    def _record(self, k: int) -> None:
+        if self.sink is None:
+            return
+        ex, m, cmd, r = self.executive, self.meas, self.cmd, self.ref
+        tp = m.true_position_rad or _NAN2
+        tv = m.true_velocity_rad_s or _NAN2
+        t = ex.stats.tasks
+        self.sink.put((
+            ex.stats.cycles, k * self.period_s, m.stamp_ns, ex.wake_latency_ns / 1000.0,
+            m.counts[0], m.counts[1], m.position_rad[0], m.position_rad[1],
+            self.qd[0], self.qd[1], self.qdd[0], self.qdd[1],
+            r[0], r[1], r[2], r[3], r[4], r[5],
+            cmd.tau_cmd_nm[0], cmd.tau_cmd_nm[1], cmd.tau_nm[0], cmd.tau_nm[1],
+            m.torque_actual_nm[0], m.torque_actual_nm[1], cmd.tau_cm_nm[0], cmd.tau_cm_nm[1],
+            cmd.clamped[0] | (cmd.clamped[1] << 1),
+            self.residual[0], self.residual[1], self.eta[0], self.eta[1], self.alarm_mask,
+            int(self.mode), self.decision,
+            tp[0], tp[1], tv[0], tv[1],
+            ex.cycle_overrun_mask, ex.cycle_skipped_mask,
+            (t["read"].last_ns + t["estimate"].last_ns + t["control"].last_ns + t["write"].last_ns) / 1000.0,
+            t["read"].last_ns / 1000.0, t["estimate"].last_ns / 1000.0, t["control"].last_ns / 1000.0,
+            t["write"].last_ns / 1000.0, t["record"].last_ns / 1000.0,
+        ))
+
+    # -- assembly -----------------------------------------------------------------------
+    def tasks(self) -> list[Task]:
+        fns = {"read": self._read, "estimate": self._estimate, "control": self._control,
+               "write": self._write, "record": self._record}
+        budgets = self.cfg.timing.tasks
+        return [Task(n, fns[n], budgets[n].budget_us, budgets[n].every, budgets[n].optional)
+                for n in self.TASK_ORDER]
+
+    def safe_stop(self, reason: str) -> None:
+        """Zero torque, drives disabled: the arm rests on its brakes (documented safe stop)."""
+        self.mode = Mode.SAFE_STOP
+        try:
+            self.hal.write(Command(_ZERO2, enable=False))
+        except Exception:  # the bus may be the reason we are stopping; nothing more to do here
+            pass
+
+    def make_executive(self, clock, on_warning=None) -> Executive:
+        t = self.cfg.timing
+        policy = OverrunPolicy(t.cycle_budget_us, t.max_consecutive_misses, t.warn_interval_s)
+        self.executive = Executive(self.tasks(), t.period_ns, clock, policy,
+                                   on_safe_stop=self.safe_stop, on_warning=on_warning)
+        return self.executive

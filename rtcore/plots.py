@@ -1,0 +1,59 @@
+"""Figures drawn from per-cycle records (matplotlib, Agg: no display needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtcore.metrics import tracking_error
+from rtcore.records import RecordLayout
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def tracking_figure(rows: np.ndarray, layout: RecordLayout, tolerance_rad, out_png, *, title: str = "",
+                    torque_limit_nm=None, fault_time_s=None) -> None:
+    """Joint angles desired vs actual (the paper's Figs. 4a / 5a), the error against its tolerance,
+    and the torques against their limits: one column per joint."""
+    plt = _pyplot()
+    t = layout.col(rows, "t_s")
+    q_ref = layout.pair(rows, "q", "ref_rad")
+    q_act = layout.pair(rows, "q", "true_rad")
+    if np.isnan(q_act).all():
+        q_act = layout.pair(rows, "q", "meas_rad")
+    e = tracking_error(rows, layout)
+    tau = layout.pair(rows, "tau", "nm")
+    fig, axes = plt.subplots(3, 2, figsize=(12, 8), sharex=True)
+    for j, name in enumerate(("joint 2", "joint 3")):
+        ax = axes[0, j]
+        ax.plot(t, np.degrees(q_ref[:, j]), "-", lw=1.2, label="desired")
+        ax.plot(t, np.degrees(q_act[:, j]), "--", lw=1.0, label="real")
+        ax.set_ylabel("angle [deg]")
+        ax.set_title(name)
+        ax.legend(loc="upper right", fontsize=8)
+        ax = axes[1, j]
+        ax.plot(t, 1e3 * e[:, j], lw=0.8)
+        for s in (-1, 1):
+            ax.axhline(s * 1e3 * tolerance_rad[j], color="r", ls=":", lw=1)
+        ax.set_ylabel("error [mrad]")
+        ax = axes[2, j]
+        ax.plot(t, tau[:, j], lw=0.8)
+        if torque_limit_nm is not None:
+            for s in (-1, 1):
+                ax.axhline(s * torque_limit_nm[j], color="r", ls=":", lw=1)
+        ax.set_ylabel("torque [N m]")
+        ax.set_xlabel("t [s]")
+        if fault_time_s is not None:
+            for a in axes[:, j]:
+                a.axvline(fault_time_s, color="k", ls="-.", lw=0.8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,121 @@
+"""The data that crosses the HAL, and the per-cycle record (what the log holds).
+
+The HAL types are defined here, in the controller, so that rtcore depends on no
+backend: ``drivers`` implements this interface (dependency inversion).
+
+The per-cycle record is a flat row of float64 in a fixed column order
+(``RecordLayout``): the record task writes one preallocated row per cycle with a
+single tuple assignment, and everything downstream (trace analysis, the MCAP
+writer, replay) reads columns by name.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class DriveStatus(enum.Enum):
+    """The drives as the controller sees them (a summary of the CiA 402 states)."""
+
+    DISABLED = "disabled"
+    ENABLED = "enabled"              # operation enabled, torque follows the command
+    FAULT = "fault"                  # a drive reported a fault (EMCY / statusword)
+    LOST = "lost"                    # no fresh data from a drive
+    ENDED = "ended"                  # replay: the log has no more cycles
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One sampling instant of joints 2 and 3.
+
+    ``velocity_rad_s`` is None unless the backend has a velocity sensor (the ideal
+    simulated sensor); the controller then estimates it from ``position_rad``.
+    ``true_*`` are the plant's true values, known only in simulation (else None).
+    """
+
+    seq: int
+    stamp_ns: int
+    counts: tuple[int, int]
+    position_rad: tuple[float, float]
+    torque_actual_nm: tuple[float, float]
+    status: DriveStatus
+    velocity_rad_s: tuple[float, float] | None = None
+    true_position_rad: tuple[float, float] | None = None
+    true_velocity_rad_s: tuple[float, float] | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    torque_nm: tuple[float, float]
+    enable: bool = True
+
+
+class Mode(enum.IntEnum):
+    """Supervisor mode, recorded every cycle."""
+
+    NOMINAL = 0
+    RECONFIGURED = 1        # Eq. 27 in force
+    REPLANNING = 2          # a slower trajectory is being planned / was swapped in
+    SAFE_STOP = 3
+
+
+def _pair(name: str, unit: str) -> tuple[str, str]:
+    return f"{name}2_{unit}", f"{name}3_{unit}"
+
+
+BASE_COLUMNS: tuple[str, ...] = (
+    "seq", "t_s", "stamp_ns", "wake_latency_us",
+    "counts2", "counts3",
+    *_pair("q", "meas_rad"), *_pair("qd", "est_rad_s"), *_pair("qdd", "est_rad_s2"),
+    *_pair("q", "ref_rad"), *_pair("qd", "ref_rad_s"), *_pair("qdd", "ref_rad_s2"),
+    *_pair("tau", "cmd_nm"), *_pair("tau", "nm"), *_pair("tau", "actual_nm"), *_pair("tau", "cm_nm"),
+    "clamp_mask",
+    *_pair("E", "rad_s"), *_pair("eta", "rad_s2"), "alarm_mask", "mode", "decision",
+    *_pair("q", "true_rad"), *_pair("qd", "true_rad_s"),
+    "overrun_mask", "skipped_mask", "compute_us",
+)
+
+
+class RecordLayout:
+    """Column order of the per-cycle record: the base columns, then one ``<task>_us`` per task."""
+
+    def __init__(self, task_names):
+        self.task_names = tuple(task_names)
+        self.columns = BASE_COLUMNS + tuple(f"{t}_us" for t in self.task_names)
+        self.index = {c: i for i, c in enumerate(self.columns)}
+
+    @property
+    def width(self) -> int:
+        return len(self.columns)
+
+    def col(self, rows: np.ndarray, name: str) -> np.ndarray:
+        return rows[:, self.index[name]]
+
+    def pair(self, rows: np.ndarray, name: str, unit: str) -> np.ndarray:
+        """Columns ``<name>2_<unit>``, ``<name>3_<unit>`` as an (N, 2) array."""
+        a, b = _pair(name, unit)
+        return rows[:, [self.index[a], self.index[b]]]
+
+
+class TraceBuffer:
+    """Preallocated (cycles, width) rows for a bounded run; put() never allocates."""
+
+    def __init__(self, layout: RecordLayout, capacity: int):
+        self.layout = layout
+        self.rows = np.full((capacity, layout.width), np.nan)
+        self.count = 0
+        self.dropped = 0
+
+    def put(self, row: tuple) -> None:
+        if self.count < len(self.rows):
+            self.rows[self.count] = row
+            self.count += 1
+        else:
+            self.dropped += 1
+
+    def view(self) -> np.ndarray:
+        return self.rows[: self.count]

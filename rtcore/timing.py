@@ -1,0 +1,106 @@
+"""Constant-memory timing statistics: running moments plus a log-spaced histogram.
+
+Percentiles come from the histogram (40 bins per decade, 0.01 us .. 1 s), so the
+error of a reported percentile is below 6 % of its value whatever the run length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+_BINS_PER_DECADE = 40
+_MIN_US = 0.01
+_DECADES = 8
+_NBINS = _BINS_PER_DECADE * _DECADES + 2       # + underflow and overflow bins
+_LOG_MIN = math.log10(_MIN_US)
+
+
+def _edge_us(i: int) -> float:
+    """Upper edge of bin i (i >= 1; bin 0 is underflow)."""
+    return 10.0 ** (_LOG_MIN + i / _BINS_PER_DECADE)
+
+
+@dataclass(frozen=True, slots=True)
+class Summary:
+    """Percentile summary in microseconds (the shape the CLI and the log report)."""
+
+    count: int
+    min: float
+    median: float
+    p99: float
+    p999: float
+    max: float
+    mean: float
+
+    def as_dict(self) -> dict:
+        return {"count": self.count, "min": self.min, "median": self.median, "p99": self.p99,
+                "p999": self.p999, "max": self.max, "mean": self.mean}
+
+
+class Histogram:
+    """Running statistics of a duration in microseconds; add() is O(1), no allocation."""
+
+    __slots__ = ("counts", "n", "total", "lo", "hi")
+
+    def __init__(self):
+        self.counts = [0] * _NBINS
+        self.n = 0
+        self.total = 0.0
+        self.lo = math.inf
+        self.hi = -math.inf
+
+    def add(self, us: float) -> None:
+        self.n += 1
+        self.total += us
+        if us < self.lo:
+            self.lo = us
+        if us > self.hi:
+            self.hi = us
+        if us <= _MIN_US:
+            i = 0
+        else:
+            i = int((math.log10(us) - _LOG_MIN) * _BINS_PER_DECADE) + 1
+            if i >= _NBINS:
+                i = _NBINS - 1
+        self.counts[i] += 1
+
+    def merge(self, other: "Histogram") -> None:
+        for i, c in enumerate(other.counts):
+            self.counts[i] += c
+        self.n += other.n
+        self.total += other.total
+        self.lo = min(self.lo, other.lo)
+        self.hi = max(self.hi, other.hi)
+
+    def percentile(self, p: float) -> float:
+        """The p-th percentile (0..100), geometric interpolation inside its bin, clipped to [min, max]."""
+        if self.n == 0:
+            return math.nan
+        rank = p / 100.0 * self.n
+        acc = 0
+        for i, c in enumerate(self.counts):
+            if c and acc + c >= rank:
+                if i == 0:
+                    return self.lo
+                lo_edge = _edge_us(i - 1)
+                frac = (rank - acc) / c
+                value = lo_edge * (10.0 ** (frac / _BINS_PER_DECADE))
+                return min(max(value, self.lo), self.hi)
+            acc += c
+        return self.hi
+
+    def summary(self) -> Summary:
+        if self.n == 0:
+            nan = math.nan
+            return Summary(0, nan, nan, nan, nan, nan, nan)
+        return Summary(self.n, self.lo, self.percentile(50), self.percentile(99),
+                       self.percentile(99.9), self.hi, self.total / self.n)
+
+    def bins(self) -> tuple[list[float], list[int]]:
+        """(upper edges in us, counts) of the non-empty range, for plots."""
+        nz = [i for i, c in enumerate(self.counts) if c]
+        if not nz:
+            return [], []
+        r = range(nz[0], nz[-1] + 1)
+        return [_edge_us(max(i, 1)) for i in r], [self.counts[i] for i in r]

@@ -1,0 +1,157 @@
+"""The simulated PUMA joints 2-3: true state, drive limits, faults and encoders.
+
+Integration: classical 4th-order Runge-Kutta with the drive torque held constant
+over each control period (zero-order hold, as a drive applies a target torque
+until the next one), ``substeps`` RK4 steps per period (default 2: 500 us at
+1 kHz). The Coulomb term switches sign with the velocity inside a step; RK4 then
+loses its order for that one step, which is the honest cost of a discontinuous
+friction model and stays far below encoder resolution (tests check the energy
+and the convergence in the step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtcore.config import spec
+from sim_plant.faults import FaultKind, FaultSpec
+from sim_plant.model import PumaArm, RobotParams
+from sim_plant.sensors import Encoder, SensorSpec
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """How the real robot differs from the controller's nominal model, and its drives."""
+
+    mass_scale: tuple[float, float] = spec((1.0, 1.0), min=0.0, doc="links 2, 3")
+    viscous_scale: tuple[float, float] = spec((1.0, 1.0), min=0.0, doc="joints 2, 3")
+    coulomb_scale: tuple[float, float] = spec((1.0, 1.0), min=0.0, doc="joints 2, 3")
+    payload_kg: float | None = spec(None, min=0.0)
+    torque_limit_nm: tuple[float, float] = spec((90.0, 90.0), gt=0.0, doc="drive limits, Eq. 7")
+    substeps: int = spec(2, min=1, max=1000, doc="RK4 steps per control period")
+
+
+@dataclass(frozen=True, slots=True)
+class PlantSample:
+    """What the drives observe at one sampling instant."""
+
+    t_s: float
+    counts: tuple[int, int]
+    q_rad: tuple[float, float]          # true joint angles
+    qd_rad_s: tuple[float, float]       # true joint velocities
+    q_meas_rad: tuple[float, float]     # encoder angles (counts * rad_per_count)
+    torque_actual_nm: tuple[float, float]
+    torque_limit_nm: tuple[float, float]
+
+
+class Plant:
+    """True dynamics of the arm, stepped one control period at a time."""
+
+    def __init__(self, nominal: RobotParams, plant: PlantSpec, sensors: SensorSpec,
+                 faults: tuple[FaultSpec, ...], period_s: float, q0_rad, *,
+                 counts_per_motor_rev: int, seed: int = 0):
+        self.spec = plant
+        self.sensors = sensors
+        self.period_s = period_s
+        healthy = nominal.scaled(mass_scale=plant.mass_scale, viscous_scale=plant.viscous_scale,
+                                 coulomb_scale=plant.coulomb_scale, payload_kg=plant.payload_kg)
+        self.arm = PumaArm(healthy)
+        self.faults = tuple(faults)
+        self._param_faults = [(f, PumaArm(_apply_fault(healthy, f))) for f in self.faults
+                              if f.changes_dynamics]
+        self._derating = [f for f in self.faults if not f.changes_dynamics]
+        rng = np.random.default_rng(seed)
+        cpr = [counts_per_motor_rev * abs(lk.gear_ratio) for lk in nominal.links]
+        self.encoders = tuple(Encoder(c, float(rng.uniform(-0.5, 0.5)), sensors.noise_counts_rms, rng)
+                              for c in cpr)
+        self._rng = rng
+        self.t_s = 0.0
+        self.q = [float(q0_rad[0]), float(q0_rad[1])]
+        self.qd = [0.0, 0.0]
+        self.torque_applied = (0.0, 0.0)
+
+    # -- dynamics -------------------------------------------------------------------------
+    def torque_limit_at(self, t_s: float) -> tuple[float, float]:
+        lim = list(self.spec.torque_limit_nm)
+        for f in self._derating:
+            j = f.joint - 2
+            lim[j] *= 1.0 - f.gamma(t_s) * (1.0 - f.scale)
+        return lim[0], lim[1]
+
+    def _accel(self, t, q2, q3, qd2, qd3, tau2, tau3):
+        a2, a3 = self.arm.forward_dynamics_f(q2, q3, qd2, qd3, tau2, tau3)
+        for f, arm_f in self._param_faults:
+            g = f.gamma(t)
+            if g > 0.0:
+                b2, b3 = arm_f.forward_dynamics_f(q2, q3, qd2, qd3, tau2, tau3)
+                a2 += g * (b2 - a2)
+                a3 += g * (b3 - a3)
+        return a2, a3
+
+    def step(self, tau_cmd_nm) -> None:
+        """Apply a drive torque command for one control period (saturated to the drive limits)."""
+        lim2, lim3 = self.torque_limit_at(self.t_s)
+        tau2 = min(max(float(tau_cmd_nm[0]), -lim2), lim2)
+        tau3 = min(max(float(tau_cmd_nm[1]), -lim3), lim3)
+        self.torque_applied = (tau2, tau3)
+        h = self.period_s / self.spec.substeps
+        q2, q3 = self.q
+        v2, v3 = self.qd
+        t = self.t_s
+        acc = self._accel
+        for _ in range(self.spec.substeps):
+            a1 = acc(t, q2, q3, v2, v3, tau2, tau3)
+            hh = 0.5 * h
+            a2 = acc(t + hh, q2 + hh * v2, q3 + hh * v3, v2 + hh * a1[0], v3 + hh * a1[1], tau2, tau3)
+            w2, w3 = v2 + hh * a2[0], v3 + hh * a2[1]
+            a3 = acc(t + hh, q2 + hh * (v2 + hh * a1[0]), q3 + hh * (v3 + hh * a1[1]),
+                     v2 + hh * a2[0], v3 + hh * a2[1], tau2, tau3)
+            u2, u3 = v2 + h * a3[0], v3 + h * a3[1]
+            a4 = acc(t + h, q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3)
+            q2 += h / 6.0 * (v2 + 2.0 * (v2 + hh * a1[0]) + 2.0 * w2 + u2)
+            q3 += h / 6.0 * (v3 + 2.0 * (v3 + hh * a1[1]) + 2.0 * w3 + u3)
+            v2 += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
+            v3 += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
+            t += h
+        if not all(math.isfinite(x) for x in (q2, q3, v2, v3)):
+            raise FloatingPointError(f"plant state diverged at t = {t:.4f} s")
+        self.q = [q2, q3]
+        self.qd = [v2, v3]
+        self.t_s = t
+
+    # -- sensing --------------------------------------------------------------------------
+    def sample(self) -> PlantSample:
+        e2, e3 = self.encoders
+        c2, c3 = e2.counts(self.q[0]), e3.counts(self.q[1])
+        tau = self.torque_applied
+        if self.sensors.torque_noise_nm_rms > 0.0:
+            n = self.sensors.torque_noise_nm_rms * self._rng.standard_normal(2)
+            tau = (tau[0] + float(n[0]), tau[1] + float(n[1]))
+        if self.sensors.ideal:
+            q_meas = (self.q[0], self.q[1])
+        else:
+            q_meas = (e2.angle(c2), e3.angle(c3))
+        return PlantSample(self.t_s, (c2, c3), (self.q[0], self.q[1]), (self.qd[0], self.qd[1]),
+                           q_meas, tau, self.torque_limit_at(self.t_s))
+
+
+def _apply_fault(params: RobotParams, f: FaultSpec) -> RobotParams:
+    one = [1.0, 1.0]
+    if f.kind is FaultKind.LINK_MASS:
+        ms = list(one)
+        ms[f.link - 2] = f.scale
+        return params.scaled(mass_scale=tuple(ms))
+    if f.kind is FaultKind.VISCOUS_FRICTION:
+        vs = list(one)
+        vs[f.joint - 2] = f.scale
+        return params.scaled(viscous_scale=tuple(vs))
+    if f.kind is FaultKind.COULOMB_FRICTION:
+        cs = list(one)
+        cs[f.joint - 2] = f.scale
+        return params.scaled(coulomb_scale=tuple(cs))
+    if f.kind is FaultKind.PAYLOAD:
+        return params.scaled(payload_kg=f.scale)
+    raise ValueError(f"{f.kind} is not a parameter fault")

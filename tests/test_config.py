@@ -1,0 +1,100 @@
+"""Every kind of config mistake gives one clear error naming the file and key, exit status 2."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rtcore.app import load_scenario
+from rtcore.cli import main
+from rtcore.config import DEFAULT_CONFIG, ConfigError, load_config
+
+BASE = yaml.safe_load(DEFAULT_CONFIG.read_text())
+
+
+def _write(tmp_path, data, name="bad.yaml"):
+    p = tmp_path / name
+    p.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    # The config names the robot file relative to itself: keep it resolvable.
+    (tmp_path / "puma560.yaml").write_text((DEFAULT_CONFIG.parent / "puma560.yaml").read_text())
+    return p
+
+
+def _mutate(path, value=None, delete=False):
+    data = yaml.safe_load(yaml.safe_dump(BASE))
+    node = data
+    for k in path[:-1]:
+        node = node[k]
+    if delete:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return data
+
+
+CASES = [
+    ("missing key", _mutate(["control", "state_filter"], delete=True), "control.state_filter", "missing"),
+    ("unknown key", _mutate(["control", "kpp"], [1, 2]), "control.kpp", "unknown key"),
+    ("wrong type", _mutate(["timing", "rate_hz"], "fast"), "timing.rate_hz", "expected a number"),
+    ("wrong length", _mutate(["control", "kp"], [1.0]), "control.kp", "expected 2 items"),
+    ("out of range", _mutate(["control", "torque_limit_nm"], [90.0, -5.0]), "control.torque_limit_nm[1]",
+     "greater than 0"),
+    ("bool for int", _mutate(["timing", "max_consecutive_misses"], True), "timing.max_consecutive_misses",
+     "expected an integer"),
+    ("missing task budget", _mutate(["timing", "tasks", "record"], delete=True), "timing.tasks.record",
+     "missing budget"),
+    ("nested wrong type", _mutate(["timing", "tasks", "read", "budget_us"], [1]),
+     "timing.tasks.read.budget_us", "expected a number"),
+]
+
+
+@pytest.mark.parametrize("label,data,key,words", CASES, ids=[c[0] for c in CASES])
+def test_bad_config_names_file_and_key(tmp_path, label, data, key, words):
+    p = _write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    msg = str(info.value)
+    assert msg.startswith(str(p)), msg
+    assert f": {key}: " in msg, msg
+    assert words in msg, msg
+
+
+def test_not_yaml_and_not_a_mapping_and_missing(tmp_path):
+    with pytest.raises(ConfigError, match=r"not valid YAML at line 3, column 1"):
+        load_config(_write(tmp_path, "control:\n  kp: [1, 2\n"))
+    with pytest.raises(ConfigError, match="expected a mapping at the top level"):
+        load_config(_write(tmp_path, "- 1\n- 2\n"))
+    with pytest.raises(ConfigError, match="file not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_bad_scenario_names_key(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text(yaml.safe_dump({"name": "x", "duration_s": 1.0,
+                                 "faults": [{"kind": "link_mass", "time_s": 1.0, "scale": 1.1, "link": 4}]}))
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.link: 4 is above the maximum 3"):
+        load_scenario(str(p))
+    p.write_text(yaml.safe_dump({"name": "x", "duration_s": 1.0, "faults": [{"kind": "melt", "time_s": 1,
+                                                                             "scale": 1}]}))
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.kind: 'melt' is not one of"):
+        load_scenario(str(p))
+    with pytest.raises(ConfigError, match="no scenario named 'nope'"):
+        load_scenario("nope")
+
+
+def test_cli_exit_2_and_no_traceback(tmp_path):
+    p = _write(tmp_path, _mutate(["control", "kv"], "x"))
+    assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
+    proc = subprocess.run([sys.executable, "-m", "rtcore.cli", "sim", "--config", str(p)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert f"{p}: control.kv: expected a list" in proc.stderr
+
+
+def test_shipped_configs_load():
+    load_config()
+    for name in [p.stem for p in (Path(DEFAULT_CONFIG).parent / "scenarios").glob("*.yaml")]:
+        load_scenario(name)
