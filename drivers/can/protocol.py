@@ -27,9 +27,10 @@ Heartbeat             0x700+n      1  0: NMT state (NmtState; CiA 301 §7.2.8.3.
 Choices and why:
 
 * Torque in 0.01 N·m, int16 (range ±327.67 N·m, resolution 0.01 N·m). CiA 402 scales 0x6071 /
-  0x6077 in per-mille of the motor rated torque (0x6076); with ±90 N·m limits that would need a
-  rated torque of at least 2.75 N·m and gives a resolution of rated/1000, and a capture could
-  not be read without knowing 0x6076. Absolute units make the DBC self-describing.
+  0x6077 in per-mille of the motor rated torque (0x6076), so range and step depend on that
+  parameter: with a joint-side rated torque near the ±90 N·m limits one step is ~0.09 N·m,
+  and a capture cannot be read without knowing 0x6076. Absolute 0.01 N·m is 9x finer, covers
+  ±90 N·m with 3.6x headroom, and makes the DBC self-describing.
 * SYNC carries the CiA 301 sync counter (overflow value 240, counter 1..240), not a 0-byte
   SYNC: a drive sees a lost SYNC at the next one (the issue asks drives to fault on lost
   SYNC), a capture shows gaps, and RPDO1 echoes the counter so a drive can tell a command
