@@ -20,6 +20,7 @@ timing:
   tasks:                         # per-task budgets, us (measured every cycle)
     read:     {budget_us: 150}
     estimate: {budget_us: 50}
+    detect:   {budget_us: 80}    # the NN fault estimator, Eqs. 22-25
     control:  {budget_us: 50}
     write:    {budget_us: 100}
     record:   {budget_us: 50}

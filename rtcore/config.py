@@ -206,7 +206,8 @@ def to_plain(obj: Any) -> Any:
 
 # -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
 
-from rtcore.filters import KalmanTuning  # noqa: E402  (section types live beside their code)
+from rtcore.estimator import EstimatorConfig  # noqa: E402  (section types live beside their code)
+from rtcore.filters import KalmanTuning  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,10 +250,11 @@ class ControlConfig:
 class RtcoreConfig:
     control: ControlConfig
     timing: TimingConfig
+    estimator: EstimatorConfig = EstimatorConfig()
     source: str = ""
 
     def _validate(self, file, key):
-        for name in ("read", "estimate", "control", "write", "record"):
+        for name in ("read", "estimate", "detect", "control", "write", "record"):
             if name not in self.timing.tasks:
                 raise ConfigError(file, f"{key}.timing.tasks.{name}" if key else f"timing.tasks.{name}",
                                   "missing budget for this task")

@@ -39,6 +39,17 @@ class ComputedTorqueController:
         self.set_gains(kp, kv)
         self.torque_limit_nm = (float(torque_limit_nm[0]), float(torque_limit_nm[1]))
         self.clamp_counts = [0, 0]
+        # M(q) and n(q, q') of the last update: the fault estimator reuses them (Eq. 24)
+        # rather than evaluating the model twice per cycle.
+        self.last_mass = (1.0, 0.0, 1.0)
+        self.last_bias = (0.0, 0.0)
+
+    def model_accel(self, tau2: float, tau3: float) -> tuple[float, float]:
+        """M^-1(q)(tau - n(q, q')) at the state of the last update, rad/s^2."""
+        m11, m12, m22 = self.last_mass
+        r2, r3 = tau2 - self.last_bias[0], tau3 - self.last_bias[1]
+        det = m11 * m22 - m12 * m12
+        return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
 
     def set_gains(self, kp, kv) -> None:
         self.kp = (float(kp[0]), float(kp[1]))
@@ -49,6 +60,8 @@ class ComputedTorqueController:
         q2, q3 = q
         m11, m12, m22 = self.model.mass_matrix_f(q2, q3)
         n2, n3 = self.model.bias_torque_f(q2, q3, qd[0], qd[1], qd_r[0], qd_r[1])
+        self.last_mass = (m11, m12, m22)
+        self.last_bias = (n2, n3)
         kp, kv = self.kp, self.kv
         v2 = kv[0] * (qd_r[0] - qd[0]) + kp[0] * (q_r[0] - q2)
         v3 = kv[1] * (qd_r[1] - qd[1]) + kp[1] * (q_r[1] - q3)

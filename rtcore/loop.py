@@ -1,4 +1,4 @@
-"""The controller's cycle as executive tasks: read -> estimate -> control -> write -> record.
+"""The controller's cycle as executive tasks: read -> estimate -> detect -> control -> write -> record.
 
 ros2_control's read / update / write, with the update split into the estimate
 and control tasks so each has its own budget. ``ControlLoop`` owns the state that
@@ -13,6 +13,7 @@ import math
 
 from rtcore.config import RtcoreConfig
 from rtcore.controller import ComputedTorqueController
+from rtcore.estimator import Detection, NNFaultEstimator
 from rtcore.executive import Executive, OverrunPolicy, Task
 from rtcore.filters import JointStateFilter
 from rtcore.records import Command, DriveStatus, Measurement, Mode, RecordLayout
@@ -25,10 +26,10 @@ _ZERO2 = (0.0, 0.0)
 class ControlLoop:
     """One controller instance on one HAL. Build, then ``make_executive(clock).run()``."""
 
-    TASK_ORDER = ("read", "estimate", "control", "write", "record")
+    TASK_ORDER = ("read", "estimate", "detect", "control", "write", "record")
 
     def __init__(self, cfg: RtcoreConfig, model, hal, trajectory: Trajectory, rad_per_count,
-                 *, sink=None, kp=None, kv=None):
+                 *, sink=None, kp=None, kv=None, accommodation: bool = True):
         self.cfg = cfg
         self.hal = hal
         self.trajectory = trajectory
@@ -48,9 +49,17 @@ class ControlLoop:
         self.ref = (0.0,) * 6
         self.cmd = None
         self.eta = _ZERO2
+        self.beta_hat = _ZERO2
         self.residual = _NAN2
         self.alarm_mask = 0
         self.status_faults = 0
+        self.accommodation = accommodation
+        self.fault_estimator = (NNFaultEstimator(cfg.estimator, self.period_s)
+                                if cfg.estimator.enabled else None)
+        self.detection = Detection.LEARNING
+        self.alarm_time_s: float | None = None
+        self.reconfigured_at_s: float | None = None
+        self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
 
     # -- tasks --------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -72,6 +81,31 @@ class ControlLoop:
         else:
             q = m.position_rad
         self.q, self.qd, self.qdd = q, qd, qdd
+
+    def _detect(self, k: int) -> None:
+        est = self.fault_estimator
+        if est is None:
+            return
+        m = self.meas
+        tau_act = m.torque_actual_nm
+        x = self._raw_inputs
+        x[0], x[1], x[2], x[3] = self.q[0], self.q[1], self.qd[0], self.qd[1]
+        if len(x) == 6:
+            x[4], x[5] = tau_act
+        # Over the last period the drives applied tau_act from the state the controller saw then.
+        out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s)
+        self.residual = out.residual_rad_s
+        self.alarm_mask = out.over_threshold_mask | ((out.state is Detection.ALARM) << 2)
+        self.detection = out.state
+        if out.state is Detection.ALARM:
+            if self.alarm_time_s is None:
+                self.alarm_time_s = out.alarm_time_s
+            if self.accommodation and self.mode is Mode.NOMINAL:
+                self.mode = Mode.RECONFIGURED
+                self.reconfigured_at_s = k * self.period_s
+        # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.
+        self.beta_hat = out.beta_hat_rad_s2
+        self.eta = out.beta_hat_rad_s2 if self.mode is Mode.RECONFIGURED else _ZERO2
 
     def _control(self, k: int) -> None:
         r = self.trajectory.row(k)
@@ -99,18 +133,17 @@ class ControlLoop:
             cmd.tau_cmd_nm[0], cmd.tau_cmd_nm[1], cmd.tau_nm[0], cmd.tau_nm[1],
             m.torque_actual_nm[0], m.torque_actual_nm[1], cmd.tau_cm_nm[0], cmd.tau_cm_nm[1],
             cmd.clamped[0] | (cmd.clamped[1] << 1),
-            self.residual[0], self.residual[1], self.eta[0], self.eta[1], self.alarm_mask,
+            self.residual[0], self.residual[1], self.beta_hat[0], self.beta_hat[1], self.alarm_mask,
             int(self.mode), self.decision,
             tp[0], tp[1], tv[0], tv[1],
             ex.cycle_overrun_mask, ex.cycle_skipped_mask,
-            (t["read"].last_ns + t["estimate"].last_ns + t["control"].last_ns + t["write"].last_ns) / 1000.0,
-            t["read"].last_ns / 1000.0, t["estimate"].last_ns / 1000.0, t["control"].last_ns / 1000.0,
-            t["write"].last_ns / 1000.0, t["record"].last_ns / 1000.0,
+            sum(t[n].last_ns for n in self.TASK_ORDER[:-1]) / 1000.0,
+            *(t[n].last_ns / 1000.0 for n in self.TASK_ORDER),
         ))
 
     # -- assembly -----------------------------------------------------------------------
     def tasks(self) -> list[Task]:
-        fns = {"read": self._read, "estimate": self._estimate, "control": self._control,
+        fns = {"read": self._read, "estimate": self._estimate, "detect": self._detect, "control": self._control,
                "write": self._write, "record": self._record}
         budgets = self.cfg.timing.tasks
         return [Task(n, fns[n], budgets[n].budget_us, budgets[n].every, budgets[n].optional)

@@ -1,0 +1,219 @@
+"""On-line neural-network fault estimator (Sec. IV, Eqs. 20-25).
+
+Estimation model as a stable filter (Eqs. 22-24), per joint:
+
+    w' = -p w + b,   b = p q' + M^-1(q) (tau - n(q, q')) + beta_hat(x; theta),   w(0) = q'(0)
+    E  = q' - w                                           (residual)
+
+which gives E' = -p E + (beta - beta_hat): the residual is the unexplained joint
+acceleration, low-passed by 1/(s + p). The network (Eq. 20) is three layers,
+
+    h = sigma(W1 [x; 1]),   beta_hat = W2 [h; 1]          x: normalised (q, q') [and tau]
+
+with W2 = 0 at start so beta_hat = 0 (Eq. 21). Adaptive law (Eq. 25), Z = d beta_hat / d theta
+analytically:
+
+    W2' = Gamma E [h; 1]^T
+    W1' = Gamma ((W2[:, :H]^T E) * h * (1 - h)) [x; 1]^T
+
+then the projection G: theta is scaled back onto the ball ||theta|| <= R (the paper's 12).
+A dead zone |E| < dead_zone stops adaptation on noise (no drift). Detection: a fault is
+declared when |E_j| >= delta_j for ``debounce_cycles`` cycles in a row, once the
+estimator is armed (after ``arm_after_s`` of learning the healthy robot's model error:
+what it then detects is the change from healthy, DESIGN.md's design note).
+
+Discretisation at the control period dt: w is advanced exactly for the held input b
+(w_k = a w_{k-1} + (1 - a)/p b_{k-1}, a = exp(-p dt)); theta by Euler. All arrays are
+preallocated; a step allocates only numpy temporaries of a few dozen floats.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from rtcore.config import ConfigError, spec
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    enabled: bool = spec(True, doc="run the fault estimator task")
+    inputs: Literal["q_qd", "q_qd_tau"] = spec("q_qd", doc="network inputs (Sec. VI: q and q')")
+    hidden: int = spec(35, min=1, max=1000, doc="hidden sigmoid units (paper: 35)")
+    filter_pole: float = spec(1.0, gt=0.0, doc="p of Eqs. 22-24, 1/s (paper: 1)")
+    learning_rate: float = spec(2.6, gt=0.0, doc="Gamma of Eq. 25 (paper: 2.6)")
+    projection_radius: float = spec(12.0, gt=0.0, doc="radius of the ball of the projection G (paper: 12)")
+    dead_zone_rad_s: float = spec(0.0, min=0.0, doc="no adaptation while every |E_j| is below this")
+    input_offset: tuple[float, ...] = spec((0.0, 0.0, 0.0, 0.0), doc="subtracted from the raw inputs")
+    input_scale: tuple[float, ...] = spec((0.5, 0.5, 3.0, 3.0), gt=0.0, doc="raw inputs are divided by this")
+    init_seed: int = spec(0, min=0, doc="seed of the hidden-layer initialisation")
+    init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
+    arm_after_s: float = spec(1.0, min=0.0, doc="learn the healthy robot this long before detecting")
+    threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint (rtcore calibrate)")
+    debounce_cycles: int = spec(1, min=1, doc="cycles over threshold before an alarm")
+
+    @property
+    def n_inputs(self) -> int:
+        return 4 if self.inputs == "q_qd" else 6
+
+    def _validate(self, file, key):
+        for name in ("input_offset", "input_scale"):
+            if len(getattr(self, name)) != self.n_inputs:
+                raise ConfigError(file, f"{key}.{name}",
+                                  f"needs {self.n_inputs} values for inputs {self.inputs!r}")
+
+
+class Detection(enum.IntEnum):
+    LEARNING = 0     # not armed yet
+    ARMED = 1
+    ALARM = 2        # a fault is declared (latched)
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorOutput:
+    residual_rad_s: tuple[float, float]      # E
+    beta_hat_rad_s2: tuple[float, float]     # network output beta_hat = eta
+    over_threshold_mask: int                 # bit j: |E_j| >= delta_j this cycle
+    state: Detection
+    alarm_time_s: float | None
+
+
+class NNFaultEstimator:
+    """Eqs. 22-25 for joints 2 and 3; one ``step`` per control cycle."""
+
+    def __init__(self, cfg: EstimatorConfig, dt_s: float):
+        self.cfg = cfg
+        self.dt = dt_s
+        n_in, H = cfg.n_inputs, cfg.hidden
+        rng = np.random.default_rng(cfg.init_seed)
+        self.theta = np.zeros(H * (n_in + 1) + 2 * (H + 1))
+        self.W1 = self.theta[: H * (n_in + 1)].reshape(H, n_in + 1)
+        self.W2 = self.theta[H * (n_in + 1):].reshape(2, H + 1)
+        self.W1[:, :n_in] = rng.normal(0.0, cfg.init_gain / math.sqrt(n_in), (H, n_in))
+        self.W1[:, n_in] = rng.uniform(-1.0, 1.0, H)   # biases spread the sigmoids over the inputs
+        if np.linalg.norm(self.theta) > cfg.projection_radius:
+            self.theta *= cfg.projection_radius / np.linalg.norm(self.theta)
+        self._theta0 = self.theta.copy()
+        self._x = np.ones(n_in + 1)
+        self._h = np.ones(H + 1)
+        self._off = np.asarray(cfg.input_offset, float)
+        self._inv_scale = 1.0 / np.asarray(cfg.input_scale, float)
+        self._a = math.exp(-cfg.filter_pole * dt_s)
+        self._c = (1.0 - self._a) / cfg.filter_pole
+        self._delta = cfg.threshold_rad_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.theta[:] = self._theta0
+        self.w = None                      # the filter state omega, (2,) once started
+        self._qd_prev = (0.0, 0.0)
+        self.beta_hat = (0.0, 0.0)
+        self.residual = (0.0, 0.0)
+        self.state = Detection.LEARNING if self.cfg.arm_after_s > 0 else Detection.ARMED
+        self.alarm_time_s = None
+        self._streak = 0
+        self.t_s = 0.0
+
+    # -- the network --------------------------------------------------------------------
+    def _forward(self, raw_inputs) -> tuple[float, float]:
+        n_in = self.cfg.n_inputs
+        x = self._x
+        x[:n_in] = raw_inputs
+        x[:n_in] -= self._off
+        x[:n_in] *= self._inv_scale
+        h = self._h
+        np.dot(self.W1, x, out=h[:-1])
+        np.negative(h[:-1], out=h[:-1])
+        np.exp(h[:-1], out=h[:-1])
+        h[:-1] += 1.0
+        np.reciprocal(h[:-1], out=h[:-1])
+        y = self.W2 @ h
+        return float(y[0]), float(y[1])
+
+    def output_at(self, raw_inputs) -> tuple[float, float]:
+        """beta_hat at the given raw inputs (no adaptation): eta(q, q'; theta) of Eq. 26."""
+        return self._forward(np.asarray(raw_inputs, float))
+
+    def gradient(self, raw_inputs) -> np.ndarray:
+        """Z = d beta_hat / d theta at the inputs, shape (2, len(theta)) (for tests)."""
+        self._forward(np.asarray(raw_inputs, float))
+        H = self.cfg.hidden
+        h, x = self._h, self._x
+        Z = np.zeros((2, self.theta.size))
+        n1 = self.W1.size
+        for j in range(2):
+            dW1 = np.outer(self.W2[j, :H] * h[:H] * (1.0 - h[:H]), x)
+            dW2 = np.zeros_like(self.W2)
+            dW2[j] = h
+            Z[j, :n1] = dW1.ravel()
+            Z[j, n1:] = dW2.ravel()
+        return Z
+
+    def _adapt(self, e2: float, e3: float) -> None:
+        dz = self.cfg.dead_zone_rad_s
+        if abs(e2) < dz and abs(e3) < dz:
+            return
+        g = self.dt * self.cfg.learning_rate
+        H = self.cfg.hidden
+        h, x, W2 = self._h, self._x, self.W2
+        # Hidden-layer term first: it uses W2 before this step's change (one gradient, Eq. 25).
+        back = (W2[0, :H] * e2 + W2[1, :H] * e3) * h[:H] * (1.0 - h[:H])
+        self.W1 += g * np.outer(back, x)
+        W2[0] += (g * e2) * h
+        W2[1] += (g * e3) * h
+        norm = math.sqrt(float(self.theta @ self.theta))
+        if norm > self.cfg.projection_radius:
+            self.theta *= self.cfg.projection_radius / norm
+
+    # -- one cycle ----------------------------------------------------------------------
+    def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float) -> EstimatorOutput:
+        """Advance the filter over the last period to sample k, then adapt.
+
+        qd_rad_s                 q'_k, the controller's velocity estimate, (2,)
+        raw_inputs               network inputs at sample k (q, q' [, tau]), un-normalised
+        accel_model_prev_rad_s2  M^-1(q_{k-1}) (tau - n(q_{k-1}, q'_{k-1})) with tau the torque
+                                 actually applied over the last period: the nominal model's
+                                 acceleration, (2,); ignored on the first call
+        """
+        self.t_s = t_s
+        p = self.cfg.filter_pole
+        qd2, qd3 = qd_rad_s
+        if self.w is None:
+            self.w = [qd2, qd3]                                    # omega(0) = q'(0)
+        else:
+            # b of Eq. 24 at the previous sample, held over the period.
+            qp2, qp3 = self._qd_prev
+            bp2, bp3 = self.beta_hat
+            am2, am3 = accel_model_prev_rad_s2
+            a, c = self._a, self._c
+            self.w[0] = a * self.w[0] + c * (p * qp2 + am2 + bp2)
+            self.w[1] = a * self.w[1] + c * (p * qp3 + am3 + bp3)
+        e2, e3 = qd2 - self.w[0], qd3 - self.w[1]
+        bh2, bh3 = self._forward(raw_inputs)
+        self._adapt(e2, e3)
+        self.beta_hat = (bh2, bh3)
+        self.residual = (e2, e3)
+        self._qd_prev = (qd2, qd3)
+        d2, d3 = self._delta
+        mask = (abs(e2) >= d2) | ((abs(e3) >= d3) << 1)
+        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s:
+            self.state = Detection.ARMED
+        if self.state is Detection.ARMED:
+            self._streak = self._streak + 1 if mask else 0
+            if self._streak >= self.cfg.debounce_cycles:
+                self.state = Detection.ALARM
+                self.alarm_time_s = t_s
+        return EstimatorOutput(self.residual, self.beta_hat, mask, self.state, self.alarm_time_s)
+
+    @property
+    def theta_norm(self) -> float:
+        return float(np.linalg.norm(self.theta))
+
+
+def with_overrides(cfg: EstimatorConfig, **changes) -> EstimatorConfig:
+    return dataclasses.replace(cfg, **changes)
