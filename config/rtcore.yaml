@@ -8,15 +8,39 @@ control:
   kp: [191.4, 942.2]             # hand-set gains until the planner sets them (paper's result)
   kv: [27.7, 61.4]
   state_filter:
-    jerk_psd: 1.0e+4             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
+    jerk_psd: 1.0e+3             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
     measurement_std_counts: 0.2887
+
+estimator:                       # NN fault estimator, Sec. IV; README explains p and Gamma
+  enabled: true
+  inputs: q_qd                   # Sec. VI: the network's inputs are q and q' (4), outputs one per joint
+  hidden: 35                     # paper: 35 sigmoid hidden units
+  filter_pole: 10.0              # p, 1/s (paper: 1; see README)
+  learning_rate: 50.0            # Gamma (paper: 2.6; see README)
+  projection_radius: 12.0        # the ball of the projection G (paper: 12)
+  dead_zone_rad_s: 0.0
+  input_offset: [0.17, 0.17, 0.0, 0.0]   # q centred on the path, q' on rest
+  input_scale: [0.2, 0.2, 3.0, 3.0]      # inputs scaled to about +-1
+  init_seed: 0
+  arm_after_s: 2.0               # learn the healthy robot's model error first, then detect
+  threshold_rad_s: [0.03, 0.04]  # delta; replaced by threshold_file when given
+  debounce_cycles: 1
 
 timing:
   rate_hz: 1000
   cycle_budget_us: 600           # optional tasks are skipped once a cycle has used this
   max_consecutive_misses: 10     # consecutive deadline misses before a safe stop
   warn_interval_s: 1.0
-  spin_us: 150
+  spin_us: 150                   # WallClock: sleep to this long before each release, then spin
+  realtime:                      # wall-clock runs (rtcore bench, the daemon); each reported at start
+    sched_fifo: true             # SCHED_FIFO for the control thread, where permitted
+    priority: 80
+    cpus: [1]                    # pin the control thread (empty list: leave the affinity)
+    mlockall: true               # MCL_CURRENT | MCL_FUTURE
+    timer_slack_ns: 1            # prctl(PR_SET_TIMERSLACK); 0 leaves the default (50 us)
+    cpu_dma_latency: true        # hold /dev/cpu_dma_latency at 0 (no deep C-states)
+    gc_freeze: true              # gc.freeze() the start-up heap
+    gc_disable: true             # no garbage collection inside the loop
   tasks:                         # per-task budgets, us (measured every cycle)
     read:     {budget_us: 150}
     estimate: {budget_us: 50}

@@ -7,6 +7,7 @@ itself knows neither).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.base import create_backend
-from rtcore.clock import SimClock
+from rtcore.clock import Clock, SimClock
 from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, parse, spec
 from rtcore.executive import RunResult
 from rtcore.loop import ControlLoop
@@ -42,7 +43,13 @@ class Scenario:
     plant: PlantSpec = PlantSpec()
     sensors: SensorSpec = SensorSpec()
     faults: tuple[FaultSpec, ...] = ()
+    reference: str = spec("nominal", doc="'nominal': the path at its period_s; 'planned': Cahill Step 4")
     source: str = ""
+
+    def _validate(self, file, key):
+        if self.reference not in ("nominal", "planned"):
+            raise ConfigError(file, f"{key}.reference" if key else "reference",
+                              f"{self.reference!r} is not one of 'nominal', 'planned'")
 
 
 def scenario_names() -> list[str]:
@@ -83,6 +90,17 @@ def nominal_trajectory(cfg: RtcoreConfig, scenario: Scenario) -> Trajectory:
     return Trajectory.nominal(p.build(), cfg.timing.rate_hz, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
 
 
+def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):
+    """(trajectory, kp, kv) the scenario runs on: its nominal timing with the configured gains,
+    or the planner's Step 4 trajectory with the Step 2 gains (``reference: planned``)."""
+    if scenario.reference == "nominal":
+        return nominal_trajectory(cfg, scenario), None, None
+    from rtcore.planner import plan_for_scenario
+
+    plan = plan_for_scenario(cfg, scenario)
+    return plan.trajectory, plan.kp, plan.kv
+
+
 @dataclass
 class SimRun:
     """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
@@ -100,8 +118,16 @@ class SimRun:
 
 
 def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
-            duration_s: float | None = None, backend: str = "sim", kp=None, kv=None) -> SimRun:
-    """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace."""
+            duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
+            accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
+            around_run=contextlib.nullcontext) -> SimRun:
+    """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
+
+    ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
+    just around ``executive.run``, after the HAL started: rtcore bench's real-time set-up)
+    serve wall-clock runs; ``make_sink(layout, cycles)`` builds the record sink (None: no
+    recording; the run's ``trace`` is then None).
+    """
     model = nominal_model(cfg)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
     q0 = (traj.q[0, 0], traj.q[0, 1])
@@ -113,11 +139,12 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
         hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
     duration = duration_s if duration_s is not None else scenario.duration_s
     cycles = int(round(duration * cfg.timing.rate_hz))
-    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv)
-    trace = TraceBuffer(loop.layout, cycles)
+    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
+                       accommodation=accommodation)
+    trace = make_sink(loop.layout, cycles) if make_sink is not None else None
     loop.sink = trace
-    executive = loop.make_executive(SimClock())
+    executive = loop.make_executive(clock if clock is not None else SimClock())
     t0 = time.perf_counter()
-    with hal:
+    with hal, around_run():
         result = executive.run(max_cycles=cycles)
     return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)

@@ -36,6 +36,8 @@ def _add_sim(sub) -> None:
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
     p.add_argument("--plot", metavar="PNG", help="write desired vs actual angles, error and torque")
+    p.add_argument("--no-accommodation", action="store_true",
+                   help="detect faults but never reconfigure (to see what the fault does)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=_cmd_sim)
 
@@ -57,6 +59,11 @@ def sim_report(run) -> dict:
     }
     out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
     stats = run.loop.executive.stats
+    fault_times = [f.time_s for f in run.scenario.faults]
+    if fault_times:
+        out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, min(fault_times),
+                                         1.0 / cfg.timing.rate_hz))
+    out["accommodation"] = run.loop.accommodation
     out["timing"] = {
         n: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
             "max_us": s.time_us.hi, "budget_us": s.budget_us, "overruns": s.overruns}
@@ -77,6 +84,17 @@ def _print_sim_summary(r: dict) -> None:
           f"   -> {'inside' if r['within_tolerance'] else 'OUTSIDE'}")
     print(f"  rms e    {_fmt_pair(r['rms_error_rad'], 1e3)} mrad")
     print(f"  max |tau| {_fmt_pair(r['max_abs_torque_nm'])} N m, clamped cycles {r['clamped_cycles']}")
+    if "fault_time_s" in r:
+        det = (f"detected at {r['detection_time_s']:.3f} s (delay {1e3 * r['detection_delay_s']:.1f} ms)"
+               if r["detected"] else "NOT detected")
+        acc = r["accommodation_delay_s"]
+        acc_s = "never back inside" if acc is None else f"{acc:.3f} s"
+        phases = r["error_by_phase_rad"]
+        print(f"  fault at {r['fault_time_s']:.3f} s: {det}, false alarms {r['false_alarms']}, "
+              f"accommodation {'on' if r['accommodation'] else 'off'}, accommodation delay {acc_s}")
+        for name, v in phases.items():
+            if v is not None:
+                print(f"    max |e| {name:<19}{_fmt_pair(v, 1e3)} mrad")
     print("  task      median    p99     max  budget  overruns  [us]")
     for n, s in r["timing"].items():
         print(f"  {n:<9}{s['median_us']:7.1f}{s['p99_us']:7.1f}{s['max_us']:8.1f}{s['budget_us']:8.0f}"
@@ -84,16 +102,18 @@ def _print_sim_summary(r: dict) -> None:
 
 
 def _cmd_sim(args) -> int:
-    from rtcore.app import load_scenario, run_sim
+    from rtcore.app import load_scenario, planned_trajectory, run_sim
     from rtcore.trajectory import Trajectory
 
     cfg = load_config(args.config)
     scenario = load_scenario(args.scenario)
-    traj = kp = kv = None
     if args.trajectory:
         traj = Trajectory.load(args.trajectory)
         kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
-    run = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv)
+    else:
+        traj, kp, kv = planned_trajectory(cfg, scenario)
+    run = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv,
+                  accommodation=not args.no_accommodation)
     report = sim_report(run)
     if args.plot:
         from rtcore.plots import tracking_figure
@@ -155,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     _add_sim(sub)
     _add_demo(sub)
-    for mod in ("rtcore.fault_tree_cmd",):
+    # Sub-commands that live in their own modules: each exposes add_parser(sub) and run(args).
+    for mod in ("rtcore.fault_tree_cmd", "rtcore.calibrate_cmd",):
         try:
             module = __import__(mod, fromlist=["add_parser"])
         except ImportError:

@@ -1,208 +1,23 @@
-"""Typed configuration, loaded from YAML and validated once, where it enters.
+"""The controller's configuration tree (config/rtcore.yaml), loaded and validated once.
 
-Every section is a frozen dataclass. ``parse(cls, mapping, file=...)`` walks the
-dataclass fields, checks types, ranges and unknown keys, and raises one
-``ConfigError`` naming the file and the key path (``controller.kp[1]``). Nothing
-downstream re-validates: a config object that exists is a valid one.
-
-Field metadata understood by ``parse``:
-  ``min`` / ``max``      inclusive numeric bounds (applied to every element of a tuple)
-  ``gt``                 exclusive lower bound
-  ``len``                required length of a tuple
-  ``doc``                one line, shown by ``rtcore config --explain``
+The machinery (``parse``, ``spec``, ``ConfigError``, ``load_yaml``) lives in
+``rtcore.schema``; it is re-exported here so callers have one import.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import enum
-import math
-import types
-import typing
 from pathlib import Path
-from typing import Any, Mapping
 
-import yaml
-
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
-
-
-class ConfigError(Exception):
-    """A config file is wrong; ``str()`` names the file and the key path."""
-
-    def __init__(self, file: str | Path | None, key: str, message: str):
-        self.file = str(file) if file is not None else "<config>"
-        self.key = key
-        self.message = message
-        super().__init__(str(self))
-
-    def __str__(self) -> str:
-        where = f"{self.file}: {self.key}" if self.key else self.file
-        return f"{where}: {self.message}"
-
-
-def spec(default: Any = dataclasses.MISSING, *, doc: str = "", **bounds: Any) -> Any:
-    """A dataclass field with validation metadata (see module docstring)."""
-    meta = dict(bounds, doc=doc)
-    if isinstance(default, (list, dict)):
-        raise TypeError("use a tuple or a default_factory for mutable defaults")
-    return dataclasses.field(default=default, metadata=meta)
-
-
-def load_yaml(path: str | Path) -> dict:
-    """Read one YAML mapping; a missing, unreadable or non-mapping file is a ConfigError."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(path, "", "file not found") from None
-    except OSError as exc:
-        raise ConfigError(path, "", f"cannot read: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(path, "", f"not valid YAML{at}: {getattr(exc, 'problem', exc)}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(path, "", f"expected a mapping at the top level, got {type(data).__name__}")
-    return data
-
-
-def _join(key: str, child: str | int) -> str:
-    if isinstance(child, int):
-        return f"{key}[{child}]"
-    return f"{key}.{child}" if key else child
-
-
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
-def _check_bounds(value: float, meta: Mapping[str, Any], file: Any, key: str) -> None:
-    if "min" in meta and value < meta["min"]:
-        raise ConfigError(file, key, f"{value} is below the minimum {meta['min']}")
-    if "max" in meta and value > meta["max"]:
-        raise ConfigError(file, key, f"{value} is above the maximum {meta['max']}")
-    if "gt" in meta and not value > meta["gt"]:
-        raise ConfigError(file, key, f"{value} must be greater than {meta['gt']}")
-
-
-def _convert(tp: Any, value: Any, meta: Mapping[str, Any], file: Any, key: str) -> Any:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        if len(inner) == 1:
-            return _convert(inner[0], value, meta, file, key)
-        raise TypeError(f"unsupported union {tp}")
-    if origin is typing.Literal:
-        if value not in args:
-            choices = ", ".join(repr(a) for a in args)
-            raise ConfigError(file, key, f"{value!r} is not one of {choices}")
-        return value
-    if dataclasses.is_dataclass(tp):
-        return parse(tp, value, file=file, key=key)
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        try:
-            return tp(value)
-        except ValueError:
-            choices = ", ".join(repr(m.value) for m in tp)
-            raise ConfigError(file, key, f"{value!r} is not one of {choices}") from None
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(file, key, f"expected a list, got {type(value).__name__}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            elem_types = [args[0]] * len(value)
-        else:
-            elem_types = list(args)
-            if len(value) != len(elem_types):
-                raise ConfigError(file, key, f"expected {len(elem_types)} items, got {len(value)}")
-        if "len" in meta and len(value) != meta["len"]:
-            raise ConfigError(file, key, f"expected {meta['len']} items, got {len(value)}")
-        return tuple(
-            _convert(t, v, meta, file, _join(key, i)) for i, (t, v) in enumerate(zip(elem_types, value))
-        )
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(file, key, f"expected a mapping, got {type(value).__name__}")
-        kt, vt = args
-        return {
-            _convert(kt, k, {}, file, _join(key, str(k))): _convert(vt, v, meta, file, _join(key, str(k)))
-            for k, v in value.items()
-        }
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(file, key, f"expected true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(file, key, f"expected an integer, got {value!r}")
-        _check_bounds(value, meta, file, key)
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(file, key, f"expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(file, key, f"expected a finite number, got {value!r}")
-        _check_bounds(value, meta, file, key)
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(file, key, f"expected a string, got {value!r}")
-        return value
-    if tp is Any:
-        return value
-    raise TypeError(f"config field {key}: unsupported type {_type_name(tp)}")
-
-
-def parse(cls: type, data: Any, *, file: Any = None, key: str = "") -> Any:
-    """Build the frozen dataclass ``cls`` from a mapping, validating every key.
-
-    Unknown keys, missing required keys, wrong types and out-of-range values raise
-    ``ConfigError(file, key_path, message)``. After the fields, a dataclass may
-    define ``_validate(self, file, key)`` for cross-field rules.
-    """
-    if not isinstance(data, Mapping):
-        raise ConfigError(file, key, f"expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(file, _join(key, str(unknown[0])), f"unknown key (known keys: {known})")
-    values = {}
-    for name, f in fields.items():
-        sub = _join(key, name)
-        if name not in data:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ConfigError(file, sub, "missing required key")
-            continue
-        values[name] = _convert(hints[name], data[name], f.metadata, file, sub)
-    obj = cls(**values)
-    check = getattr(obj, "_validate", None)
-    if check is not None:
-        check(file, key)
-    return obj
-
-
-def to_plain(obj: Any) -> Any:
-    """The inverse of ``parse``: dataclasses, enums and tuples to YAML/JSON-able data."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: to_plain(v) for k, v in obj.items()}
-    return obj
-
+from rtcore.schema import (  # noqa: F401  (re-exported)
+    CONFIG_DIR,
+    ConfigError,
+    _convert,
+    load_yaml,
+    parse,
+    spec,
+    to_plain,
+)
 
 # -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
 
@@ -218,6 +33,20 @@ class TaskBudget:
 
 
 @dataclasses.dataclass(frozen=True)
+class RealtimeConfig:
+    """Process set-up for a wall-clock run (rtcore.realtime); each is applied only if asked for."""
+
+    sched_fifo: bool = spec(False, doc="run the control thread SCHED_FIFO")
+    priority: int = spec(80, min=1, max=99, doc="SCHED_FIFO priority")
+    cpus: tuple[int, ...] = spec((), min=0, doc="CPU affinity of the control thread (empty: any)")
+    mlockall: bool = spec(False, doc="lock current and future memory (no page faults)")
+    timer_slack_ns: int = spec(0, min=0, doc="prctl timer slack, ns (0: leave the default)")
+    cpu_dma_latency: bool = spec(False, doc="hold /dev/cpu_dma_latency at 0 while running")
+    gc_freeze: bool = spec(True, doc="collect and freeze the start-up heap before the loop")
+    gc_disable: bool = spec(True, doc="no garbage collection while the loop runs")
+
+
+@dataclasses.dataclass(frozen=True)
 class TimingConfig:
     tasks: dict[str, TaskBudget] = spec(doc="per-task budgets, by task name")
     rate_hz: float = spec(1000.0, min=1.0, max=20000.0, doc="control rate")
@@ -225,6 +54,7 @@ class TimingConfig:
     max_consecutive_misses: int = spec(10, min=1, doc="then: safe stop")
     warn_interval_s: float = spec(1.0, min=0.0)
     spin_us: float = spec(150.0, min=0.0, doc="WallClock: spin this long before each deadline")
+    realtime: RealtimeConfig = spec(RealtimeConfig(), doc="wall-clock process set-up")
 
     @property
     def period_ns(self) -> int:
@@ -275,4 +105,12 @@ def load_config(path: str | Path | None = None) -> RtcoreConfig:
     if "source" in data:
         raise ConfigError(path, "source", "reserved key")
     cfg = parse(RtcoreConfig, data, file=path)
-    return dataclasses.replace(cfg, source=str(path.resolve()))
+    cfg = dataclasses.replace(cfg, source=str(path.resolve()))
+    if cfg.estimator.threshold_file:
+        tpath = cfg.resolve(cfg.estimator.threshold_file)
+        tdata = load_yaml(tpath)
+        if "threshold_rad_s" not in tdata:
+            raise ConfigError(tpath, "threshold_rad_s", "missing required key")
+        thr = _convert(tuple[float, float], tdata["threshold_rad_s"], {"gt": 0.0}, tpath, "threshold_rad_s")
+        cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=thr))
+    return cfg

@@ -37,7 +37,7 @@ from typing import Literal
 
 import numpy as np
 
-from rtcore.config import ConfigError, spec
+from rtcore.schema import ConfigError, spec
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,8 @@ class EstimatorConfig:
     init_seed: int = spec(0, min=0, doc="seed of the hidden-layer initialisation")
     init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
     arm_after_s: float = spec(1.0, min=0.0, doc="learn the healthy robot this long before detecting")
-    threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint (rtcore calibrate)")
+    threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
+    threshold_file: str = spec("", doc="YAML written by `rtcore calibrate`, relative to the config")
     debounce_cycles: int = spec(1, min=1, doc="cycles over threshold before an alarm")
 
     @property

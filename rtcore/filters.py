@@ -14,7 +14,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from rtcore.config import spec
+from rtcore.schema import spec
 
 
 @dataclass(frozen=True)

@@ -31,3 +31,55 @@ def summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad) -> dict:
         "clamped_cycles": int((clamp != 0).sum()),
         "clamped_cycles_per_joint": [int((clamp & 1).sum()), int(((clamp >> 1) & 1).sum())],
     }
+
+
+def accommodation_delay_s(t_s: np.ndarray, abs_error: np.ndarray, tolerance_rad, fault_time_s: float,
+                          period_s: float) -> float | None:
+    """Time from the fault until every joint's |e| is back inside its tolerance and stays
+    there to the end of the run; 0 if it never left; None if it is outside at the end."""
+    after = t_s >= fault_time_s
+    outside = (abs_error > np.asarray(tolerance_rad, float)).any(axis=1) & after
+    if not outside.any():
+        return 0.0
+    last = int(np.nonzero(outside)[0][-1])
+    if last == len(t_s) - 1:
+        return None
+    return float(t_s[last] + period_s - fault_time_s)
+
+
+def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_time_s: float,
+                  period_s: float) -> dict:
+    """Detection and accommodation figures of a run with a fault at ``fault_time_s``."""
+    t = layout.col(rows, "t_s")
+    abs_e = np.abs(tracking_error(rows, layout))
+    alarm = (layout.col(rows, "alarm_mask").astype(int) & 4) != 0
+    alarm_idx = np.nonzero(alarm)[0]
+    alarm_t = float(t[alarm_idx[0]]) if len(alarm_idx) else None
+    mode = layout.col(rows, "mode").astype(int)
+    reconf_idx = np.nonzero(mode == 1)[0]
+    reconf_t = float(t[reconf_idx[0]]) if len(reconf_idx) else None
+    over = (layout.col(rows, "alarm_mask").astype(int) & 3) != 0
+    delay = accommodation_delay_s(t, abs_e, tolerance_rad, fault_time_s, period_s)
+    pre, post = t < fault_time_s, t >= fault_time_s
+    start_acc = None
+    if delay is not None:
+        start_acc = fault_time_s + delay
+        if reconf_t is not None:
+            start_acc = max(start_acc, reconf_t)
+    acc_phase = t >= start_acc if start_acc is not None else np.zeros_like(post)
+
+    def peak(mask):
+        return abs_e[mask].max(axis=0).tolist() if mask.any() else None
+
+    return {
+        "fault_time_s": fault_time_s,
+        "detected": alarm_t is not None and alarm_t >= fault_time_s,
+        "detection_time_s": alarm_t,
+        "detection_delay_s": (alarm_t - fault_time_s) if alarm_t is not None else None,
+        "false_alarms": int(alarm_t is not None and alarm_t < fault_time_s),
+        "over_threshold_cycles_pre_fault": int((over & pre).sum()),
+        "reconfiguration_time_s": reconf_t,
+        "accommodation_delay_s": delay,
+        "error_by_phase_rad": {"pre_fault": peak(pre), "post_fault_peak": peak(post),
+                               "post_accommodation": peak(acc_phase)},
+    }

@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from rtcore.config import ConfigError, spec
+from rtcore.schema import ConfigError, spec
 
 FORMAT_TAG = "rtcore-trajectory v1"
 COLUMNS = ("t_s", "q2_rad", "q3_rad", "qd2_rad_s", "qd3_rad_s", "qdd2_rad_s2", "qdd3_rad_s2")

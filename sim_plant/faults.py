@@ -15,7 +15,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from rtcore.config import ConfigError, spec
+from rtcore.schema import ConfigError, spec
 
 
 class FaultKind(enum.Enum):

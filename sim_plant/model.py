@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtcore.config import CONFIG_DIR, ConfigError, load_yaml, parse, spec
+from rtcore.schema import CONFIG_DIR, ConfigError, load_yaml, parse, spec
 
 DEFAULT_ROBOT_YAML = CONFIG_DIR / "puma560.yaml"
 

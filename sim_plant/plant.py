@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtcore.config import spec
+from rtcore.schema import spec
 from sim_plant.faults import FaultKind, FaultSpec
 from sim_plant.model import PumaArm, RobotParams
 from sim_plant.sensors import Encoder, SensorSpec

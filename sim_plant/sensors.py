@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtcore.config import spec
+from rtcore.schema import spec
 
 
 @dataclass(frozen=True)

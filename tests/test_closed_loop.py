@@ -8,6 +8,7 @@ import pytest
 import rtcore.app as app
 from rtcore.app import load_scenario, run_sim
 from rtcore.cli import sim_report
+from rtcore.loop import ControlLoop
 from rtcore.metrics import tracking_error
 from sim_plant.faults import FaultKind, FaultSpec, Profile
 from sim_plant.model import PumaArm
@@ -39,7 +40,7 @@ def test_model_error_is_bounded_and_reported(cfg):
     r = sim_report(run)
     assert SIM_FIELDS <= set(r)
     assert r["cycles"] == 10000 and r["duration_s"] == pytest.approx(10.0)
-    assert set(r["timing"]) == {"read", "estimate", "control", "write", "record"}
+    assert set(r["timing"]) == set(ControlLoop.TASK_ORDER)
     for t in r["timing"].values():
         assert {"median_us", "p99_us", "max_us", "overruns"} <= set(t)
     ideal = run_sim(cfg, load_scenario("ideal"))

@@ -1,0 +1,131 @@
+"""The NN fault estimator against its equations (Eqs. 20-25)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from rtcore.estimator import Detection, EstimatorConfig, NNFaultEstimator
+
+DT = 1e-3
+
+
+def _cfg(**kw):
+    base = dict(arm_after_s=0.0, threshold_rad_s=(1e9, 1e9), filter_pole=5.0, learning_rate=10.0)
+    base.update(kw)
+    return dataclasses.replace(EstimatorConfig(), **base)
+
+
+def _drive(est, beta, steps, accel_model=(0.3, -0.2), x=(0.1, 0.2, 0.5, -0.4)):
+    """Feed the estimator a robot whose true acceleration is the model's plus beta (Eq. 3)."""
+    qd = np.array([0.5, -0.4])
+    outs = []
+    for k in range(steps):
+        outs.append(est.step(tuple(qd), x, accel_model, k * DT))
+        qd = qd + DT * (np.asarray(accel_model) + np.asarray(beta))
+    return outs
+
+
+def test_network_starts_at_zero_output():
+    est = NNFaultEstimator(_cfg(), DT)
+    assert est.output_at((0.3, -0.1, 1.0, 2.0)) == (0.0, 0.0)       # Eq. 21
+    assert est.theta_norm <= est.cfg.projection_radius
+
+
+def test_frozen_network_residual_follows_the_filter():
+    # A dead zone larger than any residual freezes theta: beta_hat stays 0, and Eq. 22-24
+    # predict E_k for a constant beta in closed form (the discrete filter, exact ZOH).
+    p = 4.0
+    est = NNFaultEstimator(_cfg(filter_pole=p, dead_zone_rad_s=1e6), DT)
+    beta = np.array([1.5, -0.7])
+    outs = _drive(est, beta, 2000)
+    E = np.array([o.residual_rad_s for o in outs])
+    a = math.exp(-p * DT)
+    c = (1 - a) / p
+    # E_k = q'_k - w_k with q'_k - q'_{k-1} = dt (am + beta), w_k = a w_{k-1} + c (p q'_{k-1} + am)
+    # gives E_k = a E_{k-1} + (dt - c) am + dt beta + (1 - a - c p) q'_{k-1}, and 1 - a - c p = 0.
+    am = np.array([0.3, -0.2])
+    pred = np.zeros(2)
+    for k in range(1, 2000):
+        pred = a * pred + (DT - c) * am + DT * beta
+        np.testing.assert_allclose(E[k], pred, rtol=1e-9, atol=1e-12)
+    # ... and converges to beta / p (the filter's DC gain) up to the O(dt) hold term.
+    np.testing.assert_allclose(E[-1], beta / p, rtol=2e-3, atol=1e-3)
+    assert est.beta_hat == (0.0, 0.0)
+
+
+def test_adaptation_learns_a_constant_fault():
+    est = NNFaultEstimator(_cfg(filter_pole=20.0, learning_rate=50.0), DT)
+    beta = (0.8, -0.5)
+    outs = _drive(est, beta, 6000)
+    np.testing.assert_allclose(outs[-1].beta_hat_rad_s2, beta, atol=0.02)
+    assert max(abs(e) for e in outs[-1].residual_rad_s) < 2e-3
+
+
+def test_gradient_matches_finite_differences():
+    est = NNFaultEstimator(_cfg(), DT)
+    rng = np.random.default_rng(1)
+    est.theta[:] = rng.normal(0, 0.3, est.theta.size)
+    x = (0.2, 0.1, -0.5, 1.2)
+    Z = est.gradient(x)
+    h = 1e-6
+    for i in rng.choice(est.theta.size, 60, replace=False):
+        old = est.theta[i]
+        est.theta[i] = old + h
+        up = np.array(est.output_at(x))
+        est.theta[i] = old - h
+        dn = np.array(est.output_at(x))
+        est.theta[i] = old
+        np.testing.assert_allclose(Z[:, i], (up - dn) / (2 * h), rtol=1e-5, atol=1e-8)
+
+
+def test_adaptation_step_is_gamma_z_transpose_e():
+    est = NNFaultEstimator(_cfg(learning_rate=3.0), DT)
+    rng = np.random.default_rng(2)
+    est.theta[:] = rng.normal(0, 0.1, est.theta.size)
+    x = (0.1, -0.3, 0.7, 0.2)
+    Z = est.gradient(x)
+    before = est.theta.copy()
+    est._forward(np.asarray(x))
+    est._adapt(0.02, -0.01)
+    np.testing.assert_allclose(est.theta - before, DT * 3.0 * Z.T @ np.array([0.02, -0.01]), rtol=1e-9)
+
+
+def test_projection_keeps_theta_in_the_ball():
+    est = NNFaultEstimator(_cfg(learning_rate=1e4, projection_radius=3.0), DT)
+    for o in _drive(est, (500.0, -300.0), 500):
+        assert est.theta_norm <= 3.0 + 1e-9
+
+
+def test_dead_zone_stops_drift_on_noise():
+    est = NNFaultEstimator(_cfg(dead_zone_rad_s=0.05), DT)
+    theta0 = est.theta.copy()
+    rng = np.random.default_rng(3)
+    for k in range(2000):
+        qd = tuple(0.004 * rng.standard_normal(2))
+        est.step(qd, (0.0, 0.0, *qd), (0.0, 0.0), k * DT)
+    assert np.array_equal(est.theta, theta0)
+
+
+def test_detection_arms_debounces_and_latches():
+    est = NNFaultEstimator(_cfg(arm_after_s=0.1, threshold_rad_s=(0.01, 0.01), debounce_cycles=3,
+                                dead_zone_rad_s=1e6), DT)
+    outs = _drive(est, (5.0, 0.0), 300)
+    states = [o.state for o in outs]
+    assert states[0] is Detection.LEARNING
+    first_over = next(k for k, o in enumerate(outs) if o.over_threshold_mask)
+    armed_at = next(k for k, s in enumerate(states) if s is not Detection.LEARNING)
+    alarm_at = next(k for k, s in enumerate(states) if s is Detection.ALARM)
+    assert first_over < armed_at                       # over threshold while learning: no alarm
+    assert alarm_at == armed_at + 2                    # three cycles in a row once armed
+    assert outs[alarm_at].alarm_time_s == pytest.approx(alarm_at * DT)
+    assert all(s is Detection.ALARM for s in states[alarm_at:])
+
+
+def test_config_checks_input_lengths():
+    from rtcore.config import ConfigError, parse
+
+    with pytest.raises(ConfigError, match="input_scale: needs 6 values"):
+        parse(EstimatorConfig, {"inputs": "q_qd_tau", "input_offset": [0] * 6, "input_scale": [1] * 4},
+              file="x.yaml", key="estimator")
