@@ -120,13 +120,14 @@ class SimRun:
 def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
             accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
-            around_run=contextlib.nullcontext) -> SimRun:
+            around_run=contextlib.nullcontext, log_path=None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
 
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
     just around ``executive.run``, after the HAL started: rtcore bench's real-time set-up)
     serve wall-clock runs; ``make_sink(layout, cycles)`` builds the record sink (None: no
-    recording; the run's ``trace`` is then None).
+    recording; the run's ``trace`` is then None). ``log_path``: also record every cycle to
+    this MCAP file (drivers.mcap_log; lossless under a lockstep clock).
     """
     model = nominal_model(cfg)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
@@ -144,7 +145,16 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     trace = make_sink(loop.layout, cycles) if make_sink is not None else None
     loop.sink = trace
     executive = loop.make_executive(clock if clock is not None else SimClock())
+    recorder = result = None
+    if log_path is not None:
+        from drivers.mcap_log import start_run_log
+
+        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend)
     t0 = time.perf_counter()
-    with hal, around_run():
-        result = executive.run(max_cycles=cycles)
+    try:
+        with hal, around_run():
+            result = executive.run(max_cycles=cycles)
+    finally:
+        if recorder is not None:
+            recorder.close_run(loop, result)
     return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)

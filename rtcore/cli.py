@@ -38,6 +38,8 @@ def _add_sim(sub) -> None:
     p.add_argument("--plot", metavar="PNG", help="write desired vs actual angles, error and torque")
     p.add_argument("--no-accommodation", action="store_true",
                    help="detect faults but never reconfigure (to see what the fault does)")
+    p.add_argument("--log", metavar="FILE.mcap",
+                   help="record every cycle to this MCAP log (see `rtlog`, `rtcore replay`)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=_cmd_sim)
 
@@ -112,9 +114,13 @@ def _cmd_sim(args) -> int:
         kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
-    run = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv,
-                  accommodation=not args.no_accommodation)
+    run = _run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
+                      kv=kv, accommodation=not args.no_accommodation)
+    if run is None:
+        return EXIT_USAGE
     report = sim_report(run)
+    if args.log:
+        report["log"] = args.log
     if args.plot:
         from rtcore.plots import tracking_figure
 
@@ -128,7 +134,20 @@ def _cmd_sim(args) -> int:
         _print_sim_summary(report)
         if args.plot:
             print(f"  plot: {args.plot}")
+        if args.log:
+            print(f"  log:  {args.log}")
     return EXIT_OK if run.result.reason.value in ("completed", "requested") else EXIT_FAILED
+
+
+def _run_logged(run_sim, log_path, *a, **kw):
+    """run_sim(..., log_path=log_path); a log that cannot be written: one line, None."""
+    from drivers.mcap_log import RecorderError
+
+    try:
+        return run_sim(*a, log_path=log_path, **kw)
+    except RecorderError as exc:
+        print(f"rtcore: log error: {exc}", file=sys.stderr)
+        return None
 
 
 # -- rtcore demo ---------------------------------------------------------------------------
@@ -139,6 +158,7 @@ def _add_demo(sub) -> None:
                     "(summary.json) and figures (*.png) in --out.")
     p.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.add_argument("--log", metavar="FILE.mcap", help="MCAP log of every cycle (default: OUT/run.mcap)")
     p.set_defaults(func=_cmd_demo)
 
 
@@ -152,8 +172,12 @@ def _cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(args.config)
     scenario = load_scenario("nominal")
-    run = run_sim(cfg, scenario)
+    log_path = args.log or str(out / "run.mcap")
+    run = _run_logged(run_sim, log_path, cfg, scenario)
+    if run is None:
+        return EXIT_USAGE
     report = sim_report(run)
+    report["log"] = log_path
     png = out / "tracking.png"
     tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, png,
                     title=f"rtcore demo: scenario {scenario.name}",
@@ -161,7 +185,7 @@ def _cmd_demo(args) -> int:
     report["plot"] = str(png)
     (out / "summary.json").write_text(json.dumps(report, indent=2, default=float))
     _print_sim_summary(report)
-    print(f"  summary: {out / 'summary.json'}\n  figure:  {png}")
+    print(f"  summary: {out / 'summary.json'}\n  figure:  {png}\n  log:     {log_path}")
     return EXIT_OK if run.result.reason.value == "completed" else EXIT_FAILED
 
 
