@@ -26,6 +26,32 @@ estimator:                       # NN fault estimator, Sec. IV; README explains 
   threshold_rad_s: [0.03, 0.04]  # delta; replaced by threshold_file when given
   debounce_cycles: 1
 
+supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/supervisor.py)
+  enabled: true
+  priority: auto                 # auto: the fault tree decides; or dynamics / saturation first
+  window_s: 0.5                  # a remedy is judged this long after it was applied ...
+  settle_s: 0.3                  # ... it worked if the error was inside tolerance this long by then
+  evidence_window_s: 0.05
+  tracking_trigger: 1.0          # X1: |e| reaches the tolerance
+  saturation_torque_nm: 0.5      # X2: a drive delivered this much less than it was sent ...
+  saturation_trigger: 0.2        # ... in this fraction of the evidence window
+  available_torque_margin: 0.95
+  hypotheses: {X3: dynamics, X2: saturation}
+  evidence:
+    X1: {signal: tracking_error, full_at: 2.0}
+    X2: {signal: saturation, full_at: 3.0}
+    X3: {signal: residual, full_at: 3.0}
+
+# The paper's fuzzy fault tree (Eq. 28); the same sets as config/fault_tree.yaml, which
+# explains them (`rtcore fault-tree config/rtcore.yaml` reads this section too).
+fault_tree:
+  label: accommodation signal
+  top: "X3 | (X1 & X2)"
+  events:
+    X1: {label: path-tracking error, probability: [0.15, 0.20, 0.25, 0.30]}
+    X2: {label: actuator saturation, probability: [0.05, 0.06, 0.07, 0.10]}
+    X3: {label: robot dynamics error or other fault, probability: [0.012, 0.014, 0.016, 0.018]}
+
 timing:
   rate_hz: 1000
   cycle_budget_us: 600           # optional tasks are skipped once a cycle has used this
@@ -45,6 +71,7 @@ timing:
     read:     {budget_us: 150}
     estimate: {budget_us: 50}
     detect:   {budget_us: 80}    # the NN fault estimator, Eqs. 22-25
+    supervise: {budget_us: 100, every: 10, optional: true}   # fuzzy supervisor at 100 Hz
     control:  {budget_us: 50}
     write:    {budget_us: 100}
     record:   {budget_us: 50}

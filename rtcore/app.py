@@ -101,6 +101,72 @@ def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):
     return plan.trajectory, plan.kp, plan.kv
 
 
+def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
+    """The supervisor's SATURATION remedy: Cahill's planning steps repeated with the torque
+    the drives really deliver, from where the robot is on the path now.
+
+    The robot's path parameter is found by projecting its angles onto the path near the
+    reference's s; the rest of this traversal is re-timed from there (at the robot's own
+    path velocity, or the fastest the new limits can still bring to rest), then the whole
+    path repeats as the work cycle under the new limits. The compensation-torque reserve
+    of the plan in force (Eq. 19) is kept.
+    """
+    from rtcore.planner import PlanFailure, PlanningError, TorqueLimits, plan_time_optimal
+
+    path = scenario.path.build()
+    rate = cfg.timing.rate_hz
+    grid = np.linspace(0.0, 1.0, 4001)
+    f_grid = path.eval(grid)
+    tol = np.asarray(cfg.control.tolerance_rad)
+
+    def plan(req) -> Trajectory:
+        traj = req.trajectory
+        row = traj.index(req.cycle_in_trajectory)
+        s_ref = float(traj.s[row]) if traj.s is not None else 0.0
+        window = (grid >= s_ref - 0.25) & (grid <= s_ref + 0.02)
+        d = np.abs((f_grid[window] - np.asarray(req.q_rad)) / tol).max(axis=1)
+        s0 = float(grid[window][int(np.argmin(d))])
+        s0 = min(s0, 1.0 - 1e-3)
+        fd = path.d(s0)[0]
+        sd0 = max(float(fd @ np.asarray(req.qd_rad_s) / (fd @ fd)), 0.0) if fd @ fd > 1e-12 else 0.0
+        hi = req.torque_limit_nm
+        limits = TorqueLimits.symmetric(hi)
+        margin = traj.metadata.get("tau_cm_margin_nm")
+        if margin:
+            limits = limits.reserve(margin["low"], margin["high"])
+        meta = dict(traj.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi))
+        cycle = plan_time_optimal(path, model, limits, rate, repeat=True, metadata=meta)
+        for _ in range(8):
+            try:
+                prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=sd0)
+                break
+            except PlanningError as exc:
+                if exc.reason is not PlanFailure.START_VELOCITY:
+                    raise
+                sd0 *= 0.7           # faster than the new limits can stop on the path: slow the start
+        else:
+            prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=0.0)
+        return Trajectory.then_repeat(prefix, cycle)
+
+    return plan
+
+
+def build_supervision(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, clock, priority=None):
+    """The fuzzy supervisor and its replanner for a run (None, None when disabled)."""
+    if not cfg.supervisor.enabled:
+        return None, None
+    from rtcore.replan import ThreadedReplanner
+    from rtcore.supervisor import Priority, Supervisor, build_tree
+
+    period = 1.0 / cfg.timing.rate_hz
+    sup = Supervisor(cfg.supervisor, build_tree(cfg.fault_tree, file=cfg.source), period,
+                     cfg.control.torque_limit_nm, priority=Priority(priority) if priority else None)
+    replanner = ThreadedReplanner(replan_function(cfg, scenario, model), lockstep=clock.is_lockstep,
+                                  latency_cycles=round(cfg.supervisor.replan_latency_s / period),
+                                  period_s=period)
+    return sup, replanner
+
+
 @dataclass
 class SimRun:
     """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
@@ -120,14 +186,15 @@ class SimRun:
 def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
             accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
-            around_run=contextlib.nullcontext, log_path=None) -> SimRun:
+            around_run=contextlib.nullcontext, log_path=None, priority: str | None = None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
 
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
     just around ``executive.run``, after the HAL started: rtcore bench's real-time set-up)
     serve wall-clock runs; ``make_sink(layout, cycles)`` builds the record sink (None: no
     recording; the run's ``trace`` is then None). ``log_path``: also record every cycle to
-    this MCAP file (drivers.mcap_log; lossless under a lockstep clock).
+    this MCAP file (drivers.mcap_log; lossless under a lockstep clock). ``priority``
+    overrides the supervisor's hypothesis order (auto | dynamics | saturation).
     """
     model = nominal_model(cfg)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
@@ -140,11 +207,13 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
         hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
     duration = duration_s if duration_s is not None else scenario.duration_s
     cycles = int(round(duration * cfg.timing.rate_hz))
+    clock = clock if clock is not None else SimClock()
+    supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
     loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
-                       accommodation=accommodation)
+                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
     trace = make_sink(loop.layout, cycles) if make_sink is not None else None
     loop.sink = trace
-    executive = loop.make_executive(clock if clock is not None else SimClock())
+    executive = loop.make_executive(clock)
     recorder = result = None
     if log_path is not None:
         from drivers.mcap_log import start_run_log

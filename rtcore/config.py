@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 from rtcore.schema import (  # noqa: F401  (re-exported)
     CONFIG_DIR,
@@ -23,6 +24,8 @@ from rtcore.schema import (  # noqa: F401  (re-exported)
 
 from rtcore.estimator import EstimatorConfig  # noqa: E402  (section types live beside their code)
 from rtcore.filters import KalmanTuning  # noqa: E402
+from rtcore.planner import PlannerConfig  # noqa: E402
+from rtcore.supervisor import SupervisorConfig, build_tree  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,14 +80,42 @@ class ControlConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class BusConfig:
+    """The CAN bus of the controller daemon (drivers/can/backend.py, rtcore run)."""
+
+    node_ids: tuple[int, int] = spec((2, 3), min=1, max=127, doc="CANopen node ids of the joint 2, 3 drives")
+    interface: str | None = spec(None, doc="python-can interface (None: CAN_INTERFACE / can.conf, else socketcan)")
+    channel: str | None = spec(None, doc="python-can channel (None: CAN_CHANNEL / can.conf, else vcan0)")
+    bitrate: int | None = spec(None, min=1, doc="bit/s (None: python-can's configuration)")
+    stale_tpdo_cycles: int = spec(2, min=0, doc="a drive's TPDO may be missing this many cycles in a row")
+    tpdo_wait_fraction: float = spec(0.5, gt=0.0, max=0.95, doc="of the period: how long read() waits for TPDOs")
+    heartbeat_timeout_s: float = spec(0.5, gt=0.0, doc="a drive heard no longer than this ago is lost")
+    startup_timeout_s: float = spec(10.0, gt=0.0, doc="start-up waits this long for every drive's heartbeat")
+    enable_timeout_s: float = spec(2.0, gt=0.0, doc="the CiA 402 enable sequence must end within this")
+    stop_hold_cycles: int = spec(200, min=0, doc="rtcore run on SIGINT/SIGTERM: hold this many cycles, then disable")
+
+    def _validate(self, file, key):
+        if self.node_ids[0] == self.node_ids[1]:
+            raise ConfigError(file, f"{key}.node_ids" if key else "bus.node_ids", "the two node ids must differ")
+
+
+@dataclasses.dataclass(frozen=True)
 class RtcoreConfig:
     control: ControlConfig
     timing: TimingConfig
     estimator: EstimatorConfig = EstimatorConfig()
+    bus: BusConfig = BusConfig()
+    supervisor: SupervisorConfig = dataclasses.field(default_factory=SupervisorConfig)
+    fault_tree: Any = None            # the fuzzy fault tree of Sec. V (rtcore fault-tree format)
+    planner: PlannerConfig = PlannerConfig()
     source: str = ""
 
     def _validate(self, file, key):
-        for name in ("read", "estimate", "detect", "control", "write", "record"):
+        if self.fault_tree is not None:
+            build_tree(self.fault_tree, file=file)
+        elif self.supervisor.enabled:
+            raise ConfigError(file, "fault_tree", "the supervisor needs a fault tree (or supervisor.enabled: false)")
+        for name in ("read", "estimate", "detect", "supervise", "control", "write", "record"):
             if name not in self.timing.tasks:
                 raise ConfigError(file, f"{key}.timing.tasks.{name}" if key else f"timing.tasks.{name}",
                                   "missing budget for this task")

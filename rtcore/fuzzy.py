@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from rtcore.config import ConfigError, parse
+from rtcore.schema import ConfigError, parse
 
 CORNERS = ("qL", "pL", "pR", "qR")
 

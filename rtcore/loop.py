@@ -1,4 +1,5 @@
-"""The controller's cycle as executive tasks: read -> estimate -> detect -> control -> write -> record.
+"""The controller's cycle as executive tasks:
+read -> estimate -> detect -> supervise -> control -> write -> record.
 
 ros2_control's read / update / write, with the update split into the estimate
 and control tasks so each has its own budget. ``ControlLoop`` owns the state that
@@ -26,10 +27,11 @@ _ZERO2 = (0.0, 0.0)
 class ControlLoop:
     """One controller instance on one HAL. Build, then ``make_executive(clock).run()``."""
 
-    TASK_ORDER = ("read", "estimate", "detect", "control", "write", "record")
+    TASK_ORDER = ("read", "estimate", "detect", "supervise", "control", "write", "record")
 
     def __init__(self, cfg: RtcoreConfig, model, hal, trajectory: Trajectory, rad_per_count,
-                 *, sink=None, kp=None, kv=None, accommodation: bool = True):
+                 *, sink=None, kp=None, kv=None, accommodation: bool = True,
+                 supervisor=None, replanner=None):
         self.cfg = cfg
         self.hal = hal
         self.trajectory = trajectory
@@ -59,6 +61,20 @@ class ControlLoop:
         self.detection = Detection.LEARNING
         self.alarm_time_s: float | None = None
         self.reconfigured_at_s: float | None = None
+        # The supervisor chooses the remedy (Sec. V); without one, every alarm is answered
+        # by reconfiguration, as in the paper's Sec. VI simulation.
+        self.supervisor = supervisor
+        self.replanner = replanner
+        self.reconfigured = False
+        self.replanned = False
+        self.replan_pending = False
+        self.replanned_at_s: float | None = None
+        self.traj_k0 = 0
+        self.tolerance = cfg.control.tolerance_rad
+        self.threshold = cfg.estimator.threshold_rad_s
+        self._tau_sent_prev = _ZERO2
+        self._clamped_prev = (False, False)
+        self.supervisor_events = []
         self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
 
     # -- tasks --------------------------------------------------------------------------
@@ -100,18 +116,72 @@ class ControlLoop:
         if out.state is Detection.ALARM:
             if self.alarm_time_s is None:
                 self.alarm_time_s = out.alarm_time_s
-            if self.accommodation and self.mode is Mode.NOMINAL:
-                self.mode = Mode.RECONFIGURED
-                self.reconfigured_at_s = k * self.period_s
+            if self.accommodation and self.supervisor is None and not self.reconfigured:
+                self._reconfigure(k)
         # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.
         self.beta_hat = out.beta_hat_rad_s2
-        self.eta = out.beta_hat_rad_s2 if self.mode is Mode.RECONFIGURED else _ZERO2
+        self.eta = out.beta_hat_rad_s2 if self.reconfigured else _ZERO2
+
+    def _reconfigure(self, k: int) -> None:
+        self.reconfigured = True
+        self.reconfigured_at_s = k * self.period_s
+        self._update_mode()
+
+    def _update_mode(self) -> None:
+        if self.mode is not Mode.SAFE_STOP:
+            self.mode = Mode(int(self.reconfigured) | (int(self.replanned) << 1))
+
+    def _supervise(self, k: int) -> None:
+        sup = self.supervisor
+        if sup is None or not self.accommodation:
+            return
+        events, remedy = sup.decide(k * self.period_s)
+        log_event = getattr(self.sink, "event", None)
+        for ev in events:
+            self.decision = int(ev.decision)
+            self.supervisor_events.append(ev)
+            if log_event is not None:
+                log_event("supervisor", t_s=ev.t_s, decision=ev.decision.name,
+                                hypothesis=ev.hypothesis.value if ev.hypothesis else None,
+                                reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
+        if remedy is None:
+            return
+        if remedy.hypothesis.value == "dynamics":
+            self._reconfigure(k)
+        elif self.replanner is not None:
+            self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self)
+            self.replan_pending = True
 
     def _control(self, k: int) -> None:
-        r = self.trajectory.row(k)
+        if self.replan_pending:
+            swap = self.replanner.poll(k)
+            if swap is not None:
+                # Swapped in between cycles: from this cycle on, the new trajectory's row 0 is now.
+                self.trajectory, self.traj_k0 = swap, k
+                self.replan_pending = False
+                self.replanned = True
+                self.replanned_at_s = k * self.period_s
+                self._update_mode()
+        r = self.trajectory.row(k - self.traj_k0)
         self.ref = r
+        if self.supervisor is not None:
+            q, m = self.q, self.meas
+            tol = self.tolerance
+            track = max(abs(r[0] - q[0]) / tol[0], abs(r[1] - q[1]) / tol[1])
+            # The drives did not deliver what was sent over the last period, or the clamp cut it.
+            sent, act, cl = self._tau_sent_prev, m.torque_actual_nm, self._clamped_prev
+            sat_tol = self.supervisor.cfg.saturation_torque_nm
+            sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
+                   | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
+            e = self.residual
+            d = self.threshold
+            resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
+            self.supervisor.observe(k * self.period_s, track, sat, resid,
+                                    self.detection is Detection.ALARM, act)
         cmd = self.controller.update(self.q, self.qd, (r[0], r[1]), (r[2], r[3]), (r[4], r[5]), self.eta)
         self.cmd = cmd
+        self._tau_sent_prev = cmd.tau_nm
+        self._clamped_prev = cmd.clamped
         if not cmd.finite:
             self.executive.request_safe_stop(f"non-finite torque {cmd.tau_cmd_nm} at cycle {k}")
 
@@ -143,7 +213,8 @@ class ControlLoop:
 
     # -- assembly -----------------------------------------------------------------------
     def tasks(self) -> list[Task]:
-        fns = {"read": self._read, "estimate": self._estimate, "detect": self._detect, "control": self._control,
+        fns = {"read": self._read, "estimate": self._estimate, "detect": self._detect,
+               "supervise": self._supervise, "control": self._control,
                "write": self._write, "record": self._record}
         budgets = self.cfg.timing.tasks
         return [Task(n, fns[n], budgets[n].budget_us, budgets[n].every, budgets[n].optional)

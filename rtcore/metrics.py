@@ -56,7 +56,7 @@ def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_t
     alarm_idx = np.nonzero(alarm)[0]
     alarm_t = float(t[alarm_idx[0]]) if len(alarm_idx) else None
     mode = layout.col(rows, "mode").astype(int)
-    reconf_idx = np.nonzero(mode == 1)[0]
+    reconf_idx = np.nonzero((mode & 1) == 1)[0]
     reconf_t = float(t[reconf_idx[0]]) if len(reconf_idx) else None
     over = (layout.col(rows, "alarm_mask").astype(int) & 3) != 0
     delay = accommodation_delay_s(t, abs_e, tolerance_rad, fault_time_s, period_s)

@@ -55,12 +55,14 @@ class Command:
 
 
 class Mode(enum.IntEnum):
-    """Supervisor mode, recorded every cycle."""
+    """Supervisor mode, recorded every cycle: bit 0 = Eq. 27 in force, bit 1 = a replanned
+    trajectory in use, 8 = safe stop."""
 
     NOMINAL = 0
-    RECONFIGURED = 1        # Eq. 27 in force
-    REPLANNING = 2          # a slower trajectory is being planned / was swapped in
-    SAFE_STOP = 3
+    RECONFIGURED = 1
+    REPLANNED = 2
+    RECONFIGURED_REPLANNED = 3
+    SAFE_STOP = 8
 
 
 def _pair(name: str, unit: str) -> tuple[str, str]:

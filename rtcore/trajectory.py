@@ -119,18 +119,28 @@ class Trajectory:
     """A reference sampled at the control rate: arrays of shape (N, 2) for q, q', q''."""
 
     def __init__(self, rate_hz: float, q, qd, qdd, *, repeat: bool = False, dwell_s: float = 0.0,
-                 metadata: dict | None = None):
+                 metadata: dict | None = None, s=None, loop_start: int = 0):
         self.rate_hz = float(rate_hz)
         q, qd, qdd = (np.ascontiguousarray(a, float) for a in (q, qd, qdd))
         if not (q.shape == qd.shape == qdd.shape and q.ndim == 2 and q.shape[1] == 2 and len(q) >= 2):
             raise ValueError("q, qd, qdd must all have shape (N >= 2, 2)")
         n_dwell = int(round(dwell_s * rate_hz))
+        if s is not None:
+            s = np.asarray(s, float)
+            if s.shape != (len(q),):
+                raise ValueError("s must have one value per row")
         if n_dwell:
             q = np.vstack([q, np.repeat(q[-1:], n_dwell, axis=0)])
             qd = np.vstack([qd, np.zeros((n_dwell, 2))])
             qdd = np.vstack([qdd, np.zeros((n_dwell, 2))])
+            if s is not None:
+                s = np.r_[s, np.full(n_dwell, s[-1])]
+        if not 0 <= loop_start < len(q) - 1:
+            raise ValueError("loop_start must index a row before the last")
         self.q, self.qd, self.qdd = q, qd, qdd
+        self.s = s                          # path parameter per row, when known
         self.repeat = repeat
+        self.loop_start = loop_start        # repetition restarts after this row (its twin is the last)
         self.metadata = dict(metadata or {})
         # Rows as tuples of floats: the loop's reference task indexes them without numpy.
         self._rows = [tuple(map(float, r)) for r in np.hstack([q, qd, qdd])]
@@ -152,8 +162,32 @@ class Trajectory:
             return self._rows[k]
         if self.repeat:
             # The last row of a traversal equals the first of the next: skip it when wrapping.
-            return self._rows[(k - n) % (n - 1) + 1]
+            ls = self.loop_start
+            return self._rows[ls + 1 + (k - n) % (n - 1 - ls)]
         return self._rest
+
+    def index(self, k: int) -> int:
+        """The row that ``row(k)`` returns (len(rows) - 1 past the end of a single traversal)."""
+        n = len(self._rows)
+        if k < n:
+            return k
+        if self.repeat:
+            ls = self.loop_start
+            return ls + 1 + (k - n) % (n - 1 - ls)
+        return n - 1
+
+    @classmethod
+    def then_repeat(cls, prefix: "Trajectory", cycle: "Trajectory") -> "Trajectory":
+        """``prefix`` once, then ``cycle`` as a work cycle (the prefix must end where it starts)."""
+        if abs(prefix.rate_hz - cycle.rate_hz) > 1e-9:
+            raise ValueError("both parts must have the same rate")
+        gap = np.abs(prefix.q[-1] - cycle.q[0]).max()
+        if gap > 1e-9:
+            raise ValueError(f"the prefix ends {gap:.3g} rad away from the cycle's start")
+        s = None if prefix.s is None or cycle.s is None else np.r_[prefix.s, cycle.s[1:]]
+        return cls(prefix.rate_hz, np.vstack([prefix.q, cycle.q[1:]]), np.vstack([prefix.qd, cycle.qd[1:]]),
+                   np.vstack([prefix.qdd, cycle.qdd[1:]]), repeat=True, s=s,
+                   loop_start=len(prefix.q) - 1, metadata=dict(cycle.metadata))
 
     def sample_range(self, cycles: int) -> np.ndarray:
         """(cycles, 6) array of row(k), for analysis and plots."""
@@ -164,7 +198,7 @@ class Trajectory:
         """From a timing s(t) sampled at the control rate (arrays of shape (N,))."""
         s, sd, sdd = (np.asarray(a, float) for a in (s, sd, sdd))
         fs, fd, fdd = path.eval(s), path.d(s), path.dd(s)
-        return cls(rate_hz, fs, fd * sd[:, None], fdd * (sd ** 2)[:, None] + fd * sdd[:, None], **kw)
+        return cls(rate_hz, fs, fd * sd[:, None], fdd * (sd ** 2)[:, None] + fd * sdd[:, None], s=s, **kw)
 
     @classmethod
     def nominal(cls, path: Path, rate_hz: float, period_s: float, **kw) -> "Trajectory":

@@ -1,0 +1,132 @@
+"""The fuzzy supervisor's decisions on scripted evidence (deterministic, no plant)."""
+
+import pytest
+
+from rtcore.fuzzy import FaultTree, FuzzyProbability
+from rtcore.supervisor import (Decision, EvidenceSpec, Hypothesis, Phase, Priority, Signal, Supervisor,
+                               SupervisorConfig, build_tree)
+
+DT = 1e-3
+PAPER_TREE = {
+    "top": "X3 | (X1 & X2)",
+    "events": {"X1": {"probability": [0.15, 0.20, 0.25, 0.30]},
+               "X2": {"probability": [0.05, 0.06, 0.07, 0.10]},
+               "X3": {"probability": [0.012, 0.014, 0.016, 0.018]}},
+}
+
+
+def _sup(tree=PAPER_TREE, **kw):
+    cfg = SupervisorConfig(**kw)
+    return Supervisor(cfg, build_tree(tree), DT, (90.0, 90.0))
+
+
+def _feed(sup, n, *, track, sat=0, resid=0.0, alarm=False, tau=(40.0, 5.0), t0=0.0, every=10):
+    out = []
+    for k in range(n):
+        t = t0 + k * DT
+        sup.observe(t, track, sat, resid, alarm, tau)
+        if k % every == 0:
+            out.append(sup.decide(t))
+    return out
+
+
+def _events(out):
+    return [e for evs, _ in out for e in evs]
+
+
+def test_dynamics_evidence_tries_reconfiguration_first():
+    sup = _sup()
+    out = _feed(sup, 100, track=0.5, resid=2.5, alarm=True)
+    ev = _events(out)
+    assert [e.decision for e in ev[:2]] == [Decision.TRIGGER, Decision.APPLY_RECONFIGURATION]
+    assert sup.order == (Hypothesis.DYNAMICS, Hypothesis.SATURATION)
+    remedies = [r for _, r in out if r is not None]
+    assert remedies[0].hypothesis is Hypothesis.DYNAMICS
+    # The ranking is the fault tree's own (Eqs. 37-39) on the evidence-raised sets:
+    # s3 = (2.5 - 1) / (3 - 1) = 0.75, X1 and X2 at their priors.
+    p3 = [0.012, 0.014, 0.016, 0.018]
+    raised = FuzzyProbability(*(c + 0.75 * (1 - c) for c in p3))
+    ref = build_tree(PAPER_TREE).with_events({"X3": raised}).importance()
+    assert ev[0].importance == pytest.approx(ref)
+    assert ev[0].ranking[0] == ["X3"]
+
+
+def test_saturation_evidence_tries_replanning_with_the_delivered_torque():
+    sup = _sup()
+    # Joint 2's drive delivers only 45 N m and the error grows; joint 3 is fine.
+    out = _feed(sup, 100, track=1.4, sat=0b01, tau=(45.0, 5.0))
+    ev = _events(out)
+    assert ev[0].decision is Decision.TRIGGER and ev[1].decision is Decision.APPLY_REPLANNING
+    rem = next(r for _, r in out if r is not None)
+    assert rem.hypothesis is Hypothesis.SATURATION
+    assert rem.available_torque_nm == pytest.approx((0.95 * 45.0, 90.0))
+
+
+def test_no_trigger_on_tracking_error_alone_or_saturation_alone():
+    # A = X3 | (X1 & X2): neither X1 nor X2 alone raises the accommodation signal.
+    for kw in (dict(track=1.5), dict(track=0.2, sat=0b11)):
+        sup = _sup()
+        assert _events(_feed(sup, 200, **kw)) == []
+        assert sup.phase is Phase.MONITORING
+
+
+@pytest.mark.parametrize("forced,first", [(Priority.SATURATION, Hypothesis.SATURATION),
+                                          (Priority.DYNAMICS, Hypothesis.DYNAMICS)])
+def test_forced_priority_overrides_the_tree(forced, first):
+    cfg = SupervisorConfig()
+    sup = Supervisor(cfg, build_tree(PAPER_TREE), DT, (90.0, 90.0), priority=forced)
+    evidence = dict(track=0.5, resid=2.5, alarm=True) if first is Hypothesis.SATURATION else \
+        dict(track=1.4, sat=1)
+    _feed(sup, 50, **evidence)
+    assert sup.order[0] is first
+
+
+def test_a_remedy_that_fails_is_followed_by_the_other_then_success():
+    sup = _sup(window_s=0.2, settle_s=0.1)
+    _feed(sup, 20, track=0.5, resid=2.5, alarm=True)                   # trigger, reconfigure at t=0
+    assert sup.phase is Phase.TRYING_FIRST
+    out = _feed(sup, 200, track=1.5, resid=2.5, alarm=True, t0=0.02)   # still outside at t = 0.2
+    ev = _events(out)
+    assert ev[0].decision is Decision.SWITCH and ev[1].decision is Decision.APPLY_REPLANNING
+    assert ev[0].t_s == pytest.approx(0.2, abs=0.011)
+    assert sup.phase is Phase.TRYING_SECOND
+    out = _feed(sup, 300, track=0.3, t0=0.22)                           # inside from t = 0.22
+    ev = _events(out)
+    assert [e.decision for e in ev] == [Decision.ACCOMMODATED]
+    assert ev[0].t_s == pytest.approx(0.42, abs=0.011)                 # judged window_s after the switch
+    assert [h for _, h in sup.applied] == [Hypothesis.DYNAMICS, Hypothesis.SATURATION]
+
+
+def test_both_remedies_failing_is_reported():
+    sup = _sup(window_s=0.1, settle_s=0.05)
+    _feed(sup, 400, track=1.5, resid=2.5, alarm=True)
+    assert sup.phase is Phase.FAILED
+    assert _events([(sup.events, None)])[-1].decision is Decision.FAILED
+
+
+def test_another_tree_with_two_dynamics_events():
+    tree = {"top": "X3 | X4 | (X1 & X2)",
+            "events": {"X1": {"probability": [0.15, 0.2, 0.25, 0.3]},
+                       "X2": {"probability": [0.3, 0.35, 0.4, 0.45]},
+                       "X3": {"probability": [0.01, 0.02, 0.03, 0.04]},
+                       "X4": {"probability": [0.001, 0.002, 0.003, 0.004]}}}
+    cfg = dict(hypotheses={"X3": Hypothesis.DYNAMICS, "X4": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION},
+               evidence={"X1": EvidenceSpec(Signal.TRACKING_ERROR, 2.0),
+                         "X2": EvidenceSpec(Signal.SATURATION, 3.0),
+                         "X4": EvidenceSpec(Signal.RESIDUAL, 3.0)})
+    # X4 carries the residual evidence here; X3 has none, so the estimator alarm maps to X4.
+    sup = _sup(tree, **cfg)
+    _feed(sup, 50, track=0.5, resid=3.0, alarm=True)
+    assert sup.order[0] is Hypothesis.DYNAMICS
+    sup = _sup(tree, **cfg)
+    _feed(sup, 50, track=1.2, sat=0b10, tau=(10.0, 20.0))
+    assert sup.order[0] is Hypothesis.SATURATION
+
+
+def test_config_must_name_tree_events():
+    from rtcore.schema import ConfigError
+
+    with pytest.raises(ConfigError, match="supervisor.hypotheses.X9"):
+        Supervisor(SupervisorConfig(hypotheses={"X9": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION}),
+                   build_tree(PAPER_TREE), DT, (90, 90))
+    assert isinstance(build_tree(PAPER_TREE), FaultTree)
