@@ -72,6 +72,15 @@ META_RUN = "rtcore.run"
 META_SUMMARY = "rtcore.summary"
 
 JOINT_NAMES = ("joint2", "joint3")
+
+LOG_CHANNEL_DOCS = f"""\
+  {TOPIC_CYCLE:<16} json (JSON Schema rtcore.Cycle): one message per cycle, every record column by name
+  {TOPIC_JOINT_STATES:<16} cdr (ros2msg sensor_msgs/msg/JointState): measured q, estimated q', actual torque
+  {TOPIC_EVENTS:<16} json (rtcore.Event): run start/end, safe stops, alarms, mode changes, decisions, drops
+  {TOPIC_CAN:<16} json (rtcore.CanFrame): raw CAN frames, rx and tx (only when on a bus)
+  {TOPIC_TIMING:<16} json (rtcore.Timing): per-window wake-up latency, task-time percentiles, overruns
+  metadata: {", ".join(("rtcore.software", "rtcore.config", "rtcore.scenario", "rtcore.layout", "rtcore.run",
+                        "rtcore.summary"))}"""
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # Column names that hold integers (counts, masks, enums); every other column is a float.
@@ -388,6 +397,9 @@ def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfi
     """Start recording ``loop`` (a ControlLoop with its executive made) to ``path``: the recorder
     becomes (or joins) the loop's sink; lossless when the executive's clock is lockstep."""
     lossless = bool(loop.executive is not None and loop.executive.clock.is_lockstep)
+    sup = getattr(loop, "supervisor", None)
+    extra = {"accommodation": bool(getattr(loop, "accommodation", True)),
+             "supervisor_priority": sup.priority.value if sup is not None else None, **(extra or {})}
     meta, attachments, faults = run_metadata(cfg, scenario, layout=loop.layout, kp=loop.controller.kp,
                                              kv=loop.controller.kv, backend=backend, lossless=lossless,
                                              extra=extra)
@@ -476,7 +488,7 @@ def run_metadata(cfg, scenario=None, *, layout: RecordLayout, kp=None, kv=None, 
         run["velocity_sensor"] = json.dumps(bool(scenario.sensors.ideal))
         attachments.append(("scenario.yaml", "application/yaml", sc_yaml.encode()))
         faults = plain_sc.get("faults", [])
-    run.update({k: (v if isinstance(v, str) else json.dumps(v)) for k, v in (extra or {}).items()})
+    run.update({k: json.dumps(v) for k, v in (extra or {}).items()})
     meta[META_RUN] = run
     return meta, attachments, faults
 
@@ -662,12 +674,14 @@ class RunSummary:
     times (detection: first alarm at or after the fault; accommodation: first change of mode
     away from nominal at or after it)."""
 
-    def __init__(self, columns, task_names, scenario_faults=(), period_s: float = 1e-3):
+    def __init__(self, columns, task_names, scenario_faults=(), period_s: float = 1e-3, *,
+                 lockstep: bool = False):
         self.columns = tuple(columns)
         self.ix = {c: i for i, c in enumerate(self.columns)}
         self.task_names = tuple(task_names)
         self.faults = list(scenario_faults)
         self.period_s = period_s
+        self.lockstep = lockstep          # wake-up latency means nothing under a lockstep clock
         self.records = 0
         self.first_seq = self.last_seq = None
         self.gaps: list[list[int]] = []
@@ -738,7 +752,7 @@ class RunSummary:
             if sm is not None:
                 self.skipped[t] += int(np.count_nonzero(sm & (1 << b)))
         add_w = self.wake.add
-        for v in rows[:, ix["wake_latency_us"]].tolist():
+        for v in ([] if self.lockstep else rows[:, ix["wake_latency_us"]].tolist()):
             if not math.isnan(v):
                 add_w(v)
         for t, c in zip(self.task_names, self._task_cols):
@@ -848,7 +862,9 @@ class LogWriter:
             w.add_metadata(name, {k: str(v) for k, v in data.items()})
         for name, media, data in attachments:
             w.add_attachment(0, 0, name, media, data)
-        self.summary = RunSummary(self.columns, self.task_names, scenario_faults, self.period_s)
+        lockstep = (metadata or {}).get(META_RUN, {}).get("lossless") == "true"
+        self.lockstep = lockstep
+        self.summary = RunSummary(self.columns, self.task_names, scenario_faults, self.period_s, lockstep=lockstep)
         self._jsc = JointStateCdr()
         self._int_cols = [is_integer_column(c) for c in self.columns]
         jc = [("q2_meas_rad", "q3_meas_rad"), ("qd2_est_rad_s", "qd3_est_rad_s"),
@@ -915,7 +931,7 @@ class LogWriter:
                 win["missing"] += seq - win["last_seq"] - 1
             win["last_seq"] = seq
             win["cycles"] += 1
-            if i_wake is not None and r[i_wake] == r[i_wake]:
+            if i_wake is not None and not self.lockstep and r[i_wake] == r[i_wake]:
                 win["wake"].add(r[i_wake])
             om = int(r[i_om]) if i_om is not None and r[i_om] == r[i_om] else 0
             sm = int(r[i_sm]) if i_sm is not None and r[i_sm] == r[i_sm] else 0
@@ -1227,7 +1243,7 @@ class ScanResult:
 
 def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=None) -> ScanResult:
     """Read ``path`` front to back (works on a cut-off file): schemas, channels, metadata,
-    attachments; every message of ``topics`` (None: all) goes to ``on_message(channel, message)``.
+    attachments; every message of ``topics`` (None: all) goes to ``on_message(channel, message, schema)``.
     ``partial``: also salvage complete messages of a chunk cut off by the end of the file."""
     from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 
@@ -1243,7 +1259,7 @@ def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=N
         elif isinstance(obj, Message) and on_message is not None:
             ch = res.channels.get(obj.channel_id)
             if ch is not None and (want is None or ch.topic in want):
-                on_message(ch, obj)
+                on_message(ch, obj, res.schemas.get(ch.schema_id))
 
     for rec in iter_raw_records(path):
         if progress is not None:
@@ -1317,7 +1333,7 @@ def read_log(path, *, progress=None) -> LogData:
     events: list[dict] = []
     state = {"cols": None}
 
-    def on_message(ch, msg):
+    def on_message(ch, msg, _schema):
         if ch.topic == TOPIC_CYCLE:
             d = json.loads(msg.data)
             if state["cols"] is None:
