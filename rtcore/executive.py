@@ -1,31 +1,42 @@
 """The fixed-rate cyclic executive.
 
-Cycle k is released at ``start + k * period`` (absolute: never "sleep(period)").
-Each release the executive runs its tasks in their fixed order, times each one,
-and applies the overrun policy:
+Cycle k is released at ``start + k * period`` (absolute: never "sleep(period)"), so
+lateness never accumulates. Each release the executive runs its tasks in their fixed
+order, times each one, and applies the overrun policy:
 
-- a task over its budget is counted (per task) and warned about, rate limited;
-- an optional task is skipped when the cycle has already used ``cycle_budget_us``
-  by the time its turn comes (or the cycle started late by more than that);
-- a cycle that ends after its deadline (release + period) is a deadline miss;
-  when the next release has already passed by more than one period, the lost
-  periods are skipped (counted, not run back to back);
-- after ``max_consecutive_misses`` misses in a row the executive stops and calls
-  the safe-stop hook.
+- a task over its budget is counted (per task, and in the cycle's overrun mask) and
+  warned about, at most once per ``warn_interval_s`` (the rest are counted as
+  suppressed, and not even formatted);
+- an optional task is skipped when, at its turn, the time since the release (wake-up
+  latency included) already exceeds ``cycle_budget_us``; it is counted per task and in
+  the cycle's skipped mask;
+- a cycle that ends after its deadline (release + period) is a deadline miss; the
+  next cycle then runs at once, late, unless its release too has passed by a whole
+  period or more: such periods are skipped (counted in ``skipped_periods``, never run
+  back to back), and the cycle run next is the latest whose release has passed;
+- after ``max_consecutive_misses`` misses in a row the executive stops and calls the
+  safe-stop hook (one on-time cycle ends a streak).
 
-A task may also ask for a safe stop (drive fault, NaN torque) through
-``request_safe_stop``. Outcomes are ``RunResult`` records, not exceptions.
+A task may ask for a safe stop (drive fault, NaN torque) through ``request_safe_stop``,
+and anything may ask for a plain stop with ``request_stop``; both take effect after
+the current cycle. A task that raises stops the executive (TASK_ERROR) and the
+safe-stop hook runs. Outcomes are ``RunResult`` records, not exceptions.
+
+Measured per cycle (constant memory: ``Histogram`` plus counters, nothing grows):
+wake-up latency (wake - release), response time (release -> end of the
+``response_task``, the HAL write), cycle compute (wake -> end of the last task,
+including the executive's own accounting) and each task's time. On a lockstep clock
+release times are simulated, so only the compute times are measured.
 """
 
 from __future__ import annotations
 
 import enum
-import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
-from rtcore.clock import Clock, FakeClock
+from rtcore.clock import Clock
 from rtcore.timing import Histogram
 
 
@@ -37,20 +48,30 @@ class Task:
     every: int = 1                      # runs on cycles with k % every == 0
     optional: bool = False              # may be skipped in an overrunning cycle
 
+    def __post_init__(self):
+        if not self.budget_us > 0:
+            raise ValueError(f"task {self.name}: budget_us must be > 0, got {self.budget_us}")
+        if self.every < 1:
+            raise ValueError(f"task {self.name}: every must be >= 1, got {self.every}")
+
 
 @dataclass(frozen=True)
 class OverrunPolicy:
-    cycle_budget_us: float              # optional tasks are skipped past this
+    cycle_budget_us: float              # optional tasks are skipped past this (from the release)
     max_consecutive_misses: int = 10    # then: safe stop
     warn_interval_s: float = 1.0        # at most one warning per interval
 
 
 class StopReason(enum.Enum):
-    COMPLETED = "completed"              # ran the requested number of cycles
+    COMPLETED = "completed"              # ran up to the requested cycle index
     REQUESTED = "requested"              # request_stop (SIGINT/SIGTERM, end of scenario)
     SAFE_STOP = "safe_stop"              # a task asked for it (drive fault, bad torque, ...)
     DEADLINE_MISSES = "deadline_misses"  # too many consecutive deadline misses
     TASK_ERROR = "task_error"            # a task raised: a bug, stopped safely
+
+
+SAFE_STOP_REASONS = frozenset({StopReason.SAFE_STOP, StopReason.DEADLINE_MISSES,
+                               StopReason.TASK_ERROR})
 
 
 @dataclass
@@ -59,8 +80,8 @@ class TaskStats:
     budget_us: float
     time_us: Histogram = field(default_factory=Histogram)
     overruns: int = 0
-    skipped: int = 0
-    last_ns: int = 0
+    skipped: int = 0                    # optional task skipped in an overrunning cycle
+    last_ns: int = 0                    # duration of its latest run
 
 
 @dataclass
@@ -69,9 +90,11 @@ class ExecutiveStats:
     wake_latency_us: Histogram = field(default_factory=Histogram)
     response_time_us: Histogram = field(default_factory=Histogram)
     cycle_compute_us: Histogram = field(default_factory=Histogram)
-    cycles: int = 0
+    cycles: int = 0                     # cycles run (skipped periods are not cycles)
     deadline_misses: int = 0
     skipped_periods: int = 0
+    longest_miss_streak: int = 0
+    overruns: int = 0                   # task runs over budget, all tasks
     warnings: int = 0
     warnings_suppressed: int = 0
 
@@ -80,6 +103,10 @@ class ExecutiveStats:
             "cycles": self.cycles,
             "deadline_misses": self.deadline_misses,
             "skipped_periods": self.skipped_periods,
+            "longest_miss_streak": self.longest_miss_streak,
+            "overruns": self.overruns,
+            "warnings": self.warnings,
+            "warnings_suppressed": self.warnings_suppressed,
             "wake_latency_us": self.wake_latency_us.summary().as_dict(),
             "response_time_us": self.response_time_us.summary().as_dict(),
             "cycle_compute_us": self.cycle_compute_us.summary().as_dict(),
@@ -95,7 +122,7 @@ class ExecutiveStats:
 class RunResult:
     reason: StopReason
     cycles: int                         # cycles run
-    last_cycle: int                     # index k of the last cycle run
+    last_cycle: int                     # index k of the last cycle run (-1: none)
     detail: str = ""
 
 
@@ -109,6 +136,10 @@ class Executive:
         names = [t.name for t in tasks]
         if len(set(names)) != len(names):
             raise ValueError(f"task names must be unique: {names}")
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        if policy.max_consecutive_misses < 1:
+            raise ValueError("max_consecutive_misses must be >= 1")
         self.tasks = list(tasks)
         self.period_ns = int(period_ns)
         self.clock = clock
@@ -117,12 +148,8 @@ class Executive:
         self.on_safe_stop = on_safe_stop
         self.on_warning = on_warning
         self.stats = ExecutiveStats({t.name: TaskStats(t.name, t.budget_us) for t in tasks})
-        self._task_stats = [self.stats.tasks[t.name] for t in tasks]
-        # Lockstep clocks do not advance while tasks run: time the tasks on the CPU.
-        # A FakeClock is the test's scripted time, so tasks are timed on it.
-        self._timer = clock.now_ns if isinstance(clock, FakeClock) else time.perf_counter_ns
         self._stop: tuple[StopReason, str] | None = None
-        self._last_warn_ns = None
+        self._last_warn_ns: int | None = None
         self.start_ns = 0
         self.cycle = 0
         self.release_ns = 0
@@ -144,98 +171,118 @@ class Executive:
         """Duration of ``name`` in the current cycle (the previous one, for later tasks)."""
         return self.stats.tasks[name].last_ns
 
-    def _warn(self, text: str) -> None:
+    def _warn_allowed(self) -> bool:
         now = self.clock.now_ns()
-        interval = int(self.policy.warn_interval_s * 1e9)
-        if self._last_warn_ns is not None and now - self._last_warn_ns < interval:
+        if self._last_warn_ns is not None and \
+                now - self._last_warn_ns < self.policy.warn_interval_s * 1e9:
             self.stats.warnings_suppressed += 1
-            return
+            return False
         self._last_warn_ns = now
         self.stats.warnings += 1
-        if self.on_warning is not None:
-            self.on_warning(text)
+        return True
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, max_cycles: int | None = None) -> RunResult:
+        """Run until a stop, or up to (not including) cycle index ``max_cycles``.
+
+        ``max_cycles`` bounds the cycle index, i.e. the run's duration: skipped periods
+        count towards it, so a run with skips runs fewer cycles than ``max_cycles``.
+        """
         clock, period = self.clock, self.period_ns
         lockstep = clock.is_lockstep
-        timer = self._timer
+        timer = clock.task_timer
         stats = self.stats
-        cycle_budget_ns = int(self.policy.cycle_budget_us * 1000)
+        wake_add = stats.wake_latency_us.add
+        response_add = stats.response_time_us.add
+        compute_add = stats.cycle_compute_us.add
+        cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
+        max_misses = self.policy.max_consecutive_misses
+        # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
+        # but the ints and floats of its arithmetic.
+        plan = tuple(
+            (1 << i, t, t.run, t.every, t.optional, stats.tasks[t.name],
+             stats.tasks[t.name].time_us.add, t.budget_us * 1000.0,
+             t.name == self.response_task and not lockstep)
+            for i, t in enumerate(self.tasks))
+        limit = max_cycles if max_cycles is not None else -1
         self.start_ns = start = clock.now_ns()
         k = 0
         ran = 0
         last_k = -1
-        while True:
-            if self._stop is not None:
-                break
-            if max_cycles is not None and k >= max_cycles:
+        task = None
+        while self._stop is None:
+            if 0 <= limit <= k:
                 self._stop = (StopReason.COMPLETED, "")
                 break
             release = start + k * period
             wake = clock.sleep_until(release)
             latency = wake - release
             self.cycle, self.release_ns, self.wake_latency_ns = k, release, latency
-            if not lockstep:
-                stats.wake_latency_us.add(latency / 1000.0)
-            skipped_mask = overrun_mask = 0
-            compute = 0
+            self.cycle_skipped_mask = self.cycle_overrun_mask = 0
             cycle_t0 = timer()
+            # Time since the release, on the task timer: latency + (t - cycle_t0).
+            since_release0 = latency - cycle_t0
             try:
-                for i, task in enumerate(self.tasks):
-                    ts = self._task_stats[i]
-                    if k % task.every:
-                        continue
-                    if task.optional and latency + (timer() - cycle_t0) > cycle_budget_ns:
-                        ts.skipped += 1
-                        skipped_mask |= 1 << i
+                for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
+                    if every != 1 and k % every:
                         continue
                     t0 = timer()
-                    task.run(k)
-                    dt = timer() - t0
+                    if optional and since_release0 + t0 > cycle_budget_ns:
+                        ts.skipped += 1
+                        self.cycle_skipped_mask |= bit
+                        continue
+                    run(k)
+                    t1 = timer()
+                    dt = t1 - t0
                     ts.last_ns = dt
-                    compute += dt
-                    ts.time_us.add(dt / 1000.0)
-                    if dt > ts.budget_us * 1000.0:
+                    add(dt * 1e-3)
+                    if dt > budget_ns:
                         ts.overruns += 1
-                        overrun_mask |= 1 << i
-                        self._warn(f"cycle {k}: task {task.name} took {dt / 1000:.1f} us "
-                                   f"(budget {ts.budget_us:g} us)")
-                    if task.name == self.response_task and not lockstep:
-                        stats.response_time_us.add((clock.now_ns() - release) / 1000.0)
-                    self.cycle_skipped_mask, self.cycle_overrun_mask = skipped_mask, overrun_mask
-            except Exception as exc:  # a bug in a task: stop safely, report it, do not hide it
+                        stats.overruns += 1
+                        self.cycle_overrun_mask |= bit
+                        if self._warn_allowed() and self.on_warning is not None:
+                            self.on_warning(f"cycle {k}: task {task.name} took {dt / 1000:.1f} us "
+                                            f"(budget {ts.budget_us:g} us)")
+                    if is_response:
+                        response_add((t1 - release) * 1e-3)
+            except Exception as exc:  # noqa: BLE001  a bug in a task: stop safely, report it
                 self._stop = (StopReason.TASK_ERROR,
-                              f"cycle {k}: task {task.name} raised "
-                              f"{''.join(traceback.format_exception_only(exc)).strip()}")
+                              (f"cycle {k}: task {task.name} raised "
+                               f"{''.join(traceback.format_exception_only(exc)).strip()}"))
                 ran += 1
                 last_k = k
                 break
-            stats.cycle_compute_us.add(compute / 1000.0)
+            end = timer()
+            compute_add((end - cycle_t0) * 1e-3)
             ran += 1
             last_k = k
             stats.cycles = ran
             k += 1
             if lockstep:
                 continue
-            end = clock.now_ns()
+            wake_add(latency * 1e-3)
             if end > release + period:
                 stats.deadline_misses += 1
                 self.consecutive_misses += 1
-                if self.consecutive_misses >= self.policy.max_consecutive_misses:
-                    self._stop = (StopReason.DEADLINE_MISSES,
-                                  f"{self.consecutive_misses} consecutive deadline misses at cycle {k - 1}")
+                stats.longest_miss_streak = max(stats.longest_miss_streak, self.consecutive_misses)
+                if self.consecutive_misses >= max_misses:
+                    if self._stop is None or self._stop[0] is StopReason.REQUESTED:
+                        self._stop = (StopReason.DEADLINE_MISSES,
+                                      (f"{self.consecutive_misses} consecutive deadline misses "
+                                       f"at cycle {k - 1}"))
                     break
-                # Skip every period whose release has passed by more than a whole period.
-                behind = (end - start) // period
-                if behind > k:
-                    stats.skipped_periods += behind - k
-                    k = behind
+                # The latest release that has passed: every period before it is lost (within
+                # the run: periods past its end are not skipped ones).
+                latest = (end - start) // period
+                if 0 <= limit < latest:
+                    latest = limit
+                if latest > k:
+                    stats.skipped_periods += latest - k
+                    k = latest
             else:
                 self.consecutive_misses = 0
         stats.cycles = ran
         reason, detail = self._stop
-        if reason in (StopReason.SAFE_STOP, StopReason.DEADLINE_MISSES, StopReason.TASK_ERROR):
-            if self.on_safe_stop is not None:
-                self.on_safe_stop(detail)
+        if reason in SAFE_STOP_REASONS and self.on_safe_stop is not None:
+            self.on_safe_stop(detail)
         return RunResult(reason, ran, last_k, detail)

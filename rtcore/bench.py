@@ -1,0 +1,456 @@
+"""``rtcore bench``: the full controller cycle on the wall clock, beside a baseline of the same run.
+
+The benchmark runs the real loop (``rtcore.app.run_sim`` wiring with a ``WallClock``, the
+configured real-time set-up and a recorder) for a given duration and reports what the
+executive measured: wake-up latency, response time (release -> end of the HAL write),
+cycle compute, per-task time, deadline misses and skipped periods.
+
+Beside it, in parallel and on another CPU when there is one, it measures a baseline:
+rt-tests' ``cyclictest`` (a C thread sleeping to absolute deadlines) when installed,
+else the same executive on the same WallClock running one task that does nothing. The
+baseline sees the same machine noise, so the ratio of the two means something on a
+shared machine when the absolute figures do not.
+
+Also recorded: the machine (kernel, CPU, Python), the date, and how busy the machine was
+during the run (from /proc/stat: all CPUs, this process, the baseline, everything else).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from rtcore.clock import WallClock
+from rtcore.config import RealtimeConfig, RtcoreConfig
+from rtcore.executive import Executive, ExecutiveStats, OverrunPolicy, Task
+from rtcore.realtime import RealtimeSession
+from rtcore.records import TraceBuffer
+from rtcore.timing import Histogram
+
+CYCLICTEST_HIST_MAX_US = 100_000      # histogram range of cyclictest -h; beyond: overflows
+FIGURE_KEYS = ("min", "median", "p99", "p999", "max")
+
+
+def figures(h: Histogram) -> dict:
+    """{count, min, median, p99, p999, max, mean} in us (NaN when empty)."""
+    return h.summary().as_dict()
+
+
+def _hist_to_dict(h: Histogram) -> dict:
+    return {"counts": h.counts, "n": h.n, "total": h.total,
+            "lo": h.lo if h.n else None, "hi": h.hi if h.n else None}
+
+
+def _hist_from_dict(d: dict) -> Histogram:
+    h = Histogram()
+    if len(d["counts"]) != len(h.counts):
+        raise ValueError("histogram layout differs")
+    h.counts = [int(c) for c in d["counts"]]
+    h.n, h.total = int(d["n"]), float(d["total"])
+    if h.n:
+        h.lo, h.hi = float(d["lo"]), float(d["hi"])
+    return h
+
+
+# -- baselines --------------------------------------------------------------------------------
+@dataclass
+class Baseline:
+    """Wake-up latency of a workload-free loop measured beside the benchmark."""
+
+    name: str                           # "cyclictest" or "python"
+    command: list[str]
+    cpus: tuple[int, ...]
+    wake_latency_us: Histogram = field(default_factory=Histogram)
+    detail: str = ""
+    error: str = ""
+    realtime: list[dict] = field(default_factory=list)   # the python baseline's own set-up
+
+    def as_dict(self) -> dict:
+        out = {"name": self.name, "command": " ".join(self.command), "cpus": list(self.cpus),
+               "wake_latency_us": figures(self.wake_latency_us), "detail": self.detail}
+        if self.error:
+            out["error"] = self.error
+        if self.realtime:
+            out["realtime"] = self.realtime
+        return out
+
+
+def parse_cyclictest(text: str, hist_max_us: int = CYCLICTEST_HIST_MAX_US) -> tuple[Histogram, str]:
+    """The latency histogram of ``cyclictest -q -h N`` output, and a note on overflows.
+
+    Data rows are ``<latency us> <count per thread>...``; cyclictest truncates each latency
+    to whole us, so a sample in row v lies in [v, v + 1) and is entered at v + 0.5.
+    Overflows (latency > N us) are entered at N, a lower bound; the reported maximum is
+    kept as the histogram's maximum.
+    """
+    h = Histogram()
+    overflows = 0
+    max_us = None
+    rows = 0
+    for line in text.splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            head, _, value = line[1:].partition(":")
+            head = head.strip()
+            nums = [int(v) for v in value.split() if v.isdigit()]
+            if head == "Histogram Overflows" and nums:
+                overflows = sum(nums)
+            elif head == "Max Latencies" and nums:
+                max_us = max(nums)
+            continue
+        parts = line.split()
+        if not all(p.isdigit() for p in parts) or len(parts) < 2:
+            continue
+        rows += 1
+        v = int(parts[0])
+        for _ in range(sum(int(c) for c in parts[1:])):
+            h.add(v + 0.5)
+    if rows == 0:
+        raise ValueError("no histogram rows in the cyclictest output")
+    for _ in range(overflows):
+        h.add(float(hist_max_us))
+    if max_us is not None and h.n and max_us > h.hi:
+        h.hi = float(max_us)
+    note = f"{overflows} samples over {hist_max_us} us (entered at {hist_max_us} us)" if overflows else ""
+    return h, note
+
+
+def idle_loop_stats(duration_s: float, period_ns: int, spin_us: float) -> tuple[ExecutiveStats, WallClock]:
+    """The executive on a WallClock running one task that does nothing: the Python baseline."""
+    clock = WallClock(spin_us)
+    ex = Executive([Task("idle", lambda k: None, budget_us=period_ns / 1000.0)], period_ns, clock,
+                   OverrunPolicy(cycle_budget_us=period_ns / 1000.0, max_consecutive_misses=1 << 30),
+                   response_task="")
+    ex.run(max_cycles=round(duration_s * 1e9 / period_ns))
+    return ex.stats, clock
+
+
+def _python_baseline_main() -> None:
+    """Entry of the baseline subprocess: argv[1] is a JSON object of its arguments."""
+    args = json.loads(sys.argv[1])
+    rt = RealtimeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in args["realtime"].items()})
+    with RealtimeSession(rt) as session:
+        stats, clock = idle_loop_stats(args["duration_s"], args["period_ns"], args["spin_us"])
+    json.dump({"wake_latency_us": _hist_to_dict(stats.wake_latency_us),
+               "deadline_misses": stats.deadline_misses, "late_sleeps": clock.late_sleeps,
+               "realtime": session.as_list()}, sys.stdout)
+
+
+def other_cpus(cpus: tuple[int, ...]) -> tuple[int, ...]:
+    """The allowed CPUs not in ``cpus`` (where a parallel baseline does not disturb the loop)."""
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    rest = tuple(c for c in allowed if c not in cpus)
+    return rest if cpus and rest else tuple(cpus)
+
+
+class BaselineProcess:
+    """A baseline run in a subprocess for ``duration_s``, started just before the loop."""
+
+    def __init__(self, kind: str, duration_s: float, period_ns: int, spin_us: float,
+                 rt: RealtimeConfig, cpus: tuple[int, ...]):
+        self.kind = kind
+        self.cpus = cpus
+        if kind == "cyclictest":
+            exe = shutil.which("cyclictest")
+            if exe is None:
+                raise FileNotFoundError("cyclictest is not installed (Debian package rt-tests)")
+            cmd = [exe, "-q", "-i", str(period_ns // 1000), "-D", str(max(1, math.ceil(duration_s))),
+                   "-h", str(CYCLICTEST_HIST_MAX_US)]
+            if rt.mlockall:
+                cmd.append("-m")
+            if rt.sched_fifo:
+                cmd += ["-p", str(rt.priority)]
+            if cpus:
+                cmd += ["-a", ",".join(str(c) for c in cpus)]
+        elif kind == "python":
+            child_rt = replace(rt, cpus=cpus)
+            arg = json.dumps({"duration_s": duration_s, "period_ns": period_ns, "spin_us": spin_us,
+                              "realtime": {k: list(v) if isinstance(v, tuple) else v
+                                           for k, v in vars(child_rt).items()}})
+            cmd = [sys.executable, "-c", "from rtcore.bench import _python_baseline_main as m; m()", arg]
+        else:
+            raise ValueError(f"unknown baseline {kind!r}")
+        self.command = cmd
+        self._proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self._proc = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True, stdin=subprocess.DEVNULL)
+
+    def finish(self, timeout_s: float = 60.0) -> Baseline:
+        shown = self.command if self.kind == "cyclictest" else [Path(sys.executable).name, "-c", "<idle loop>"]
+        base = Baseline(self.kind, shown, self.cpus)
+        try:
+            out, err = self._proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, err = self._proc.communicate()
+            base.error = f"did not finish within {timeout_s:.0f} s of the benchmark"
+            return base
+        if self._proc.returncode != 0:
+            last = (err.strip().splitlines() or [f"exit status {self._proc.returncode}"])[-1]
+            base.error = f"exit status {self._proc.returncode}: {last}"
+            return base
+        try:
+            if self.kind == "cyclictest":
+                base.wake_latency_us, base.detail = parse_cyclictest(out)
+            else:
+                d = json.loads(out)
+                base.wake_latency_us = _hist_from_dict(d["wake_latency_us"])
+                base.realtime = d["realtime"]
+                base.detail = f"{d['deadline_misses']} deadline misses, {d['late_sleeps']} late sleeps"
+        except (ValueError, KeyError) as exc:
+            base.error = f"unreadable output: {exc}"
+        return base
+
+    def kill(self) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait()
+
+
+def choose_baseline(requested: str) -> str | None:
+    """``auto``: cyclictest when installed, else the Python idle loop; ``none``: no baseline."""
+    if requested == "none":
+        return None
+    if requested == "auto":
+        return "cyclictest" if shutil.which("cyclictest") else "python"
+    return requested
+
+
+# -- the machine ------------------------------------------------------------------------------
+def machine_info() -> dict:
+    u = platform.uname()
+    model = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.partition(":")[2].strip()
+                break
+    return {"node": u.node, "system": u.system, "kernel": u.release, "kernel_version": u.version,
+            "preempt_rt": Path("/sys/kernel/realtime").exists(), "arch": u.machine,
+            "cpu_model": model, "cpus": os.cpu_count(),
+            "python": f"{platform.python_implementation()} {platform.python_version()}"}
+
+
+@dataclass(frozen=True)
+class CpuSnapshot:
+    """Cumulative CPU time: the machine's (/proc/stat, s) and this process's (os.times)."""
+
+    busy_s: float
+    steal_s: float
+    total_s: float
+    own_s: float
+    children_s: float
+    wall_s: float
+
+    @classmethod
+    def take(cls) -> CpuSnapshot:
+        busy = steal = total = math.nan
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+            hz = os.sysconf("SC_CLK_TCK")
+            total = sum(f[:8]) / hz
+            busy = total - (f[3] + f[4]) / hz         # minus idle and iowait
+            steal = f[7] / hz
+        t = os.times()
+        return cls(busy, steal, total, t.user + t.system, t.children_user + t.children_system,
+                   time.monotonic())
+
+
+def load_report(a: CpuSnapshot, b: CpuSnapshot) -> dict:
+    """How busy the machine was between two snapshots, in % of all CPUs."""
+    span = b.total_s - a.total_s
+    cpus = os.cpu_count() or 1
+    wall = b.wall_s - a.wall_s
+
+    def pct(x):
+        return 100.0 * x / span if span and span > 0 else math.nan
+
+    own = b.own_s - a.own_s
+    child = b.children_s - a.children_s
+    busy = b.busy_s - a.busy_s
+    return {"cpu_busy_pct": pct(busy), "cpu_steal_pct": pct(b.steal_s - a.steal_s),
+            "own_cpu_pct": 100.0 * own / (wall * cpus) if wall > 0 else math.nan,
+            "baseline_cpu_pct": 100.0 * child / (wall * cpus) if wall > 0 else math.nan,
+            "other_cpu_pct": pct(busy) - (100.0 * (own + child) / (wall * cpus) if wall > 0 else 0.0),
+            "loadavg": list(os.getloadavg())}
+
+
+# -- the benchmark ----------------------------------------------------------------------------
+@dataclass
+class BenchResult:
+    report: dict
+    stats: ExecutiveStats
+    clock: WallClock
+    baseline: Baseline | None
+
+
+def _progress_process(duration_s: float) -> subprocess.Popen | None:
+    """Elapsed time on stderr, from another process: the control process stays single-threaded."""
+    step = max(1.0, min(10.0, duration_s / 6))
+    code = ("import sys, time\n"
+            f"d, s = {duration_s!r}, {step!r}\n"
+            "t = s\n"
+            "while t < d:\n"
+            "    time.sleep(s)\n"
+            "    print(f'rtcore bench: {t:.0f} / {d:.0f} s', file=sys.stderr, flush=True)\n"
+            "    t += s\n")
+    try:
+        return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL)
+    except OSError:
+        return None
+
+
+def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = "sim",
+              recording: str | None = "trace", log_path=None, baseline: str | None = "auto",
+              on_setup: Callable[[RealtimeSession], None] | None = None,
+              progress: bool = True) -> BenchResult:
+    """Run the controller on the WallClock for ``duration_s`` and measure a baseline beside it.
+
+    ``recording``: "mcap" (the MCAP recorder writing ``log_path`` from its writer process,
+    rows dropped rather than waited for), "trace" (the in-memory TraceBuffer) or None (off).
+    ``on_setup`` is called with the real-time session once it is in force, just before
+    the first cycle (to print its items).
+    """
+    from rtcore.app import run_sim
+
+    t = cfg.timing
+    rt = t.realtime
+    clock = WallClock(t.spin_us)
+    session = RealtimeSession(rt)
+    kind = choose_baseline(baseline) if baseline is not None else None
+    base_proc = (BaselineProcess(kind, duration_s, t.period_ns, t.spin_us, rt, other_cpus(rt.cpus))
+                 if kind is not None else None)
+    snaps: list[CpuSnapshot] = []
+    started = _dt.datetime.now(_dt.UTC)
+
+    @contextlib.contextmanager
+    def around_run():
+        # Helpers start before the session so that they do not inherit SCHED_FIFO or the mask.
+        if base_proc is not None:
+            base_proc.start()
+        prog = _progress_process(duration_s) if progress else None
+        try:
+            with session:
+                if on_setup is not None:
+                    on_setup(session)
+                snaps.append(CpuSnapshot.take())
+                yield
+                snaps.append(CpuSnapshot.take())
+        finally:
+            if prog is not None and prog.poll() is None:
+                prog.terminate()
+                prog.wait()
+
+    try:
+        run = run_sim(cfg, scenario, duration_s=duration_s, backend=backend, clock=clock,
+                      make_sink=TraceBuffer if recording == "trace" else None,
+                      log_path=log_path if recording == "mcap" else None, around_run=around_run)
+        base = base_proc.finish(timeout_s=duration_s + 30.0) if base_proc is not None else None
+    finally:
+        if base_proc is not None:
+            base_proc.kill()
+    if base is not None:
+        snaps.append(CpuSnapshot.take())          # the baseline's CPU time is known once it exited
+        snaps[1] = replace(snaps[1], children_s=snaps[2].children_s)
+    stats = run.loop.executive.stats
+    sink = run.loop.sink
+    if recording == "mcap":
+        rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",
+               "dropped": int(sink.dropped_rows), "log_bytes": Path(log_path).stat().st_size}
+    elif recording == "trace":
+        rec = {"recorder": "TraceBuffer (in memory)", "dropped": sink.dropped}
+    else:
+        rec = {"recorder": "off", "dropped": 0}
+    rec.update(on=recording is not None, rows=stats.cycles - rec["dropped"] if recording else 0)
+    report = {
+        "date": started.isoformat(timespec="seconds"),
+        "machine": machine_info(),
+        "scenario": scenario.name,
+        "backend": backend,
+        "duration_s": duration_s,
+        "rate_hz": t.rate_hz,
+        "spin_us": t.spin_us,
+        "stop_reason": run.result.reason.value,
+        "stop_detail": run.result.detail,
+        "recording": rec,
+        "cycles": stats.cycles,
+        "deadline_misses": stats.deadline_misses,
+        "deadline_miss_pct": 100.0 * stats.deadline_misses / stats.cycles if stats.cycles else math.nan,
+        "skipped_periods": stats.skipped_periods,
+        "longest_miss_streak": stats.longest_miss_streak,
+        "overruns": stats.overruns,
+        "wake_latency_us": figures(stats.wake_latency_us),
+        "response_time_us": figures(stats.response_time_us),
+        "cycle_compute_us": figures(stats.cycle_compute_us),
+        "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
+                          skipped=s.skipped) for n, s in stats.tasks.items()},
+        "sleep_overshoot_us": figures(clock.sleep_overshoot_us),
+        "late_sleeps": clock.late_sleeps,
+        "realtime": session.as_list(),
+        "baseline": base.as_dict() if base is not None else None,
+        "load": load_report(snaps[0], snaps[1]) if len(snaps) >= 2 else None,
+    }
+    if base is not None and base.wake_latency_us.n:
+        ours, theirs = report["wake_latency_us"]["p99"], base.wake_latency_us.percentile(99)
+        report["wake_p99_ratio"] = ours / theirs if theirs > 0 else math.nan
+    return BenchResult(report, stats, clock, base)
+
+
+# -- the figure -------------------------------------------------------------------------------
+def bench_figure(result: BenchResult, out_png, *, title: str = "") -> None:
+    """Histograms (fraction of cycles per log-spaced bin): wake-up latency beside the
+    baseline's, response time, cycle compute, per-task time."""
+    from rtcore.plots import _pyplot
+
+    plt = _pyplot()
+    stats = result.stats
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+
+    def step(ax, h: Histogram, label: str):
+        edges, counts = h.bins()
+        if counts:
+            ax.step(edges, [c / h.n for c in counts], where="pre", label=label)
+
+    ax = axes[0, 0]
+    step(ax, stats.wake_latency_us, "rtcore (WallClock)")
+    if result.baseline is not None:
+        step(ax, result.baseline.wake_latency_us, f"baseline: {result.baseline.name}")
+    step(ax, result.clock.sleep_overshoot_us, "sleep overshoot (before spin)")
+    ax.set_title("wake-up latency")
+    for ax, h, name in ((axes[0, 1], stats.response_time_us, "response time (release -> write)"),
+                        (axes[1, 0], stats.cycle_compute_us, "cycle compute")):
+        step(ax, h, name)
+        ax.set_title(name)
+    ax = axes[1, 1]
+    for n, s in stats.tasks.items():
+        step(ax, s.time_us, n)
+    ax.set_title("per-task time")
+    for ax in axes.flat:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("us")
+        ax.set_ylabel("fraction of cycles")
+        ax.grid(True, which="both", alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+

@@ -1,0 +1,196 @@
+"""``rtcore bench``: the controller cycle on the wall clock, its latency beside a baseline.
+
+Exit status: 0 when the run completed, 1 when it stopped early (safe stop, deadline
+misses), 2 for bad arguments, config, or an unavailable backend / baseline (one line on
+stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from rtcore.config import load_config
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+_EPILOG = """\
+what it does:
+  Runs the full controller cycle (read -> estimate -> detect -> control -> write -> record)
+  on the WallClock at the configured rate (config timing.rate_hz, 1 kHz) for --duration
+  seconds against the in-process plant (--backend sim) or the drive emulation on
+  python-can's virtual bus (--backend can), with the timing.realtime set-up
+  (SCHED_FIFO, affinity, mlockall, timer slack, /dev/cpu_dma_latency, gc) applied as far
+  as permitted; each step is reported as granted / refused (errno) / not requested.
+  Recording is on unless --no-log: the MCAP recorder (writer process) when available,
+  else the in-memory TraceBuffer; the output says which.
+
+  In parallel, on the CPUs not used by the loop, it measures a baseline: cyclictest
+  (Debian package rt-tests) when installed, else the same executive running a task that
+  does nothing. Compare p99 wake-up latencies as a ratio: on a shared machine the
+  absolute figures move with the load, the ratio much less.
+
+figures (us; min, median, p99, p999, max):
+  wake_latency_us   wake-up time - release time (after sleep then spin)
+  response_time_us  release -> end of the write task (the torque reached the HAL)
+  cycle_compute_us  wake-up -> end of the last task, the executive's accounting included
+  tasks             each task's time per run
+  deadline misses   cycles that ended after release + period; skipped periods counted apart
+
+examples:
+  rtcore bench --duration 60
+  rtcore bench --duration 60 --no-log --json > off.json
+  rtcore bench --duration 10 --plot bench.png
+"""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "bench", help="benchmark the controller cycle on the wall clock against a baseline",
+        description="Run the controller on the wall clock and report wake-up latency, response "
+                    "time, cycle compute, per-task time and deadline misses, beside a baseline "
+                    "(cyclictest or an idle Python loop) measured in the same run.",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
+                   help="scenario whose plant and path are used (default: nominal)")
+    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S",
+                   help="run length, s (default: 10)")
+    p.add_argument("--backend", choices=("sim", "can"), default="sim",
+                   help="sim: in-process plant; can: drive emulation on python-can's virtual bus")
+    p.add_argument("--no-log", action="store_true", help="recording off")
+    p.add_argument("--log", metavar="FILE.mcap",
+                   help="keep the MCAP log here (default: a temporary file, deleted)")
+    p.add_argument("--baseline", choices=("auto", "cyclictest", "python", "none"), default="auto",
+                   help="auto: cyclictest when installed, else the idle Python loop (default: auto)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
+    p.set_defaults(func=run)
+    return p
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
+    return v
+
+
+def _fail(msg: str) -> int:
+    print(f"rtcore bench: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _recording(args) -> tuple[str | None, str | None, bool]:
+    """(recording kind, log path, whether the log is temporary) for the run."""
+    if args.no_log:
+        return None, None, False
+    if importlib.util.find_spec("drivers.mcap_log") is None:
+        return "trace", None, False
+    if args.log:
+        return "mcap", args.log, False
+    fd, name = tempfile.mkstemp(prefix="rtcore-bench-", suffix=".mcap")
+    os.close(fd)
+    return "mcap", name, True
+
+
+def run(args) -> int:
+    from drivers.base import HalError
+    from rtcore.app import load_scenario
+    from rtcore.bench import bench_figure, choose_baseline, run_bench
+
+    cfg = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    if args.baseline == "cyclictest" and choose_baseline("auto") != "cyclictest":
+        return _fail("--baseline cyclictest: cyclictest is not installed (apt-get install rt-tests)")
+    if args.plot:
+        try:
+            Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return _fail(f"--plot {args.plot}: {exc.strerror}")
+    recording, log_path, temporary = _recording(args)
+    what = {None: "off", "trace": "TraceBuffer (in memory: drivers/mcap_log.py is not installed)",
+            "mcap": f"MCAP recorder -> {log_path}{' (temporary)' if temporary else ''}"}[recording]
+
+    def show_setup(session):
+        print(f"rtcore bench: {args.duration:g} s at {cfg.timing.rate_hz:g} Hz, backend {args.backend}, "
+              f"recording: {what}", file=sys.stderr)
+        for item in session.items:
+            print(f"  realtime {item}", file=sys.stderr)
+
+    try:
+        result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
+                           recording=recording, log_path=log_path, baseline=args.baseline,
+                           on_setup=show_setup)
+    except HalError as exc:
+        if args.backend == "can":
+            return _fail(f"--backend can: {exc} (the CAN backend drivers/can/backend.py "
+                         f"registers as 'can'; is it installed?)")
+        return _fail(str(exc))
+    except (RuntimeError, OSError) as exc:      # the recorder's errors name its file
+        return _fail(str(exc))
+    finally:
+        if temporary:
+            Path(log_path).unlink(missing_ok=True)
+    report = result.report
+    if temporary:
+        report["recording"]["recorder"] += " (temporary, deleted)"
+    if args.plot:
+        bench_figure(result, args.plot,
+                     title=f"rtcore bench: {report['machine']['kernel']}, {report['date']}")
+        report["plot"] = args.plot
+    if args.json:
+        print(json.dumps(report, indent=2, default=float))
+    else:
+        print_summary(report)
+    return EXIT_OK if report["stop_reason"] == "completed" else EXIT_FAILED
+
+
+def _row(name: str, f: dict) -> str:
+    return (f"  {name:<20}" + "".join(f"{f[k]:9.1f}" for k in ("min", "median", "p99", "p999", "max")))
+
+
+def print_summary(r: dict) -> None:
+    m, load = r["machine"], r["load"] or {}
+    print(f"rtcore bench {r['date']}: {r['cycles']} cycles in {r['duration_s']:g} s at {r['rate_hz']:g} Hz, "
+          f"backend {r['backend']}, stop: {r['stop_reason']}")
+    print(f"  machine {m['node']}: {m['cpu_model']} x{m['cpus']}, Linux {m['kernel']} "
+          f"({'PREEMPT_RT' if m['preempt_rt'] else m['kernel_version']}), {m['python']}")
+    if load:
+        print(f"  load during the run: {load['cpu_busy_pct']:.0f} % of all CPUs busy "
+              f"(this process {load['own_cpu_pct']:.0f} %, baseline {load['baseline_cpu_pct']:.0f} %, "
+              f"others {load['other_cpu_pct']:.0f} %), steal {load['cpu_steal_pct']:.1f} %, "
+              f"loadavg {load['loadavg'][0]:.2f}")
+    print(f"  recording: {r['recording']['recorder']}")
+    print(f"  deadline misses {r['deadline_misses']} ({r['deadline_miss_pct']:.3f} %), "
+          f"skipped periods {r['skipped_periods']}, longest miss streak {r['longest_miss_streak']}, "
+          f"task overruns {r['overruns']}, late sleeps {r['late_sleeps']} (spin {r['spin_us']:g} us)")
+    print(f"  {'[us]':<20}{'min':>9}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
+    print(_row("wake-up latency", r["wake_latency_us"]))
+    b = r["baseline"]
+    if b is not None:
+        if b.get("error"):
+            print(f"  baseline {b['name']}: failed: {b['error']}")
+        else:
+            print(_row(f"  baseline ({b['name']})", b["wake_latency_us"]))
+    print(_row("response time", r["response_time_us"]))
+    print(_row("cycle compute", r["cycle_compute_us"]))
+    for n, t in r["tasks"].items():
+        print(_row(f"  {n}", t) + f"  budget {t['budget_us']:g}, overruns {t['overruns']}"
+              + (f", skipped {t['skipped']}" if t["skipped"] else ""))
+    if "wake_p99_ratio" in r:
+        print(f"  p99 wake-up latency / baseline's p99: {r['wake_p99_ratio']:.2f}")
+    refused = [i for i in r["realtime"] if i["grant"] == "refused"]
+    if refused:
+        print("  refused: " + "; ".join(f"{i['name']} ({i['detail']})" for i in refused))
+    if r.get("plot"):
+        print(f"  plot: {r['plot']}")

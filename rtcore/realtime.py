@@ -1,0 +1,240 @@
+"""Process set-up for a wall-clock control loop, as far as the kernel permits.
+
+``RealtimeSession(cfg)`` is a context manager around the loop. On entry it applies
+what ``cfg`` (a ``RealtimeConfig``) asks for, in this order, and records the outcome
+of each as a ``SetupItem`` (granted / refused with the errno / not requested /
+unavailable):
+
+- ``cpus``:            os.sched_setaffinity of the calling thread;
+- ``mlockall``:        libc mlockall(MCL_CURRENT | MCL_FUTURE): no page faults later;
+- ``timer_slack_ns``:  prctl(PR_SET_TIMERSLACK) (the kernel ignores slack for RT threads,
+                       so it matters when SCHED_FIFO is refused);
+- ``cpu_dma_latency``: /dev/cpu_dma_latency opened and held at 0 while running (PM QoS:
+                       no deep C-states, whose exit latency is tens of us);
+- ``sched_fifo``:      os.sched_setscheduler(0, SCHED_FIFO, priority) for the calling thread
+                       (a thread started later inherits it: start helpers before);
+- ``gc_freeze``:       gc.collect() then gc.freeze(): the start-up heap moves to the
+                       permanent generation, later collections do not walk it;
+- ``gc_disable``:      gc.disable() while the loop runs (a full collection costs several ms);
+                       the loop must then make no reference cycles.
+
+It also checks that the caller is the only Python thread (``threads``): another busy
+Python thread can hold the GIL for the whole switch interval (5 ms by default).
+
+On exit everything is undone in reverse order (scheduler, affinity, slack, memory
+locks, the latency request, the collector), whatever happened in the loop.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import enum
+import errno
+import gc
+import os
+import struct
+import sys
+import threading
+from dataclasses import dataclass
+from typing import Self
+
+from rtcore.config import RealtimeConfig
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+
+
+class Grant(enum.Enum):
+    GRANTED = "granted"
+    REFUSED = "refused"              # the kernel said no (errno in the detail)
+    NOT_REQUESTED = "not requested"  # the config did not ask for it
+    UNAVAILABLE = "unavailable"      # not on this platform / no such device
+
+
+@dataclass(frozen=True)
+class SetupItem:
+    """Outcome of one set-up step; ``detail`` says what was set, or why not."""
+
+    name: str
+    grant: Grant
+    detail: str = ""
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "grant": self.grant.value, "detail": self.detail}
+
+    def __str__(self) -> str:
+        return f"{self.name:<16}{self.grant.value:<14}{self.detail}"
+
+
+def _errno_text(exc: OSError | int) -> str:
+    code = exc if isinstance(exc, int) else (exc.errno or 0)
+    name = errno.errorcode.get(code, f"errno {code}")
+    return f"{name}: {os.strerror(code)}"
+
+
+_libc = None
+
+
+def _libc_handle():
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return _libc
+
+
+def _libc_call(name: str, *args) -> int:
+    """Call libc ``name``; 0 on success, else the errno (raises AttributeError if absent)."""
+    fn = getattr(_libc_handle(), name)
+    ctypes.set_errno(0)
+    rc = fn(*args)
+    return ctypes.get_errno() if rc == -1 else 0
+
+
+class RealtimeSession:
+    """Apply ``cfg`` on entry (see the module docstring), undo it on exit.
+
+    ``items`` holds one ``SetupItem`` per step after entry, in the order applied.
+    """
+
+    def __init__(self, cfg: RealtimeConfig):
+        self.cfg = cfg
+        self.items: list[SetupItem] = []
+        self._undo: list = []
+
+    # -- the steps --------------------------------------------------------------------
+    def _affinity(self) -> SetupItem:
+        cpus = self.cfg.cpus
+        if not cpus:
+            return SetupItem("affinity", Grant.NOT_REQUESTED)
+        if not hasattr(os, "sched_setaffinity"):
+            return SetupItem("affinity", Grant.UNAVAILABLE, "no sched_setaffinity on this platform")
+        before = os.sched_getaffinity(0)
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError as exc:
+            return SetupItem("affinity", Grant.REFUSED,
+                             f"CPUs {list(cpus)}: {_errno_text(exc)} (allowed: {sorted(before)})")
+        self._undo.append(lambda: os.sched_setaffinity(0, before))
+        return SetupItem("affinity", Grant.GRANTED, f"CPUs {sorted(os.sched_getaffinity(0))}")
+
+    def _mlockall(self) -> SetupItem:
+        if not self.cfg.mlockall:
+            return SetupItem("mlockall", Grant.NOT_REQUESTED)
+        try:
+            err = _libc_call("mlockall", MCL_CURRENT | MCL_FUTURE)
+        except (OSError, AttributeError) as exc:
+            return SetupItem("mlockall", Grant.UNAVAILABLE, f"no libc mlockall: {exc}")
+        if err:
+            return SetupItem("mlockall", Grant.REFUSED, _errno_text(err))
+        self._undo.append(lambda: _libc_call("munlockall"))
+        return SetupItem("mlockall", Grant.GRANTED, "MCL_CURRENT | MCL_FUTURE")
+
+    def _timer_slack(self) -> SetupItem:
+        slack = self.cfg.timer_slack_ns
+        if not slack:
+            return SetupItem("timer_slack", Grant.NOT_REQUESTED)
+        if not sys.platform.startswith("linux"):
+            return SetupItem("timer_slack", Grant.UNAVAILABLE, "prctl is Linux only")
+        try:
+            prctl = _libc_handle().prctl
+        except (OSError, AttributeError) as exc:
+            return SetupItem("timer_slack", Grant.UNAVAILABLE, f"no libc prctl: {exc}")
+        prctl.restype = ctypes.c_int
+        before = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        err = _libc_call("prctl", PR_SET_TIMERSLACK, ctypes.c_ulong(slack), 0, 0, 0)
+        if err:
+            return SetupItem("timer_slack", Grant.REFUSED, _errno_text(err))
+        now = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if before > 0:
+            self._undo.append(lambda: _libc_call("prctl", PR_SET_TIMERSLACK, ctypes.c_ulong(before),
+                                                 0, 0, 0))
+        return SetupItem("timer_slack", Grant.GRANTED, f"{now} ns (was {before} ns)")
+
+    def _dma_latency(self) -> SetupItem:
+        if not self.cfg.cpu_dma_latency:
+            return SetupItem("cpu_dma_latency", Grant.NOT_REQUESTED)
+        try:
+            fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+        except FileNotFoundError:
+            return SetupItem("cpu_dma_latency", Grant.UNAVAILABLE, f"no {CPU_DMA_LATENCY}")
+        except OSError as exc:
+            return SetupItem("cpu_dma_latency", Grant.REFUSED, f"{CPU_DMA_LATENCY}: {_errno_text(exc)}")
+        try:
+            os.write(fd, struct.pack("i", 0))
+        except OSError as exc:
+            os.close(fd)
+            return SetupItem("cpu_dma_latency", Grant.REFUSED, f"write: {_errno_text(exc)}")
+        # The request holds for as long as the file stays open.
+        self._undo.append(lambda: os.close(fd))
+        return SetupItem("cpu_dma_latency", Grant.GRANTED, "0 us, held open")
+
+    def _sched_fifo(self) -> SetupItem:
+        if not self.cfg.sched_fifo:
+            return SetupItem("sched_fifo", Grant.NOT_REQUESTED)
+        if not hasattr(os, "sched_setscheduler"):
+            return SetupItem("sched_fifo", Grant.UNAVAILABLE, "no sched_setscheduler on this platform")
+        prio = self.cfg.priority
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except OSError as exc:
+            return SetupItem("sched_fifo", Grant.REFUSED, f"priority {prio}: {_errno_text(exc)}")
+        self._undo.append(lambda: os.sched_setscheduler(0, policy, param))
+        return SetupItem("sched_fifo", Grant.GRANTED, f"priority {prio}")
+
+    def _gc_freeze(self) -> SetupItem:
+        if not self.cfg.gc_freeze:
+            return SetupItem("gc_freeze", Grant.NOT_REQUESTED)
+        gc.collect()
+        gc.freeze()
+        self._undo.append(gc.unfreeze)
+        return SetupItem("gc_freeze", Grant.GRANTED, f"{gc.get_freeze_count()} objects frozen")
+
+    def _gc_disable(self) -> SetupItem:
+        if not self.cfg.gc_disable:
+            return SetupItem("gc_disable", Grant.NOT_REQUESTED)
+        was_enabled = gc.isenabled()
+        gc.disable()
+        if was_enabled:
+            self._undo.append(gc.enable)
+        return SetupItem("gc_disable", Grant.GRANTED, "collector off inside the loop")
+
+    @staticmethod
+    def _threads() -> SetupItem:
+        others = [t.name for t in threading.enumerate() if t is not threading.current_thread()]
+        if others:
+            return SetupItem("threads", Grant.REFUSED,
+                             f"{len(others)} other Python thread(s) share the GIL: {', '.join(others)}")
+        return SetupItem("threads", Grant.GRANTED, "the only Python thread")
+
+    # -- context manager --------------------------------------------------------------
+    def __enter__(self) -> Self:
+        self.items = []
+        self._undo = []
+        try:
+            for step in (self._affinity, self._mlockall, self._timer_slack, self._dma_latency,
+                         self._sched_fifo, self._threads, self._gc_freeze, self._gc_disable):
+                self.items.append(step())
+        except BaseException:
+            self._restore()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
+    def _restore(self) -> None:
+        while self._undo:
+            undo = self._undo.pop()
+            try:
+                undo()
+            except OSError:  # undoing is best effort: the process is leaving the loop anyway
+                pass
+
+    def granted(self, name: str) -> bool:
+        return any(i.name == name and i.grant is Grant.GRANTED for i in self.items)
+
+    def as_list(self) -> list[dict]:
+        return [i.as_dict() for i in self.items]

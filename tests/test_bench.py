@@ -1,0 +1,182 @@
+"""rtcore bench: the cyclictest parser, the baselines, the report's shape and the CLI's errors.
+
+The benchmark runs here for fractions of a second, to check the wiring and the report;
+no test asserts a latency or a compute time (the README reports those, measured).
+"""
+
+import contextlib
+import gc
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from rtcore import cli
+from rtcore.bench import BaselineProcess, choose_baseline, other_cpus, parse_cyclictest
+from rtcore.config import RealtimeConfig
+
+FIGURES = {"min", "median", "p99", "p999", "max"}
+BIN = 10 ** (1 / 40) - 1           # the Histogram's bin width (relative)
+
+# `cyclictest -q -h 7` as rt-tests 2.4 prints it (one thread), trimmed to 7 us of range.
+CYCLICTEST_OUT = """\
+# /dev/cpu_dma_latency set to 0us
+# Histogram
+000000 000000
+000001 000000
+000002 000003
+000003 000010
+000004 000005
+000005 000000
+000006 000001
+# Total: 000000020
+# Min Latencies: 00002
+# Avg Latencies: 00003
+# Max Latencies: 00250
+# Histogram Overflows: 00001
+# Histogram Overflow at cycle number:
+# Thread 0: 00017
+"""
+
+
+def test_cyclictest_histogram_is_parsed_with_its_overflows():
+    h, note = parse_cyclictest(CYCLICTEST_OUT, hist_max_us=7)
+    # Row v holds latencies in [v, v + 1) us (cyclictest truncates); the overflow is > 7 us.
+    samples = np.array([2.5] * 3 + [3.5] * 10 + [4.5] * 5 + [6.5] + [7.0])
+    assert h.n == 20 and h.lo == 2.5 and h.hi == 250.0
+    assert h.total == pytest.approx(samples.sum())
+    for p in (50, 90, 95):
+        assert h.percentile(p) == pytest.approx(np.percentile(samples, p, method="inverted_cdf"),
+                                                rel=BIN)
+    assert h.summary().max == 250.0
+    assert "1 samples over 7 us" in note
+
+
+def test_cyclictest_threads_are_summed_and_garbage_is_an_error():
+    text = "# Histogram\n000003 000002 000001\n000004 000000 000004\n# Histogram Overflows: 00000 00000\n"
+    h, note = parse_cyclictest(text, hist_max_us=10)
+    assert h.n == 7 and note == ""
+    assert h.lo == 3.5 and h.hi == 4.5
+    with pytest.raises(ValueError, match="no histogram"):
+        parse_cyclictest("cyclictest: unable to set priority\n")
+
+
+def test_baseline_choice_and_cpus():
+    assert choose_baseline("none") is None
+    assert choose_baseline("python") == "python"
+    assert choose_baseline("auto") == ("cyclictest" if shutil.which("cyclictest") else "python")
+    import os
+
+    allowed = sorted(os.sched_getaffinity(0))
+    assert other_cpus(()) == ()
+    if len(allowed) > 1:
+        assert other_cpus((allowed[0],)) == tuple(allowed[1:])
+    assert other_cpus(tuple(allowed)) == tuple(allowed)      # no other CPU: the same ones
+
+
+def test_python_baseline_runs_in_a_subprocess_and_reports_its_histogram():
+    b = BaselineProcess("python", 0.2, 1_000_000, 150.0, RealtimeConfig(), ())
+    b.start()
+    base = b.finish(timeout_s=60)
+    assert base.error == ""
+    assert 1 <= base.wake_latency_us.n <= 200
+    assert base.wake_latency_us.lo >= 0.0
+    assert {i["name"] for i in base.realtime} >= {"sched_fifo", "gc_disable"}
+    assert "deadline misses" in base.detail
+
+
+@pytest.mark.skipif(shutil.which("cyclictest") is None, reason="cyclictest (rt-tests) not installed")
+def test_cyclictest_baseline_runs_and_parses():
+    b = BaselineProcess("cyclictest", 1.0, 1_000_000, 150.0, RealtimeConfig(), ())
+    b.start()
+    base = b.finish(timeout_s=60)
+    assert base.error == "", base.error
+    assert 100 <= base.wake_latency_us.n <= 1000
+    assert base.as_dict()["command"].split()[1:3] == ["-q", "-i"]
+
+
+def _bench_json(capsys, *argv):
+    rc = cli.main(["bench", "--json", *argv])
+    out = capsys.readouterr()
+    return rc, json.loads(out.out), out.err
+
+
+def test_bench_report_has_every_figure(capsys, tmp_path):
+    png = tmp_path / "bench.png"
+    rc, r, err = _bench_json(capsys, "--duration", "0.4", "--baseline", "python", "--plot", str(png))
+    assert rc == 0 and r["stop_reason"] == "completed"
+    assert 1 <= r["cycles"] <= 400 and r["cycles"] + r["skipped_periods"] == 400
+    for key in ("wake_latency_us", "response_time_us", "cycle_compute_us"):
+        assert FIGURES <= set(r[key]) and r[key]["count"] == r["cycles"]
+        assert r[key]["min"] <= r[key]["median"] <= r[key]["p99"] <= r[key]["p999"] <= r[key]["max"]
+    assert {"read", "estimate", "control", "write", "record"} <= set(r["tasks"])
+    for t in r["tasks"].values():
+        assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
+    assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
+    assert isinstance(r["deadline_misses"], int)
+    assert {i["name"] for i in r["realtime"]} >= {"sched_fifo", "affinity", "mlockall", "timer_slack",
+                                                  "cpu_dma_latency", "gc_freeze", "gc_disable"}
+    assert all(i["grant"] in ("granted", "refused", "not requested", "unavailable") for i in r["realtime"])
+    assert {"kernel", "cpu_model", "python"} <= set(r["machine"]) and r["date"]
+    assert r["recording"]["on"] and r["recording"]["recorder"]
+    assert r["recording"]["rows"] == r["cycles"] - r["recording"]["dropped"]
+    assert not math.isnan(r["load"]["cpu_busy_pct"])
+    assert png.stat().st_size > 10_000
+    assert "realtime sched_fifo" in err               # the set-up is shown at the start
+
+
+def test_bench_without_recording_or_baseline(capsys):
+    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none")
+    assert rc == 0 and r["recording"] == {"on": False, "recorder": "off", "rows": 0, "dropped": 0}
+    assert r["baseline"] is None and "wake_p99_ratio" not in r
+
+
+def test_bench_summary_is_printed(capsys):
+    assert cli.main(["bench", "--duration", "0.2", "--no-log", "--baseline", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "wake-up latency" in out and "cycle compute" in out and "deadline misses" in out
+
+
+@pytest.mark.parametrize("argv", [["--duration", "0"], ["--duration", "abc"], ["--backend", "bogus"]])
+def test_bad_arguments_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["bench", *argv])
+    assert e.value.code == 2
+
+
+def test_missing_can_backend_is_one_line_exit_2(capsys, monkeypatch):
+    from drivers.base import HalError
+    from rtcore import app
+
+    def unknown(name, **kw):
+        raise HalError(f"unknown HAL backend {name!r} (known: sim)")
+
+    monkeypatch.setattr(app, "create_backend", unknown)
+    rc = cli.main(["bench", "--duration", "0.1", "--backend", "can", "--no-log", "--baseline", "none"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and "backend can" in err[0] and "drivers/can/backend.py" in err[0]
+
+
+def test_the_cycle_makes_no_reference_cycles():
+    """gc.disable() in the loop is safe only if the cycle leaves no cyclic garbage behind."""
+    from rtcore.app import load_scenario, run_sim
+    from rtcore.config import load_config
+
+    found = []
+
+    @contextlib.contextmanager
+    def collector_off():
+        gc.collect()
+        gc.disable()
+        try:
+            yield
+        finally:
+            found.append(gc.collect())
+            gc.enable()
+
+    run = run_sim(load_config(), load_scenario("nominal"), duration_s=2.5, around_run=collector_off)
+    assert run.result.cycles == 2500
+    assert found == [0]
