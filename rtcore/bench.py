@@ -26,7 +26,6 @@ import platform
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -186,6 +185,10 @@ class BaselineProcess:
         self.command = cmd
         self._proc: subprocess.Popen | None = None
 
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
     def start(self) -> None:
         self._proc = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True, stdin=subprocess.DEVNULL)
@@ -246,19 +249,27 @@ def machine_info() -> dict:
             "python": f"{platform.python_implementation()} {platform.python_version()}"}
 
 
+def _process_cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` (a zombie keeps its times until reaped)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
 @dataclass(frozen=True)
 class CpuSnapshot:
-    """Cumulative CPU time: the machine's (/proc/stat, s) and this process's (os.times)."""
+    """Cumulative CPU time, s: the machine's (/proc/stat), this process's, the baseline's."""
 
     busy_s: float
     steal_s: float
     total_s: float
     own_s: float
-    children_s: float
-    wall_s: float
+    baseline_s: float
 
     @classmethod
-    def take(cls) -> CpuSnapshot:
+    def take(cls, baseline_pid: int | None = None) -> CpuSnapshot:
         busy = steal = total = math.nan
         with contextlib.suppress(OSError, ValueError, IndexError):
             f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
@@ -267,27 +278,21 @@ class CpuSnapshot:
             busy = total - (f[3] + f[4]) / hz         # minus idle and iowait
             steal = f[7] / hz
         t = os.times()
-        return cls(busy, steal, total, t.user + t.system, t.children_user + t.children_system,
-                   time.monotonic())
+        base = _process_cpu_s(baseline_pid) if baseline_pid is not None else 0.0
+        return cls(busy, steal, total, t.user + t.system, base)
 
 
 def load_report(a: CpuSnapshot, b: CpuSnapshot) -> dict:
-    """How busy the machine was between two snapshots, in % of all CPUs."""
+    """How busy the machine was between two snapshots, in % of all CPUs' time."""
     span = b.total_s - a.total_s
-    cpus = os.cpu_count() or 1
-    wall = b.wall_s - a.wall_s
 
     def pct(x):
-        return 100.0 * x / span if span and span > 0 else math.nan
+        return 100.0 * x / span if span > 0 else math.nan
 
-    own = b.own_s - a.own_s
-    child = b.children_s - a.children_s
-    busy = b.busy_s - a.busy_s
+    busy, own, base = b.busy_s - a.busy_s, b.own_s - a.own_s, b.baseline_s - a.baseline_s
     return {"cpu_busy_pct": pct(busy), "cpu_steal_pct": pct(b.steal_s - a.steal_s),
-            "own_cpu_pct": 100.0 * own / (wall * cpus) if wall > 0 else math.nan,
-            "baseline_cpu_pct": 100.0 * child / (wall * cpus) if wall > 0 else math.nan,
-            "other_cpu_pct": pct(busy) - (100.0 * (own + child) / (wall * cpus) if wall > 0 else 0.0),
-            "loadavg": list(os.getloadavg())}
+            "own_cpu_pct": pct(own), "baseline_cpu_pct": pct(base),
+            "other_cpu_pct": pct(busy - own - base), "loadavg": list(os.getloadavg())}
 
 
 # -- the benchmark ----------------------------------------------------------------------------
@@ -348,9 +353,9 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
             with session:
                 if on_setup is not None:
                     on_setup(session)
-                snaps.append(CpuSnapshot.take())
+                snaps.append(CpuSnapshot.take(base_proc.pid if base_proc is not None else None))
                 yield
-                snaps.append(CpuSnapshot.take())
+                snaps.append(CpuSnapshot.take(base_proc.pid if base_proc is not None else None))
         finally:
             if prog is not None and prog.poll() is None:
                 prog.terminate()
@@ -364,9 +369,6 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     finally:
         if base_proc is not None:
             base_proc.kill()
-    if base is not None:
-        snaps.append(CpuSnapshot.take())          # the baseline's CPU time is known once it exited
-        snaps[1] = replace(snaps[1], children_s=snaps[2].children_s)
     stats = run.loop.executive.stats
     sink = run.loop.sink
     if recording == "mcap":

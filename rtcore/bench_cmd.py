@@ -168,7 +168,7 @@ def print_summary(r: dict) -> None:
     if load:
         print(f"  load during the run: {load['cpu_busy_pct']:.0f} % of all CPUs busy "
               f"(this process {load['own_cpu_pct']:.0f} %, baseline {load['baseline_cpu_pct']:.0f} %, "
-              f"others {load['other_cpu_pct']:.0f} %), steal {load['cpu_steal_pct']:.1f} %, "
+              f"everything else {load['other_cpu_pct']:.0f} %), steal {load['cpu_steal_pct']:.1f} %, "
               f"loadavg {load['loadavg'][0]:.2f}")
     print(f"  recording: {r['recording']['recorder']}")
     print(f"  deadline misses {r['deadline_misses']} ({r['deadline_miss_pct']:.3f} %), "
