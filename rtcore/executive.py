@@ -24,8 +24,9 @@ safe-stop hook runs. Outcomes are ``RunResult`` records, not exceptions.
 
 Measured per cycle (constant memory: ``Histogram`` plus counters, nothing grows):
 wake-up latency (wake - release), response time (release -> end of the
-``response_task``, the HAL write), cycle compute (wake -> end of the last task,
-including the executive's own accounting) and each task's time. On a lockstep clock
+``response_task``, the HAL write), cycle compute (wake -> end of the cycle: the tasks
+and the executive's own accounting, which is done after the last task) and each
+task's time. On a lockstep clock
 release times are simulated, so only the compute times are measured.
 """
 
@@ -219,6 +220,8 @@ class Executive:
             latency = wake - release
             self.cycle, self.release_ns, self.wake_latency_ns = k, release, latency
             self.cycle_skipped_mask = self.cycle_overrun_mask = 0
+            ran_mask = 0
+            response_ns = -1
             cycle_t0 = timer()
             # Time since the release, on the task timer: latency + (t - cycle_t0).
             since_release0 = latency - cycle_t0
@@ -235,7 +238,7 @@ class Executive:
                     t1 = timer()
                     dt = t1 - t0
                     ts.last_ns = dt
-                    add(dt * 1e-3)
+                    ran_mask |= bit
                     if dt > budget_ns:
                         ts.overruns += 1
                         stats.overruns += 1
@@ -244,7 +247,7 @@ class Executive:
                             self.on_warning(f"cycle {k}: task {task.name} took {dt / 1000:.1f} us "
                                             f"(budget {ts.budget_us:g} us)")
                     if is_response:
-                        response_add((t1 - release) * 1e-3)
+                        response_ns = t1 - release
             except Exception as exc:  # noqa: BLE001  a bug in a task: stop safely, report it
                 self._stop = (StopReason.TASK_ERROR,
                               (f"cycle {k}: task {task.name} raised "
@@ -252,6 +255,13 @@ class Executive:
                 ran += 1
                 last_k = k
                 break
+            # The histograms (about 1 us each) are filled after the last task, off the path
+            # from the release to the write.
+            for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
+                if ran_mask & bit:
+                    add(ts.last_ns * 1e-3)
+            if response_ns >= 0:
+                response_add(response_ns * 1e-3)
             end = timer()
             compute_add((end - cycle_t0) * 1e-3)
             ran += 1
