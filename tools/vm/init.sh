@@ -44,7 +44,7 @@ while read -r mod; do
     esac
 done < /modules.load
 
-P9="trans=virtio,version=9p2000.L,msize=262144"
+P9="trans=virtio,version=9p2000.L,msize=512000"
 
 mount -t 9p -o "$P9" results /results || fail "cannot mount the results 9p share"
 [ -r /results/vm.conf ] || fail "results share has no vm.conf"
@@ -68,24 +68,29 @@ mount -o bind /results /host/run/rtcore-vm || fail "bind the results share"
 
 # Helpers for vm.conf.
 rw_share() {  # rw_share TAG GUEST_PATH: a writable host directory at the same path
+    mkdir -p "/host$2" 2>/dev/null  # needed when it lies under one of the tmpfs above
     mount -t 9p -o "$P9" "$1" "/host$2" || fail "cannot mount writable share $2"
 }
-tmpfs_at() {  # tmpfs_at GUEST_PATH: a scratch tmpfs over an existing directory
+tmpfs_at() {  # tmpfs_at GUEST_PATH: a scratch tmpfs over a directory
+    mkdir -p "/host$1" 2>/dev/null
     mount -t tmpfs -o mode=1777 tmpfs "/host$1" || fail "cannot mount tmpfs on $1"
 }
 VM_VCAN=vcan0
+VM_IP_TOOL=auto
 . /results/vm.conf
 
 ip link set lo up
 
 # vcan interfaces: busybox ip first; the host's iproute2 (inside the chroot) as fallback.
 for dev in $VM_VCAN; do
-    if ip link add dev "$dev" type vcan 2>/dev/null; then
+    if [ "$VM_IP_TOOL" != iproute2 ] && ip link add dev "$dev" type vcan 2>/dev/null; then
         how=busybox
-    elif chroot /host /sbin/ip link add dev "$dev" type vcan; then
+    elif [ "$VM_IP_TOOL" != busybox ] \
+            && PATH=/usr/sbin:/usr/bin:/sbin:/bin chroot /host ip link add dev "$dev" type vcan
+    then
         how=iproute2
     else
-        fail "cannot create $dev"
+        fail "cannot create $dev (ip tool: $VM_IP_TOOL)"
     fi
     ip link set up "$dev" || fail "cannot bring $dev up"
     log "$dev up (created with $how ip)"

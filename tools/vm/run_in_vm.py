@@ -14,8 +14,8 @@ What it does
 ------------
 1. Makes sure the Debian packages it needs are installed (``dpkg -s`` first; only missing
    ones are installed, with ``apt-get install -y --no-install-recommends``, and it says so):
-   qemu-system-x86, linux-image-amd64, busybox-static (plus zstd / xz-utils only if the
-   kernel's modules are compressed that way).
+   qemu-system-x86, linux-image-amd64, busybox-static (plus zstd, only if the kernel's
+   modules are zstd-compressed and python's zstandard is missing).
 2. Builds an initramfs (cached in ``tools/vm/cache/<kernel version>/``, rebuilt when the
    kernel, busybox, ``init.sh`` or this file's module list change) with busybox-static,
    ``tools/vm/init.sh`` as ``/init`` and the modules can, can-raw, vcan, 9p, 9pnet,
@@ -70,6 +70,7 @@ Environment of the runner: ``RTCORE_VM_KERNEL`` picks a kernel version (as in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import gzip
 import hashlib
@@ -85,6 +86,7 @@ import sys
 import tempfile
 import threading
 import time
+import zlib
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -118,10 +120,18 @@ PASS_ENV = ["PATH", "PYTHONPATH", "VIRTUAL_ENV", "CI", "LANG", "LC_ALL", "TZ"]
 PASS_ENV_PREFIXES = ("RTCORE_", "CAN_")
 GUEST_RESULTS = "/run/rtcore-vm"
 GUEST_HOME = "/tmp/home"
+# Host paths the guest covers with fresh file systems: the host's files there are invisible.
+SHADOWED = ("/tmp", "/run", "/var/tmp", "/dev", "/proc", "/sys")
 
 READY_RE = re.compile(rb"@@RTCORE-VM-READY ([0-9.]+)@@")
 DONE_RE = re.compile(rb"@@RTCORE-VM-DONE ([0-9]+)@@")
-MARKER_PREFIX = b"@@RTCORE-VM-"
+# Firmware noise on the serial line before the kernel's console: SeaBIOS's banner, its
+# "Booting from ROM.." (no newline) and the escapes that reset and clear the terminal.
+BOOT_NOISE_RE = re.compile(
+    rb"\x1b(?:\[[0-9;?]*[A-Za-z]|c)|SeaBIOS \(version [^\n]*\n|Booting from ROM\.*"
+)
+CRLF_RE = re.compile(rb"\r+\n")
+POWEROFF_RE = re.compile(rb"^\[ *[0-9.]+\] reboot: Power down")
 
 
 class Unavailable(Exception):
@@ -139,6 +149,7 @@ def dpkg_installed(pkg: str) -> bool:
     try:
         r = subprocess.run(
             ["dpkg-query", "-W", "-f=${db:Status-Status}", pkg],
+            check=False,
             capture_output=True,
             text=True,
         )
@@ -159,13 +170,15 @@ def apt_install(pkgs: list[str]) -> None:
     cmd = ["apt-get", "install", "-y", "--no-install-recommends", *pkgs]
     for attempt in (1, 2):
         say("installing: " + " ".join(cmd))
-        r = subprocess.run(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr)
+        r = subprocess.run(cmd, check=False, env=env, stdout=sys.stderr, stderr=sys.stderr)
         if r.returncode == 0:
             return
         if attempt == 1:
             # Most often: empty or stale package lists.
             say("apt-get install failed; running apt-get update and retrying")
-            subprocess.run(["apt-get", "update"], env=env, stdout=sys.stderr, stderr=sys.stderr)
+            subprocess.run(
+                ["apt-get", "update"], check=False, env=env, stdout=sys.stderr, stderr=sys.stderr
+            )
     raise Unavailable(f"apt-get install {' '.join(pkgs)} failed")
 
 
@@ -202,6 +215,7 @@ class Kernel:
     deps: dict[str, list[str]]  # module path (relative) -> dependency paths
     by_name: dict[str, str]  # normalised module name -> path
     builtin: set[str]  # normalised names of built-in modules
+    boot_image: Path | None = None  # what qemu -kernel gets: image or an extracted vmlinux
 
     @classmethod
     def load(cls, version: str) -> Kernel:
@@ -266,11 +280,27 @@ def find_kernel(wanted: str | None) -> Kernel:
     raise Unavailable(f"no usable kernel ({detail})")
 
 
-def compression_packages(kernel: Kernel, paths: list[str]) -> list[str]:
+def compression_packages(paths: list[str]) -> list[str]:
     pkgs = []
     if any(p.endswith(".zst") for p in paths) and shutil.which("zstd") is None:
         pkgs.append("zstd")
     return pkgs
+
+
+def _zstd_decompress(data: bytes) -> bytes:
+    try:
+        import zstandard  # type: ignore[import-not-found]
+
+        return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+    except ImportError:
+        pass
+    zstd = shutil.which("zstd")
+    if zstd is None:
+        raise Unavailable("zstd-compressed data and no zstd to decompress it")
+    r = subprocess.run([zstd, "-dc"], check=False, input=data, capture_output=True)
+    if not r.stdout:
+        raise ValueError("zstd: " + r.stderr.decode(errors="replace"))
+    return r.stdout
 
 
 def read_module(path: Path) -> bytes:
@@ -282,16 +312,7 @@ def read_module(path: Path) -> bytes:
     if name.endswith(".gz"):
         return gzip.decompress(path.read_bytes())
     if name.endswith(".zst"):
-        try:
-            import zstandard  # type: ignore[import-not-found]
-
-            return zstandard.ZstdDecompressor().decompressobj().decompress(path.read_bytes())
-        except ImportError:
-            pass
-        zstd = shutil.which("zstd")
-        if zstd is None:
-            raise Unavailable(f"{path} is zstd-compressed and there is no zstd to decompress it")
-        return subprocess.run([zstd, "-dc", str(path)], check=True, capture_output=True).stdout
+        return _zstd_decompress(path.read_bytes())
     raise Unavailable(f"unknown module compression: {path}")
 
 
@@ -373,9 +394,7 @@ def build_initramfs(kernel: Kernel, rebuild: bool) -> Path:
     init = INIT_SCRIPT.read_bytes()
     bb = busybox.stat()
     key = hashlib.sha256(
-        "\n".join(
-            [CACHE_FORMAT, kernel.version, *order, f"{bb.st_size}:{bb.st_mtime_ns}"]
-        ).encode()
+        "\n".join([CACHE_FORMAT, kernel.version, *order, f"{bb.st_size}:{bb.st_mtime_ns}"]).encode()
         + init
     ).hexdigest()[:16]
     outdir = CACHE_DIR / kernel.version
@@ -393,14 +412,13 @@ def build_initramfs(kernel: Kernel, rebuild: bool) -> Path:
     cpio.file("init", init, 0o755)
     names = []
     for rel in order:
-        src = kernel.moddir / rel
+        # busybox insmod reads .ko, .ko.gz and .ko.xz but not .ko.zst: always decompress.
         dst = re.sub(r"\.(xz|zst|gz)$", "", rel)
-        cpio.file(f"lib/modules/{dst}", read_module(src))
+        cpio.file(f"lib/modules/{dst}", read_module(kernel.moddir / rel))
         names.append(dst)
-        if rel != dst:
-            say(f"  {rel} (decompressed)")
-        else:
-            say(f"  {rel}")
+    compressed = sum(rel != dst for rel, dst in zip(order, names))
+    say(f"  modules (load order): {' '.join(_mod_name(n) for n in names)}"
+        + (f"; {compressed} decompressed" if compressed else ""))  # fmt: skip
     cpio.file("modules.load", ("\n".join(names) + "\n").encode())
     outdir.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".tmp{os.getpid()}")
@@ -412,16 +430,65 @@ def build_initramfs(kernel: Kernel, rebuild: bool) -> Path:
     return out
 
 
+PVH_NOTE_RE = re.compile(rb"\x04\x00\x00\x00[\x04\x08]\x00\x00\x00\x12\x00\x00\x00Xen\x00")
+
+
+def extract_vmlinux(kernel: Kernel) -> Path | None:
+    """The uncompressed ELF kernel out of the bzImage, if it can be booted directly (PVH).
+
+    qemu boots an ELF vmlinux that carries a Xen PVH entry note straight into 32-bit
+    protected mode: no real-mode BIOS set-up and, above all, no in-guest decompression of
+    the xz-compressed bzImage, which costs seconds under TCG. Cached next to the initramfs.
+    """
+    st = kernel.image.stat()
+    key = hashlib.sha256(f"{kernel.version}:{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()
+    out = CACHE_DIR / kernel.version / f"vmlinux-{key[:16]}"
+    if out.is_file():
+        return out
+    data = kernel.image.read_bytes()
+    elf = None
+    for magic, decomp in (
+        (b"\xfd7zXZ\x00", lambda b: lzma.LZMADecompressor().decompress(b)),
+        (b"\x1f\x8b\x08", lambda b: zlib.decompressobj(31).decompress(b)),
+        (b"\x28\xb5\x2f\xfd", _zstd_decompress),
+    ):
+        at = data.find(magic)
+        while at >= 0 and elf is None:
+            # Not every match is a stream start: on a decoding error, look further.
+            with contextlib.suppress(Exception):
+                candidate = decomp(data[at:])
+                if candidate[:4] == b"\x7fELF":
+                    elf = candidate
+            at = data.find(magic, at + 1)
+        if elf is not None:
+            break
+    if elf is None or not PVH_NOTE_RE.search(elf):
+        say(f"kernel {kernel.version}: no PVH-bootable vmlinux inside; booting the bzImage")
+        return None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_bytes(elf)
+    os.replace(tmp, out)
+    for old in out.parent.glob("vmlinux-*"):
+        if old != out:
+            old.unlink(missing_ok=True)
+    say(f"extracted {out.relative_to(HERE.parent.parent)} from {kernel.image} (PVH boot)")
+    return out
+
+
 def prepare(args: argparse.Namespace) -> tuple[Kernel, Path, str]:
     ensure_packages(PACKAGES, install=not args.no_install)
     kernel = find_kernel(args.kernel)
-    extra = compression_packages(kernel, kernel.load_order(MODULES))
+    extra = compression_packages(kernel.load_order(MODULES))
     if extra:
         ensure_packages(extra, install=not args.no_install)
     qemu = shutil.which(QEMU)
     if qemu is None:
         raise Unavailable(f"{QEMU} not found although qemu-system-x86 is installed")
     initramfs = build_initramfs(kernel, args.rebuild)
+    kernel.boot_image = kernel.image
+    if not args.bzimage:
+        kernel.boot_image = extract_vmlinux(kernel) or kernel.image
     return kernel, initramfs, qemu
 
 
@@ -458,7 +525,11 @@ def write_job(results: Path, args: argparse.Namespace, rw: list[tuple[str, str]]
     q = shlex.quote
     cwd = os.getcwd()
     env = guest_env(args.env)
-    conf = ["# generated by run_in_vm.py, sourced by /init", f"VM_VCAN={q(' '.join(args.vcan))}"]
+    conf = [
+        "# generated by run_in_vm.py, sourced by /init",
+        f"VM_VCAN={q(' '.join(args.vcan))}",
+        f"VM_IP_TOOL={q(args.ip_tool)}",
+    ]
     conf += [f"rw_share {q(tag)} {q(path)}" for tag, path in rw]
     conf += [f"tmpfs_at {q(p)}" for p in args.tmpfs]
     (results / "vm.conf").write_text("\n".join(conf) + "\n")
@@ -479,18 +550,23 @@ exec /usr/bin/env -i {envs} /bin/sh -c 'exec "$@"' rtcore-vm-job {shlex.join(arg
 
 
 class ConsolePump(threading.Thread):
-    """Copies the serial console to our stdout, hiding and recording the protocol markers."""
+    """Copies the serial console to our stdout, hiding and recording the protocol markers.
 
-    def __init__(self, stream, sink, t0: float) -> None:
+    Until the guest is ready, output is passed line by line with the firmware's banner and
+    terminal escapes (SeaBIOS clears the screen) removed; after that, partial lines are
+    shown at once so that progress output (pytest's dots) is live.
+    """
+
+    def __init__(self, stream, sink, t0: float, verbose: bool) -> None:
         super().__init__(daemon=True)
         self.stream = stream
         self.sink = sink
         self.t0 = t0
+        self.verbose = verbose
         self.ready_at: float | None = None
         self.guest_uptime: float | None = None
         self.done_at: float | None = None
         self.done_status: int | None = None
-        self.tail = b""  # last bytes, for error messages
 
     def _line(self, line: bytes) -> bytes:
         m = READY_RE.search(line)
@@ -499,13 +575,17 @@ class ConsolePump(threading.Thread):
             self.guest_uptime = float(m.group(1))
             say(
                 f"guest booted in {self.ready_at - self.t0:.2f}s "
-                f"(guest uptime {self.guest_uptime:.2f}s); running the command"
+                f"(guest kernel uptime {self.guest_uptime:.2f}s); running the command"
             )
-            return b""
+            return BOOT_NOISE_RE.sub(b"", line[: m.start()])
         m = DONE_RE.search(line)
         if m:
             self.done_at = time.monotonic()
             self.done_status = int(m.group(1))
+            return line[: m.start()]
+        if self.ready_at is None and not self.verbose:
+            line = BOOT_NOISE_RE.sub(b"", line)
+        if self.done_at is not None and not self.verbose and POWEROFF_RE.match(line):
             return b""
         return line
 
@@ -516,22 +596,22 @@ class ConsolePump(threading.Thread):
             chunk = read(65536)
             if not chunk:
                 break
-            buf += chunk.replace(b"\r\n", b"\n")
+            buf = CRLF_RE.sub(b"\n", buf + chunk)
             lines = buf.split(b"\n")
             buf = lines.pop()
             out = b"".join(self._line(ln + b"\n") for ln in lines)
-            # Show a partial line at once (progress dots), unless it may be a marker or the
-            # first half of a "\r\n".
-            if buf and not buf.startswith(MARKER_PREFIX[: len(buf)]) and MARKER_PREFIX not in buf:
-                keep = b"\r" if buf.endswith(b"\r") else b""
-                out += buf[: len(buf) - len(keep)]
-                buf = keep
-            if out:
-                self.tail = (self.tail + out)[-4000:]
-                self.sink.write(out)
-                self.sink.flush()
-        if buf:
-            self.sink.write(self._line(buf))
+            # Show a partial line at once (progress dots) once the command runs, unless it
+            # may be (the start of) a marker or the first half of a "\r\n".
+            if buf and self.ready_at is not None and self.done_at is None and b"@" not in buf:
+                stripped = buf.rstrip(b"\r")
+                out += stripped
+                buf = buf[len(stripped) :]
+            self._emit(out)
+        self._emit(self._line(buf) if buf else b"")
+
+    def _emit(self, out: bytes) -> None:
+        if out:
+            self.sink.write(out)
             self.sink.flush()
 
 
@@ -550,6 +630,7 @@ def qemu_command(qemu: str, kernel: Kernel, initramfs: Path, results: Path,
         "i8042.nopnp",
         "i8042.dumbkbd",
         "random.trust_cpu=on",
+        "lpj=4000000",  # skip the delay-loop calibration (~0.5 s per CPU under TCG)
     ]
     if not args.verbose:
         append += ["quiet", "loglevel=3"]
@@ -565,7 +646,7 @@ def qemu_command(qemu: str, kernel: Kernel, initramfs: Path, results: Path,
         "-no-reboot",
         "-nic", "none",
         "-no-user-config",
-        "-kernel", str(kernel.image),
+        "-kernel", str(kernel.boot_image or kernel.image),
         "-initrd", str(initramfs),
         "-append", " ".join(append),
         "-virtfs",
@@ -577,6 +658,22 @@ def qemu_command(qemu: str, kernel: Kernel, initramfs: Path, results: Path,
     for a in args.qemu_arg:
         cmd += shlex.split(a)
     return cmd
+
+
+def _pdeathsig():
+    """A preexec_fn that makes the qemu child get SIGKILL if this runner dies (even by
+    SIGKILL), so that no orphaned VM keeps running. libc is looked up before the fork."""
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError, ImportError):
+        return None  # best effort; the timeout still applies
+
+    def set_pdeathsig() -> None:
+        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+    return set_pdeathsig
 
 
 def run_vm(args: argparse.Namespace) -> int:
@@ -597,6 +694,12 @@ def run_vm(args: argparse.Namespace) -> int:
             return 2
         rw.append((f"rw{i}", path))
 
+    cwd = os.getcwd()
+    shadow = next((d for d in SHADOWED if cwd == d or cwd.startswith(d + "/")), None)
+    if shadow and not any(cwd == p or cwd.startswith(p + "/") for _, p in rw):
+        say(f"warning: the working directory {cwd} is under {shadow}, which is a fresh "
+            f"file system in the guest; pass --rw {cwd} to share it")  # fmt: skip
+
     with tempfile.TemporaryDirectory(prefix="rtcore-vm-") as tmp:
         results = Path(tmp)
         write_job(results, args, rw)
@@ -607,9 +710,14 @@ def run_vm(args: argparse.Namespace) -> int:
             say("qemu: " + shlex.join(cmd))
         t0 = time.monotonic()
         proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            # One prctl() call in the child, before any thread of ours exists.
+            preexec_fn=_pdeathsig(),  # noqa: PLW1509
         )
-        pump = ConsolePump(proc.stdout, sys.stdout.buffer, t0)
+        pump = ConsolePump(proc.stdout, sys.stdout.buffer, t0, args.verbose)
         pump.start()
         timed_out = interrupted = False
         try:
@@ -639,13 +747,19 @@ def run_vm(args: argparse.Namespace) -> int:
         if interrupted:
             print("run_in_vm: interrupted; qemu killed", file=sys.stderr)
             return 130
-        if timed_out:
+        status = None
+        if status_file.is_file():
+            status = int(status_file.read_text().strip() or EXIT_VM_FAILURE)
+        elif pump.done_status is not None:
+            status = pump.done_status  # seen on the console; the share lost it
+        if timed_out and status is None:
             where = "while booting" if pump.ready_at is None else "while the command ran"
             print(f"run_in_vm: TIMEOUT after {args.timeout:g}s {where}; qemu killed",
                   file=sys.stderr)  # fmt: skip
             return EXIT_TIMEOUT
-        if status_file.is_file():
-            status = int(status_file.read_text().strip() or EXIT_VM_FAILURE)
+        if status is not None:
+            if timed_out:
+                say("the command had finished, but the VM did not power off in time")
             run_s = (pump.done_at or t_end) - (pump.ready_at or t0)
             boot = f"{pump.ready_at - t0:.2f}s" if pump.ready_at else "?"
             say(f"command exited with status {status}; boot {boot}, command {run_s:.2f}s, "
@@ -661,47 +775,119 @@ def run_vm(args: argparse.Namespace) -> int:
         return EXIT_VM_FAILURE
 
 
+def default_cpus() -> int:
+    # Each TCG vCPU is a host thread at 100% while the guest runs; on a 2-CPU host two of
+    # them leave nothing for qemu's 9p I/O and the guest gets slower overall (measured:
+    # the smoke test takes ~20 s with 1 vCPU, ~29 s with 2).
+    return 2 if (os.cpu_count() or 1) >= 3 else 1
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     doc = __doc__ or ""
     p = argparse.ArgumentParser(
         prog="run_in_vm.py",
-        description="Run COMMAND inside a qemu (TCG) VM of Debian's kernel with real SocketCAN "
-        "(vcan0 is up), the host root mounted read-only over 9p, in the current directory. "
-        "Exits with COMMAND's status.",
-        epilog=doc[doc.index("Environment of COMMAND") :],
+        description="Run COMMAND inside a throw-away qemu (TCG) VM of Debian's kernel that has\n"
+        "real SocketCAN (vcan0 is up): the host root is mounted read-only over virtio-9p and\n"
+        "COMMAND runs in a chroot of it, in the current directory; its output streams here\n"
+        "and its exit status is returned. Details: the docstring of this file.",
+        epilog=doc[doc.index("Usage\n") :],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--timeout", type=float, default=600, metavar="S",
-                   help="kill the VM after S seconds, boot included (default: %(default)g)")
-    p.add_argument("--memory", type=int, default=1024, metavar="MB",
-                   help="guest memory (default: %(default)s)")
-    p.add_argument("--cpus", type=int, default=2, metavar="N",
-                   help="virtual CPUs (default: %(default)s)")
-    p.add_argument("--env", action="append", default=[], metavar="K=V",
-                   help="set K=V in COMMAND's environment (K alone: copy it from here, or "
-                   "drop it when unset here); repeatable")
-    p.add_argument("--vcan", action="append", metavar="NAME",
-                   help="vcan interface(s) to create (default: vcan0); repeatable")
-    p.add_argument("--rw", action="append", default=[], metavar="DIR",
-                   help="make host directory DIR writable in the guest, at the same path "
-                   "(a writable 9p share); repeatable")
-    p.add_argument("--tmpfs", action="append", default=[], metavar="DIR",
-                   help="mount a scratch tmpfs over existing directory DIR in the guest; "
-                   "repeatable")
-    p.add_argument("--results-dir", metavar="DIR",
-                   help="copy what COMMAND wrote to $RTCORE_VM_RESULTS into host DIR")
-    p.add_argument("--kernel", default=os.environ.get("RTCORE_VM_KERNEL"), metavar="VERSION",
-                   help="kernel version to boot (default: newest in /boot with vcan)")
-    p.add_argument("--no-install", action="store_true",
-                   default=os.environ.get("RTCORE_VM_NO_INSTALL") == "1",
-                   help="never run apt-get; fail (status 121) if packages are missing")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600,
+        metavar="S",
+        help="kill the VM after S seconds, boot included (default: %(default)g)",
+    )
+    p.add_argument(
+        "--memory", type=int, default=1024, metavar="MB", help="guest memory (default: %(default)s)"
+    )
+    p.add_argument(
+        "--cpus",
+        type=int,
+        default=default_cpus(),
+        metavar="N",
+        help="virtual CPUs (default: 2, or 1 on a host with fewer than 3 CPUs, "
+        "where a second TCG vCPU thread starves qemu's I/O; here: %(default)s)",
+    )
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="set K=V in COMMAND's environment (K alone: copy it from here, or "
+        "drop it when unset here); repeatable",
+    )
+    p.add_argument(
+        "--vcan",
+        action="append",
+        metavar="NAME",
+        help="vcan interface(s) to create (default: vcan0); repeatable",
+    )
+    p.add_argument(
+        "--ip-tool",
+        choices=["auto", "busybox", "iproute2"],
+        default="auto",
+        help="what creates the vcan interfaces: busybox ip, the host's /sbin/ip "
+        "(iproute2) in the chroot, or busybox falling back to iproute2 (default)",
+    )
+    p.add_argument(
+        "--rw",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="make host directory DIR writable in the guest, at the same path "
+        "(a writable 9p share); repeatable",
+    )
+    p.add_argument(
+        "--tmpfs",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="mount a scratch tmpfs over existing directory DIR in the guest; repeatable",
+    )
+    p.add_argument(
+        "--results-dir",
+        metavar="DIR",
+        help="copy what COMMAND wrote to $RTCORE_VM_RESULTS into host DIR",
+    )
+    p.add_argument(
+        "--kernel",
+        default=os.environ.get("RTCORE_VM_KERNEL"),
+        metavar="VERSION",
+        help="kernel version to boot (default: newest in /boot with vcan)",
+    )
+    p.add_argument(
+        "--no-install",
+        action="store_true",
+        default=os.environ.get("RTCORE_VM_NO_INSTALL") == "1",
+        help="never run apt-get; fail (status 121) if packages are missing",
+    )
+    p.add_argument(
+        "--bzimage",
+        action="store_true",
+        help="boot the compressed bzImage instead of the extracted vmlinux (slower)",
+    )
     p.add_argument("--rebuild", action="store_true", help="rebuild the cached initramfs")
-    p.add_argument("--prepare", action="store_true",
-                   help="only install packages and build the initramfs; run nothing")
-    p.add_argument("--qemu-arg", action="append", default=[], metavar="ARGS",
-                   help="extra qemu arguments (shell-split); repeatable")
-    p.add_argument("-v", "--verbose", action="store_true",
-                   help="show the kernel's boot messages and the qemu command line")
+    p.add_argument(
+        "--prepare",
+        action="store_true",
+        help="only install packages and build the initramfs; run nothing",
+    )
+    p.add_argument(
+        "--qemu-arg",
+        action="append",
+        default=[],
+        metavar="ARGS",
+        help="extra qemu arguments (shell-split); repeatable",
+    )
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="show the kernel's boot messages and the qemu command line",
+    )
     p.add_argument("command", nargs=argparse.REMAINDER, metavar="-- COMMAND...",
                    help="the command to run in the guest")  # fmt: skip
     args = p.parse_args(argv)
