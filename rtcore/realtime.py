@@ -23,10 +23,16 @@ Python thread can hold the GIL for the whole switch interval (5 ms by default).
 
 On exit everything is undone in reverse order (scheduler, affinity, slack, memory
 locks, the latency request, the collector), whatever happened in the loop.
+
+A helper thread started while a session is in force inherits SCHED_FIFO and the control
+CPU: at the same FIFO priority the control thread cannot preempt it, and it holds the GIL
+for up to the switch interval. Such a thread (the replanner) calls ``demote_thread()``
+first: SCHED_OTHER, and the CPUs the process had before the session.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import enum
@@ -92,6 +98,22 @@ def _libc_call(name: str, *args) -> int:
     return ctypes.get_errno() if rc == -1 else 0
 
 
+_CPUS_BEFORE: set[int] | None = None     # the process's CPUs before the session, for helpers
+
+
+def demote_thread() -> None:
+    """Make the calling (helper) thread an ordinary one: SCHED_OTHER, off the control CPU.
+
+    Best effort and silent: a thread that cannot be demoted runs on as it is.
+    """
+    with contextlib.suppress(OSError, AttributeError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError, AttributeError):
+        if _CPUS_BEFORE:
+            os.sched_setaffinity(0, _CPUS_BEFORE)
+
+
 class RealtimeSession:
     """Apply ``cfg`` on entry (see the module docstring), undo it on exit.
 
@@ -110,7 +132,9 @@ class RealtimeSession:
             return SetupItem("affinity", Grant.NOT_REQUESTED)
         if not hasattr(os, "sched_setaffinity"):
             return SetupItem("affinity", Grant.UNAVAILABLE, "no sched_setaffinity on this platform")
+        global _CPUS_BEFORE
         before = os.sched_getaffinity(0)
+        _CPUS_BEFORE = set(before)
         try:
             os.sched_setaffinity(0, cpus)
         except OSError as exc:

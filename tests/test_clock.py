@@ -166,3 +166,28 @@ def test_another_python_thread_is_reported():
         t.join()
     item = next(i for i in s.items if i.name == "threads")
     assert item.grant is Grant.REFUSED and "busy-helper" in item.detail
+
+
+def test_a_helper_thread_demotes_itself_off_the_control_cpu_and_fifo():
+    import threading
+
+    from rtcore.realtime import demote_thread
+
+    allowed = os.sched_getaffinity(0)
+    seen = {}
+
+    def helper():
+        seen["before"] = (os.sched_getscheduler(0), os.sched_getaffinity(0))
+        demote_thread()
+        seen["after"] = (os.sched_getscheduler(0), os.sched_getaffinity(0))
+
+    cfg = RealtimeConfig(sched_fifo=True, priority=5, cpus=(min(allowed),), gc_freeze=False,
+                         gc_disable=False)
+    with RealtimeSession(cfg) as s:
+        t = threading.Thread(target=helper)
+        t.start()
+        t.join()
+    if not s.granted("sched_fifo"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert seen["before"] == (os.SCHED_FIFO, {min(allowed)})      # inherited from the loop
+    assert seen["after"] == (os.SCHED_OTHER, allowed)
