@@ -75,3 +75,16 @@ timing:
     control:  {budget_us: 50}
     write:    {budget_us: 100}
     record:   {budget_us: 50}
+
+bus:                             # the CAN bus of `rtcore run` (drivers/can/backend.py); README "CAN bus and daemons"
+  node_ids: [2, 3]               # CANopen node ids of the joint 2 and joint 3 drives
+  interface: null                # null: python-can's config (CAN_INTERFACE, can.conf), else socketcan
+  channel: null                  # null: python-can's config (CAN_CHANNEL, can.conf), else vcan0
+  bitrate: null                  # null: python-can's config
+  stale_tpdo_cycles: 2           # a drive's TPDO may be missing 2 cycles in a row; the 3rd: safe stop
+  tpdo_wait_fraction: 0.5        # read() waits up to half a period for the TPDOs after SYNC
+  heartbeat_timeout_s: 0.5       # CiA 301 consumer heartbeat time (the drives beat every 0.1 s)
+  startup_timeout_s: 10.0        # start-up waits this long for every drive's heartbeat
+  enable_timeout_s: 2.0          # the CiA 402 enable sequence must end within this
+  stop_hold_cycles: 200          # SIGINT/SIGTERM: hold position (gravity compensated) 200 cycles, then disable
+  max_speed_rad_s: 10.0          # a TPDO implying a faster joint is a malformed frame

@@ -40,6 +40,10 @@ def _add_sim(sub) -> None:
                    help="detect faults but never reconfigure (to see what the fault does)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle to this MCAP log (see `rtlog`, `rtcore replay`)")
+    p.add_argument("--backend", choices=("sim", "can"), default="sim",
+                   help="sim: the plant called in-process (default); can: the same plant behind "
+                        "emulated CiA 402 drives on python-can's virtual bus, every SYNC, TPDO and "
+                        "RPDO encoded (torque on the wire in 0.01 N m steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=_cmd_sim)
 
@@ -115,7 +119,7 @@ def _cmd_sim(args) -> int:
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
     run = _run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
-                      kv=kv, accommodation=not args.no_accommodation)
+                      kv=kv, accommodation=not args.no_accommodation, backend=args.backend)
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)
@@ -200,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_demo(sub)
     # Sub-commands that live in their own modules: each exposes add_parser(sub) and run(args).
-    for mod in ("rtcore.fault_tree_cmd", "rtcore.calibrate_cmd", "rtcore.bench_cmd", "rtcore.replay_cmd",):
+    for mod in ("rtcore.fault_tree_cmd", "rtcore.calibrate_cmd", "rtcore.bench_cmd", "rtcore.replay_cmd",
+                "rtcore.run_cmd",):
         try:
             module = __import__(mod, fromlist=["add_parser"])
         except ImportError:

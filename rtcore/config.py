@@ -93,6 +93,7 @@ class BusConfig:
     startup_timeout_s: float = spec(10.0, gt=0.0, doc="start-up waits this long for every drive's heartbeat")
     enable_timeout_s: float = spec(2.0, gt=0.0, doc="the CiA 402 enable sequence must end within this")
     stop_hold_cycles: int = spec(200, min=0, doc="rtcore run on SIGINT/SIGTERM: hold this many cycles, then disable")
+    max_speed_rad_s: float = spec(10.0, gt=0.0, doc="a TPDO implying a faster joint is malformed")
 
     def _validate(self, file, key):
         if self.node_ids[0] == self.node_ids[1]:

@@ -1,0 +1,610 @@
+"""The controller's CAN backend against the in-process drive emulation on python-can's virtual bus.
+
+Lockstep throughout (SimClock, drives pumped in the caller's thread): every conversation is
+deterministic. Oracles: the in-process ``sim`` backend (bit-identical traces once it carries
+the wire's 0.01 N*m torque resolution), hand-written CiA 402 frame sequences, and frame counts
+known from what the test itself sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import random
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from drivers import base
+from drivers.base import Command, DriveStatus, HalError
+from drivers.can import cia402
+from drivers.can import protocol as p
+from drivers.can.backend import CanJointIO, create_can_backend
+from drivers.can.cia402 import DriveState as S
+from drivers.can.protocol import Command as Cw
+from drivers.can.protocol import EmcyCode, MessageKind, NmtCommand
+from drivers.sim import SimJointIO
+from rtcore.app import (
+    build_plant,
+    load_scenario,
+    nominal_model,
+    nominal_trajectory,
+    rad_per_count,
+    run_sim,
+)
+from rtcore.cli import main as rtcore_main
+from rtcore.cli import sim_report
+from rtcore.clock import SimClock
+from rtcore.executive import StopReason
+from rtcore.loop import ControlLoop
+from rtcore.records import TraceBuffer
+from sim_plant.drive import DriveSet, DriveSpec, InProcessDrives
+from sim_plant.faults import FaultKind, FaultSpec
+
+TIMING_COLUMNS_SUFFIX = "_us"
+TIMING_COLUMNS = {"overrun_mask", "skipped_mask"}
+METRIC_KEYS = ("max_abs_error_rad", "rms_error_rad", "within_tolerance", "cycles_outside_tolerance",
+               "max_abs_torque_nm", "clamped_cycles", "clamped_cycles_per_joint", "cycles",
+               "stop_reason", "stop_detail")
+
+
+@pytest.fixture(scope="module")
+def lcfg():
+    """The shipped config with no optional task: in lockstep the executive skips optional
+    tasks by CPU time, which would make two runs differ for reasons that are not the bus's."""
+    from rtcore.config import load_config
+
+    cfg = load_config()
+    tasks = {n: dataclasses.replace(t, optional=False) for n, t in cfg.timing.tasks.items()}
+    return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, tasks=tasks))
+
+
+def _wire(torque_nm: float, saturate: bool = False) -> float:
+    return p.raw_to_torque(p.torque_to_raw(torque_nm, saturate=saturate))
+
+
+class WireResolutionSim(SimJointIO):
+    """The ``sim`` backend with torques rounded as the frames carry them (int16, 0.01 N*m):
+    the target torque as RPDO1 does, the torque actual value as TPDO1 does."""
+
+    def __init__(self, plant, torque_limit_nm, cfg=None):
+        super().__init__(plant, torque_limit_nm)
+
+    def _read(self):
+        m = super()._read()
+        tau = tuple(_wire(x, saturate=True) for x in m.torque_actual_nm)
+        return dataclasses.replace(m, torque_actual_nm=tau)
+
+    def _write(self, command: Command) -> None:
+        super()._write(Command(tuple(_wire(x) for x in command.torque_nm), enable=command.enable))
+
+
+@pytest.fixture
+def wire_sim(monkeypatch):
+    monkeypatch.setitem(base._REGISTRY, "sim-wire", WireResolutionSim)
+    return "sim-wire"
+
+
+def _scenarios():
+    nominal = load_scenario("nominal")
+    mass = dataclasses.replace(nominal, name="mass-fault", faults=(
+        FaultSpec(FaultKind.LINK_MASS, time_s=1.0, scale=1.1, link=3),))
+    derated = dataclasses.replace(nominal, name="derating", faults=(
+        FaultSpec(FaultKind.TORQUE_DERATING, time_s=0.5, scale=0.3, joint=2),))
+    noisy = dataclasses.replace(nominal, name="noisy", seed=7, sensors=dataclasses.replace(
+        nominal.sensors, noise_counts_rms=0.3, torque_noise_nm_rms=0.2))
+    return [nominal, mass, derated, noisy]
+
+
+def _non_timing(layout):
+    return [i for i, c in enumerate(layout.columns)
+            if not c.endswith(TIMING_COLUMNS_SUFFIX) and c not in TIMING_COLUMNS]
+
+
+@pytest.mark.parametrize("scenario", _scenarios(), ids=lambda s: s.name)
+def test_can_backend_is_the_sim_backend_at_wire_resolution(lcfg, wire_sim, scenario):
+    a = run_sim(lcfg, scenario, backend=wire_sim, duration_s=2.5)
+    b = run_sim(lcfg, scenario, backend="can", duration_s=2.5)
+    cols = _non_timing(a.loop.layout)
+    ra, rb = a.rows[:, cols], b.rows[:, cols]
+    assert ra.shape == rb.shape == (2500, len(cols))
+    differ = [a.loop.layout.columns[c] for c, same in zip(cols, (
+        np.array_equal(ra[:, j], rb[:, j], equal_nan=True) for j in range(len(cols)))) if not same]
+    assert differ == []
+    ja, jb = sim_report(a), sim_report(b)
+    assert {k: ja[k] for k in METRIC_KEYS} == {k: jb[k] for k in METRIC_KEYS}
+    assert b.loop.hal.counters["missed_tpdo"] == 0 and b.loop.hal.counters["unknown"] == 0
+
+
+def test_derating_scenario_saturates_on_the_bus(lcfg):
+    # The derated drive delivers 30 % of 90 N*m from t = 0.5 s: the TPDO's torque actual says so.
+    run = run_sim(lcfg, _scenarios()[2], backend="can", duration_s=2.0)
+    tau_act = run.loop.layout.pair(run.rows, "tau", "actual_nm")
+    assert np.abs(tau_act[600:, 0]).max() == pytest.approx(27.0, abs=0.005)
+
+
+def test_can_differs_from_plain_sim_only_at_torque_resolution_level(lcfg):
+    """Without the wire resolution in the sim backend, the runs part by encoder-count flips:
+    the error figures agree to a small fraction of the tolerance, not bit for bit."""
+    sc = load_scenario("nominal")
+    a, b = (sim_report(run_sim(lcfg, sc, backend=be, duration_s=3.0)) for be in ("sim", "can"))
+    tol = np.asarray(lcfg.control.tolerance_rad)
+    for key in ("max_abs_error_rad", "rms_error_rad"):
+        assert np.all(np.abs(np.subtract(a[key], b[key])) < 0.02 * tol), key
+    assert a["within_tolerance"] == b["within_tolerance"]
+
+
+def test_ideal_sensors_do_not_cross_the_bus(lcfg):
+    """TPDO1 carries encoder counts only: the ideal scenario's exact angle and velocity stay
+    in the plant, so on the bus the controller sees a quantised encoder (stated difference)."""
+    sc = load_scenario("ideal")
+    run = run_sim(lcfg, sc, backend="can", duration_s=0.5)
+    m = run.loop.meas
+    assert m.velocity_rad_s is None
+    r = rad_per_count(lcfg, nominal_model(lcfg))
+    assert m.position_rad == (m.counts[0] * r[0], m.counts[1] * r[1])
+
+
+def test_rtcore_sim_backend_flag(capsys):
+    outs = {}
+    for backend in ("sim", "can"):
+        assert rtcore_main(["sim", "--backend", backend, "--duration", "0.5", "--json"]) == 0
+        outs[backend] = json.loads(capsys.readouterr().out)
+    assert set(outs["sim"]) == set(outs["can"])
+    assert outs["can"]["cycles"] == outs["sim"]["cycles"] == 500
+    assert outs["can"]["stop_reason"] == "completed"
+
+
+# --------------------------------------------------------------------------------------------
+# Scripted conversations
+
+
+class Rig:
+    """Controller + emulated drives + a sniffer on one private virtual channel."""
+
+    def __init__(self, cfg, *, spec=None, before_start=None, bus_cfg=None, drive_nodes=None):
+        self.cfg = cfg
+        channel = f"test-{uuid.uuid4().hex}"
+        self.channel = channel
+        self.sniffer = can.Bus(interface="virtual", channel=channel)
+        scenario = load_scenario("nominal")
+        self.model = nominal_model(cfg)
+        self.traj = nominal_trajectory(cfg, scenario)
+        self.plant = build_plant(cfg, scenario, self.model, q0=self.traj.q[0])
+        self.ctrl_bus = can.Bus(interface="virtual", channel=channel)
+        self.drive_set = DriveSet(self.plant, drive_nodes or cfg.bus.node_ids, spec or DriveSpec(),
+                                  send=lambda f: None)
+        self.pumped = InProcessDrives(self.drive_set, can.Bus(interface="virtual", channel=channel),
+                                      1.0 / cfg.timing.rate_hz)
+        if before_start is not None:
+            before_start(self.drive_set)
+        self.pumped.start()
+        self.log: list[str] = []
+        self.sent: list[can.Message] = []
+        send = self.ctrl_bus.send
+
+        def spy(msg, timeout=None):
+            self.sent.append(msg)
+            return send(msg, timeout)
+
+        self.ctrl_bus.send = spy
+        self.hal = CanJointIO(self.ctrl_bus, bus_cfg or cfg.bus, rate_hz=cfg.timing.rate_hz,
+                              torque_limit_nm=cfg.control.torque_limit_nm,
+                              rad_per_count=rad_per_count(cfg, self.model), drives=self.pumped,
+                              log=self.log.append)
+        self.attacker = can.Bus(interface="virtual", channel=channel)
+
+    def sniffed(self) -> list[can.Message]:
+        out = []
+        while (m := self.sniffer.recv(0)) is not None:
+            out.append(m)
+        return out
+
+    def run(self, cycles: int):
+        self.loop = ControlLoop(self.cfg, self.model, self.hal, self.traj,
+                                rad_per_count(self.cfg, self.model))
+        self.loop.sink = TraceBuffer(self.loop.layout, cycles)
+        ex = self.loop.make_executive(SimClock())
+        with self.hal:
+            return ex.run(max_cycles=cycles)
+
+    def close(self):
+        for b in (self.sniffer, self.attacker):
+            b.shutdown()
+
+
+@pytest.fixture
+def rig(lcfg):
+    made = []
+
+    def make(**kw):
+        r = Rig(kw.pop("cfg", lcfg), **kw)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+        if r.hal.started:
+            r.hal.stop()
+
+
+def _decode(msgs, nodes=(2, 3)):
+    """[(kind name, node, record)] of the protocol frames in ``msgs``."""
+    out = []
+    for m in msgs:
+        c = p.classify_message(m, nodes)
+        d = bytes(m.data)
+        rec = {MessageKind.NMT: p.decode_nmt, MessageKind.SYNC: p.decode_sync,
+               MessageKind.TPDO1: p.decode_tpdo, MessageKind.RPDO1: p.decode_rpdo,
+               MessageKind.EMCY: p.decode_emcy, MessageKind.HEARTBEAT: p.decode_heartbeat}[c.kind](d)
+        out.append((c.kind.name, c.node, rec))
+    return out
+
+
+def test_startup_conversation_enables_a_drive_that_powers_up_in_fault(rig):
+    r = rig(before_start=lambda ds: ds.inject_fault(3, EmcyCode.GENERIC))
+    r.hal.start()
+    frames = _decode(r.sniffed())
+    ctrl = [(k, n, rec) for k, n, rec in frames if k in ("NMT", "SYNC", "RPDO1")]
+    start = [(NmtCommand.START, 2), (NmtCommand.START, 3)]
+    assert [tuple(rec) for k, n, rec in ctrl if k == "NMT"] == start
+    # CiA 402: node 2 shutdown -> switch on -> (hold) -> enable; node 3 fault reset first.
+    sync_then_words = []
+    for k, n, rec in ctrl:
+        if k == "SYNC":
+            sync_then_words.append([rec])
+        elif k == "RPDO1":
+            sync_then_words[-1].append((n, rec.controlword, rec.torque_nm, rec.sync_counter))
+    assert sync_then_words == [
+        [1, (2, Cw.SHUTDOWN, 0.0, 1), (3, Cw.FAULT_RESET, 0.0, 1)],
+        [2, (2, Cw.SWITCH_ON, 0.0, 2), (3, Cw.SHUTDOWN, 0.0, 2)],
+        [3, (2, Cw.SWITCH_ON, 0.0, 3), (3, Cw.SWITCH_ON, 0.0, 3)],
+        [4, (2, Cw.ENABLE_OPERATION, 0.0, 4), (3, Cw.ENABLE_OPERATION, 0.0, 4)],
+    ]
+    states = {2: [], 3: []}
+    for k, n, rec in frames:
+        if k == "TPDO1":
+            states[n].append(cia402.state_from_statusword(rec.statusword))
+    assert states == {2: [S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.SWITCHED_ON, S.SWITCHED_ON],
+                      3: [S.FAULT, S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.SWITCHED_ON]}
+    emcy = [(n, rec.error_code) for k, n, rec in frames if k == "EMCY"]
+    assert emcy == [(3, EmcyCode.GENERIC), (3, EmcyCode.NO_ERROR)]
+    assert frames[0][:2] == ("HEARTBEAT", 2) and frames[1][:2] == ("HEARTBEAT", 3)  # boot-up
+    assert r.hal.startup_cycles == 4
+    m = r.hal.read()
+    assert m.status is DriveStatus.ENABLED, m.detail
+    assert r.plant.t_s == 0.0  # brakes released only now: the arm has not moved yet
+    assert any("EMCY 0x1000" in line for line in r.log)
+
+
+def test_startup_fails_on_a_fault_that_stays(lcfg, rig):
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, enable_timeout_s=0.05))
+    r = rig(cfg=cfg, before_start=lambda ds: ds.inject_fault(3, EmcyCode.GENERIC, persistent=True))
+    with pytest.raises(HalError, match=r"node 3 FAULT \(last EMCY 0x1000 generic\)"):
+        r.hal.start()
+    assert not r.hal.started
+    left = _decode(r.sniffed())
+    assert ("NMT", 0, p.NmtRecord(NmtCommand.ENTER_PRE_OPERATIONAL, 3)) in left
+    assert r.drive_set.nodes[0].state is S.READY_TO_SWITCH_ON  # shut down, not left switched on
+
+
+def test_startup_fails_when_a_drive_is_silent(lcfg, rig):
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, startup_timeout_s=0.2))
+    r = rig(cfg=cfg, drive_nodes=(2, 4))
+    with pytest.raises(HalError, match="no heartbeat from drive node 3 within 0.2 s"):
+        r.hal.start()
+
+
+def _first_rpdo_disable_after(sent, index):
+    for m in sent[index:]:
+        c = p.classify_message(m)
+        if c.kind is MessageKind.RPDO1 and p.decode_rpdo(bytes(m.data)).controlword == Cw.DISABLE_OPERATION:
+            return m
+    return None
+
+
+@pytest.mark.parametrize("stale", [0, 2, 5])
+def test_missing_tpdos_stop_safely_after_the_configured_cycles(lcfg, rig, stale):
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, stale_tpdo_cycles=stale))
+    r = rig(cfg=cfg)
+    k_lost = 300
+    send = r.drive_set.send
+
+    def lossy(frame):  # node 3 stops transmitting its TPDO from the SYNC of cycle k_lost on
+        if frame[0] == p.tpdo1_id(3) and r.drive_set.sync_index > k_lost + r.hal.startup_cycles:
+            return
+        send(frame)
+
+    r.drive_set.send = lossy
+    result = r.run(1000)
+    assert result.reason is StopReason.SAFE_STOP
+    assert result.detail == f"drive status lost: node 3: no TPDO for {stale + 1} cycles"
+    # Cycles k_lost .. k_lost + stale are tolerated (last values held); the next one stops.
+    assert result.last_cycle == k_lost + stale
+    # The disable command follows that cycle's write, before any further SYNC.
+    syncs = [i for i, m in enumerate(r.sent) if m.arbitration_id == p.SYNC_ID]
+    last_loop_sync = syncs[r.hal.startup_cycles + result.last_cycle]
+    after = r.sent[last_loop_sync + 1:]
+    kinds = [(m.arbitration_id, p.decode_rpdo(bytes(m.data)).controlword if m.arbitration_id in
+              (0x202, 0x203) else None) for m in after[:4]]
+    assert kinds == [(0x202, Cw.ENABLE_OPERATION), (0x203, Cw.ENABLE_OPERATION),
+                     (0x202, Cw.DISABLE_OPERATION), (0x203, Cw.DISABLE_OPERATION)]
+    assert all(p.decode_rpdo(bytes(m.data)).torque_nm == 0.0 for m in after[2:4])
+    rows = r.loop.sink.view()
+    assert rows.shape[0] == k_lost + stale + 1
+
+
+def test_emcy_stops_safely_in_the_same_cycle(rig):
+    r = rig()
+    k_fault = 200
+    pump = r.pumped.pump
+
+    def pump_with_fault():
+        pump()
+        if r.drive_set.sync_index == k_fault + 1 + r.hal.startup_cycles:
+            r.drive_set.inject_fault(2, 0x4210, why="over-temperature")  # CiA 301: temperature
+
+    r.pumped.pump = pump_with_fault
+    result = r.run(1000)
+    assert result.reason is StopReason.SAFE_STOP
+    assert result.last_cycle == k_fault
+    assert "node 2 EMCY 0x4210, error register 0x81" in result.detail
+    assert r.drive_set.nodes[0].state is S.FAULT
+    assert r.drive_set.nodes[1].fault_code == 0  # node 3 was disabled, then shut down: no fault
+    assert r.drive_set.nodes[1].state is S.READY_TO_SWITCH_ON
+
+
+def _inject_in_window(r, frames_at: dict[int, list]):
+    """Send frames from the attacker right after the drives answered SYNC of loop cycle k."""
+    pump = r.pumped.pump
+
+    def pump_and_inject():
+        pump()
+        if not r.hal.running:
+            return
+        k = r.drive_set.sync_index - r.hal.startup_cycles - 1
+        for f in frames_at.get(k, []):
+            r.attacker.send(f)
+
+    r.pumped.pump = pump_and_inject
+
+
+@pytest.mark.parametrize("what,frame,detail", [
+    ("statusword", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 0, 0x0001, 0.0)[1],
+                               is_extended_id=False),
+     "malformed frame sequence: node 3 statusword 0x0001 is no CiA 402 state"),
+    ("position jump", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 10**6, 0x1237, 0.0)[1],
+                                  is_extended_id=False),
+     "malformed frame sequence: node 3 position jumped"),
+    ("foreign SYNC", can.Message(arbitration_id=0x080, data=b"\x07", is_extended_id=False),
+     "malformed frame sequence: SYNC frame 0x080 not sent by this controller"),
+    ("foreign RPDO", can.Message(arbitration_id=0x202, data=p.encode_rpdo(2, 0x0F, 1.0, 0)[1],
+                                 is_extended_id=False),
+     "malformed frame sequence: RPDO1 frame 0x202 not sent by this controller"),
+    ("heartbeat state", can.Message(arbitration_id=0x702, data=b"\x33", is_extended_id=False),
+     "malformed frame sequence: node 2 heartbeat: undefined NMT state 0x33"),
+])
+def test_malformed_frame_sequences_stop_safely(rig, what, frame, detail):
+    r = rig()
+    _inject_in_window(r, {150: [frame]})
+    result = r.run(400)
+    assert result.reason is StopReason.SAFE_STOP
+    assert result.last_cycle - 150 <= 2  # within 3 cycles (here: the very cycle)
+    assert detail in result.detail
+
+
+def test_unknown_ids_wrong_lengths_and_error_frames_are_counted_and_ignored(lcfg, rig):
+    clean = rig()
+    clean_result = clean.run(600)
+    r = rig()
+    rng = random.Random(6)
+    ours = {p.tpdo1_id(n) for n in (2, 3)} | {p.emcy_id(n) for n in (2, 3)} \
+        | {p.heartbeat_id(n) for n in (2, 3)}
+    expect = {"unknown": 0, "bad_length": 0, "bus_errors": 0}
+    plan: dict[int, list] = {}
+    for k in range(10, 590, 3):
+        frames = []
+        for _ in range(3):
+            x = rng.random()
+            if x < 0.35:  # an id of nobody we know (11-bit, extended, or a remote frame)
+                cob = rng.choice([0x123, 0x181, 0x204, 0x384, 0x701, 0x7FF])
+                frames.append(can.Message(arbitration_id=cob, data=bytes(rng.randrange(9)),
+                                          is_extended_id=False))
+                frames.append(can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))
+                frames.append(can.Message(arbitration_id=0x183, is_remote_frame=True, dlc=8,
+                                          is_extended_id=False))
+                expect["unknown"] += 3
+            elif x < 0.8:  # one of our drive-side ids with a length the protocol does not define
+                cob = rng.choice(sorted(ours))
+                good = 1 if cob >= 0x700 else 8
+                n = rng.choice([d for d in range(9) if d != good])
+                frames.append(can.Message(arbitration_id=cob, data=bytes(n), is_extended_id=False))
+                expect["bad_length"] += 1
+            else:
+                frames.append(can.Message(is_error_frame=True, arbitration_id=0x20000004,
+                                          data=bytes(8)))
+                expect["bus_errors"] += 1
+        plan[k] = frames
+    _inject_in_window(r, plan)
+    result = r.run(600)
+    assert result.reason is StopReason.COMPLETED
+    got = {k: r.hal.counters[k] for k in expect}
+    assert got == expect
+    cols = _non_timing(r.loop.layout)
+    assert np.array_equal(r.loop.sink.view()[:, cols], clean.loop.sink.view()[:, cols], equal_nan=True)
+    assert clean_result.reason is StopReason.COMPLETED
+    assert r.hal.counters["missed_tpdo"] == 0
+
+
+def _random_frame(rng: random.Random) -> can.Message:
+    ours = [0x000, 0x080, 0x082, 0x083, 0x182, 0x183, 0x202, 0x203, 0x702, 0x703]
+    x = rng.random()
+    if x < 0.03:
+        return can.Message(is_error_frame=True, arbitration_id=rng.randrange(1 << 29),
+                           data=bytes(rng.randrange(256) for _ in range(8)))
+    if x < 0.08:
+        return can.Message(arbitration_id=rng.randrange(1 << 29), is_extended_id=True,
+                           data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+    if x < 0.1:
+        return can.Message(arbitration_id=rng.choice(ours), is_remote_frame=True,
+                           dlc=rng.randrange(9), is_extended_id=False)
+    cob = rng.choice(ours) if x < 0.6 else rng.randrange(0x800)
+    n = rng.randrange(9)
+    return can.Message(arbitration_id=cob, is_extended_id=False,
+                       data=bytes(rng.randrange(256) for _ in range(n)))
+
+
+def _check_wire_torques(r, limits, result):
+    """Every RPDO the controller sent: finite, within the limits; a safe stop ends with zeros."""
+    rpdos = [(m.arbitration_id, p.decode_rpdo(bytes(m.data))) for m in r.sent
+             if m.arbitration_id in (p.rpdo1_id(2), p.rpdo1_id(3))]
+    assert len(rpdos) >= 2 * (result.cycles + 1)
+    for cob, rec in rpdos:
+        limit = limits[0] if cob == p.rpdo1_id(2) else limits[1]
+        assert math.isfinite(rec.torque_nm) and abs(rec.torque_nm) <= limit
+    if result.reason is StopReason.SAFE_STOP:
+        tail = [rec for cob, rec in rpdos if rec.controlword != Cw.SHUTDOWN][-2:]
+        assert [(t.controlword, t.torque_nm) for t in tail] == [(Cw.DISABLE_OPERATION, 0.0)] * 2
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_burst_of_10000_random_frames_never_crashes_nor_sends_a_bad_torque(rig, lcfg, seed):
+    rng = random.Random(seed)
+    r = rig()
+    burst = [_random_frame(rng) for _ in range(10_000)]
+    _inject_in_window(r, {100: burst})  # all at once, inside the TPDO window of cycle 100
+    result = r.run(400)
+    assert result.reason in (StopReason.COMPLETED, StopReason.SAFE_STOP), result.detail
+    assert result.last_cycle >= 100
+    if result.reason is StopReason.SAFE_STOP:
+        assert result.detail and result.last_cycle <= 102
+    _check_wire_torques(r, lcfg.control.torque_limit_nm, result)
+    # Both sides took in the whole burst (and counted what they ignored).
+    assert r.drive_set.counters["rx"] >= 10_000 and r.hal.counters["rx"] >= 10_000
+    c = r.hal.counters
+    assert c["unknown"] + c["bad_length"] + c["bus_errors"] > 5_000
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_random_frames_spread_over_cycles(rig, lcfg, seed):
+    rng = random.Random(seed)
+    r = rig()
+    frames = [_random_frame(rng) for _ in range(10_000)]
+    # 20 frames per cycle, half queued before the cycle's SYNC, half inside its TPDO window;
+    # a safe stop ends the loop early (the drives fault on the first random RPDO or SYNC).
+    _inject_in_window(r, {k: frames[20 * k + 10: 20 * k + 20] for k in range(500)})
+    read = r.hal._read
+    cycle = [0]
+
+    def read_after_burst():
+        k = cycle[0]
+        cycle[0] += 1
+        for f in frames[20 * k: 20 * k + 10]:
+            r.attacker.send(f)
+        return read()
+
+    r.hal._read = read_after_burst
+    result = r.run(500)
+    assert result.reason in (StopReason.COMPLETED, StopReason.SAFE_STOP), result.detail
+    _check_wire_torques(r, lcfg.control.torque_limit_nm, result)
+
+
+def test_lost_heartbeat_is_a_lost_drive(lcfg, rig):
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, heartbeat_timeout_s=0.25))
+    r = rig(cfg=cfg)
+    send = r.drive_set.send
+    last_heard = [None]
+
+    def no_heartbeats_after_cycle_150(frame):
+        if frame[0] == p.heartbeat_id(2):
+            if r.drive_set.sync_index > 150:
+                return
+            last_heard[0] = r.pumped.now_s
+        send(frame)
+
+    r.drive_set.send = no_heartbeats_after_cycle_150
+    read = r.hal._read
+    times = []
+    r.hal._read = lambda: (times.append(r.pumped.now_s), read())[1]
+    result = r.run(2000)
+    assert result.reason is StopReason.SAFE_STOP
+    assert "node 2: no heartbeat for" in result.detail
+    # Bus time at the stopping read (times[-1] is just before its SYNC): past the timeout by
+    # at most one period.
+    silent = times[-1] + 1e-3 - last_heard[0]
+    assert 0.25 < silent <= 0.25 + 1e-3 + 1e-9
+
+
+def test_a_drive_leaving_operational_is_seen(rig):
+    r = rig()
+    _inject_in_window(r, {100: [can.Message(arbitration_id=0, data=bytes(
+        p.encode_nmt(NmtCommand.ENTER_PRE_OPERATIONAL, 3)[1]), is_extended_id=False)]})
+    result = r.run(400)
+    assert result.reason is StopReason.SAFE_STOP
+    assert result.last_cycle <= 102
+    assert "NMT frame 0x000 not sent by this controller" in result.detail
+
+
+class FailingSendBus(can.BusABC):
+    """A bus whose transmit path fails after ``good`` frames (bus-off, interface down)."""
+
+    def __init__(self, inner: can.BusABC, good: int):
+        self.inner, self.good = inner, good
+        self.channel_info = "failing"
+        super().__init__(channel=None)
+
+    def send(self, msg, timeout=None):
+        if self.good <= 0:
+            raise can.CanOperationError("Transmit buffer full [Error Code 105]")
+        self.good -= 1
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner._recv_internal(timeout)
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def test_send_errors_are_counted_and_end_in_a_lost_drive(lcfg, rig):
+    r = rig()
+    r.hal.bus = FailingSendBus(r.ctrl_bus, good=2 + 3 * 5 + 3 * 100)
+    result = r.run(400)
+    assert result.reason is StopReason.SAFE_STOP
+    assert "no TPDO for 3 cycles (SYNC not sent: bus error)" in result.detail
+    assert r.hal.counters["tx_errors"] > 0
+    assert any("send failed" in line for line in r.log)
+
+
+def test_stop_shuts_the_drives_down_and_ends_their_pdos(rig):
+    r = rig()
+    r.hal.start()
+    r.hal.read()
+    r.hal.write(Command((1.0, -1.0)))
+    r.sniffed()
+    r.hal.stop()
+    frames = _decode(r.sniffed())
+    ctrl = [(k, n, rec) for k, n, rec in frames if k in ("NMT", "SYNC", "RPDO1")]
+    assert [(k, getattr(rec, "controlword", None)) for k, n, rec in ctrl] == [
+        ("RPDO1", Cw.SHUTDOWN), ("RPDO1", Cw.SHUTDOWN), ("SYNC", None), ("NMT", None), ("NMT", None)]
+    assert r.hal.final_states == {2: S.READY_TO_SWITCH_ON, 3: S.READY_TO_SWITCH_ON}
+    assert all(d.nmt is p.NmtState.PRE_OPERATIONAL for d in r.drive_set.nodes)
+
+
+def test_factory_in_process_and_on_a_given_bus(lcfg):
+    model = nominal_model(lcfg)
+    plant = build_plant(lcfg, load_scenario("nominal"), model)
+    hal = create_can_backend(cfg=lcfg, plant=plant)
+    with hal:
+        m = hal.read()
+        assert m.status is DriveStatus.ENABLED and m.true_position_rad == tuple(plant.q)
+    channel = f"test-{uuid.uuid4().hex}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    given = create_can_backend(cfg=lcfg, bus=bus)
+    assert given.drives is None and given.owns_bus is False
+    bus.shutdown()
