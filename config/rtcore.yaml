@@ -8,22 +8,28 @@ control:
   kp: [191.4, 942.2]             # hand-set gains until the planner sets them (paper's result)
   kv: [27.7, 61.4]
   state_filter:
-    jerk_psd: 1.0e+3             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
+    jerk_psd: 1000.0             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
     measurement_std_counts: 0.2887
 
-estimator:                       # NN fault estimator, Sec. IV; README explains p and Gamma
+estimator:                       # NN fault estimator, Sec. IV; README "Fault estimator" explains the choices
   enabled: true
   inputs: q_qd                   # Sec. VI: the network's inputs are q and q' (4), outputs one per joint
   hidden: 35                     # paper: 35 sigmoid hidden units
-  filter_pole: 10.0              # p, 1/s (paper: 1; see README)
-  learning_rate: 50.0            # Gamma (paper: 2.6; see README)
+  filter_pole: 30.0              # p, 1/s (paper: 1; see README)
+  learning_rate: 2.6             # Gamma while learning the healthy robot (paper: 2.6)
+  monitor_learning_rate: 0.0     # Gamma while armed: the network holds the healthy model still
+  fault_learning_rate: 50.0      # Gamma once a fault is declared: learn it fast for Eq. 27
   projection_radius: 12.0        # the ball of the projection G (paper: 12)
   dead_zone_rad_s: 0.0
   input_offset: [0.17, 0.17, 0.0, 0.0]   # q centred on the path, q' on rest
   input_scale: [0.2, 0.2, 3.0, 3.0]      # inputs scaled to about +-1
   init_seed: 0
-  arm_after_s: 2.0               # learn the healthy robot's model error first, then detect
-  threshold_rad_s: [0.03, 0.04]  # delta; replaced by threshold_file when given
+  arm_after_s: 3.0               # learn the healthy robot first, then detect
+  phase_baseline: true           # detect on E less its healthy mean at each row of the work cycle ...
+  baseline_from_s: 1.0           # ... averaged from here until armed
+  detection_filter_s: 0.01       # ... through a 10 ms low-pass
+  threshold_file: thresholds.yaml   # delta per joint, written by `rtcore calibrate`
+  threshold_rad_s: [0.02, 0.02]  # used only without a threshold_file
   debounce_cycles: 1
 
 supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/supervisor.py)
@@ -88,3 +94,19 @@ bus:                             # the CAN bus of `rtcore run` (drivers/can/back
   enable_timeout_s: 2.0          # the CiA 402 enable sequence must end within this
   stop_hold_cycles: 200          # SIGINT/SIGTERM: hold position (gravity compensated) 200 cycles, then disable
   max_speed_rad_s: 10.0          # a TPDO implying a faster joint is a malformed frame
+
+planner:                         # Cahill's Steps 1-4 (rtcore plan; README "Time-optimal planning")
+  grid_intervals: 400            # uniform s-grid of each toppra solve (plus refinement at the ends)
+  grid_refine_levels: 8          # grid points halving towards the path's ends and rest points
+  viscous_tolerance_nm: 1.0e-3   # Newton iteration on the viscous term stops below this
+  max_viscous_iterations: 30
+  max_dense_iterations: 8        # re-solves with tightened limits if a control cycle exceeds one
+  trial_timing: optimal          # Step 1 trial: time-optimal at the full limits, hand-set gains
+  trial_traversals: 3            # trial (and margin-round) runs: this many traversals of the path
+  tolerance_fraction: 1.0        # Eq. 18 with this fraction of control.tolerance_rad (safety factor)
+  margin_rounds: 3               # Step 4 runs that may widen the margins to what was commanded
+  verify_duration_s: null        # null: the scenario's duration_s
+  disturbance_filter:            # Kalman low-pass of the encoder-derived q_d'' (filterpy)
+    process_psd: 1.0e+5          # (rad/s^4)^2/Hz; README: the sweep this was chosen from
+    measurement_std_counts: 0.2887   # encoder quantisation, 1/sqrt(12) count
+    smoother: rts                # rts: offline zero-lag smoothing; none: the causal filter

@@ -6,8 +6,9 @@ simulation of the robotic system". The procedure, repeatable from the command:
 1. take the scenario without its faults;
 2. run it N times, each with another encoder-noise seed and another healthy model
    error drawn uniformly within +-``--model-error`` (link masses, viscous and Coulomb
-   friction, per joint), from a seeded generator;
-3. record max |E_j| per joint once the estimator is armed;
+   friction, per joint), from a seeded generator; each such robot is commissioned as
+   the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot);
+3. record max |detection statistic_j| per joint once the estimator is armed;
 4. delta_j = margin * max over the runs.
 
 The result goes to a YAML file that the controller config names in
@@ -62,16 +63,17 @@ def healthy_variants(scenario, runs: int, model_error: float, seed: int):
 
 
 def max_residual(run) -> np.ndarray:
-    """max |E_j| over the armed part of a run, shape (2,)."""
+    """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
+    armed part of a run, shape (2,)."""
     layout, rows = run.loop.layout, run.rows
     t = layout.col(rows, "t_s")
     armed = t >= run.cfg.estimator.arm_after_s
-    return np.abs(layout.pair(rows, "E", "rad_s")[armed]).max(axis=0)
+    return np.abs(layout.pair(rows, "Edet", "rad_s")[armed]).max(axis=0)
 
 
 def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000, duration_s=None,
-              trajectory=None, kp=None, kv=None, progress=None) -> dict:
-    from rtcore.app import run_sim
+              progress=None) -> dict:
+    from rtcore.app import planned_trajectory, run_sim
 
     if duration_s is None:
         duration_s = min((f.time_s for f in scenario.faults), default=scenario.duration_s)
@@ -79,6 +81,7 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
     for i, sc in enumerate(healthy_variants(scenario, runs, model_error, seed)):
         # A threshold this large never trips, so every run sees the healthy residual only.
         est = dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9))
+        trajectory, kp, kv = planned_trajectory(cfg, sc)
         run = run_sim(dataclasses.replace(cfg, estimator=est), sc, trajectory=trajectory,
                       duration_s=duration_s, kp=kp, kv=kv)
         maxima.append(max_residual(run).tolist())
@@ -95,18 +98,16 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
 
 
 def run(args) -> int:
-    from rtcore.app import load_scenario, planned_trajectory
+    from rtcore.app import load_scenario
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, require_thresholds=False)
     scenario = load_scenario(args.scenario)
-    traj, kp, kv = planned_trajectory(cfg, scenario)
 
     def progress(i, n):
         print(f"\rcalibrate: healthy run {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
 
     result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
-                       seed=args.seed, duration_s=args.duration, trajectory=traj, kp=kp, kv=kv,
-                       progress=progress)
+                       seed=args.seed, duration_s=args.duration, progress=progress)
     result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
     result["date"] = datetime.date.today().isoformat()
     if args.out:

@@ -130,15 +130,18 @@ class RtcoreConfig:
 DEFAULT_CONFIG = CONFIG_DIR / "rtcore.yaml"
 
 
-def load_config(path: str | Path | None = None) -> RtcoreConfig:
-    """Load and validate the controller config (None: the shipped config/rtcore.yaml)."""
+def load_config(path: str | Path | None = None, *, require_thresholds: bool = True) -> RtcoreConfig:
+    """Load and validate the controller config (None: the shipped config/rtcore.yaml).
+
+    ``require_thresholds=False`` (rtcore calibrate, which writes that file) tolerates a
+    missing ``estimator.threshold_file`` and keeps the inline ``threshold_rad_s``."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
     data = load_yaml(path)
     if "source" in data:
         raise ConfigError(path, "source", "reserved key")
     cfg = parse(RtcoreConfig, data, file=path)
     cfg = dataclasses.replace(cfg, source=str(path.resolve()))
-    if cfg.estimator.threshold_file:
+    if cfg.estimator.threshold_file and (require_thresholds or cfg.resolve(cfg.estimator.threshold_file).exists()):
         tpath = cfg.resolve(cfg.estimator.threshold_file)
         tdata = load_yaml(tpath)
         if "threshold_rad_s" not in tdata:

@@ -46,14 +46,19 @@ class EstimatorConfig:
     inputs: Literal["q_qd", "q_qd_tau"] = spec("q_qd", doc="network inputs (Sec. VI: q and q')")
     hidden: int = spec(35, min=1, max=1000, doc="hidden sigmoid units (paper: 35)")
     filter_pole: float = spec(1.0, gt=0.0, doc="p of Eqs. 22-24, 1/s (paper: 1)")
-    learning_rate: float = spec(2.6, gt=0.0, doc="Gamma of Eq. 25 (paper: 2.6)")
+    learning_rate: float = spec(2.6, min=0.0, doc="Gamma of Eq. 25 (paper: 2.6) while learning the healthy robot")
+    monitor_learning_rate: float | None = spec(None, min=0.0, doc="Gamma while armed and healthy (None: learning_rate)")
+    fault_learning_rate: float | None = spec(None, min=0.0, doc="Gamma once a fault is declared (None: learning_rate)")
+    detection_filter_s: float = spec(0.0, min=0.0, doc="time constant of a low-pass of E for detection (0: none)")
+    phase_baseline: bool = spec(True, doc="subtract E's mean per work-cycle row, learned before arming")
+    baseline_from_s: float = spec(1.0, min=0.0, doc="average E per row from this time until armed")
     projection_radius: float = spec(12.0, gt=0.0, doc="radius of the ball of the projection G (paper: 12)")
     dead_zone_rad_s: float = spec(0.0, min=0.0, doc="no adaptation while every |E_j| is below this")
     input_offset: tuple[float, ...] = spec((0.0, 0.0, 0.0, 0.0), doc="subtracted from the raw inputs")
     input_scale: tuple[float, ...] = spec((0.5, 0.5, 3.0, 3.0), gt=0.0, doc="raw inputs are divided by this")
     init_seed: int = spec(0, min=0, doc="seed of the hidden-layer initialisation")
     init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
-    arm_after_s: float = spec(1.0, min=0.0, doc="learn the healthy robot this long before detecting")
+    arm_after_s: float = spec(3.0, min=0.0, doc="learn the healthy robot this long before detecting")
     threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
     threshold_file: str = spec("", doc="YAML written by `rtcore calibrate`, relative to the config")
     debounce_cycles: int = spec(1, min=1, doc="cycles over threshold before an alarm")
@@ -63,6 +68,8 @@ class EstimatorConfig:
         return 4 if self.inputs == "q_qd" else 6
 
     def _validate(self, file, key):
+        if self.phase_baseline and self.baseline_from_s >= self.arm_after_s:
+            raise ConfigError(file, f"{key}.baseline_from_s", "must be earlier than arm_after_s")
         for name in ("input_offset", "input_scale"):
             if len(getattr(self, name)) != self.n_inputs:
                 raise ConfigError(file, f"{key}.{name}",
@@ -107,6 +114,12 @@ class NNFaultEstimator:
         self._a = math.exp(-cfg.filter_pole * dt_s)
         self._c = (1.0 - self._a) / cfg.filter_pole
         self._delta = cfg.threshold_rad_s
+        tf = cfg.detection_filter_s
+        self._lp = math.exp(-dt_s / tf) if tf > 0.0 else 0.0
+        g_mon = cfg.learning_rate if cfg.monitor_learning_rate is None else cfg.monitor_learning_rate
+        g_fault = cfg.learning_rate if cfg.fault_learning_rate is None else cfg.fault_learning_rate
+        self._gain = {Detection.LEARNING: cfg.learning_rate, Detection.ARMED: g_mon,
+                      Detection.ALARM: g_fault}
         self.reset()
 
     def reset(self) -> None:
@@ -119,6 +132,18 @@ class NNFaultEstimator:
         self.alarm_time_s = None
         self._streak = 0
         self.t_s = 0.0
+        self.residual_lp = (0.0, 0.0)
+        self.detection_residual = (0.0, 0.0)
+        self._base_sum = self._base_n = None
+
+    def set_work_cycle(self, rows: int | None) -> None:
+        """The reference repeats every ``rows`` cycles (None: it does not, or it was replaced):
+        the per-row residual baseline is learned over it, or dropped."""
+        if rows is None or not self.cfg.phase_baseline:
+            self._base_sum = self._base_n = None
+            return
+        self._base_sum = np.zeros((rows, 2))
+        self._base_n = np.zeros(rows)
 
     # -- the network --------------------------------------------------------------------
     def _forward(self, raw_inputs) -> tuple[float, float]:
@@ -159,7 +184,9 @@ class NNFaultEstimator:
         dz = self.cfg.dead_zone_rad_s
         if abs(e2) < dz and abs(e3) < dz:
             return
-        g = self.dt * self.cfg.learning_rate
+        g = self.dt * self._gain[self.state]
+        if g == 0.0:
+            return
         H = self.cfg.hidden
         h, x, W2 = self._h, self._x, self.W2
         # Hidden-layer term first: it uses W2 before this step's change (one gradient, Eq. 25).
@@ -172,7 +199,7 @@ class NNFaultEstimator:
             self.theta *= self.cfg.projection_radius / norm
 
     # -- one cycle ----------------------------------------------------------------------
-    def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float) -> EstimatorOutput:
+    def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float, row: int = -1) -> EstimatorOutput:
         """Advance the filter over the last period to sample k, then adapt.
 
         qd_rad_s                 q'_k, the controller's velocity estimate, (2,)
@@ -200,8 +227,27 @@ class NNFaultEstimator:
         self.beta_hat = (bh2, bh3)
         self.residual = (e2, e3)
         self._qd_prev = (qd2, qd3)
+        # Detection statistic: E less its healthy mean at this point of the work cycle (the
+        # healthy model error the network has not absorbed repeats with the path), through a
+        # first-order low-pass (quantisation noise is the floor that remains).
+        d2, d3 = e2, e3
+        if self._base_sum is not None and 0 <= row < len(self._base_n):
+            n = self._base_n[row]
+            if self.state is Detection.LEARNING:
+                if t_s >= self.cfg.baseline_from_s:
+                    self._base_sum[row, 0] += e2
+                    self._base_sum[row, 1] += e3
+                    self._base_n[row] = n + 1
+            elif n > 0:
+                d2 -= self._base_sum[row, 0] / n
+                d3 -= self._base_sum[row, 1] / n
+        self.detection_residual = (d2, d3)
+        lp = self._lp
+        f2, f3 = self.residual_lp
+        f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
+        self.residual_lp = (f2, f3)
         d2, d3 = self._delta
-        mask = (abs(e2) >= d2) | ((abs(e3) >= d3) << 1)
+        mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
         if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s:
             self.state = Detection.ARMED
         if self.state is Detection.ARMED:

@@ -8,7 +8,9 @@ a few float operations. Measurement variance: quantisation, (rad per count)^2 / 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
@@ -50,30 +52,105 @@ def steady_state_gain(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
 
 
 class JointStateFilter:
-    """Steady-state Kalman estimate of (q, q', q'') for joints 2 and 3, float hot path."""
+    """Steady-state Kalman estimate of (q, q', q'') for joints 2 and 3, float hot path.
+
+    The reference trajectory is a known input: the filter's acceleration state follows
+    the reference's own change each period (x_pred = F x + r_k - F r_{k-1}), so the white
+    jerk of its model only has to explain the deviation from the reference, which is
+    slow (the tracking-error dynamics), not the path's bang-bang jerks. That lets a low
+    jerk PSD (little noise) go with little lag where a time-optimal path switches its
+    acceleration. It is kinematics only: the position measurement still decides, so a
+    fault shows in the estimate as it happens. Without a reference (None) it is the
+    plain constant-acceleration filter.
+    """
 
     def __init__(self, dt_s: float, rad_per_count, tuning: KalmanTuning):
         self.dt = dt_s
         self.gains = tuple(steady_state_gain(dt_s, r, tuning) for r in rad_per_count)
         self.x = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
         self.initialised = False
+        self._ref_prev = None
 
     def reset(self, q_rad, qd_rad_s=(0.0, 0.0)) -> None:
         self.x = [[float(q_rad[0]), float(qd_rad_s[0]), 0.0], [float(q_rad[1]), float(qd_rad_s[1]), 0.0]]
         self.initialised = True
+        self._ref_prev = None
 
-    def update(self, z2: float, z3: float):
-        """One predict + update; returns ((q2, q3), (qd2, qd3), (qdd2, qdd3))."""
+    def forget_reference(self) -> None:
+        """The reference was swapped: do not read its jump as the robot's motion."""
+        self._ref_prev = None
+
+    def update(self, z2: float, z3: float, ref=None):
+        """One predict + update; ``ref`` = (q2, q3, qd2, qd3, qdd2, qdd3) of the reference at
+        this sample (or None); returns ((q2, q3), (qd2, qd3), (qdd2, qdd3))."""
         if not self.initialised:
             self.reset((z2, z3))
         dt = self.dt
+        half = 0.5 * dt * dt
+        rp = self._ref_prev
         out = []
-        for x, z, (k0, k1, k2) in zip(self.x, (z2, z3), self.gains):
-            p = x[0] + dt * x[1] + 0.5 * dt * dt * x[2]
+        for j, (x, z, (k0, k1, k2)) in enumerate(zip(self.x, (z2, z3), self.gains)):
+            p = x[0] + dt * x[1] + half * x[2]
             v = x[1] + dt * x[2]
             a = x[2]
+            if ref is not None and rp is not None:
+                rq, rv, ra = ref[j], ref[2 + j], ref[4 + j]
+                pq, pv, pa = rp[j], rp[2 + j], rp[4 + j]
+                p += rq - (pq + dt * pv + half * pa)
+                v += rv - (pv + dt * pa)
+                a += ra - pa
             y = z - p
             x[0], x[1], x[2] = p + k0 * y, v + k1 * y, a + k2 * y
             out.append(x)
+        self._ref_prev = ref
         (a0, a1, a2), (b0, b1, b2) = out
         return (a0, b0), (a1, b1), (a2, b2)
+
+
+# -- Cahill Step 1: low-pass of the encoder-derived acceleration disturbance (Sec. VI) ------------
+@dataclass(frozen=True)
+class DisturbanceFilterTuning:
+    """Kalman low-pass of q_d'' (Eq. 12) identified from finite differences of encoder data."""
+
+    process_psd: float = spec(
+        1.0e5, gt=0.0, doc="white noise on d^2(q_d'')/dt^2 of the filter's model, (rad/s^4)^2 / Hz")
+    measurement_std_counts: float = spec(
+        0.2887, gt=0.0, doc="encoder noise, counts rms (1/sqrt(12): quantisation)")
+    smoother: Literal["rts", "none"] = spec(
+        "rts", doc="rts: Rauch-Tung-Striebel smoothing (offline, zero lag); none: the causal filter")
+
+
+def finite_difference_accel_std(rad_per_count: float, dt_s: float, std_counts: float) -> float:
+    """Noise of the central second difference (q[k+1] - 2 q[k] + q[k-1]) / dt^2, rad/s^2:
+    sqrt(1 + 4 + 1) * std of one encoder angle / dt^2 (the three samples taken as independent)."""
+    return math.sqrt(6.0) * std_counts * rad_per_count / (dt_s * dt_s)
+
+
+def disturbance_filter(dt_s: float, measurement_std: float, tuning: DisturbanceFilterTuning,
+                       z0: float = 0.0) -> KalmanFilter:
+    """A filterpy 2-state filter of one joint's q_d'': state (q_d'', d q_d''/dt), a
+    constant-rate model driven by white noise of PSD ``tuning.process_psd``."""
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.F = np.array([[1.0, dt_s], [0.0, 1.0]])
+    kf.H = np.array([[1.0, 0.0]])
+    kf.R = np.array([[measurement_std ** 2]])
+    kf.Q = Q_continuous_white_noise(dim=2, dt=dt_s, spectral_density=tuning.process_psd)
+    kf.x = np.array([[z0], [0.0]])
+    kf.P = np.diag([measurement_std ** 2, 1.0e6])
+    return kf
+
+
+def lowpass_disturbance(z, dt_s: float, measurement_std: float, tuning: DisturbanceFilterTuning):
+    """Kalman low-pass of one joint's raw q_d'' samples, shape (N,) -> (causal, smoothed,
+    smoothed_std), each (N,).
+
+    One pass of filterpy's batch filter gives the causal estimate (it lags); its RTS
+    smoother gives the offline, zero-lag estimate (each sample uses the whole record) and
+    its posterior standard deviation, which grows towards the record's ends where only one
+    side of the data is there. ``tuning.smoother`` says which estimate the planner uses.
+    """
+    z = np.asarray(z, float)
+    kf = disturbance_filter(dt_s, measurement_std, tuning, z0=float(z[0]))
+    means, covs, _, _ = kf.batch_filter(z.reshape(-1, 1, 1))
+    smoothed, scovs, _, _ = kf.rts_smoother(means, covs)
+    return means[:, 0, 0].copy(), smoothed[:, 0, 0].copy(), np.sqrt(scovs[:, 0, 0])

@@ -53,6 +53,7 @@ class ControlLoop:
         self.eta = _ZERO2
         self.beta_hat = _ZERO2
         self.residual = _NAN2
+        self.residual_detect = _NAN2
         self.alarm_mask = 0
         self.status_faults = 0
         self.accommodation = accommodation
@@ -76,6 +77,8 @@ class ControlLoop:
         self._clamped_prev = (False, False)
         self.supervisor_events = []
         self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
+        if self.fault_estimator is not None:
+            self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None)
 
     # -- tasks --------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -89,8 +92,26 @@ class ControlLoop:
                 self.executive.request_safe_stop(f"drive status {m.status.value}: {m.detail}".rstrip(": "))
 
     def _estimate(self, k: int) -> None:
+        if self.replan_pending:
+            swap = self.replanner.poll(k)
+            if swap is not None:
+                # Swapped in between cycles. The plan starts where the robot was when it was
+                # asked for; the robot moved on meanwhile, so join it at the row nearest to
+                # where it is now (within the re-timed rest of this traversal).
+                rest = swap.loop_start + 1 if swap.repeat else swap.samples
+                waited = k - self.replanner.requested_at
+                j = swap.nearest_row(self.meas.position_rad, min(rest, 2 * waited + 20))
+                self.trajectory, self.traj_k0 = swap, k - j
+                self.replan_pending = False
+                self.replanned = True
+                self.replanned_at_s = k * self.period_s
+                self.state_filter.forget_reference()
+                if self.fault_estimator is not None:
+                    self.fault_estimator.set_work_cycle(None)
+                self._update_mode()
+        self.ref = r = self.trajectory.row(k - self.traj_k0)
         m = self.meas
-        q, qd, qdd = self.state_filter.update(*m.position_rad)
+        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r)
         if m.velocity_rad_s is not None:
             # An ideal velocity sensor: use it, and the encoder angle unfiltered.
             q, qd = m.position_rad, m.velocity_rad_s
@@ -109,8 +130,10 @@ class ControlLoop:
         if len(x) == 6:
             x[4], x[5] = tau_act
         # Over the last period the drives applied tau_act from the state the controller saw then.
-        out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s)
+        out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
+                       self.trajectory.index(k - self.traj_k0))
         self.residual = out.residual_rad_s
+        self.residual_detect = est.residual_lp
         self.alarm_mask = out.over_threshold_mask | ((out.state is Detection.ALARM) << 2)
         self.detection = out.state
         if out.state is Detection.ALARM:
@@ -153,17 +176,7 @@ class ControlLoop:
             self.replan_pending = True
 
     def _control(self, k: int) -> None:
-        if self.replan_pending:
-            swap = self.replanner.poll(k)
-            if swap is not None:
-                # Swapped in between cycles: from this cycle on, the new trajectory's row 0 is now.
-                self.trajectory, self.traj_k0 = swap, k
-                self.replan_pending = False
-                self.replanned = True
-                self.replanned_at_s = k * self.period_s
-                self._update_mode()
-        r = self.trajectory.row(k - self.traj_k0)
-        self.ref = r
+        r = self.ref
         if self.supervisor is not None:
             q, m = self.q, self.meas
             tol = self.tolerance
@@ -173,7 +186,7 @@ class ControlLoop:
             sat_tol = self.supervisor.cfg.saturation_torque_nm
             sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
                    | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
-            e = self.residual
+            e = self.residual_detect
             d = self.threshold
             resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
             self.supervisor.observe(k * self.period_s, track, sat, resid,
@@ -203,7 +216,8 @@ class ControlLoop:
             cmd.tau_cmd_nm[0], cmd.tau_cmd_nm[1], cmd.tau_nm[0], cmd.tau_nm[1],
             m.torque_actual_nm[0], m.torque_actual_nm[1], cmd.tau_cm_nm[0], cmd.tau_cm_nm[1],
             cmd.clamped[0] | (cmd.clamped[1] << 1),
-            self.residual[0], self.residual[1], self.beta_hat[0], self.beta_hat[1], self.alarm_mask,
+            self.residual[0], self.residual[1], self.residual_detect[0], self.residual_detect[1],
+            self.beta_hat[0], self.beta_hat[1], self.alarm_mask,
             int(self.mode), self.decision,
             tp[0], tp[1], tv[0], tv[1],
             ex.cycle_overrun_mask, ex.cycle_skipped_mask,

@@ -57,3 +57,49 @@ def tracking_figure(rows: np.ndarray, layout: RecordLayout, tolerance_rad, out_p
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
+
+
+def fault_figure(with_acc, without_acc, layout: RecordLayout, tolerance_rad, fault_time_s, out_png, *,
+                 title: str = "", window_s: tuple[float, float] | None = None) -> None:
+    """The paper's Figs. 4-6 from two runs of one scenario (rows of each):
+    per joint, (a) desired and real angle without accommodation (Figs. 4a / 5a), (b) the
+    NN output eta (Figs. 4b / 5b), (c) desired and real angle with reconfiguration (Fig. 6),
+    and (d) both runs' tracking errors against the tolerance."""
+    plt = _pyplot()
+
+    def sel(rows):
+        t = layout.col(rows, "t_s")
+        m = np.ones_like(t, bool) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
+        return rows[m], t[m]
+
+    (rw, tw), (rn, tn) = sel(with_acc), sel(without_acc)
+    fig, axes = plt.subplots(4, 2, figsize=(13, 11), sharex=True)
+    for j, name in enumerate(("link 2", "link 3")):
+        for row, rows, t, label in ((0, rn, tn, "without accommodation"), (2, rw, tw, "with reconfiguration")):
+            ax = axes[row, j]
+            ax.plot(t, np.degrees(layout.pair(rows, "q", "ref_rad")[:, j]), "-", lw=1.1, label="desired")
+            ax.plot(t, np.degrees(layout.pair(rows, "q", "true_rad")[:, j]), "--", lw=1.0, label="real")
+            ax.set_ylabel("angle [deg]")
+            ax.set_title(f"{name}: {label}", fontsize=10)
+            ax.legend(loc="upper right", fontsize=7)
+        ax = axes[1, j]
+        ax.plot(tn, layout.pair(rn, "eta", "rad_s2")[:, j], lw=0.8, label="without accommodation")
+        ax.plot(tw, layout.pair(rw, "eta", "rad_s2")[:, j], lw=0.8, label="with reconfiguration")
+        ax.set_ylabel("NN output eta [rad/s^2]")
+        ax.set_title(f"{name}: neural network output", fontsize=10)
+        ax.legend(loc="upper left", fontsize=7)
+        ax = axes[3, j]
+        ax.plot(tn, 1e3 * tracking_error(rn, layout)[:, j], lw=0.8, label="without accommodation")
+        ax.plot(tw, 1e3 * tracking_error(rw, layout)[:, j], lw=0.8, label="with reconfiguration")
+        for s in (-1, 1):
+            ax.axhline(s * 1e3 * tolerance_rad[j], color="r", ls=":", lw=1)
+        ax.set_ylabel("error [mrad]")
+        ax.set_xlabel("t [s]")
+        ax.legend(loc="upper left", fontsize=7)
+        for a in axes[:, j]:
+            a.axvline(fault_time_s, color="k", ls="-.", lw=0.8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)

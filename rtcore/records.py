@@ -76,7 +76,9 @@ BASE_COLUMNS: tuple[str, ...] = (
     *_pair("q", "ref_rad"), *_pair("qd", "ref_rad_s"), *_pair("qdd", "ref_rad_s2"),
     *_pair("tau", "cmd_nm"), *_pair("tau", "nm"), *_pair("tau", "actual_nm"), *_pair("tau", "cm_nm"),
     "clamp_mask",
-    *_pair("E", "rad_s"), *_pair("eta", "rad_s2"), "alarm_mask", "mode", "decision",  # eta: NN output
+    # E: residual of Eqs. 22-24; Edet: the detection statistic (E less its per-row healthy
+    # mean, low-passed) compared with delta; eta: the network output.
+    *_pair("E", "rad_s"), *_pair("Edet", "rad_s"), *_pair("eta", "rad_s2"), "alarm_mask", "mode", "decision",
     *_pair("q", "true_rad"), *_pair("qd", "true_rad_s"),
     "overrun_mask", "skipped_mask", "compute_us",
 )

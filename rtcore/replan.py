@@ -70,6 +70,11 @@ class ThreadedReplanner:
         except Exception as exc:  # reported through poll(); the loop keeps its trajectory
             self._result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
 
+    @property
+    def requested_at(self) -> int:
+        """Cycle of the last request."""
+        return self._request.cycle if self._request is not None else 0
+
     def poll(self, k: int) -> Trajectory | None:
         if self._thread is None or k < self._request.cycle + self.latency_cycles:
             return None

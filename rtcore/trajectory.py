@@ -176,6 +176,11 @@ class Trajectory:
             return ls + 1 + (k - n) % (n - 1 - ls)
         return n - 1
 
+    def nearest_row(self, q_rad, rows: int | None = None) -> int:
+        """The row among the first ``rows`` whose angles are closest to ``q_rad``."""
+        qq = self.q[: rows or len(self.q)]
+        return int(np.argmin(((qq - np.asarray(q_rad, float)) ** 2).sum(axis=1)))
+
     @classmethod
     def then_repeat(cls, prefix: "Trajectory", cycle: "Trajectory") -> "Trajectory":
         """``prefix`` once, then ``cycle`` as a work cycle (the prefix must end where it starts)."""
