@@ -46,6 +46,16 @@ def figures(h: Histogram) -> dict:
     return h.summary().as_dict()
 
 
+def count_over(h: Histogram, threshold_us: float) -> int:
+    """Samples in the bins that lie wholly above ``threshold_us`` (exact when the threshold
+    is a bin edge, as 1000 us is; else the bin holding the threshold is not counted)."""
+    edges, counts = h.bins()
+    if not counts:
+        return 0
+    ratio = edges[1] / edges[0] if len(edges) > 1 else 10 ** (1 / 40)
+    return sum(c for e, c in zip(edges, counts) if e / ratio >= threshold_us * (1 - 1e-9))
+
+
 def _hist_to_dict(h: Histogram) -> dict:
     return {"counts": h.counts, "n": h.n, "total": h.total,
             "lo": h.lo if h.n else None, "hi": h.hi if h.n else None}
@@ -75,9 +85,11 @@ class Baseline:
     error: str = ""
     realtime: list[dict] = field(default_factory=list)   # the python baseline's own set-up
 
-    def as_dict(self) -> dict:
+    def as_dict(self, period_us: float | None = None) -> dict:
         out = {"name": self.name, "command": " ".join(self.command), "cpus": list(self.cpus),
                "wake_latency_us": figures(self.wake_latency_us), "detail": self.detail}
+        if period_us is not None:
+            out["wake_later_than_period"] = count_over(self.wake_latency_us, period_us)
         if self.error:
             out["error"] = self.error
         if self.realtime:
@@ -397,6 +409,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "longest_miss_streak": stats.longest_miss_streak,
         "overruns": stats.overruns,
         "wake_latency_us": figures(stats.wake_latency_us),
+        "wake_later_than_period": count_over(stats.wake_latency_us, t.period_ns / 1000.0),
         "response_time_us": figures(stats.response_time_us),
         "cycle_compute_us": figures(stats.cycle_compute_us),
         "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
@@ -404,7 +417,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),
         "late_sleeps": clock.late_sleeps,
         "realtime": session.as_list(),
-        "baseline": base.as_dict() if base is not None else None,
+        "baseline": base.as_dict(t.period_ns / 1000.0) if base is not None else None,
         "load": load_report(snaps[0], snaps[1]) if len(snaps) >= 2 else None,
     }
     if base is not None and base.wake_latency_us.n:

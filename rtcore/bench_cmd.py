@@ -189,6 +189,9 @@ def print_summary(r: dict) -> None:
               + (f", skipped {t['skipped']}" if t["skipped"] else ""))
     if "wake_p99_ratio" in r:
         print(f"  p99 wake-up latency / baseline's p99: {r['wake_p99_ratio']:.2f}")
+    if b is not None and not b.get("error"):
+        print(f"  wake-ups later than a period: {r['wake_later_than_period']} here, "
+              f"{b['wake_later_than_period']} of the baseline's {b['wake_latency_us']['count']}")
     refused = [i for i in r["realtime"] if i["grant"] == "refused"]
     if refused:
         print("  refused: " + "; ".join(f"{i['name']} ({i['detail']})" for i in refused))

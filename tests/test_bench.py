@@ -116,6 +116,8 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
         assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
     assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
     assert isinstance(r["deadline_misses"], int)
+    assert 0 <= r["wake_later_than_period"] <= r["deadline_misses"] + r["cycles"]
+    assert 0 <= r["baseline"]["wake_later_than_period"] <= r["baseline"]["wake_latency_us"]["count"]
     assert {i["name"] for i in r["realtime"]} >= {"sched_fifo", "affinity", "mlockall", "timer_slack",
                                                   "cpu_dma_latency", "gc_freeze", "gc_disable"}
     assert all(i["grant"] in ("granted", "refused", "not requested", "unavailable") for i in r["realtime"])
@@ -180,3 +182,15 @@ def test_the_cycle_makes_no_reference_cycles():
     run = run_sim(load_config(), load_scenario("nominal"), duration_s=2.5, around_run=collector_off)
     assert run.result.cycles == 2500
     assert found == [0]
+
+
+def test_count_over_a_bin_edge_is_exact():
+    from rtcore.bench import count_over
+    from rtcore.timing import Histogram
+
+    h = Histogram()
+    for us in (10.0, 999.0, 1000.5, 1200.0, 5e4, 2e5):
+        h.add(us)
+    assert count_over(h, 1000.0) == 4
+    assert count_over(h, 1e5) == 1
+    assert count_over(Histogram(), 1000.0) == 0
