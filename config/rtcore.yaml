@@ -103,7 +103,7 @@ planner:                         # Cahill's Steps 1-4 (rtcore plan; README "Time
   max_dense_iterations: 8        # re-solves with tightened limits if a control cycle exceeds one
   trial_timing: optimal          # Step 1 trial: time-optimal at the full limits, hand-set gains
   trial_traversals: 3            # trial (and margin-round) runs: this many traversals of the path
-  tolerance_fraction: 1.0        # Eq. 18 with this fraction of control.tolerance_rad (safety factor)
+  tolerance_fraction: 0.5        # Eq. 18 with half the tolerance: the safety factor (README says why)
   margin_rounds: 3               # Step 4 runs that may widen the margins to what was commanded
   verify_duration_s: null        # null: the scenario's duration_s
   disturbance_filter:            # Kalman low-pass of the encoder-derived q_d'' (filterpy)

@@ -95,10 +95,32 @@ def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):
     or the planner's Step 4 trajectory with the Step 2 gains (``reference: planned``)."""
     if scenario.reference == "nominal":
         return nominal_trajectory(cfg, scenario), None, None
+    plan = plan_scenario(cfg, scenario)
+    return plan.trajectory, plan.kp, plan.kv
+
+
+def plan_scenario(cfg: RtcoreConfig, scenario: Scenario, *, verify: bool = False, use_cache: bool = True,
+                  progress=None):
+    """Cahill's Steps 1-4 (rtcore.planner) for ``scenario``, wired to this world: the nominal
+    model, the scenario's plant as the robot that runs the trial (and, with ``verify``, the
+    Step 4 verification), its true model to measure the Kalman low-pass against. The plan is
+    made for the healthy robot: the scenario's faults are left out of every planning run, as
+    are the fault estimator's accommodation and the supervisor (Eq. 5 alone, as Sec. III
+    assumes). Memoised per process; returns a ``PlanResult`` (``.trajectory``, ``.kp``, ``.kv``)."""
     from rtcore.planner import plan_for_scenario
 
-    plan = plan_for_scenario(cfg, scenario)
-    return plan.trajectory, plan.kp, plan.kv
+    healthy = dataclasses.replace(scenario, faults=(), reference="nominal")
+    plain = dataclasses.replace(cfg, supervisor=dataclasses.replace(cfg.supervisor, enabled=False))
+    model = nominal_model(cfg)
+
+    def run_trial(trajectory, kp, kv, duration_s):
+        return run_sim(plain, healthy, trajectory=trajectory, kp=kp, kv=kv, duration_s=duration_s,
+                       accommodation=False)
+
+    return plan_for_scenario(cfg, healthy, model=model, run_trial=run_trial,
+                             rad_per_count=rad_per_count(cfg, model),
+                             true_model=build_plant(cfg, healthy, model).arm, verify=verify,
+                             use_cache=use_cache, progress=progress)
 
 
 def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):

@@ -205,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     # Sub-commands that live in their own modules: each exposes add_parser(sub) and run(args).
     for mod in ("rtcore.fault_tree_cmd", "rtcore.calibrate_cmd", "rtcore.bench_cmd", "rtcore.replay_cmd",
-                "rtcore.run_cmd",):
+                "rtcore.run_cmd", "rtcore.plan_cmd",):
         try:
             module = __import__(mod, fromlist=["add_parser"])
         except ImportError:
