@@ -8,6 +8,7 @@ stderr).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import math
@@ -16,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rtcore.config import load_config
+from rtcore.config import RealtimeConfig, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -47,6 +48,7 @@ examples:
   rtcore bench --duration 60
   rtcore bench --duration 60 --no-log --json > off.json
   rtcore bench --duration 10 --plot bench.png
+  rtcore bench --duration 30 --no-log --spin-us 0 --no-realtime     # plain sleeping, no set-up
 """
 
 
@@ -69,6 +71,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="keep the MCAP log here (default: a temporary file, deleted)")
     p.add_argument("--baseline", choices=("auto", "cyclictest", "python", "none"), default="auto",
                    help="auto: cyclictest when installed, else the idle Python loop (default: auto)")
+    p.add_argument("--spin-us", type=_nonnegative_float, metavar="US",
+                   help="override timing.spin_us: spin this long before each release (0: plain sleep)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="apply none of the timing.realtime set-up (to see what it buys)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
@@ -82,6 +88,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
+    return v
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be >= 0: {text!r}")
     return v
 
 
@@ -109,6 +125,12 @@ def run(args) -> int:
     from rtcore.bench import bench_figure, choose_baseline, run_bench
 
     cfg = load_config(args.config)
+    timing = cfg.timing
+    if args.spin_us is not None:
+        timing = dataclasses.replace(timing, spin_us=args.spin_us)
+    if args.no_realtime:
+        timing = dataclasses.replace(timing, realtime=RealtimeConfig(gc_freeze=False, gc_disable=False))
+    cfg = dataclasses.replace(cfg, timing=timing)
     scenario = load_scenario(args.scenario)
     if args.baseline == "cyclictest" and choose_baseline("auto") != "cyclictest":
         return _fail("--baseline cyclictest: cyclictest is not installed (apt-get install rt-tests)")

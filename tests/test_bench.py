@@ -194,3 +194,12 @@ def test_count_over_a_bin_edge_is_exact():
     assert count_over(h, 1000.0) == 4
     assert count_over(h, 1e5) == 1
     assert count_over(Histogram(), 1000.0) == 0
+
+
+def test_spin_and_realtime_overrides(capsys):
+    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none",
+                           "--spin-us", "0", "--no-realtime")
+    assert rc == 0 and r["spin_us"] == 0.0
+    assert {i["grant"] for i in r["realtime"] if i["name"] != "threads"} == {"not requested"}
+    # Plain sleeping: every sleep that ran returned after its release.
+    assert r["late_sleeps"] == r["sleep_overshoot_us"]["count"]
