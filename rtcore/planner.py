@@ -480,7 +480,7 @@ def plan_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start: 
 
 
 # -- Step 1: q_d'' from a trial (Eq. 12) ----------------------------------------------------------
-TRUSTED_STD_FACTOR = 1.5      # samples whose smoothed std exceeds 1.5 x its median: the record's ends
+TRUSTED_STD_FACTOR = 1.05     # samples whose smoothed std exceeds its median by 5 %: the record's ends
 
 @dataclass
 class DisturbanceIdentification:
@@ -789,6 +789,7 @@ def plan_tolerance_scheme(cfg, scenario, model, run_trial: RunTrial, *, rad_per_
     plan_s = 0.0            # time in the toppra planner
     other_s = 0.0           # identification, gains, Eq. 10
 
+    _toppra()               # imported before the clock starts: planning_time_s is the solves alone
     t0 = time.perf_counter()
     optimal = solve_time_optimal(path, model, limits, rate, cfg=pc)
     plan_s += time.perf_counter() - t0
