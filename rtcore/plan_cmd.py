@@ -103,10 +103,13 @@ def plan_figure(result, out_png, *, title: str = "", torque_limit_nm=None) -> No
         if d.true is not None:
             ax.plot(d.t_s, d.true[:, j], lw=0.8, label="true")
         ax.plot(d.t_s, d.filtered[:, j], lw=1.2, label="Kalman + RTS")
+        untrusted = np.nonzero(~d.trusted)[0]
+        for part in np.split(untrusted, np.nonzero(np.diff(untrusted) > 1)[0] + 1) if len(untrusted) else ():
+            ax.axvspan(d.t_s[part[0]], d.t_s[part[-1]], color="k", alpha=0.08, lw=0)
         span = 4.0 * max(float(np.abs(d.filtered[:, j]).max()), 0.1)
         ax.set_ylim(-span, span)
         ax.set_ylabel("q_d'' [rad/s^2]")
-        ax.set_title(f"joint {j + 2}: identified q_d'' (trial)")
+        ax.set_title(f"joint {j + 2}: identified q_d'' (trial; shaded: smoother unsettled, unused)")
         ax.legend(fontsize=7, loc="upper right")
     if rows is not None:
         t = layout.col(rows, "t_s")
