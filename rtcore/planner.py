@@ -71,6 +71,8 @@ class PlannerConfig:
     trial_traversals: int = spec(3, min=1, doc="traversals of the path in the trial run")
     tolerance_fraction: float = spec(
         0.5, gt=0.0, max=1.0, doc="Eq. 18 uses this fraction of control.tolerance_rad (safety factor)")
+    accommodation_reserve_nm: tuple[float, float] = spec(
+        (0.0, 0.0), min=0.0, doc="torque held back beyond Eq. 19's margins, for fault accommodation (Eq. 27)")
     margin_rounds: int = spec(
         3, min=0, doc="runs of the Step 4 plan that may widen the margins to what was commanded")
     verify_duration_s: float | None = spec(
@@ -357,8 +359,8 @@ def _static_check(dyn: PathDynamics, limits: TorqueLimits, path: Path) -> None:
         raise PlanningError(
             PlanFailure.STATIC_TORQUE,
             f"joint {j + 2} needs {dyn.c[i, j]:.2f} N m to creep along the path at s = {dyn.s[i]:.4f} "
-            f"(q = ({q[0]:.2f}, {q[1]:.2f}) deg: gravity {dyn.gravity[i, j]:.2f} N m plus Coulomb "
-            f"friction), beyond its {side} limit {lim:.2f} N m")
+            f"(q = ({q[0]:.2f}, {q[1]:.2f}) deg: gravity {dyn.gravity[i, j]:.2f} N m, Coulomb friction "
+            f"{dyn.c[i, j] - dyn.gravity[i, j]:.2f} N m), beyond its {side} limit {lim:.2f} N m")
 
 
 def _sample_timing(grid: np.ndarray, sd: np.ndarray, rate_hz: float, *, stretch: bool):
@@ -822,7 +824,10 @@ def plan_tolerance_scheme(cfg, scenario, model, run_trial: RunTrial, *, rad_per_
 
     rounds: list[MarginRound] = []
     while True:
-        reserved = limits.reserve(tau_lcm, tau_hcm)
+        # Eq. 19, and what Eq. 27 will need once a fault changes the dynamics: at the torque
+        # limit reconfiguration has nothing left to cancel the fault with.
+        acc = pc.accommodation_reserve_nm
+        reserved = limits.reserve(tau_lcm, tau_hcm).tightened(acc, acc)
         say(f"Step 4 with kp = ({kp[0]:.1f}, {kp[1]:.1f}), limits [{reserved.lower_nm[0]:.1f}, "
             f"{reserved.upper_nm[0]:.1f}] / [{reserved.lower_nm[1]:.1f}, {reserved.upper_nm[1]:.1f}] N m")
         t0 = time.perf_counter()
