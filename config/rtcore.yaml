@@ -26,7 +26,7 @@ estimator:                       # NN fault estimator, Sec. IV; README "Fault es
   init_seed: 0
   arm_after_s: 3.0               # learn the healthy robot first, then detect
   phase_baseline: true           # detect on E less its healthy mean at each row of the work cycle ...
-  baseline_from_s: 1.0           # ... averaged from here until armed
+  baseline_from_s: 1.5           # ... averaged from here (network held still) until armed
   detection_filter_s: 0.01       # ... through a 10 ms low-pass
   threshold_file: thresholds.yaml   # delta per joint, written by `rtcore calibrate`
   threshold_rad_s: [0.02, 0.02]  # used only without a threshold_file
@@ -35,8 +35,8 @@ estimator:                       # NN fault estimator, Sec. IV; README "Fault es
 supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/supervisor.py)
   enabled: true
   priority: auto                 # auto: the fault tree decides; or dynamics / saturation first
-  window_s: 0.5                  # a remedy is judged this long after it was applied ...
-  settle_s: 0.3                  # ... it worked if the error was inside tolerance this long by then
+  window_s: 0.9                  # a remedy is judged this long after it was applied ...
+  settle_s: 0.6                  # ... it worked if the error was inside tolerance this long by then (~1 traversal)
   evidence_window_s: 0.05
   tracking_trigger: 1.0          # X1: |e| reaches the tolerance
   saturation_torque_nm: 0.5      # X2: a drive delivered this much less than it was sent ...
@@ -105,6 +105,7 @@ planner:                         # Cahill's Steps 1-4 (rtcore plan; README "Time
   trial_traversals: 3            # trial (and margin-round) runs: this many traversals of the path
   tolerance_fraction: 0.5        # Eq. 18 with half the tolerance: the safety factor (README says why)
   margin_rounds: 3               # Step 4 runs that may widen the margins to what was commanded
+  accommodation_reserve_nm: [8.0, 3.0]   # held back for Eq. 27 once a fault changes the dynamics
   verify_duration_s: null        # null: the scenario's duration_s
   disturbance_filter:            # Kalman low-pass of the encoder-derived q_d'' (filterpy)
     process_psd: 1.0e+5          # (rad/s^4)^2/Hz; README: the sweep this was chosen from

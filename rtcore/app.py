@@ -131,7 +131,7 @@ def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
     reference's s; the rest of this traversal is re-timed from there (at the robot's own
     path velocity, or the fastest the new limits can still bring to rest), then the whole
     path repeats as the work cycle under the new limits. The compensation-torque reserve
-    of the plan in force (Eq. 19) is kept.
+    of the plan in force (Eq. 19) and the accommodation reserve are kept.
     """
     from rtcore.planner import PlanFailure, PlanningError, TorqueLimits, plan_time_optimal
 
@@ -139,13 +139,17 @@ def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
     rate = cfg.timing.rate_hz
     grid = np.linspace(0.0, 1.0, 4001)
     f_grid = path.eval(grid)
+    fd_grid = path.d(grid)
     tol = np.asarray(cfg.control.tolerance_rad)
 
     def plan(req) -> Trajectory:
-        traj = req.trajectory
-        row = traj.index(req.cycle_in_trajectory)
-        s_ref = float(traj.s[row]) if traj.s is not None else 0.0
+        s_ref = req.s_ref if req.s_ref is not None else 0.0
+        qd = np.asarray(req.qd_rad_s)
+        # Near the reference, and moving the way the path goes there (a turning point is
+        # at equal angles on both sides).
         window = (grid >= s_ref - 0.25) & (grid <= s_ref + 0.02)
+        if float(qd @ qd) > 1e-4:
+            window &= (fd_grid @ qd) >= 0.0
         d = np.abs((f_grid[window] - np.asarray(req.q_rad)) / tol).max(axis=1)
         s0 = float(grid[window][int(np.argmin(d))])
         s0 = min(s0, 1.0 - 1e-3)
@@ -153,10 +157,12 @@ def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
         sd0 = max(float(fd @ np.asarray(req.qd_rad_s) / (fd @ fd)), 0.0) if fd @ fd > 1e-12 else 0.0
         hi = req.torque_limit_nm
         limits = TorqueLimits.symmetric(hi)
-        margin = traj.metadata.get("tau_cm_margin_nm")
+        margin = req.metadata.get("tau_cm_margin_nm")
         if margin:
             limits = limits.reserve(margin["low"], margin["high"])
-        meta = dict(traj.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi))
+        acc = cfg.planner.accommodation_reserve_nm
+        limits = limits.tightened(acc, acc)
+        meta = dict(req.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi))
         cycle = plan_time_optimal(path, model, limits, rate, repeat=True, metadata=meta)
         for _ in range(8):
             try:
@@ -177,15 +183,18 @@ def build_supervision(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, clo
     """The fuzzy supervisor and its replanner for a run (None, None when disabled)."""
     if not cfg.supervisor.enabled:
         return None, None
-    from rtcore.replan import ThreadedReplanner
+    from rtcore.replan import ProcessReplanner, ThreadedReplanner
     from rtcore.supervisor import Priority, Supervisor, build_tree
 
     period = 1.0 / cfg.timing.rate_hz
     sup = Supervisor(cfg.supervisor, build_tree(cfg.fault_tree, file=cfg.source), period,
                      cfg.control.torque_limit_nm, priority=Priority(priority) if priority else None)
-    replanner = ThreadedReplanner(replan_function(cfg, scenario, model), lockstep=clock.is_lockstep,
-                                  latency_cycles=round(cfg.supervisor.replan_latency_s / period),
-                                  period_s=period)
+    plan = replan_function(cfg, scenario, model)
+    latency = round(cfg.supervisor.replan_latency_s / period)
+    if clock.is_lockstep:
+        replanner = ThreadedReplanner(plan, lockstep=True, latency_cycles=latency, period_s=period)
+    else:
+        replanner = ProcessReplanner(plan, latency_cycles=latency, period_s=period)
     return sup, replanner
 
 
@@ -242,10 +251,14 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
 
         recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend)
     t0 = time.perf_counter()
+    if replanner is not None:
+        replanner.start()
     try:
         with hal, around_run():
             result = executive.run(max_cycles=cycles)
     finally:
+        if replanner is not None:
+            replanner.close()
         if recorder is not None:
             recorder.close_run(loop, result)
     return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)

@@ -51,7 +51,7 @@ class EstimatorConfig:
     fault_learning_rate: float | None = spec(None, min=0.0, doc="Gamma once a fault is declared (None: learning_rate)")
     detection_filter_s: float = spec(0.0, min=0.0, doc="time constant of a low-pass of E for detection (0: none)")
     phase_baseline: bool = spec(True, doc="subtract E's mean per work-cycle row, learned before arming")
-    baseline_from_s: float = spec(1.0, min=0.0, doc="average E per row from this time until armed")
+    baseline_from_s: float = spec(1.0, min=0.0, doc="network held from here; E averaged per row until armed")
     projection_radius: float = spec(12.0, gt=0.0, doc="radius of the ball of the projection G (paper: 12)")
     dead_zone_rad_s: float = spec(0.0, min=0.0, doc="no adaptation while every |E_j| is below this")
     input_offset: tuple[float, ...] = spec((0.0, 0.0, 0.0, 0.0), doc="subtracted from the raw inputs")
@@ -184,7 +184,10 @@ class NNFaultEstimator:
         dz = self.cfg.dead_zone_rad_s
         if abs(e2) < dz and abs(e3) < dz:
             return
-        g = self.dt * self._gain[self.state]
+        state = self.state
+        if state is Detection.LEARNING and self._base_sum is not None and self.t_s >= self.cfg.baseline_from_s:
+            state = Detection.ARMED     # the baseline is averaged with the network held still
+        g = self.dt * self._gain[state]
         if g == 0.0:
             return
         H = self.cfg.hidden
@@ -230,6 +233,9 @@ class NNFaultEstimator:
         # Detection statistic: E less its healthy mean at this point of the work cycle (the
         # healthy model error the network has not absorbed repeats with the path), through a
         # first-order low-pass (quantisation noise is the floor that remains).
+        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s:
+            self.state = Detection.ARMED
+            self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
         if self._base_sum is not None and 0 <= row < len(self._base_n):
             n = self._base_n[row]
@@ -248,8 +254,6 @@ class NNFaultEstimator:
         self.residual_lp = (f2, f3)
         d2, d3 = self._delta
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
-        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s:
-            self.state = Detection.ARMED
         if self.state is Detection.ARMED:
             self._streak = self._streak + 1 if mask else 0
             if self._streak >= self.cfg.debounce_cycles:

@@ -100,7 +100,7 @@ class ControlLoop:
                 # where it is now (within the re-timed rest of this traversal).
                 rest = swap.loop_start + 1 if swap.repeat else swap.samples
                 waited = k - self.replanner.requested_at
-                j = swap.nearest_row(self.meas.position_rad, min(rest, 2 * waited + 20))
+                j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
                 self.trajectory, self.traj_k0 = swap, k - j
                 self.replan_pending = False
                 self.replanned = True

@@ -176,10 +176,14 @@ class Trajectory:
             return ls + 1 + (k - n) % (n - 1 - ls)
         return n - 1
 
-    def nearest_row(self, q_rad, rows: int | None = None) -> int:
-        """The row among the first ``rows`` whose angles are closest to ``q_rad``."""
-        qq = self.q[: rows or len(self.q)]
-        return int(np.argmin(((qq - np.asarray(q_rad, float)) ** 2).sum(axis=1)))
+    def nearest_row(self, q_rad, qd_rad_s, rows: int | None = None, horizon_s: float = 0.02) -> int:
+        """The row among the first ``rows`` closest to the state (q, q'): distance in angle,
+        plus the velocity difference times ``horizon_s`` (so that the two sides of a turning
+        point, equal in angle, are told apart by the direction of motion)."""
+        n = rows or len(self.q)
+        dq = self.q[:n] - np.asarray(q_rad, float)
+        dv = (self.qd[:n] - np.asarray(qd_rad_s, float)) * horizon_s
+        return int(np.argmin((dq ** 2).sum(axis=1) + (dv ** 2).sum(axis=1)))
 
     @classmethod
     def then_repeat(cls, prefix: "Trajectory", cycle: "Trajectory") -> "Trajectory":

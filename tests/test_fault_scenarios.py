@@ -1,0 +1,74 @@
+"""The paper's fault scenario end to end: plan, fault, detection, accommodation (issues 4, 5).
+
+These run the shipped scenarios through the same wiring as `rtcore sim`; the planned
+trajectory is memoised per process, so the module plans each robot once.
+"""
+
+import dataclasses
+
+import pytest
+
+from rtcore.app import load_scenario, planned_trajectory, run_sim
+from rtcore.calibrate_cmd import healthy_variants
+from rtcore.cli import sim_report
+from sim_plant.faults import FaultKind, FaultSpec, Profile
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_scenario("paper-fault")
+
+
+def _report(cfg, scenario, **kw):
+    traj, kp, kv = planned_trajectory(cfg, scenario)
+    return sim_report(run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, **kw))
+
+
+def test_without_accommodation_the_fault_leaves_the_tolerance(cfg, paper):
+    r = _report(cfg, paper, accommodation=False)
+    tol = r["tolerance_rad"]
+    assert r["error_by_phase_rad"]["pre_fault"][0] <= tol[0]
+    assert any(e > t for e, t in zip(r["error_by_phase_rad"]["post_fault_peak"], tol))
+
+
+def test_paper_fault_is_detected_and_accommodated(cfg, paper):
+    r = _report(cfg, paper)
+    assert r["detected"] and r["false_alarms"] == 0
+    assert r["detection_delay_s"] < 0.050
+    assert r["accommodation_delay_s"] is not None and r["accommodation_delay_s"] < 0.34
+    tol = r["tolerance_rad"]
+    assert all(e <= t for e, t in zip(r["error_by_phase_rad"]["post_accommodation"], tol))
+    assert r["hypothesis_order"][0] == "dynamics"
+
+
+@pytest.mark.parametrize("scale,profile", [(1.05, Profile.ABRUPT), (1.25, Profile.ABRUPT),
+                                           (1.10, Profile.INCIPIENT)])
+def test_other_link3_mass_faults_are_detected(cfg, paper, scale, profile):
+    fault = FaultSpec(FaultKind.LINK_MASS, time_s=4.0, scale=scale, link=3, profile=profile, tau_s=0.2)
+    sc = dataclasses.replace(paper, faults=(fault,), name=f"mass-{scale}-{profile.value}")
+    r = _report(cfg, sc)
+    assert r["detected"] and r["false_alarms"] == 0, r
+
+
+@pytest.mark.slow
+def test_no_false_alarms_over_20_healthy_robots(cfg, paper):
+    # Other seeds than `rtcore calibrate` used (it starts at 1000): these robots are new to it.
+    for sc in healthy_variants(paper, 20, 0.05, seed=0):
+        r = _report(cfg, sc)
+        assert r["false_alarms"] == 0 and r.get("hypothesis_order") is None, (sc.name, r)
+
+
+@pytest.mark.parametrize("scenario,right", [("paper-fault", "dynamics"), ("derating", "saturation")])
+def test_fuzzy_order_is_the_faster_and_the_wrong_one_still_recovers(cfg, scenario, right):
+    sc = load_scenario(scenario)
+    wrong = "saturation" if right == "dynamics" else "dynamics"
+    auto, forced_wrong = _report(cfg, sc, priority="auto"), _report(cfg, sc, priority=wrong)
+    assert auto["hypothesis_order"][0] == right
+    assert forced_wrong["hypothesis_order"][0] == wrong
+    assert auto["accommodation_delay_s"] is not None and forced_wrong["accommodation_delay_s"] is not None
+    assert auto["accommodation_delay_s"] < forced_wrong["accommodation_delay_s"]
+    assert [a["hypothesis"] for a in forced_wrong["remedies_applied"]] == [wrong, right]
+    # Replanning is off the control thread: no cycle's control work waited for it.
+    for r in (auto, forced_wrong):
+        if r.get("replanning"):
+            assert all(p["ok"] for p in r["replanning"])
