@@ -36,6 +36,9 @@ def _add_sim(sub) -> None:
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
     p.add_argument("--plot", metavar="PNG", help="write desired vs actual angles, error and torque")
+    p.add_argument("--priority", choices=("auto", "dynamics", "saturation"),
+                   help="which remedy the supervisor tries first: auto (the fuzzy fault tree, "
+                        "the config's default), or a forced order")
     p.add_argument("--no-accommodation", action="store_true",
                    help="detect faults but never reconfigure (to see what the fault does)")
     p.add_argument("--log", metavar="FILE.mcap",
@@ -70,6 +73,21 @@ def sim_report(run) -> dict:
         out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, min(fault_times),
                                          1.0 / cfg.timing.rate_hz))
     out["accommodation"] = run.loop.accommodation
+    sup = run.loop.supervisor
+    if sup is not None:
+        out["priority"] = sup.priority.value
+        out["hypothesis_order"] = [h.value for h in sup.order] if sup.order else None
+        out["remedies_applied"] = [{"hypothesis": h.value, "t_s": t} for t, h in sup.applied]
+        out["supervisor_phase"] = sup.phase.value
+        out["supervisor_events"] = [
+            {"t_s": e.t_s, "decision": e.decision.name.lower(),
+             "hypothesis": e.hypothesis.value if e.hypothesis else None, "reason": e.reason,
+             **({"importance": e.importance, "ranking": e.ranking} if e.importance else {})}
+            for e in sup.events]
+    if run.loop.replanner is not None and run.loop.replanner.results:
+        out["replanning"] = [{"planning_time_s": r.planning_time_s, "ok": r.trajectory is not None,
+                              "error": r.error} for r in run.loop.replanner.results]
+    out["replanned_at_s"] = run.loop.replanned_at_s
     out["timing"] = {
         n: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
             "max_us": s.time_us.hi, "budget_us": s.budget_us, "overruns": s.overruns}
@@ -101,6 +119,8 @@ def _print_sim_summary(r: dict) -> None:
         for name, v in phases.items():
             if v is not None:
                 print(f"    max |e| {name:<19}{_fmt_pair(v, 1e3)} mrad")
+    for e in r.get("supervisor_events", []):
+        print(f"  supervisor {e['t_s']:8.3f} s  {e['decision']:<22} {e['reason']}")
     print("  task      median    p99     max  budget  overruns  [us]")
     for n, s in r["timing"].items():
         print(f"  {n:<9}{s['median_us']:7.1f}{s['p99_us']:7.1f}{s['max_us']:8.1f}{s['budget_us']:8.0f}"
@@ -119,7 +139,8 @@ def _cmd_sim(args) -> int:
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
     run = _run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
-                      kv=kv, accommodation=not args.no_accommodation, backend=args.backend)
+                      kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
+                      backend=args.backend)
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)
