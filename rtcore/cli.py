@@ -190,27 +190,46 @@ def _add_demo(sub) -> None:
 def _cmd_demo(args) -> int:
     from pathlib import Path
 
-    from rtcore.app import load_scenario, run_sim
-    from rtcore.plots import tracking_figure
+    from rtcore.app import load_scenario, plan_scenario, planned_trajectory, run_sim
+    from rtcore.plots import fault_figure, tracking_figure
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(args.config)
-    scenario = load_scenario("nominal")
+    scenario = load_scenario("paper-fault")
+    print(f"rtcore demo: scenario {scenario.name}: Cahill's Steps 1-4 (toppra), then the fault run",
+          file=sys.stderr)
+    plan = plan_scenario(cfg, scenario)
+    traj, kp, kv = planned_trajectory(cfg, scenario)
     log_path = args.log or str(out / "run.mcap")
-    run = _run_logged(run_sim, log_path, cfg, scenario)
+    run = _run_logged(run_sim, log_path, cfg, scenario, trajectory=traj, kp=kp, kv=kv)
     if run is None:
         return EXIT_USAGE
+    bare = run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, accommodation=False)
     report = sim_report(run)
+    report["plan"] = plan.report()
+    report["without_accommodation"] = {k: v for k, v in sim_report(bare).items()
+                                       if k not in ("timing", "cycle_compute_us")}
     report["log"] = log_path
     png = out / "tracking.png"
     tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, png,
-                    title=f"rtcore demo: scenario {scenario.name}",
-                    torque_limit_nm=cfg.control.torque_limit_nm)
-    report["plot"] = str(png)
+                    title=f"rtcore demo: scenario {scenario.name} (with accommodation)",
+                    torque_limit_nm=cfg.control.torque_limit_nm,
+                    fault_time_s=report.get("fault_time_s"))
+    fig = out / "paper_figs_4_6.png"
+    fault_figure(run.rows, bare.rows, run.loop.layout, cfg.control.tolerance_rad, report["fault_time_s"], fig,
+                 title="paper-fault: +10 % link-3 mass at t = 4 s (cf. the paper's Figs. 4-6)",
+                 window_s=(report["fault_time_s"] - 1.0, scenario.duration_s))
+    report["plots"] = [str(png), str(fig)]
     (out / "summary.json").write_text(json.dumps(report, indent=2, default=float))
     _print_sim_summary(report)
-    print(f"  summary: {out / 'summary.json'}\n  figure:  {png}\n  log:     {log_path}")
+    b = report["without_accommodation"]
+    print(f"  without accommodation: max |e| after the fault "
+          f"{_fmt_pair(b['error_by_phase_rad']['post_fault_peak'], 1e3)} mrad "
+          f"(tolerance {_fmt_pair(cfg.control.tolerance_rad, 1e3)} mrad)")
+    print(f"  plan: kp {_fmt_pair(plan.kp)}, kv {_fmt_pair(plan.kv)}, traversal "
+          f"{plan.reserve.duration_s:.3f} s (time-optimal without reserve {plan.optimal.duration_s:.3f} s)")
+    print(f"  summary: {out / 'summary.json'}\n  figures: {png}, {fig}\n  log:     {log_path}")
     return EXIT_OK if run.result.reason.value == "completed" else EXIT_FAILED
 
 
