@@ -426,6 +426,42 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     return BenchResult(report, stats, clock, base)
 
 
+def compare_recording(cfg: RtcoreConfig, scenario, *, pairs: int, segment_s: float, recording: str,
+                      log_path=None, backend: str = "sim",
+                      on_segment: Callable[[int, str], None] | None = None) -> dict:
+    """Recording on against off: ``pairs`` pairs of ``segment_s`` runs, alternating
+    (on-off, off-on, ...) so that a drift of the machine's load weighs on both alike, each
+    mode's histograms pooled. No baseline: the two modes are each other's."""
+    pooled = {m: {"wake": Histogram(), "response": Histogram(), "compute": Histogram(),
+                  "cycles": 0, "misses": 0, "skipped": 0, "segments": []} for m in ("on", "off")}
+    order = []
+    for i in range(pairs):
+        order += [("on", "off"), ("off", "on")][i % 2]
+    for j, mode in enumerate(order):
+        if on_segment is not None:
+            on_segment(j, mode)
+        r = run_bench(cfg, scenario, duration_s=segment_s, backend=backend,
+                      recording=recording if mode == "on" else None, log_path=log_path,
+                      baseline=None, progress=False)
+        p, st = pooled[mode], r.stats
+        p["wake"].merge(st.wake_latency_us)
+        p["response"].merge(st.response_time_us)
+        p["compute"].merge(st.cycle_compute_us)
+        p["cycles"] += st.cycles
+        p["misses"] += st.deadline_misses
+        p["skipped"] += st.skipped_periods
+        p["segments"].append({"wake_p99_us": st.wake_latency_us.percentile(99),
+                              "other_cpu_pct": (r.report["load"] or {}).get("other_cpu_pct")})
+    out = {"pairs": pairs, "segment_s": segment_s, "recorder": recording, "order": order}
+    for m, p in pooled.items():
+        out[m] = {"cycles": p["cycles"], "deadline_misses": p["misses"], "skipped_periods": p["skipped"],
+                  "wake_latency_us": figures(p["wake"]), "response_time_us": figures(p["response"]),
+                  "cycle_compute_us": figures(p["compute"]), "segments": p["segments"]}
+    on99, off99 = out["on"]["wake_latency_us"]["p99"], out["off"]["wake_latency_us"]["p99"]
+    out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan
+    return out
+
+
 # -- the figure -------------------------------------------------------------------------------
 def bench_figure(result: BenchResult, out_png, *, title: str = "") -> None:
     """Histograms (fraction of cycles per log-spaced bin): wake-up latency beside the

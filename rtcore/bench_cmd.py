@@ -75,6 +75,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="override timing.spin_us: spin this long before each release (0: plain sleep)")
     p.add_argument("--no-realtime", action="store_true",
                    help="apply none of the timing.realtime set-up (to see what it buys)")
+    p.add_argument("--compare-recording", type=int, metavar="PAIRS",
+                   help="instead: PAIRS pairs of --duration runs with recording on and off, "
+                        "alternating, each mode's histograms pooled (no baseline)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
@@ -149,6 +152,8 @@ def run(args) -> int:
         for item in session.items:
             print(f"  realtime {item}", file=sys.stderr)
 
+    if args.compare_recording is not None:
+        return _compare(args, cfg, scenario, recording, log_path, temporary)
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
                            recording=recording, log_path=log_path, baseline=args.baseline,
@@ -175,6 +180,43 @@ def run(args) -> int:
     else:
         print_summary(report)
     return EXIT_OK if report["stop_reason"] == "completed" else EXIT_FAILED
+
+
+def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
+    from drivers.base import HalError
+    from rtcore.bench import compare_recording
+
+    if args.compare_recording < 1:
+        return _fail("--compare-recording: give at least 1 pair")
+    if recording is None:
+        return _fail("--compare-recording needs recording (drop --no-log)")
+    n = 2 * args.compare_recording
+
+    def progress(j, mode):
+        print(f"rtcore bench: segment {j + 1} / {n}: recording {mode}", file=sys.stderr)
+
+    try:
+        out = compare_recording(cfg, scenario, pairs=args.compare_recording, segment_s=args.duration,
+                                recording=recording, log_path=log_path, backend=args.backend,
+                                on_segment=progress)
+    except (HalError, RuntimeError, OSError) as exc:
+        return _fail(str(exc))
+    finally:
+        if temporary:
+            Path(log_path).unlink(missing_ok=True)
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return EXIT_OK
+    print(f"recording on vs off: {args.compare_recording} pairs of {args.duration:g} s, alternating, "
+          f"recorder {recording}")
+    print(f"  {'[us]':<20}{'min':>9}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
+    for m in ("on", "off"):
+        r = out[m]
+        print(_row(f"wake-up, {m}", r["wake_latency_us"]))
+        print(_row(f"compute, {m}", r["cycle_compute_us"]) +
+              f"  misses {r['deadline_misses']} of {r['cycles']}")
+    print(f"  p99 wake-up latency change, on vs off: {out['wake_p99_change_pct']:+.1f} %")
+    return EXIT_OK
 
 
 def _row(name: str, f: dict) -> str:

@@ -203,3 +203,17 @@ def test_spin_and_realtime_overrides(capsys):
     assert {i["grant"] for i in r["realtime"] if i["name"] != "threads"} == {"not requested"}
     # Plain sleeping: every sleep that ran returned after its release.
     assert r["late_sleeps"] == r["sleep_overshoot_us"]["count"]
+
+
+def test_compare_recording_alternates_and_pools(capsys):
+    rc = cli.main(["bench", "--duration", "0.2", "--compare-recording", "2", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert out["order"] == ["on", "off", "off", "on"]
+    for m in ("on", "off"):
+        r = out[m]
+        assert len(r["segments"]) == 2
+        assert r["wake_latency_us"]["count"] == r["cycles"] == r["cycle_compute_us"]["count"]
+        assert r["cycles"] + r["skipped_periods"] == 400
+    assert "wake_p99_change_pct" in out
+    assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "1", "--no-log"]) == 2
