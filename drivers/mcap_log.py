@@ -398,7 +398,10 @@ def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfi
     becomes (or joins) the loop's sink; lossless when the executive's clock is lockstep."""
     lossless = bool(loop.executive is not None and loop.executive.clock.is_lockstep)
     sup = getattr(loop, "supervisor", None)
+    traj = loop.trajectory
     extra = {"accommodation": bool(getattr(loop, "accommodation", True)),
+             "trajectory": {"samples": traj.samples, "repeat": bool(traj.repeat),
+                            "loop_start": int(getattr(traj, "loop_start", 0))},
              "supervisor_priority": sup.priority.value if sup is not None else None, **(extra or {})}
     meta, attachments, faults = run_metadata(cfg, scenario, layout=loop.layout, kp=loop.controller.kp,
                                              kv=loop.controller.kv, backend=backend, lossless=lossless,

@@ -1,7 +1,7 @@
 """Replay backend: recorded measurements fed back as if from the drives (hardware-in-the-loop style).
 
 ``ReplayJointIO`` serves the per-cycle rows of an MCAP log (``drivers.mcap_log.read_log``)
-one ``read()`` per cycle: the encoder counts and angles, the drives' actual torque, the
+one ``read()`` per cycle (row k at cycle k): the encoder counts and angles, the drives' actual torque, the
 time stamps, the plant's true state where the log has it and, for a run with an ideal
 velocity sensor, the velocity it read. Commands written are kept for comparison with
 the recorded ones. After the last row, ``read()`` reports ``DriveStatus.ENDED`` (the loop
@@ -67,6 +67,9 @@ class ReplayJointIO(JointIO):
         self._qd_true = optional_pairs("qd2_true_rad_s", "qd3_true_rad_s")
         self.cycles = len(rows)
         self.k = 0
+        # Under a wall clock the executive may skip periods; ``cycle_of()`` (the executive's
+        # cycle index) then keeps row and cycle together, as lost periods lose their samples.
+        self.cycle_of = None
         self.commands = np.full((self.cycles, 2), np.nan)
         self.enabled = np.zeros(self.cycles, dtype=bool)
 
@@ -80,7 +83,7 @@ class ReplayJointIO(JointIO):
                            true_velocity_rad_s=self._qd_true[i], detail=detail)
 
     def _read(self) -> Measurement:
-        k = self.k
+        k = self.k if self.cycle_of is None else max(self.cycle_of(), self.k)
         if k >= self.cycles:
             return self._measurement(self.cycles - 1, DriveStatus.ENDED, f"end of log after {self.cycles} cycles")
         self.k = k + 1

@@ -13,6 +13,8 @@ have gone".
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import math
 import sys
@@ -27,22 +29,6 @@ from rtcore.clock import SimClock, WallClock
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 COMPARED_COLUMNS = ("tau2_cmd_nm", "tau3_cmd_nm", "tau2_cm_nm", "tau3_cm_nm", "clamp_mask", "E2_rad_s",
                     "E3_rad_s", "eta2_rad_s2", "eta3_rad_s2", "alarm_mask", "mode", "decision")
-
-
-class ScaledWallClock(WallClock):
-    """Wall-clock pacing at ``speed`` times real time: loop time = speed x elapsed wall time."""
-
-    def __init__(self, speed: float, spin_us: float = 150.0):
-        super().__init__(spin_us)
-        self.speed = float(speed)
-        self._t0 = time.monotonic_ns()
-
-    def now_ns(self) -> int:
-        return round((time.monotonic_ns() - self._t0) * self.speed)
-
-    def sleep_until(self, deadline_ns: int) -> int:
-        super().sleep_until(self._t0 + round(deadline_ns / self.speed))
-        return self.now_ns()
 
 
 def add_parser(sub) -> None:
@@ -71,21 +57,27 @@ def _recorded_config(data, tmp: Path):
     """The log's own config, robot model included, through the normal loader (validated)."""
     import yaml
 
-    from rtcore.config import ConfigError, load_config
     from drivers.mcap_log import META_CONFIG
+    from rtcore.config import ConfigError, load_config
 
     meta = data.metadata.get(META_CONFIG)
     if not meta or not meta.get("yaml"):
         raise ConfigError(data.path, META_CONFIG, "the log holds no config: replay it with --config FILE")
     plain = yaml.safe_load(meta["yaml"])
+    # The recorded config is the resolved one: the thresholds file was already read into it.
+    if isinstance(plain.get("estimator"), dict) and "threshold_file" in plain["estimator"]:
+        plain["estimator"]["threshold_file"] = ""
     if meta.get("robot_yaml"):
         (tmp / "robot.yaml").write_text(meta["robot_yaml"])
-        plain.setdefault("control", {})["robot"] = "robot.yaml"
+        plain.setdefault("control", {})["robot"] = str(tmp / "robot.yaml")
     elif meta.get("robot_file"):
         plain.setdefault("control", {})["robot"] = meta["robot_file"]
     path = tmp / "rtcore.yaml"
     path.write_text(yaml.safe_dump(plain, sort_keys=False))
-    return load_config(path)
+    cfg = load_config(path)
+    source = meta.get("source")
+    # Any other file the config names is found where the recorded config was.
+    return dataclasses.replace(cfg, source=source) if source and Path(source).exists() else cfg
 
 
 def _recorded_scenario(data):
@@ -99,6 +91,38 @@ def _recorded_scenario(data):
     text = data.metadata.get(META_SCENARIO, {}).get("yaml")
     plain = yaml.safe_load(text) if text else {"name": "replay", "duration_s": 1.0}
     return parse(Scenario, plain, file=f"{data.path} ({META_SCENARIO})")
+
+
+def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
+    """The recorded reference as the loop's trajectory: ``row(k)`` is recorded row k; the work
+    cycle's shape (samples, repeat, loop_start), which the estimator's per-row baseline
+    indexes, is the recorded trajectory's."""
+    from rtcore.trajectory import Trajectory
+
+    class RecordedReference(Trajectory):
+        def __init__(self):
+            super().__init__(rate_hz, ref[:, 0:2], ref[:, 2:4], ref[:, 4:6], repeat=False,
+                             metadata={"recorded_reference": True})
+            self._shape = None
+            if shape and shape.get("samples", 0) >= 2:
+                n = int(shape["samples"])
+                z = np.zeros((n, 2))
+                self._shape = Trajectory(rate_hz, z, z, z, repeat=bool(shape.get("repeat")),
+                                         loop_start=int(shape.get("loop_start", 0)))
+                self.repeat = self._shape.repeat
+                self.loop_start = self._shape.loop_start
+
+        @property
+        def samples(self) -> int:
+            return self._shape.samples if self._shape is not None else len(self._rows)
+
+        def index(self, k: int) -> int:
+            return self._shape.index(k) if self._shape is not None else super().index(k)
+
+        def row(self, k: int):
+            return self._rows[min(k, len(self._rows) - 1)]
+
+    return RecordedReference()
 
 
 def _recorded_tail(ref: np.ndarray, rate_hz: float, latency_cycles: int):
@@ -140,27 +164,35 @@ def _run_figures(rows, layout, cfg) -> dict:
 def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: float = 0.0, out_log=None,
            progress=None) -> dict:
     """Replay ``log_path`` and return the comparison report (see ``rtcore replay --help``)."""
-    from drivers.base import create_backend
     from drivers.mcap_log import META_RUN, read_log
     from rtcore import app
     from rtcore.config import load_config
-    from rtcore.loop import ControlLoop
-    from rtcore.records import TraceBuffer
-    from rtcore.trajectory import Trajectory
-    from drivers.mcap_replay import reference_rows
 
     data = read_log(log_path, progress=progress)
-    rec_rows, rec_layout = data.rows, data.layout
-    n = len(rec_rows)
-    run_meta = data.metadata.get(META_RUN, {})
-    with tempfile.TemporaryDirectory(prefix="rtcore-replay-") as tmp:
+    with contextlib.ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rtcore-replay-")))
         if config is None:
-            cfg = _recorded_config(data, Path(tmp))
+            cfg = _recorded_config(data, tmp)
             kp, kv = data.meta_json(META_RUN, "kp"), data.meta_json(META_RUN, "kv")
         else:
             cfg = load_config(config)
             kp = kv = None
         model = app.nominal_model(cfg)
+        return _replay(data, cfg, model, kp, kv, log_path=log_path, config=config, speed=speed,
+                       tolerance_nm=tolerance_nm, out_log=out_log)
+
+
+def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, out_log) -> dict:
+    from drivers.base import create_backend
+    from drivers.mcap_log import META_RUN
+    from drivers.mcap_replay import reference_rows
+    from rtcore import app
+    from rtcore.loop import ControlLoop
+    from rtcore.records import TraceBuffer
+
+    rec_rows, rec_layout = data.rows, data.layout
+    n = len(rec_rows)
+    run_meta = data.metadata.get(META_RUN, {})
     accommodation = data.meta_json(META_RUN, "accommodation", True)
     velocity_sensor = bool(data.meta_json(META_RUN, "velocity_sensor", False))
     rate = float(run_meta.get("rate_hz", cfg.timing.rate_hz))
@@ -169,10 +201,10 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
     if n < 2:
         raise ValueError(f"{log_path}: the log has {n} cycle(s); replay needs at least 2")
     ref = reference_rows(rec_rows, rec_layout.columns)
-    traj = Trajectory(rate, ref[:, 0:2], ref[:, 2:4], ref[:, 4:6], repeat=False, metadata={"source": str(log_path)})
+    traj = _recorded_reference(ref, rate, data.meta_json(META_RUN, "trajectory"))
     hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
                          torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
-    clock = ScaledWallClock(speed, cfg.timing.spin_us) if speed else SimClock()
+    clock = WallClock(cfg.timing.spin_us) if speed else SimClock()
     supervisor, replanner = app.build_supervision(cfg, _recorded_scenario(data), model, clock,
                                                   data.meta_json(META_RUN, "supervisor_priority"))
     if replanner is not None:
@@ -183,6 +215,10 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
     trace = TraceBuffer(loop.layout, n + 1)
     loop.sink = trace
     executive = loop.make_executive(clock)
+    if speed:
+        # Paced: releases every period / speed of wall time; the loop's own time stays k * period.
+        executive.period_ns = max(1, round(cfg.timing.period_ns / speed))
+        hal.cycle_of = lambda: executive.cycle
     recorder = result = None
     if out_log:
         from drivers.mcap_log import start_run_log
@@ -197,18 +233,22 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
         if recorder is not None:
             recorder.close_run(loop, result)
     wall = time.perf_counter() - t0
-    rows = trace.view()[:n]
     lay = loop.layout
+    rows = trace.view()
+    # Row i of the replay ran at cycle k = t_s * rate: compare it with recorded row k.
+    at = np.rint(lay.col(rows, "t_s") * rate).astype(np.int64)
+    rows, at = rows[at < n], at[at < n]
     m = len(rows)
+    rec = rec_rows[at]
     tau_new = lay.pair(rows, "tau", "nm")
-    tau_old = rec_layout.pair(rec_rows[:m], "tau", "nm")
+    tau_old = rec_layout.pair(rec, "tau", "nm")
     diff = np.abs(tau_new - tau_old)
     first = _first_diff(tau_new, tau_old, tolerance_nm)
-    seq = rec_layout.col(rec_rows, "seq")
+    seq = rec_layout.col(rec, "seq")
     differing = {}
     for c in COMPARED_COLUMNS:
         if c in lay.index and c in rec_layout.index:
-            i = _first_diff(lay.col(rows, c), rec_layout.col(rec_rows[:m], c), 0.0)
+            i = _first_diff(lay.col(rows, c), rec_layout.col(rec, c), 0.0)
             if i is not None:
                 differing[c] = int(seq[i])
     stats = executive.stats
@@ -223,19 +263,19 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
         "rms_torque_diff_nm": np.sqrt(np.nanmean(diff ** 2, axis=0)).tolist() if m else [0.0, 0.0],
         "tolerance_nm": tolerance_nm,
         "first_divergence_cycle": int(seq[first]) if first is not None else None,
-        "first_divergence_t_s": float(rec_layout.col(rec_rows, "t_s")[first]) if first is not None else None,
+        "first_divergence_t_s": float(rec_layout.col(rec, "t_s")[first]) if first is not None else None,
         "identical": first is None and not differing,
         "first_difference_by_column": differing,
         "recorded": _run_figures(rec_rows, rec_layout, cfg),
         "replayed": _run_figures(rows, lay, cfg),
-        "sequence_gaps": int(np.count_nonzero(np.diff(seq) != 1)),
+        "sequence_gaps": int(np.count_nonzero(np.diff(rec_layout.col(rec_rows, "seq")) != 1)),
         "stop_reason": result.reason.value,
         "stop_detail": result.detail,
         "gains": {"kp": list(loop.controller.kp), "kv": list(loop.controller.kv)},
         "timing": {
             "clock": f"wall x{speed:g}" if speed else "sim (as fast as possible)",
             "wall_s": wall, "realtime_factor": (m / rate) / wall if wall > 0 else None,
-            "deadline_misses": stats.deadline_misses,
+            "deadline_misses": stats.deadline_misses, "skipped_periods": stats.skipped_periods,
             "tasks": {k: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
                           "max_us": s.time_us.hi, "overruns": s.overruns} for k, s in stats.tasks.items()},
         },

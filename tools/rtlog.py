@@ -496,6 +496,8 @@ def doctor(path, *, progress=None) -> dict:
                     except Exception:  # noqa: BLE001
                         n = 0
                 notes.append(f"the cut-off chunk holds {n} complete message(s) that `rtlog recover` salvages")
+    if truncated is None and not seen["footer"]:
+        problems.append(f"truncated at byte {size}: the file ends after a complete record, before the footer")
     if not seen["data_end"]:
         problems.append("missing data end record")
     if not seen["footer"]:
@@ -506,7 +508,11 @@ def doctor(path, *, progress=None) -> dict:
             fh.seek(rec.offset + 9 + rec.length)
             tail = fh.read(8)
         if tail != b"\x89MCAP0\r\n":
-            problems.append(f"missing closing magic after the footer at byte {rec.offset}")
+            end = rec.offset + 9 + rec.length
+            if len(tail) < 8 and tail == b"\x89MCAP0\r\n"[: len(tail)]:
+                problems.append(f"truncated at byte {size}: inside the closing magic after the footer")
+            else:
+                problems.append(f"missing closing magic after the footer at byte {end}")
         if footer.summary_start == 0:
             problems.append("no summary section (footer says so): no index")
         elif footer.summary_crc:

@@ -1,0 +1,118 @@
+"""Replay: recorded measurements through the same loop give the recorded commands back exactly."""
+
+import json
+
+import pytest
+import yaml
+
+from drivers.base import create_backend
+from drivers.mcap_log import read_log
+from rtcore.app import Scenario, run_sim
+from rtcore.cli import main as rtcore_main
+from rtcore.config import CONFIG_DIR, parse
+from rtcore.records import DriveStatus
+from rtcore.replay_cmd import replay
+
+FAULT_SCENARIO = {
+    "name": "mass_fault_short", "duration_s": 2.5, "seed": 3,
+    "path": {"kind": "bump", "start_deg": [0.0, 0.0], "amplitude_deg": [20.0, 20.0], "period_s": 1.0},
+    "plant": {"mass_scale": [1.0, 1.03], "viscous_scale": [1.05, 1.0], "coulomb_scale": [1.05, 1.0]},
+    "sensors": {"ideal": False},
+    "faults": [{"kind": "link_mass", "time_s": 1.2, "scale": 1.3, "link": 3}],
+}
+
+
+@pytest.fixture(scope="module")
+def fault_log(tmp_path_factory, cfg):
+    path = tmp_path_factory.mktemp("replay") / "fault.mcap"
+    run = run_sim(cfg, parse(Scenario, FAULT_SCENARIO), log_path=path)
+    return run, path
+
+
+def test_replay_with_the_recorded_config_reproduces_every_command(fault_log):
+    run, path = fault_log
+    r = replay(path)
+    assert r["cycles"] == r["recorded_cycles"] == len(run.rows) == 2500
+    assert r["max_abs_torque_diff_nm"] == 0.0
+    assert r["first_divergence_cycle"] is None
+    assert r["identical"] and r["first_difference_by_column"] == {}
+    assert r["stop_reason"] == "requested"          # the backend reported ENDED
+    # The run is not trivial: the estimator ran (its residual raised alarms) on a faulted plant.
+    assert r["recorded"]["first_alarm_t_s"] is not None
+
+
+def test_replay_cli_json_fields(fault_log, capsys):
+    _, path = fault_log
+    assert rtcore_main(["replay", str(path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert {"cycles", "max_abs_torque_diff_nm", "first_divergence_cycle", "timing"} <= set(r)
+    assert r["max_abs_torque_diff_nm"] == 0 and r["first_divergence_cycle"] is None
+    assert {"wall_s", "realtime_factor", "tasks"} <= set(r["timing"])
+
+
+def test_what_if_config_acts_differently(fault_log, tmp_path):
+    run, path = fault_log
+    plain = yaml.safe_load((CONFIG_DIR / "rtcore.yaml").read_text())
+    plain["control"]["robot"] = str(CONFIG_DIR / plain["control"]["robot"])
+    est = plain.get("estimator", {})
+    if est.get("threshold_file"):
+        est["threshold_file"] = str(CONFIG_DIR / est["threshold_file"])
+    plain["control"]["kp"] = [120.0, 600.0]
+    plain["control"]["kv"] = [22.0, 49.0]
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(plain))
+    r = replay(path, config=other)
+    assert r["what_if"] and not r["identical"]
+    assert r["max_abs_torque_diff_nm"] > 0.1
+    assert r["first_divergence_cycle"] is not None
+    assert r["gains"] == {"kp": [120.0, 600.0], "kv": [22.0, 49.0]}
+    # Same measurements: the commanded torque differs exactly by the PD terms' change.
+    data = read_log(path)
+    assert r["cycles"] == len(data.rows)
+
+
+def test_replay_backend_serves_rows_then_reports_ended(fault_log):
+    _, path = fault_log
+    data = read_log(path)
+    rows = data.rows[:3]
+    hal = create_backend("replay", rows=rows, columns=data.layout.columns, torque_limit_nm=(90.0, 90.0))
+    with hal:
+        got = [hal.read() for _ in range(4)]
+    assert [m.status for m in got] == [DriveStatus.ENABLED] * 3 + [DriveStatus.ENDED]
+    i = data.layout.index
+    for m, row in zip(got, rows):
+        assert m.counts == (int(row[i["counts2"]]), int(row[i["counts3"]]))
+        assert m.position_rad == (row[i["q2_meas_rad"]], row[i["q3_meas_rad"]])
+        assert m.torque_actual_nm == (row[i["tau2_actual_nm"]], row[i["tau3_actual_nm"]])
+        assert m.stamp_ns == int(row[i["stamp_ns"]]) and m.velocity_rad_s is None
+    assert got[3].position_rad == got[2].position_rad
+
+
+def test_ideal_velocity_sensor_run_replays_exactly(tmp_path, cfg):
+    sc = dict(FAULT_SCENARIO, name="ideal_short", duration_s=0.6, sensors={"ideal": True}, faults=[])
+    path = tmp_path / "ideal.mcap"
+    run_sim(cfg, parse(Scenario, sc), log_path=path)
+    r = replay(path)
+    assert r["identical"] and r["max_abs_torque_diff_nm"] == 0.0
+
+
+def test_paced_replay_runs_on_the_wall_clock(fault_log, tmp_path, cfg):
+    sc = dict(FAULT_SCENARIO, name="short", duration_s=0.2, faults=[])
+    path = tmp_path / "short.mcap"
+    run_sim(cfg, parse(Scenario, sc), log_path=path)
+    r = replay(path, speed=4.0)
+    assert r["timing"]["clock"] == "wall x4" and r["stop_reason"] == "requested"
+    # A period the machine could not keep is lost with its sample, as on the real drives.
+    skipped = r["timing"]["skipped_periods"]
+    assert r["cycles"] <= 200 <= r["cycles"] + skipped
+    if skipped == 0:
+        assert r["identical"]
+
+
+def test_replay_errors_are_one_line(tmp_path, capsys):
+    assert rtcore_main(["replay", str(tmp_path / "missing.mcap")]) == 2
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    assert rtcore_main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "no such file" in err[0] and "not an MCAP file" in err[1]
