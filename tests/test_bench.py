@@ -97,6 +97,23 @@ def test_cyclictest_baseline_runs_and_parses():
     assert base.as_dict()["command"].split()[1:3] == ["-q", "-i"]
 
 
+@pytest.fixture(autouse=True)
+def no_safe_stop_on_a_busy_machine(monkeypatch):
+    """These tests check the wiring and the report; a loaded test machine must not end a run
+    with DEADLINE_MISSES (the policy itself is tested on the fake clock)."""
+    import dataclasses
+
+    from rtcore import bench_cmd
+    from rtcore.config import load_config
+
+    def load(path=None):
+        cfg = load_config(path)
+        return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing,
+                                                                   max_consecutive_misses=10**6))
+
+    monkeypatch.setattr(bench_cmd, "load_config", load)
+
+
 def _bench_json(capsys, *argv):
     rc = cli.main(["bench", "--json", *argv])
     out = capsys.readouterr()
