@@ -134,7 +134,9 @@ class ControlLoop:
                        self.trajectory.index(k - self.traj_k0))
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
-        self.alarm_mask = out.over_threshold_mask | ((out.state is Detection.ALARM) << 2)
+        # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
+        over = out.over_threshold_mask if out.state is not Detection.LEARNING else 0
+        self.alarm_mask = over | ((out.state is Detection.ALARM) << 2)
         self.detection = out.state
         if out.state is Detection.ALARM:
             if self.alarm_time_s is None:
