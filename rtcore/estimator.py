@@ -109,6 +109,8 @@ class NNFaultEstimator:
         self._theta0 = self.theta.copy()
         self._x = np.ones(n_in + 1)
         self._h = np.ones(H + 1)
+        self._xv, self._hv = self._x[:n_in], self._h[:H]
+        self._y = np.zeros(2)
         self._off = np.asarray(cfg.input_offset, float)
         self._inv_scale = 1.0 / np.asarray(cfg.input_scale, float)
         self._a = math.exp(-cfg.filter_pole * dt_s)
@@ -147,18 +149,17 @@ class NNFaultEstimator:
 
     # -- the network --------------------------------------------------------------------
     def _forward(self, raw_inputs) -> tuple[float, float]:
-        n_in = self.cfg.n_inputs
-        x = self._x
-        x[:n_in] = raw_inputs
-        x[:n_in] -= self._off
-        x[:n_in] *= self._inv_scale
-        h = self._h
-        np.dot(self.W1, x, out=h[:-1])
-        np.negative(h[:-1], out=h[:-1])
-        np.exp(h[:-1], out=h[:-1])
-        h[:-1] += 1.0
-        np.reciprocal(h[:-1], out=h[:-1])
-        y = self.W2 @ h
+        xv, hv = self._xv, self._hv          # preallocated views: no slicing per call
+        xv[:] = raw_inputs
+        xv -= self._off
+        xv *= self._inv_scale
+        np.dot(self.W1, self._x, out=hv)
+        np.negative(hv, out=hv)
+        np.exp(hv, out=hv)
+        hv += 1.0
+        np.reciprocal(hv, out=hv)
+        np.dot(self.W2, self._h, out=self._y)
+        y = self._y
         return float(y[0]), float(y[1])
 
     def output_at(self, raw_inputs) -> tuple[float, float]:
