@@ -72,6 +72,10 @@ def sim_report(run) -> dict:
     if fault_times:
         out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, min(fault_times),
                                          1.0 / cfg.timing.rate_hz))
+    else:
+        # No fault in the scenario: any alarm is a false one.
+        out["alarm_time_s"] = run.loop.alarm_time_s
+        out["false_alarms"] = int(run.loop.alarm_time_s is not None)
     out["accommodation"] = run.loop.accommodation
     sup = run.loop.supervisor
     if sup is not None:
