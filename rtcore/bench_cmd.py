@@ -23,7 +23,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 _EPILOG = """\
 what it does:
-  Runs the full controller cycle (read -> estimate -> detect -> control -> write -> record)
+  Runs the full controller cycle (read, estimate, detect, supervise, control, write, record)
   on the WallClock at the configured rate (config timing.rate_hz, 1 kHz) for --duration
   seconds against the in-process plant (--backend sim) or the drive emulation on
   python-can's virtual bus (--backend can), with the timing.realtime set-up
