@@ -14,11 +14,12 @@ from rtcore.records import DriveStatus
 from rtcore.replay_cmd import replay
 
 FAULT_SCENARIO = {
-    "name": "mass_fault_short", "duration_s": 2.5, "seed": 3,
+    # The estimator arms at estimator.arm_after_s (3 s): the fault comes after it.
+    "name": "mass_fault_short", "duration_s": 4.0, "seed": 3,
     "path": {"kind": "bump", "start_deg": [0.0, 0.0], "amplitude_deg": [20.0, 20.0], "period_s": 1.0},
     "plant": {"mass_scale": [1.0, 1.03], "viscous_scale": [1.05, 1.0], "coulomb_scale": [1.05, 1.0]},
     "sensors": {"ideal": False},
-    "faults": [{"kind": "link_mass", "time_s": 1.2, "scale": 1.3, "link": 3}],
+    "faults": [{"kind": "link_mass", "time_s": 3.3, "scale": 1.3, "link": 3}],
 }
 
 
@@ -32,7 +33,7 @@ def fault_log(tmp_path_factory, cfg):
 def test_replay_with_the_recorded_config_reproduces_every_command(fault_log):
     run, path = fault_log
     r = replay(path)
-    assert r["cycles"] == r["recorded_cycles"] == len(run.rows) == 2500
+    assert r["cycles"] == r["recorded_cycles"] == len(run.rows) == 4000
     assert r["max_abs_torque_diff_nm"] == 0.0
     assert r["first_divergence_cycle"] is None
     assert r["identical"] and r["first_difference_by_column"] == {}
