@@ -608,3 +608,87 @@ def test_factory_in_process_and_on_a_given_bus(lcfg):
     given = create_can_backend(cfg=lcfg, bus=bus)
     assert given.drives is None and given.owns_bus is False
     bus.shutdown()
+
+
+def _delay_tpdos(r, cycles):
+    """TPDOs of the loop cycles in ``cycles`` arrive after their window, before the next SYNC."""
+    held = []
+    send = r.drive_set.send
+
+    def hold(frame):
+        k = r.drive_set.sync_index - r.hal.startup_cycles - 1
+        if r.hal.running and frame[0] in (p.tpdo1_id(2), p.tpdo1_id(3)) and k in cycles:
+            held.append(frame)
+        else:
+            send(frame)
+
+    r.drive_set.send = hold
+    write = r.hal._write
+
+    def write_then_release(command):
+        write(command)
+        while held:
+            send(held.pop(0))
+
+    r.hal._write = write_then_release
+
+
+@pytest.mark.parametrize("late", [2, 3])
+def test_late_tpdos_are_used_but_count_as_stale(rig, late):
+    r = rig()  # stale_tpdo_cycles = 2
+    sent_counts = {}
+    send = r.drive_set.send
+
+    def spy(frame):
+        if frame[0] == p.tpdo1_id(2) and r.hal.running:
+            sent_counts[r.drive_set.sync_index - r.hal.startup_cycles - 1] = \
+                p.decode_tpdo(frame[1]).position_counts
+        send(frame)
+
+    r.drive_set.send = spy
+    _delay_tpdos(r, range(100, 100 + late))
+    result = r.run(300)
+    counts2 = r.loop.layout.col(r.loop.sink.view(), "counts2")
+    # Cycle 100 has no TPDO in its window (the last values stand in); cycle 101 uses the
+    # late answer to cycle 100's SYNC, not the older values.
+    assert counts2[100] == sent_counts[99] and counts2[101] == sent_counts[100]
+    if late <= 2:
+        assert result.reason is StopReason.COMPLETED
+        assert r.hal.counters["late_tpdo"] == 2 * late
+        assert counts2[102 + late] == sent_counts[102 + late]  # fresh again
+    else:
+        # Cycles 100, 101, 102 without a fresh TPDO: the third is one too many.
+        assert result.reason is StopReason.SAFE_STOP and result.last_cycle == 102
+        assert "node 2: no TPDO for 3 cycles" in result.detail
+
+
+@pytest.mark.parametrize("cycle,stops", [(0, False), (50, True)])
+def test_switched_on_right_after_start_up_is_stale_not_disabled(rig, cycle, stops):
+    r = rig()
+    counts = {}
+    send = r.drive_set.send
+
+    def spy(frame):
+        if frame[0] in (p.tpdo1_id(2), p.tpdo1_id(3)):
+            counts[frame[0]] = p.decode_tpdo(frame[1]).position_counts
+        send(frame)
+
+    r.drive_set.send = spy
+    sw = cia402.statusword_for(S.SWITCHED_ON, p.Statusword.REMOTE | p.Statusword.VOLTAGE_ENABLED)
+
+    class Late(dict):  # frames built when due, from the positions the drives just sent
+        def get(self, k, default=None):
+            if k != cycle:
+                return default
+            return [can.Message(arbitration_id=cob, is_extended_id=False,
+                                data=p.encode_tpdo(cob - 0x180, counts[cob], sw, 0.0)[1])
+                    for cob in (p.tpdo1_id(2), p.tpdo1_id(3))]
+
+    _inject_in_window(r, Late())
+    result = r.run(200)
+    if stops:
+        assert result.reason is StopReason.SAFE_STOP and result.last_cycle == cycle
+        assert "node 2 SWITCHED_ON" in result.detail
+    else:
+        assert result.reason is StopReason.COMPLETED
+        assert r.hal.counters["missed_tpdo"] == 2

@@ -420,6 +420,10 @@ def test_rtcore_run_tracks_then_holds_and_disables(tmp_path, channel, capsys):
     plant = PlantThread(cfg, channel)
     try:
         code = _run_daemon(cfg, channel, "--duration", "1.5", "--hold-cycles", "30")
+        deadline = time.monotonic() + 5.0  # let the plant's thread take in the last frames
+        while time.monotonic() < deadline and any(
+                d.nmt is not NmtState.PRE_OPERATIONAL for d in plant.drives.nodes):
+            time.sleep(0.01)
     finally:
         plant.stop()
     out = capsys.readouterr()

@@ -114,6 +114,8 @@ class CanJointIO(JointIO):
         self.final_states: dict[int, DriveState | None] = {}
         self.last_emcy: dict[int, tuple[int, int]] = {}
         self._tpdo: list = [None, None]  # this window's TPDO1 per node
+        self._late: list = [None, None]  # a TPDO1 that came after its window, per node
+        self._confirming = [False, False]  # enabled at start-up, not yet seen OPERATION_ENABLED
         self._last: list = [None, None]  # last TPDO1 received per node
         self._missed = [0, 0]
         self._heard_s: list[float | None] = [None, None]
@@ -121,7 +123,7 @@ class CanJointIO(JointIO):
         self._latched: tuple[DriveStatus, str] | None = None
         self._seq = 0
         self._sync_ns = 0
-        self._tx_error_logged = -float("inf")
+        self._tx_error_logged = self._rx_error_logged = -float("inf")
 
     # -- time: virtual with in-process drives, monotonic on a real bus ------------------------
     def _now(self) -> float:
@@ -154,6 +156,7 @@ class CanJointIO(JointIO):
     def _send_sync(self) -> bool:
         self.sync_counter = next_sync_counter(self.sync_counter)
         self._tpdo[0] = self._tpdo[1] = None
+        self._late[0] = self._late[1] = None
         self._sync_ns = time.monotonic_ns()
         ok = self._send(encode_sync(self.sync_counter))
         if self.drives is not None:
@@ -177,8 +180,9 @@ class CanJointIO(JointIO):
         if kind is MessageKind.TPDO1:
             c["tpdo"] += 1
             i = self._index[cls.node]
-            if not in_window:
+            if not in_window:  # answers an earlier SYNC: the freshest data, but stale
                 c["late_tpdo"] += 1
+                self._late[i] = decode_tpdo(data)
                 return
             if self._tpdo[i] is not None:
                 c["duplicate_tpdo"] += 1
@@ -231,7 +235,10 @@ class CanJointIO(JointIO):
             return self.bus.recv(timeout_s)
         except can.CanError as exc:
             self.counters["rx_errors"] += 1
-            self.log(f"receive failed: {exc}")
+            now = self._now()
+            if now - self._rx_error_logged > 1.0:  # one line per second at most
+                self._rx_error_logged = now
+                self.log(f"receive failed: {exc} [{self.counters['rx_errors']} receive errors so far]")
             return None
 
     def _drain(self, in_window: bool) -> None:
@@ -239,14 +246,18 @@ class CanJointIO(JointIO):
         while (msg := self._receive(0.0)) is not None:
             self._on_frame(msg, in_window)
 
-    def _collect(self) -> None:
-        """After SYNC: the drives' TPDOs, waiting until all are in or the window closes."""
+    def _collect(self, wait_s: float | None = None, whole_window: bool = False) -> None:
+        """After SYNC: the drives' TPDOs, waiting until all are in (or, ``whole_window``, the
+        last ones) or the window closes (``wait_s`` after the SYNC; default
+        ``tpdo_wait_fraction`` of the period)."""
         if self.drives is not None:
             self._drain(True)
             return
         tpdo = self._tpdo
-        deadline = self._sync_ns * 1e-9 + self.cfg.tpdo_wait_fraction * self.period_s
-        while tpdo[0] is None or tpdo[1] is None:
+        if wait_s is None:
+            wait_s = self.cfg.tpdo_wait_fraction * self.period_s
+        deadline = self._sync_ns * 1e-9 + wait_s
+        while whole_window or tpdo[0] is None or tpdo[1] is None:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
                 break
@@ -270,7 +281,12 @@ class CanJointIO(JointIO):
         now = self._now()
         for i, node in enumerate(self.nodes):
             rec = self._tpdo[i]
-            s, text = self._judge_missing(i, node, sync_ok) if rec is None else self._judge(i, node, rec)
+            if rec is not None:
+                s, text = self._judge(i, node, rec, fresh=True)
+            elif self._late[i] is not None:
+                s, text = self._judge(i, node, self._late[i], fresh=False)
+            else:
+                s, text = self._judge_missing(i, node, sync_ok)
             heard = self._heard_s[i]
             if (heard is not None and now - heard > self.cfg.heartbeat_timeout_s
                     and (s is None or _SEVERITY[s] < _SEVERITY[DriveStatus.LOST])):
@@ -297,11 +313,12 @@ class CanJointIO(JointIO):
             torque_actual_nm=(a.torque_nm, b.torque_nm), status=status,
             true_position_rad=q_true, true_velocity_rad_s=qd_true, detail="; ".join(details))
 
-    def _judge_missing(self, i: int, node: int, sync_ok: bool) -> tuple[DriveStatus | None, str]:
+    def _judge_missing(self, i: int, node: int, sync_ok: bool = True) -> tuple[DriveStatus | None, str]:
+        """No fresh TPDO this cycle: tolerated ``stale_tpdo_cycles`` times in a row."""
         self._missed[i] += 1
         self.counters["missed_tpdo"] += 1
         if self._missed[i] <= self.cfg.stale_tpdo_cycles:
-            return None, ""  # hold the last values
+            return None, ""  # the last values stand in
         why = "" if sync_ok else " (SYNC not sent: bus error)"
         return DriveStatus.LOST, f"node {node}: no TPDO for {self._missed[i]} cycles{why}"
 
@@ -311,8 +328,9 @@ class CanJointIO(JointIO):
         self._latch(DriveStatus.FAULT, text)
         return DriveStatus.FAULT, text
 
-    def _judge(self, i: int, node: int, rec) -> tuple[DriveStatus | None, str]:
-        """A TPDO of this window: a measurement, unless it is implausible (then a fault)."""
+    def _judge(self, i: int, node: int, rec, fresh: bool) -> tuple[DriveStatus | None, str]:
+        """A TPDO: a measurement, unless it is implausible (then a fault). One that is not
+        ``fresh`` (it came after its window) is used, but counts as a missing one."""
         last = self._last[i]
         if last is not None:
             jump = abs(rec.position_counts - last.position_counts)
@@ -323,12 +341,25 @@ class CanJointIO(JointIO):
         state = cia402.state_from_statusword(rec.statusword)
         if state is None:
             return self._malformed(f"node {node} statusword 0x{rec.statusword:04X} is no CiA 402 state")
-        self._missed[i] = 0
         self._last[i] = rec
+        # Just after start-up, SWITCHED_ON is the answer to the last start-up SYNC, still in
+        # flight when the enable command went out: stale, not disabled.
+        confirming = self._confirming[i] and state is DriveState.SWITCHED_ON
+        if fresh and not confirming:
+            self._missed[i] = 0
+            self._confirming[i] = False
+            return self._state_status(node, state, rec.statusword)
+        stale = self._judge_missing(i, node)
+        said = (None, "") if confirming else self._state_status(node, state, rec.statusword)
+        worse = said[0] is not None and (stale[0] is None or _SEVERITY[said[0]] > _SEVERITY[stale[0]])
+        return said if worse else stale
+
+    @staticmethod
+    def _state_status(node: int, state: DriveState, statusword: int) -> tuple[DriveStatus | None, str]:
         if state is DriveState.OPERATION_ENABLED:
             return None, ""
         if state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
-            return DriveStatus.FAULT, f"node {node} in {state.name} (statusword 0x{rec.statusword:04X})"
+            return DriveStatus.FAULT, f"node {node} in {state.name} (statusword 0x{statusword:04X})"
         return DriveStatus.DISABLED, f"node {node} {state.name}"
 
     def _write(self, command: Command) -> None:
@@ -362,6 +393,7 @@ class CanJointIO(JointIO):
             self._stop()
             raise
         self._missed = [0, 0]
+        self._confirming = [True, True]
         self._latched = None
         self.running = True
 
@@ -454,7 +486,8 @@ class CanJointIO(JointIO):
                 self._send(encode_rpdo(node, Cw.SHUTDOWN, 0.0, 0))
             self._drain(False)
             self._send_sync()
-            self._collect()
+            # No deadline to keep any more: wait for the answers to this SYNC, not a late one.
+            self._collect(wait_s=max(self.period_s, 0.25), whole_window=True)
             self.final_states = {
                 node: (cia402.state_from_statusword(rec.statusword) if rec is not None else None)
                 for node, rec in zip(self.nodes, self._tpdo)}

@@ -1,0 +1,352 @@
+"""Runs INSIDE the VM (tools/vm/run_in_vm.py), started by test_can_daemons_vm.py.
+
+``sim-plant`` and ``rtcore run`` as separate processes on socketcan/vcan0, python-can's
+``can.logger`` capturing the traffic, one case at a time, each with a fresh arm:
+
+nominal     the console scripts themselves (exec); error frames, unknown ids and wrong
+            lengths sent meanwhile (to be counted and ignored); SIGINT ends the run.
+burst       10 000 seeded random frames sent as fast as vcan takes them, mid-run.
+sync_loss   rtcore run stopped (SIGSTOP) for 1.5 s: the drives lose SYNC, then SIGCONT.
+drive_loss  sim-plant killed (SIGKILL) mid-run.
+link_down   vcan0 set down for 0.5 s mid-run (every send fails), then up again.
+
+Python under TCG imports numpy/scipy in about a minute, so only the ``nominal`` case pays
+that for every process; the fault cases run the same ``main`` functions in processes forked
+from this (already importing) one: separate processes, their own PIDs, sockets and signals.
+
+Artefacts go to ``$RTCORE_VM_RESULTS/<case>/`` (capture.log, rtcore.json, rtcore.err,
+plant.err, logger.err, injected.json, config.yaml); the last line printed is
+``CAN-DAEMONS-RESULT <json>`` (exit codes, timings, errors). It never raises.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+RESULTS = Path(os.environ.get("RTCORE_VM_RESULTS", "/tmp/rtcore-vm"))
+CHANNEL = "vcan0"
+# TCG runs Python 20-50x slower than the host (a SYNC -> TPDO round trip 5-20 ms, p99 over
+# 100 ms on a busy host): 25 Hz, with gains a 25 Hz loop holds (kv * period < 0.6; the shipped
+# ones are for 1 kHz), and without the fault estimator and supervisor (not under test here;
+# ~4 ms a cycle under TCG). In-process, this config tracks the nominal path to 17 / 7 mrad.
+RATE_HZ = 25
+GAINS = {"kp": [20.0, 50.0], "kv": [8.9, 14.1]}
+BURST_SEED = 20240601
+
+
+def say(text: str) -> None:
+    print(f"[guest] {time.monotonic():9.2f} {text}", flush=True)
+
+
+def write_config(case_dir: Path) -> Path:
+    import yaml
+
+    data = yaml.safe_load((REPO / "config" / "rtcore.yaml").read_text())
+    data["control"]["robot"] = str(REPO / "config" / data["control"].get("robot", "puma560.yaml"))
+    est = data.setdefault("estimator", {})
+    if est.get("threshold_file"):
+        est["threshold_file"] = str(REPO / "config" / est["threshold_file"])
+    data["control"].update(GAINS)
+    est["enabled"] = False
+    data.setdefault("supervisor", {})["enabled"] = False
+    t = data["timing"]
+    t["rate_hz"] = RATE_HZ
+    t["max_consecutive_misses"] = 50  # TCG: a slow cycle now and then is the emulator, not us
+    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=5, tpdo_wait_fraction=0.8,
+                       heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
+                       stop_hold_cycles=50)
+    path = case_dir / "config.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Proc:
+    """A child process started by exec (argv) or by fork (a function returning the status)."""
+
+    def __init__(self, name: str, out: Path, err: Path, argv=None, fn=None):
+        self.name = name
+        self.out, self.err = out, err
+        if argv is not None:
+            self.popen = subprocess.Popen(argv, stdout=out.open("w"), stderr=err.open("w"),
+                                          cwd=REPO)
+            self.pid = self.popen.pid
+        else:
+            self.popen = None
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:  # the child: its own stdio, default signals, the daemon's main
+                code = 70
+                try:
+                    fo, fe = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), \
+                        os.open(err, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+                    os.dup2(fo, 1)
+                    os.dup2(fe, 2)
+                    for s in (signal.SIGINT, signal.SIGTERM):
+                        signal.signal(s, signal.SIG_DFL)
+                    signal.signal(signal.SIGINT, signal.default_int_handler)
+                    code = fn()
+                except BaseException:  # noqa: BLE001 - the child reports and exits, whatever it was
+                    traceback.print_exc()
+                finally:
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                    os._exit(code if isinstance(code, int) else 70)
+            self.pid = pid
+        self.code: int | None = None
+
+    def poll(self) -> int | None:
+        if self.code is not None:
+            return self.code
+        if self.popen is not None:
+            self.code = self.popen.poll()
+        else:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.code = os.waitstatus_to_exitcode(status)
+        return self.code
+
+    def wait(self, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        while self.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return self.code
+
+    def send_signal(self, sig) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 60.0) -> int | None:
+        self.send_signal(sig)
+        if self.wait(timeout) is None:
+            self.send_signal(signal.SIGKILL)
+            self.wait(10.0)
+        return self.code
+
+
+def wait_for(path: Path, text: str, timeout: float, proc: Proc | None = None) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.1)
+    return False
+
+
+def _logger_main(capture: Path) -> int:
+    from can import logger
+
+    sys.argv = ["can.logger", "-i", "socketcan", "-c", CHANNEL, "-f", str(capture)]
+    logger.main()
+    return 0
+
+
+def start_case(name: str, fork: bool, rtcore_args=(), plant_args=()):
+    d = RESULTS / name
+    d.mkdir(parents=True, exist_ok=True)
+    cfg = write_config(d)
+    cap = d / "capture.log"
+    if fork:
+        logger = Proc("logger", d / "logger.out", d / "logger.err", fn=lambda: _logger_main(cap))
+    else:
+        logger = Proc("logger", d / "logger.out", d / "logger.err",
+                      argv=[sys.executable, "-m", "can.logger", "-i", "socketcan", "-c", CHANNEL,
+                            "-f", str(cap)])
+    if not wait_for(d / "logger.out", "Connected to", 300, logger):
+        raise RuntimeError(f"{name}: can.logger did not start: {(d / 'logger.err').read_text()}")
+    plant_argv = ["--config", str(cfg), "--sync-timeout", "0.5", "--status-interval", "2", *plant_args]
+    run_argv = ["run", "--config", str(cfg), "--json", "--status-interval", "1", *rtcore_args]
+    if fork:
+        from rtcore.cli import main as rtcore_main
+        from sim_plant.daemon import main as plant_main
+
+        plant = Proc("sim-plant", d / "plant.out", d / "plant.err", fn=lambda: plant_main(plant_argv))
+        if not wait_for(d / "plant.err", "drive nodes", 60, plant):
+            raise RuntimeError(f"{name}: sim-plant did not start")
+        ctrl = Proc("rtcore", d / "rtcore.json", d / "rtcore.err", fn=lambda: rtcore_main(run_argv))
+    else:
+        plant = Proc("sim-plant", d / "plant.out", d / "plant.err", argv=[str(BIN / "sim-plant"), *plant_argv])
+        ctrl = Proc("rtcore", d / "rtcore.json", d / "rtcore.err", argv=[str(BIN / "rtcore"), *run_argv])
+    t0 = time.monotonic()
+    if not wait_for(d / "rtcore.err", "arm at the path start; running", 600, ctrl):
+        raise RuntimeError(f"{name}: rtcore run did not start: {(d / 'rtcore.err').read_text()[-2000:]}")
+    say(f"{name}: running after {time.monotonic() - t0:.1f} s")
+    return d, logger, plant, ctrl
+
+
+def finish_case(name, d, logger, plant, ctrl, result: dict, ctrl_timeout=120.0):
+    result["rtcore_exit"] = ctrl.wait(ctrl_timeout)
+    if result["rtcore_exit"] is None:
+        result["rtcore_exit"] = ctrl.stop(signal.SIGKILL)
+        result["rtcore_hung"] = True
+    result["plant_exit"] = plant.stop(signal.SIGTERM)
+    time.sleep(0.5)
+    result["logger_exit"] = logger.stop(signal.SIGINT)
+    say(f"{name}: rtcore exit {result['rtcore_exit']}, sim-plant exit {result['plant_exit']}")
+    return result
+
+
+def _bus():
+    import can
+
+    return can.Bus(interface="socketcan", channel=CHANNEL)
+
+
+def _send_all(bus, msgs, record: list) -> None:
+    import can
+
+    for m in msgs:
+        for _ in range(200):
+            try:
+                bus.send(m, timeout=0.05)
+                record.append([m.arbitration_id, m.is_extended_id, m.is_remote_frame,
+                               m.is_error_frame, bytes(m.data).hex()])
+                break
+            except can.CanError:  # ENOBUFS: the tx queue is full, let the receivers catch up
+                time.sleep(0.002)
+
+
+def case_nominal() -> dict:
+    import can
+
+    name = "nominal"
+    d, logger, plant, ctrl = start_case(name, fork=False, rtcore_args=["--duration", "60"])
+    result = {"case": name}
+    time.sleep(1.0)
+    sent: list = []
+    rng = random.Random(7)
+    msgs = []
+    expect = {"unknown": 0, "bad_length": 0, "bus_errors": 0}
+    for _ in range(100):
+        msgs.append(can.Message(arbitration_id=rng.choice([0x123, 0x281, 0x385, 0x601, 0x7E5]),
+                                data=bytes(rng.randrange(9)), is_extended_id=False))
+        expect["unknown"] += 1
+        cob = rng.choice([0x182, 0x183, 0x082, 0x083, 0x702, 0x703])
+        good = 1 if cob >= 0x700 else 8
+        msgs.append(can.Message(arbitration_id=cob, data=bytes(rng.choice(
+            [n for n in range(9) if n != good])), is_extended_id=False))
+        expect["bad_length"] += 1
+        msgs.append(can.Message(is_error_frame=True, arbitration_id=0x20000004 | 0x00000040,
+                                data=bytes([0, 0x10, 0, 0, 0, 0, 0, 0])))
+        expect["bus_errors"] += 1
+    with _bus() as bus:
+        for m in msgs:
+            _send_all(bus, [m], sent)
+            time.sleep(0.01)
+    result["injected_expect"] = expect
+    (d / "injected.json").write_text(json.dumps(sent))
+    time.sleep(2.0)
+    ctrl.send_signal(signal.SIGINT)
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+def _random_frame(rng: random.Random):
+    import can
+
+    ours = [0x000, 0x080, 0x082, 0x083, 0x182, 0x183, 0x202, 0x203, 0x702, 0x703]
+    x = rng.random()
+    if x < 0.05:
+        return can.Message(arbitration_id=rng.randrange(1 << 29), is_extended_id=True,
+                           data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+    if x < 0.07:
+        return can.Message(arbitration_id=rng.choice(ours), is_remote_frame=True,
+                           dlc=rng.randrange(9), is_extended_id=False)
+    cob = rng.choice(ours) if x < 0.6 else rng.randrange(0x800)
+    return can.Message(arbitration_id=cob, is_extended_id=False,
+                       data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+
+
+def case_burst() -> dict:
+    name = "burst"
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "8"])
+    result = {"case": name, "seed": BURST_SEED}
+    time.sleep(1.5)
+    rng = random.Random(BURST_SEED)
+    msgs = [_random_frame(rng) for _ in range(10_000)]
+    sent: list = []
+    t = time.monotonic()
+    with _bus() as bus:
+        _send_all(bus, msgs, sent)
+    result["burst_s"] = time.monotonic() - t
+    result["burst_sent"] = len(sent)
+    (d / "injected.json").write_text(json.dumps(sent))
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+def case_sync_loss() -> dict:
+    name = "sync_loss"
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
+    result = {"case": name}
+    time.sleep(1.5)
+    ctrl.send_signal(signal.SIGSTOP)
+    time.sleep(1.5)  # > the drives' 0.5 s SYNC timeout
+    ctrl.send_signal(signal.SIGCONT)
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+def case_drive_loss() -> dict:
+    name = "drive_loss"
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
+    result = {"case": name}
+    time.sleep(1.5)
+    plant.send_signal(signal.SIGKILL)
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+def case_link_down() -> dict:
+    name = "link_down"
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
+    result = {"case": name}
+    time.sleep(1.5)
+    ip = "/sbin/ip" if Path("/sbin/ip").exists() else "ip"
+    down = subprocess.run([ip, "link", "set", CHANNEL, "down"], capture_output=True, text=True,
+                          check=False)
+    time.sleep(0.5)
+    up = subprocess.run([ip, "link", "set", CHANNEL, "up"], capture_output=True, text=True,
+                        check=False)
+    result["ip"] = [down.returncode, up.returncode, down.stderr + up.stderr]
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+CASES = {"nominal": case_nominal, "burst": case_burst, "sync_loss": case_sync_loss,
+         "drive_loss": case_drive_loss, "link_down": case_link_down}
+
+
+def main() -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # no BLAS threads in a process that forks
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    wanted = sys.argv[1:] or list(CASES)
+    report = {"in_vm": os.environ.get("RTCORE_IN_VM"), "rate_hz": RATE_HZ, "cases": {}}
+    t = time.monotonic()
+    import rtcore.cli  # noqa: F401  (once here: the forked cases start without re-importing)
+    import sim_plant.daemon  # noqa: F401
+
+    report["import_s"] = time.monotonic() - t
+    say(f"imports took {report['import_s']:.1f} s")
+    for name in wanted:
+        t = time.monotonic()
+        try:
+            res = CASES[name]()
+        except Exception:  # noqa: BLE001 - reported to the host test
+            res = {"case": name, "error": traceback.format_exc()}
+            say(f"{name}: ERROR\n{res['error']}")
+        res["wall_s"] = time.monotonic() - t
+        report["cases"][name] = res
+    print("CAN-DAEMONS-RESULT " + json.dumps(report), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
