@@ -250,6 +250,8 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
         from drivers.mcap_log import start_run_log
 
         recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend)
+        if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
+            hal.frame_sink = recorder
     t0 = time.perf_counter()
     if replanner is not None:
         replanner.start()

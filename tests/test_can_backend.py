@@ -692,3 +692,22 @@ def test_switched_on_right_after_start_up_is_stale_not_disabled(rig, cycle, stop
     else:
         assert result.reason is StopReason.COMPLETED
         assert r.hal.counters["missed_tpdo"] == 2
+
+
+def test_frame_sink_sees_every_frame_sent_and_received(rig):
+    class Sink:
+        def __init__(self):
+            self.frames = []
+
+        def put_frame(self, stamp_ns, can_id, data, *, rx, extended=False, error=False, remote=False):
+            self.frames.append((rx, can_id, bytes(data)))
+
+    r = rig()
+    sink = Sink()
+    r.hal.frame_sink = sink
+    result = r.run(50)
+    assert result.reason is StopReason.COMPLETED
+    tx = [(cob, data) for rx, cob, data in sink.frames if not rx]
+    assert tx == [(m.arbitration_id, bytes(m.data)) for m in r.sent]
+    rx = [cob for is_rx, cob, _ in sink.frames if is_rx]
+    assert rx.count(p.tpdo1_id(2)) == rx.count(p.tpdo1_id(3)) == 50 + r.hal.startup_cycles + 1

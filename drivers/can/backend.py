@@ -108,6 +108,9 @@ class CanJointIO(JointIO):
         self.log = log or (lambda text: None)
         self.description = description or getattr(bus, "channel_info", "CAN bus")
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        # Anything with put_frame(stamp_ns, can_id, data, *, rx, extended, error, remote)
+        # (drivers.mcap_log's recorder): every frame sent and received, as it happens.
+        self.frame_sink = None
         self.running = False
         self.sync_counter = 0
         self.startup_cycles = 0
@@ -138,8 +141,16 @@ class CanJointIO(JointIO):
                 time.sleep(dt)
 
     # -- frames out -------------------------------------------------------------------------
+    def _frame_stamp_ns(self) -> int:
+        """Now, in the time base of ``Measurement.stamp_ns`` (plant time in-process)."""
+        if self.drives is not None:
+            return round(self.drives.truth()[0] * 1e9)
+        return time.monotonic_ns()
+
     def _send(self, frame: tuple[int, bytes]) -> bool:
         arbitration_id, data = frame
+        if self.frame_sink is not None:
+            self.frame_sink.put_frame(self._frame_stamp_ns(), arbitration_id, data, rx=False)
         try:
             self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
         except can.CanError as exc:
@@ -174,6 +185,10 @@ class CanJointIO(JointIO):
         c = self.counters
         c["rx"] += 1
         data = msg.data
+        if self.frame_sink is not None:
+            self.frame_sink.put_frame(self._frame_stamp_ns(), msg.arbitration_id, data, rx=True,
+                                      extended=msg.is_extended_id, error=msg.is_error_frame,
+                                      remote=msg.is_remote_frame)
         cls = classify(msg.arbitration_id, len(data), self.nodes, is_extended_id=msg.is_extended_id,
                        is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)
         kind = cls.kind

@@ -285,31 +285,26 @@ def case_burst() -> dict:
     return finish_case(name, d, logger, plant, ctrl, result)
 
 
-def case_sync_loss() -> dict:
-    name = "sync_loss"
+def fault_case(name: str, act) -> dict:
+    """A fresh run; 1.5 s into it, ``act(plant, ctrl, result)``; then wait for the outcome."""
     d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
     result = {"case": name}
     time.sleep(1.5)
+    act(plant, ctrl, result)
+    return finish_case(name, d, logger, plant, ctrl, result)
+
+
+def _stop_controller(plant, ctrl, result) -> None:
     ctrl.send_signal(signal.SIGSTOP)
     time.sleep(1.5)  # > the drives' 0.5 s SYNC timeout
     ctrl.send_signal(signal.SIGCONT)
-    return finish_case(name, d, logger, plant, ctrl, result)
 
 
-def case_drive_loss() -> dict:
-    name = "drive_loss"
-    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
-    result = {"case": name}
-    time.sleep(1.5)
+def _kill_plant(plant, ctrl, result) -> None:
     plant.send_signal(signal.SIGKILL)
-    return finish_case(name, d, logger, plant, ctrl, result)
 
 
-def case_link_down() -> dict:
-    name = "link_down"
-    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
-    result = {"case": name}
-    time.sleep(1.5)
+def _link_down(plant, ctrl, result) -> None:
     ip = "/sbin/ip" if Path("/sbin/ip").exists() else "ip"
     down = subprocess.run([ip, "link", "set", CHANNEL, "down"], capture_output=True, text=True,
                           check=False)
@@ -317,11 +312,12 @@ def case_link_down() -> dict:
     up = subprocess.run([ip, "link", "set", CHANNEL, "up"], capture_output=True, text=True,
                         check=False)
     result["ip"] = [down.returncode, up.returncode, down.stderr + up.stderr]
-    return finish_case(name, d, logger, plant, ctrl, result)
 
 
-CASES = {"nominal": case_nominal, "burst": case_burst, "sync_loss": case_sync_loss,
-         "drive_loss": case_drive_loss, "link_down": case_link_down}
+CASES = {"nominal": case_nominal, "burst": case_burst,
+         "sync_loss": lambda: fault_case("sync_loss", _stop_controller),
+         "drive_loss": lambda: fault_case("drive_loss", _kill_plant),
+         "link_down": lambda: fault_case("link_down", _link_down)}
 
 
 def main() -> int:
