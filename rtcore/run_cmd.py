@@ -135,12 +135,10 @@ class RunMonitor:
 
     def put(self, row) -> None:
         i2, i3, m2, m3 = self._i
-        if self.hold_from is None:
-            e2, e3 = abs(row[i2] - row[m2]), abs(row[i3] - row[m3])
-            self.max_e[0] = max(self.max_e[0], e2)
-            self.max_e[1] = max(self.max_e[1], e3)
-            if self.trace is not None:
-                self.trace.put(row)
+        self.max_e[0] = max(self.max_e[0], abs(row[i2] - row[m2]))  # during the hold: from
+        self.max_e[1] = max(self.max_e[1], abs(row[i3] - row[m3]))  # the held position
+        if self.hold_from is None and self.trace is not None:
+            self.trace.put(row)
         self.cycles += 1
         if self.status_cycles and self.cycles % self.status_cycles == 0:
             self._status()

@@ -397,6 +397,8 @@ class CanJointIO(JointIO):
         self.running = False
         self._latched = None
         try:
+            self.log(f"waiting for the drives' heartbeats on {self.description} "
+                     f"(up to {self.cfg.startup_timeout_s:g} s)")
             self._drain(False)
             self._wait_for_heartbeats()
             for node in self.nodes:
@@ -414,7 +416,6 @@ class CanJointIO(JointIO):
 
     def _wait_for_heartbeats(self) -> None:
         timeout = self.cfg.startup_timeout_s
-        self.log(f"waiting for the drives' heartbeats on {self.description} (up to {timeout:g} s)")
         deadline = self._now() + timeout
         while None in self._heard_s:
             if self._latched is not None:
