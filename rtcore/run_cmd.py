@@ -271,9 +271,9 @@ def run(args) -> int:
             except _Interrupted as exc:
                 log(f"interrupted by {exc} during start-up; drives left disabled; exit {EXIT_OK}")
                 return EXIT_OK
+            stop.in_startup = False  # from here a signal asks for the controlled stop
             q_start, q_ref, tol = hal.position_rad, traj.row(0)[:2], cfg.control.tolerance_rad
             if any(abs(a - b) > t for a, b, t in zip(q_start, q_ref, tol)):
-                stop.in_startup = False
                 hal.stop()
                 log(f"start-up failed: the arm is at ({q_start[0]:.4f}, {q_start[1]:.4f}) rad, the "
                     f"path starts at ({q_ref[0]:.4f}, {q_ref[1]:.4f}) rad (tolerance {tol[0]:g}, "
@@ -281,7 +281,6 @@ def run(args) -> int:
                 return EXIT_STARTUP
             log(f"arm at the path start; running{f' for {args.duration:g} s' if cycles else ''}: "
                 f"SIGINT/SIGTERM stops (hold {cfg.bus.stop_hold_cycles} cycles, then disable)")
-            stop.in_startup = False
             result = executive.run()
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
     finally:

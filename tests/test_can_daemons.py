@@ -380,9 +380,9 @@ def _daemon_config(tmp_path, **bus) -> Path:
 class PlantThread:
     """sim-plant's serve loop on a virtual channel, in a thread (stop with ``stop()``)."""
 
-    def __init__(self, cfg_path: Path, channel: str):
+    def __init__(self, cfg_path: Path, channel: str, q0=None):
         cfg = load_config(cfg_path)
-        self.plant = build_plant(cfg, load_scenario("nominal"), nominal_model(cfg))
+        self.plant = build_plant(cfg, load_scenario("nominal"), nominal_model(cfg), q0=q0)
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.lines: list[str] = []
 
@@ -498,3 +498,21 @@ def test_sim_plant_warns_about_a_wrong_rate():
     for k in range(3 * daemon.SyncRateCheck.WINDOW):
         good.sync(t + k * 1.05e-3)
     assert len(lines) == 1
+
+
+def test_rtcore_run_refuses_an_arm_away_from_the_path_start(tmp_path, channel, capsys):
+    cfg = _daemon_config(tmp_path)
+    plant = PlantThread(cfg, channel, q0=(0.05, 0.0))  # 50 mrad off on joint 2
+    try:
+        code = _run_daemon(cfg, channel)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and any(
+                d.nmt is not NmtState.PRE_OPERATIONAL for d in plant.drives.nodes):
+            time.sleep(0.01)
+    finally:
+        plant.stop()
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "start-up failed: the arm is at (0.0500, 0.0000) rad, the path starts at (0.0000, 0.0000)" in err
+    assert [d.state for d in plant.drives.nodes] == [S.READY_TO_SWITCH_ON] * 2
+    assert plant.plant.t_s == 0.0  # never released from the brakes
