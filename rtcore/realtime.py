@@ -6,6 +6,10 @@ of each as a ``SetupItem`` (granted / refused with the errno / not requested /
 unavailable):
 
 - ``cpus``:            os.sched_setaffinity of the calling thread;
+- ``move_children``:   with ``cpus``, every thread of this process's child processes (the
+                       MCAP writer, the replanner) onto the other CPUs, so that their work
+                       does not run on the control CPU while the loop sleeps (it would evict
+                       the loop's caches; measured, the cycle then costs 1.3-3x more);
 - ``mlockall``:        libc mlockall(MCL_CURRENT | MCL_FUTURE): no page faults later;
 - ``timer_slack_ns``:  prctl(PR_SET_TIMERSLACK) (the kernel ignores slack for RT threads,
                        so it matters when SCHED_FIFO is refused);
@@ -43,6 +47,7 @@ import struct
 import sys
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Self
 
 from rtcore.config import RealtimeConfig
@@ -114,6 +119,36 @@ def demote_thread() -> None:
             os.sched_setaffinity(0, _CPUS_BEFORE)
 
 
+def child_pids(parent: int | None = None) -> list[int]:
+    """Processes whose parent is ``parent`` (this process by default), from /proc."""
+    parent = os.getpid() if parent is None else parent
+    out = []
+    with contextlib.suppress(OSError):
+        for entry in os.scandir("/proc"):
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = Path(entry.path, "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rpartition(")")[2].split()
+            if len(fields) > 1 and int(fields[1]) == parent:
+                out.append(int(entry.name))
+    return sorted(out)
+
+
+def _threads_of(pid: int) -> list[int]:
+    try:
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return []
+
+
+def _set_affinity_if_alive(tid: int, cpus) -> None:
+    with contextlib.suppress(OSError):
+        os.sched_setaffinity(tid, cpus)
+
+
 class RealtimeSession:
     """Apply ``cfg`` on entry (see the module docstring), undo it on exit.
 
@@ -142,6 +177,33 @@ class RealtimeSession:
                              f"CPUs {list(cpus)}: {_errno_text(exc)} (allowed: {sorted(before)})")
         self._undo.append(lambda: os.sched_setaffinity(0, before))
         return SetupItem("affinity", Grant.GRANTED, f"CPUs {sorted(os.sched_getaffinity(0))}")
+
+    def _move_children(self) -> SetupItem:
+        if not (self.cfg.move_children and self.cfg.cpus):
+            return SetupItem("children", Grant.NOT_REQUESTED)
+        if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc"):
+            return SetupItem("children", Grant.UNAVAILABLE, "needs /proc and sched_setaffinity")
+        rest = sorted((_CPUS_BEFORE or os.sched_getaffinity(0)) - set(self.cfg.cpus))
+        if not rest:
+            return SetupItem("children", Grant.UNAVAILABLE, "no CPU besides the control CPUs")
+        moved, refused = [], []
+        for pid in child_pids():
+            for tid in _threads_of(pid):
+                try:
+                    before = os.sched_getaffinity(tid)
+                    os.sched_setaffinity(tid, rest)
+                except OSError as exc:
+                    if exc.errno != errno.ESRCH:        # a thread that ended meanwhile is fine
+                        refused.append(f"{tid}: {_errno_text(exc)}")
+                    continue
+                self._undo.append(lambda t=tid, b=before: _set_affinity_if_alive(t, b))
+            moved.append(pid)
+        if refused:
+            return SetupItem("children", Grant.REFUSED, "; ".join(refused))
+        if not moved:
+            return SetupItem("children", Grant.GRANTED, "no child processes")
+        return SetupItem("children", Grant.GRANTED,
+                         f"{len(moved)} child process(es) to CPUs {rest}: pids {moved}")
 
     def _mlockall(self) -> SetupItem:
         if not self.cfg.mlockall:
@@ -238,7 +300,7 @@ class RealtimeSession:
         self.items = []
         self._undo = []
         try:
-            for step in (self._affinity, self._mlockall, self._timer_slack, self._dma_latency,
+            for step in (self._affinity, self._move_children, self._mlockall, self._timer_slack, self._dma_latency,
                          self._sched_fifo, self._threads, self._gc_freeze, self._gc_disable):
                 self.items.append(step())
         except BaseException:

@@ -87,8 +87,8 @@ def test_nothing_requested_changes_nothing():
         assert os.sched_getaffinity(0) == affinity and os.sched_getscheduler(0) == policy
         assert gc.isenabled()
     by_name = {i.name: i.grant for i in s.items}
-    assert set(by_name) == {"affinity", "mlockall", "timer_slack", "cpu_dma_latency", "sched_fifo",
-                            "threads", "gc_freeze", "gc_disable"}
+    assert set(by_name) == {"affinity", "children", "mlockall", "timer_slack", "cpu_dma_latency",
+                            "sched_fifo", "threads", "gc_freeze", "gc_disable"}
     assert all(g is Grant.NOT_REQUESTED for n, g in by_name.items() if n != "threads")
 
 
@@ -191,3 +191,27 @@ def test_a_helper_thread_demotes_itself_off_the_control_cpu_and_fifo():
         pytest.skip("SCHED_FIFO not permitted here")
     assert seen["before"] == (os.SCHED_FIFO, {min(allowed)})      # inherited from the loop
     assert seen["after"] == (os.SCHED_OTHER, allowed)
+
+
+def test_child_processes_are_moved_off_the_control_cpu_and_back():
+    import subprocess
+    import sys
+
+    allowed = os.sched_getaffinity(0)
+    cpu = min(allowed)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        cfg = RealtimeConfig(cpus=(cpu,), gc_freeze=False, gc_disable=False)
+        with RealtimeSession(cfg) as s:
+            inside = os.sched_getaffinity(child.pid)
+        item = next(i for i in s.items if i.name == "children")
+        after = os.sched_getaffinity(child.pid)
+    finally:
+        child.kill()
+        child.wait()
+    if len(allowed) == 1:
+        assert item.grant is Grant.UNAVAILABLE
+        return
+    assert item.grant is Grant.GRANTED and str(child.pid) in item.detail
+    assert inside == allowed - {cpu}
+    assert after == allowed
