@@ -73,6 +73,7 @@ timing:
     cpu_dma_latency: true        # hold /dev/cpu_dma_latency at 0 (no deep C-states)
     gc_freeze: true              # gc.freeze() the start-up heap
     gc_disable: true             # no garbage collection inside the loop
+    move_children: true          # child processes (MCAP writer, replanner) off the control CPU
   tasks:                         # per-task budgets, us (measured every cycle)
     read:     {budget_us: 150}
     estimate: {budget_us: 50}

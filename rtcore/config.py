@@ -47,6 +47,7 @@ class RealtimeConfig:
     cpu_dma_latency: bool = spec(False, doc="hold /dev/cpu_dma_latency at 0 while running")
     gc_freeze: bool = spec(True, doc="collect and freeze the start-up heap before the loop")
     gc_disable: bool = spec(True, doc="no garbage collection while the loop runs")
+    move_children: bool = spec(True, doc="with cpus: move child processes to the other CPUs")
 
 
 @dataclasses.dataclass(frozen=True)
