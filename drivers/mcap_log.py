@@ -673,9 +673,10 @@ class RunSummary:
     """What a log's rows say about the run, accumulated batch by batch (writer, recover, info).
 
     Sequence gaps, alarm onsets, mode and decision changes, timing histograms, overruns;
-    ``result()`` adds fault detection and accommodation delays against the scenario's fault
-    times (detection: first alarm at or after the fault; accommodation: first change of mode
-    away from nominal at or after it)."""
+    ``result()`` adds fault detection and remedy delays against the scenario's fault times
+    (detection: first alarm at or after the fault; remedy: first change of mode away from
+    nominal at or after it). The accommodation delay proper (error back inside the
+    tolerance for good) is ``rtcore.metrics.fault_summary``'s, which needs the whole run."""
 
     def __init__(self, columns, task_names, scenario_faults=(), period_s: float = 1e-3, *,
                  lockstep: bool = False):
@@ -788,9 +789,9 @@ class RunSummary:
             out.append({"kind": f.get("kind"), "time_s": t_f, "in_log": within,
                         "detected_t_s": det["t_s"] if det else None,
                         "detection_delay_s": det["t_s"] - t_f if det else None,
-                        "accommodated_t_s": acc["t_s"] if acc else None,
-                        "accommodation_mode": acc["mode"] if acc else None,
-                        "accommodation_delay_s": acc["t_s"] - t_f if acc else None})
+                        "remedy_t_s": acc["t_s"] if acc else None,
+                        "remedy_mode": acc["mode"] if acc else None,
+                        "remedy_delay_s": acc["t_s"] - t_f if acc else None})
         return out
 
     def result(self, **extra) -> dict:

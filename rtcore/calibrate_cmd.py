@@ -6,7 +6,8 @@ simulation of the robotic system". The procedure, repeatable from the command:
 1. take the scenario without its faults;
 2. run it N times, each with another encoder-noise seed and another healthy model
    error drawn uniformly within +-``--model-error`` (link masses, viscous and Coulomb
-   friction, per joint), from a seeded generator; each such robot is commissioned as
+   friction, per joint; relative to the scenario's own robot, which already differs from
+   the model), from a seeded generator; each such robot is commissioned as
    the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot);
 3. record max |detection statistic_j| per joint once the estimator is armed;
 4. delta_j = margin * max over the runs.
@@ -41,7 +42,7 @@ def add_parser(sub) -> None:
                    help="healthy model error drawn within +-FRAC (default: 0.05)")
     p.add_argument("--margin", type=float, default=1.5, help="delta = margin * max |E| (default: 1.5)")
     p.add_argument("--seed", type=int, default=1000, help="first seed of the runs (default: 1000)")
-    p.add_argument("--duration", type=float, metavar="S", help="run length (default: up to the fault time)")
+    p.add_argument("--duration", type=float, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--out", metavar="FILE", help="write the thresholds YAML here (default: print only)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -76,7 +77,7 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
     from rtcore.app import planned_trajectory, run_sim
 
     if duration_s is None:
-        duration_s = min((f.time_s for f in scenario.faults), default=scenario.duration_s)
+        duration_s = scenario.duration_s      # the whole run: the healthy robots have no fault
     maxima = []
     for i, sc in enumerate(healthy_variants(scenario, runs, model_error, seed)):
         # A threshold this large never trips, so every run sees the healthy residual only.

@@ -35,7 +35,9 @@ def _add_sim(sub) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration, s")
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
-    p.add_argument("--plot", metavar="PNG", help="write desired vs actual angles, error and torque")
+    p.add_argument("--plot", metavar="PNG",
+                   help="write desired vs actual angles, error and torque; for a scenario with a fault, "
+                        "the paper's Figs. 4-6 (angles and NN outputs, with and without reconfiguration)")
     p.add_argument("--priority", choices=("auto", "dynamics", "saturation"),
                    help="which remedy the supervisor tries first: auto (the fuzzy fault tree, "
                         "the config's default), or a forced order")
@@ -70,8 +72,9 @@ def sim_report(run) -> dict:
     stats = run.loop.executive.stats
     fault_times = [f.time_s for f in run.scenario.faults]
     if fault_times:
+        # Back inside for at least one work cycle before the run ends, or it does not count.
         out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, min(fault_times),
-                                         1.0 / cfg.timing.rate_hz))
+                                         1.0 / cfg.timing.rate_hz, hold_s=run.loop.trajectory.cycle_s))
     else:
         # No fault in the scenario: any alarm is a false one.
         out["alarm_time_s"] = run.loop.alarm_time_s
@@ -151,11 +154,22 @@ def _cmd_sim(args) -> int:
     if args.log:
         report["log"] = args.log
     if args.plot:
-        from rtcore.plots import tracking_figure
+        from rtcore.plots import fault_figure, tracking_figure
 
-        tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, args.plot,
-                        title=f"rtcore sim --scenario {scenario.name}",
-                        torque_limit_nm=cfg.control.torque_limit_nm)
+        if scenario.faults:
+            # The paper's Figs. 4-6 need the run with and the run without reconfiguration.
+            other = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv,
+                            accommodation=args.no_accommodation, priority=args.priority,
+                            backend=args.backend)
+            with_acc, without = (other, run) if args.no_accommodation else (run, other)
+            t_f = min(f.time_s for f in scenario.faults)
+            fault_figure(with_acc.rows, without.rows, run.loop.layout, cfg.control.tolerance_rad, t_f,
+                         args.plot, title=f"rtcore sim --scenario {scenario.name} (cf. the paper's Figs. 4-6)",
+                         window_s=(max(0.0, t_f - 1.0), len(run.rows) / cfg.timing.rate_hz))
+        else:
+            tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, args.plot,
+                            title=f"rtcore sim --scenario {scenario.name}",
+                            torque_limit_nm=cfg.control.torque_limit_nm)
         report["plot"] = args.plot
     if args.json:
         _print_json(report)

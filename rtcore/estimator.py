@@ -24,12 +24,11 @@ what it then detects is the change from healthy, DESIGN.md's design note).
 
 Discretisation at the control period dt: w is advanced exactly for the held input b
 (w_k = a w_{k-1} + (1 - a)/p b_{k-1}, a = exp(-p dt)); theta by Euler. All arrays are
-preallocated; a step allocates only numpy temporaries of a few dozen floats.
+preallocated, the adaptive law included; a step allocates no arrays.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -111,6 +110,11 @@ class NNFaultEstimator:
         self._h = np.ones(H + 1)
         self._xv, self._hv = self._x[:n_in], self._h[:H]
         self._y = np.zeros(2)
+        # Work arrays of the adaptive law: no allocation per cycle.
+        self._W2a, self._W2b = self.W2[0, :H], self.W2[1, :H]
+        self._back, self._tmp = np.zeros(H), np.zeros(H)
+        self._outer = np.zeros((H, n_in + 1))
+        self._hbuf = np.zeros(H + 1)
         self._off = np.asarray(cfg.input_offset, float)
         self._inv_scale = 1.0 / np.asarray(cfg.input_scale, float)
         self._a = math.exp(-cfg.filter_pole * dt_s)
@@ -135,17 +139,28 @@ class NNFaultEstimator:
         self._streak = 0
         self.t_s = 0.0
         self.residual_lp = (0.0, 0.0)
-        self.detection_residual = (0.0, 0.0)
         self._base_sum = self._base_n = None
+        self._base_covered = 0
 
-    def set_work_cycle(self, rows: int | None) -> None:
-        """The reference repeats every ``rows`` cycles (None: it does not, or it was replaced):
-        the per-row residual baseline is learned over it, or dropped."""
+    def _baseline_complete(self) -> bool:
+        """Armed only once every row of the work cycle has a healthy mean (a cycle longer
+        than the learning time delays arming by a traversal): a row without one would be
+        judged on the raw residual against a delta calibrated on the baselined one."""
+        if self._base_n is None:
+            return True
+        return self._base_covered >= len(self._base_n) - self._base_first
+
+    def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
+        """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
+        (None: it does not repeat, or it was replaced): the per-row residual baseline is
+        learned over them, or dropped. Arming waits until each repeating row has one."""
         if rows is None or not self.cfg.phase_baseline:
             self._base_sum = self._base_n = None
             return
         self._base_sum = np.zeros((rows, 2))
         self._base_n = np.zeros(rows)
+        self._base_covered = 0
+        self._base_first = first_repeating_row
 
     # -- the network --------------------------------------------------------------------
     def _forward(self, raw_inputs) -> tuple[float, float]:
@@ -191,13 +206,22 @@ class NNFaultEstimator:
         g = self.dt * self._gain[state]
         if g == 0.0:
             return
-        H = self.cfg.hidden
-        h, x, W2 = self._h, self._x, self.W2
+        h, hv, x, W2 = self._h, self._hv, self._x, self.W2
+        back, outer, tmp = self._back, self._outer, self._tmp
         # Hidden-layer term first: it uses W2 before this step's change (one gradient, Eq. 25).
-        back = (W2[0, :H] * e2 + W2[1, :H] * e3) * h[:H] * (1.0 - h[:H])
-        self.W1 += g * np.outer(back, x)
-        W2[0] += (g * e2) * h
-        W2[1] += (g * e3) * h
+        np.multiply(self._W2a, e2, out=back)
+        np.multiply(self._W2b, e3, out=tmp)
+        back += tmp
+        back *= hv
+        np.subtract(1.0, hv, out=tmp)
+        back *= tmp
+        back *= g
+        np.multiply.outer(back, x, out=outer)
+        self.W1 += outer
+        np.multiply(h, g * e2, out=self._hbuf)
+        W2[0] += self._hbuf
+        np.multiply(h, g * e3, out=self._hbuf)
+        W2[1] += self._hbuf
         norm = math.sqrt(float(self.theta @ self.theta))
         if norm > self.cfg.projection_radius:
             self.theta *= self.cfg.projection_radius / norm
@@ -234,7 +258,7 @@ class NNFaultEstimator:
         # Detection statistic: E less its healthy mean at this point of the work cycle (the
         # healthy model error the network has not absorbed repeats with the path), through a
         # first-order low-pass (quantisation noise is the floor that remains).
-        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s:
+        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s and self._baseline_complete():
             self.state = Detection.ARMED
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
@@ -245,10 +269,11 @@ class NNFaultEstimator:
                     self._base_sum[row, 0] += e2
                     self._base_sum[row, 1] += e3
                     self._base_n[row] = n + 1
+                    if n == 0 and row >= self._base_first:
+                        self._base_covered += 1
             elif n > 0:
                 d2 -= self._base_sum[row, 0] / n
                 d3 -= self._base_sum[row, 1] / n
-        self.detection_residual = (d2, d3)
         lp = self._lp
         f2, f3 = self.residual_lp
         f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
@@ -266,6 +291,3 @@ class NNFaultEstimator:
     def theta_norm(self) -> float:
         return float(np.linalg.norm(self.theta))
 
-
-def with_overrides(cfg: EstimatorConfig, **changes) -> EstimatorConfig:
-    return dataclasses.replace(cfg, **changes)

@@ -228,10 +228,14 @@ class Executive:
             try:
                 for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
                     if every != 1 and k % every:
+                        ts.last_ns = 0          # the record shows it did not run this cycle
                         continue
                     t0 = timer()
-                    if optional and since_release0 + t0 > cycle_budget_ns:
+                    # Under a lockstep clock nothing is late, and skipping on the CPU's
+                    # time would make the run depend on the machine: never skip there.
+                    if optional and not lockstep and since_release0 + t0 > cycle_budget_ns:
                         ts.skipped += 1
+                        ts.last_ns = 0
                         self.cycle_skipped_mask |= bit
                         continue
                     run(k)

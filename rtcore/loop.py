@@ -78,7 +78,8 @@ class ControlLoop:
         self.supervisor_events = []
         self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
         if self.fault_estimator is not None:
-            self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None)
+            self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None,
+                                                trajectory.loop_start + 1)
 
     # -- tasks --------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -93,22 +94,13 @@ class ControlLoop:
 
     def _estimate(self, k: int) -> None:
         if self.replan_pending:
-            swap = self.replanner.poll(k)
-            if swap is not None:
-                # Swapped in between cycles. The plan starts where the robot was when it was
-                # asked for; the robot moved on meanwhile, so join it at the row nearest to
-                # where it is now (within the re-timed rest of this traversal).
-                rest = swap.loop_start + 1 if swap.repeat else swap.samples
-                waited = k - self.replanner.requested_at
-                j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
-                self.trajectory, self.traj_k0 = swap, k - j
+            result = self.replanner.poll(k)
+            if result is not None:
                 self.replan_pending = False
-                self.replanned = True
-                self.replanned_at_s = k * self.period_s
-                self.state_filter.forget_reference()
-                if self.fault_estimator is not None:
-                    self.fault_estimator.set_work_cycle(None)
-                self._update_mode()
+                if result.trajectory is None:
+                    self._replan_failed(k, result.error)
+                else:
+                    self._swap_in(k, result.trajectory)
         self.ref = r = self.trajectory.row(k - self.traj_k0)
         m = self.meas
         q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r)
@@ -160,15 +152,19 @@ class ControlLoop:
         sup = self.supervisor
         if sup is None or not self.accommodation:
             return
-        events, remedy = sup.decide(k * self.period_s)
+        _, remedy = sup.decide(k * self.period_s)
+        self._apply(remedy, k)
+
+    def _apply(self, remedy, k: int) -> None:
+        """Log the supervisor's new decisions and carry out its remedy, if any."""
         log_event = getattr(self.sink, "event", None)
-        for ev in events:
+        for ev in self.supervisor.events[len(self.supervisor_events):]:
             self.decision = int(ev.decision)
             self.supervisor_events.append(ev)
             if log_event is not None:
                 log_event("supervisor", t_s=ev.t_s, decision=ev.decision.name,
-                                hypothesis=ev.hypothesis.value if ev.hypothesis else None,
-                                reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
+                          hypothesis=ev.hypothesis.value if ev.hypothesis else None,
+                          reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
         if remedy is None:
             return
         if remedy.hypothesis.value == "dynamics":
@@ -176,6 +172,25 @@ class ControlLoop:
         elif self.replanner is not None:
             self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self)
             self.replan_pending = True
+
+    def _swap_in(self, k: int, swap: Trajectory) -> None:
+        """Swapped in between cycles. The plan starts where the robot was when it was asked
+        for; the robot moved on meanwhile, so join it at the row nearest to its state now
+        (within the re-timed rest of this traversal)."""
+        rest = swap.loop_start + 1 if swap.repeat else swap.samples
+        waited = k - self.replanner.requested_at
+        j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
+        self.trajectory, self.traj_k0 = swap, k - j
+        self.replanned = True
+        self.replanned_at_s = k * self.period_s
+        self.state_filter.forget_reference()
+        if self.fault_estimator is not None:
+            self.fault_estimator.set_work_cycle(None)
+        self._update_mode()
+
+    def _replan_failed(self, k: int, error: str) -> None:
+        """The planner found no trajectory: the supervisor moves on to its other remedy now."""
+        self._apply(self.supervisor.remedy_failed(k * self.period_s, f"replanning failed: {error}"), k)
 
     def _control(self, k: int) -> None:
         r = self.ref

@@ -34,22 +34,26 @@ def summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad) -> dict:
 
 
 def accommodation_delay_s(t_s: np.ndarray, abs_error: np.ndarray, tolerance_rad, fault_time_s: float,
-                          period_s: float) -> float | None:
+                          period_s: float, hold_s: float = 0.0) -> float | None:
     """Time from the fault until every joint's |e| is back inside its tolerance and stays
-    there to the end of the run; 0 if it never left; None if it is outside at the end."""
+    there to the end of the run; 0 if it never left. None if it is outside at the end, or
+    was back for less than ``hold_s`` (one work cycle: a periodic excursion may be due)."""
     after = t_s >= fault_time_s
     outside = (abs_error > np.asarray(tolerance_rad, float)).any(axis=1) & after
     if not outside.any():
-        return 0.0
+        return 0.0 if t_s[-1] + period_s - fault_time_s >= hold_s else None
     last = int(np.nonzero(outside)[0][-1])
-    if last == len(t_s) - 1:
+    back_s = t_s[last] + period_s
+    if t_s[-1] + period_s - back_s < max(hold_s, period_s):
         return None
-    return float(t_s[last] + period_s - fault_time_s)
+    return float(back_s - fault_time_s)
 
 
 def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_time_s: float,
-                  period_s: float) -> dict:
-    """Detection and accommodation figures of a run with a fault at ``fault_time_s``."""
+                  period_s: float, hold_s: float = 0.0) -> dict:
+    """Detection and accommodation figures of a run with a fault at ``fault_time_s``;
+    ``hold_s``: how long the error must have stayed inside before the run ends for the
+    accommodation to count (see ``accommodation_delay_s``)."""
     t = layout.col(rows, "t_s")
     abs_e = np.abs(tracking_error(rows, layout))
     alarm = (layout.col(rows, "alarm_mask").astype(int) & 4) != 0
@@ -59,7 +63,7 @@ def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_t
     reconf_idx = np.nonzero((mode & 1) == 1)[0]
     reconf_t = float(t[reconf_idx[0]]) if len(reconf_idx) else None
     over = (layout.col(rows, "alarm_mask").astype(int) & 3) != 0
-    delay = accommodation_delay_s(t, abs_e, tolerance_rad, fault_time_s, period_s)
+    delay = accommodation_delay_s(t, abs_e, tolerance_rad, fault_time_s, period_s, hold_s)
     pre, post = t < fault_time_s, t >= fault_time_s
     start_acc = None
     if delay is not None:

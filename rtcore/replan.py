@@ -95,7 +95,8 @@ class ThreadedReplanner:
         """Cycle of the last request."""
         return self._request.cycle if self._request is not None else 0
 
-    def poll(self, k: int) -> Trajectory | None:
+    def poll(self, k: int) -> ReplanResult | None:
+        """The plan's result once it may be swapped in (``trajectory`` None: it failed)."""
         if self._thread is None or k < self._request.cycle + self.latency_cycles:
             return None
         if self.lockstep:
@@ -105,11 +106,7 @@ class ThreadedReplanner:
         result = self._result
         self._thread = None
         self.results.append(result)
-        return result.trajectory
-
-    @property
-    def failed(self) -> bool:
-        return bool(self.results) and self.results[-1].trajectory is None
+        return result
 
 
 def _serve(plan, conn) -> None:
@@ -168,14 +165,11 @@ class ProcessReplanner:
         self._conn.send(self._request)
         self._busy = True
 
-    def poll(self, k: int) -> Trajectory | None:
+    def poll(self, k: int) -> ReplanResult | None:
+        """The plan's result once it has arrived (``trajectory`` None: it failed); never waits."""
         if not self._busy or k < self._request.cycle + self.latency_cycles or not self._conn.poll():
             return None
         result = self._conn.recv()
         self._busy = False
         self.results.append(result)
-        return result.trajectory
-
-    @property
-    def failed(self) -> bool:
-        return bool(self.results) and self.results[-1].trajectory is None
+        return result

@@ -114,13 +114,13 @@ def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
 
         @property
         def samples(self) -> int:
-            return self._shape.samples if self._shape is not None else len(self._rows)
+            return self._shape.samples if self._shape is not None else self._n
 
         def index(self, k: int) -> int:
             return self._shape.index(k) if self._shape is not None else super().index(k)
 
         def row(self, k: int):
-            return self._rows[min(k, len(self._rows) - 1)]
+            return self._table[min(k, self._n - 1)].tolist()
 
     return RecordedReference()
 

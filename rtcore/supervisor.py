@@ -10,9 +10,10 @@ At its own rate (an optional executive task) it evaluates the fault tree's top e
 crisply on that evidence: A = X3 | (X1 & X2) in the paper's tree is literally the
 accommodation signal. When A fires, each event's prior fuzzy probability (from the
 config; the paper's "statistical and probabilistic information about real equipment")
-is raised by the evidence of the last ``evidence_window_s``,
+is updated by the evidence of the last ``evidence_window_s`` (``evidence_update``):
 
-    P' = P + s (1 - P)   on every corner,   s = clip((ratio - 1) / (full_at - 1), 0, 1)
+    ratio >= 1 (seen):     P' = P + s (1 - P) on every corner,  s = min((ratio - 1) / (full_at - 1), 1)
+    ratio <  1 (not seen): P' = ratio * P on every corner        (no evidence at all: 0)
 
 and the importance V(P_Ai, P_A) of Eqs. 37-39 ranks the events: the hypothesis whose
 events rank first is tried first (``priority: auto``), unless the operator forces an
@@ -159,7 +160,6 @@ class Supervisor:
         self.applied: list[tuple[float, Hypothesis]] = []
         self.events: list[SupervisorEvent] = []
         self._applied_at = 0.0
-        self.accommodated_at: float | None = None
 
     # -- every cycle ---------------------------------------------------------------------
     def observe(self, t_s: float, tracking_ratio: float, saturated_mask: int, residual_ratio: float,
@@ -183,9 +183,9 @@ class Supervisor:
     def _flags(self) -> dict[str, float]:
         """Crisp truth (0/1) of each event on the recent evidence."""
         c = self.cfg
-        sat_fraction = sum(1 for m in self._sat if m) / self._n_window
-        truth = {Signal.TRACKING_ERROR: max(self._track) >= c.tracking_trigger,
-                 Signal.SATURATION: sat_fraction >= c.saturation_trigger,
+        ratios = self._ratios()
+        truth = {Signal.TRACKING_ERROR: ratios[Signal.TRACKING_ERROR] >= c.tracking_trigger,
+                 Signal.SATURATION: ratios[Signal.SATURATION] >= 1.0,
                  Signal.RESIDUAL: self._alarm}
         flags = dict.fromkeys(self.tree.names, 0.0)     # an event with no evidence is not observed
         flags.update({ev: float(truth[es.signal]) for ev, es in c.evidence.items()})
@@ -201,9 +201,7 @@ class Supervisor:
         ratios = self._ratios()
         raised = {}
         for ev, es in self.cfg.evidence.items():
-            s = min(max((ratios[es.signal] - 1.0) / (es.full_at - 1.0), 0.0), 1.0)
-            p = self.tree.probabilities[ev]
-            raised[ev] = FuzzyProbability(*(c + s * (1.0 - c) for c in p.corners))
+            raised[ev] = evidence_update(self.tree.probabilities[ev], ratios[es.signal], es.full_at)
         tree = self.tree.with_events(raised)
         importance = tree.importance()
         ranking = tree.ranking()
@@ -267,7 +265,6 @@ class Supervisor:
             inside = self._inside_since is not None and t_s - self._inside_since >= self.cfg.settle_s
             if inside:
                 self.phase = Phase.ACCOMMODATED
-                self.accommodated_at = t_s
                 h = self.applied[-1][1]
                 new.append(self._emit(t_s, Decision.ACCOMMODATED, h,
                                       f"error inside tolerance for {self.cfg.settle_s:g} s after {h.value}"))
@@ -284,6 +281,19 @@ class Supervisor:
                                           "neither remedy brought the error inside the tolerance"))
         return new, remedy
 
+    def remedy_failed(self, t_s: float, reason: str) -> Remedy | None:
+        """The remedy in force could not be carried out (no trajectory within the limits):
+        switch to the other one now, or report failure if it was the second."""
+        new: list[SupervisorEvent] = []
+        if self.phase is Phase.TRYING_FIRST:
+            h = self.order[1]
+            new.append(self._emit(t_s, Decision.SWITCH, h, f"{reason}: trying {h.value}"))
+            return self._apply(t_s, h, new, first=False)
+        if self.phase is Phase.TRYING_SECOND:
+            self.phase = Phase.FAILED
+            self._emit(t_s, Decision.FAILED, None, reason)
+        return None
+
     def _apply(self, t_s, h: Hypothesis, new: list, first: bool) -> Remedy:
         self.phase = Phase.TRYING_FIRST if first else Phase.TRYING_SECOND
         self._applied_at = t_s
@@ -296,6 +306,20 @@ class Supervisor:
             new.append(self._emit(t_s, Decision.APPLY_REPLANNING, h,
                                   f"replanning within the torque delivered: ({lim}) N m"))
         return r
+
+
+def evidence_update(prior: FuzzyProbability, ratio: float, full_at: float) -> FuzzyProbability:
+    """An event's fuzzy probability given its evidence ratio (1 = at its trigger level).
+
+    Evidence above the trigger raises every corner towards 1 (certain at ``full_at``);
+    evidence below it scales the corners down towards 0, so an event that is plainly not
+    happening cannot outrank one that is on the strength of its prior alone. Monotone in
+    ``ratio`` and keeps the corners ordered in [0, 1]."""
+    if ratio >= 1.0:
+        s = min((ratio - 1.0) / (full_at - 1.0), 1.0)
+        return FuzzyProbability(*(c + s * (1.0 - c) for c in prior.corners))
+    r = max(ratio, 0.0)
+    return FuzzyProbability(*(r * c for c in prior.corners))
 
 
 def build_tree(data: Any, file=None) -> FaultTree:

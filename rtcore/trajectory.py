@@ -143,32 +143,40 @@ class Trajectory:
         self.loop_start = loop_start        # repetition restarts after this row (its twin is the last)
         self.metadata = dict(metadata or {})
         # Rows as tuples of floats: the loop's reference task indexes them without numpy.
-        self._rows = [tuple(map(float, r)) for r in np.hstack([q, qd, qdd])]
-        self._rest = (float(q[-1, 0]), float(q[-1, 1]), 0.0, 0.0, 0.0, 0.0)
+        # One (N, 6) table: a row is one tolist() (~0.4 us), and the object pickles as arrays,
+        # so a replanned trajectory crosses a pipe and is swapped in within microseconds.
+        self._table = np.ascontiguousarray(np.hstack([q, qd, qdd]))
+        self._n = len(self._table)
+        self._rest = [float(q[-1, 0]), float(q[-1, 1]), 0.0, 0.0, 0.0, 0.0]
 
     @property
     def samples(self) -> int:
-        return len(self._rows)
+        return self._n
+
+    @property
+    def cycle_s(self) -> float:
+        """Duration of one repetition of the work cycle (the whole table if it does not repeat)."""
+        return (self.samples - 1 - self.loop_start) / self.rate_hz
 
     @property
     def duration_s(self) -> float:
         """Duration of one traversal (rows - 1 periods)."""
         return (self.samples - 1) / self.rate_hz
 
-    def row(self, k: int) -> tuple[float, float, float, float, float, float]:
+    def row(self, k: int) -> list[float]:
         """(q2, q3, qd2, qd3, qdd2, qdd3) at cycle k."""
-        n = len(self._rows)
+        n = self._n
         if k < n:
-            return self._rows[k]
+            return self._table[k].tolist()
         if self.repeat:
             # The last row of a traversal equals the first of the next: skip it when wrapping.
             ls = self.loop_start
-            return self._rows[ls + 1 + (k - n) % (n - 1 - ls)]
+            return self._table[ls + 1 + (k - n) % (n - 1 - ls)].tolist()
         return self._rest
 
     def index(self, k: int) -> int:
         """The row that ``row(k)`` returns (len(rows) - 1 past the end of a single traversal)."""
-        n = len(self._rows)
+        n = self._n
         if k < n:
             return k
         if self.repeat:

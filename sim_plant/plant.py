@@ -2,11 +2,14 @@
 
 Integration: classical 4th-order Runge-Kutta with the drive torque held constant
 over each control period (zero-order hold, as a drive applies a target torque
-until the next one), ``substeps`` RK4 steps per period (default 2: 500 us at
-1 kHz). The Coulomb term switches sign with the velocity inside a step; RK4 then
-loses its order for that one step, which is the honest cost of a discontinuous
-friction model and stays far below encoder resolution (tests check the energy
-and the convergence in the step).
+until the next one), ``substeps`` RK4 steps per period (default 1: h = 1 ms at
+1 kHz; the closed loop's fastest mode is ~30 rad/s, so h * omega = 0.03 and the
+global error over 0.5 s of smooth motion is below 1e-10 rad, tested against 256
+substeps). The Coulomb term switches sign with the velocity: a period in which a
+joint velocity changes sign is integrated again in ``switch_substeps`` (8) steps, so
+the switch is resolved to 1/8 of a period; RK4 is first order across the switch
+itself, which is the honest cost of a discontinuous friction model (a test shows
+it still converges with the step).
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ class PlantSpec:
     coulomb_scale: tuple[float, float] = spec((1.0, 1.0), min=0.0, doc="joints 2, 3")
     payload_kg: float | None = spec(None, min=0.0)
     torque_limit_nm: tuple[float, float] = spec((90.0, 90.0), gt=0.0, doc="drive limits, Eq. 7")
-    substeps: int = spec(2, min=1, max=1000, doc="RK4 steps per control period")
+    substeps: int = spec(1, min=1, max=1000, doc="RK4 steps per control period")
+    switch_substeps: int = spec(8, min=1, max=1000, doc="RK4 steps for a period in which a velocity changes sign")
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,25 +101,18 @@ class Plant:
         tau2 = min(max(float(tau_cmd_nm[0]), -lim2), lim2)
         tau3 = min(max(float(tau_cmd_nm[1]), -lim3), lim3)
         self.torque_applied = (tau2, tau3)
-        h = self.period_s / self.spec.substeps
         q2, q3 = self.q
         v2, v3 = self.qd
         t = self.t_s
-        acc = self._accel
-        for _ in range(self.spec.substeps):
-            a1 = acc(t, q2, q3, v2, v3, tau2, tau3)
-            hh = 0.5 * h
-            a2 = acc(t + hh, q2 + hh * v2, q3 + hh * v3, v2 + hh * a1[0], v3 + hh * a1[1], tau2, tau3)
-            w2, w3 = v2 + hh * a2[0], v3 + hh * a2[1]
-            a3 = acc(t + hh, q2 + hh * (v2 + hh * a1[0]), q3 + hh * (v3 + hh * a1[1]),
-                     v2 + hh * a2[0], v3 + hh * a2[1], tau2, tau3)
-            u2, u3 = v2 + h * a3[0], v3 + h * a3[1]
-            a4 = acc(t + h, q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3)
-            q2 += h / 6.0 * (v2 + 2.0 * (v2 + hh * a1[0]) + 2.0 * w2 + u2)
-            q3 += h / 6.0 * (v3 + 2.0 * (v3 + hh * a1[1]) + 2.0 * w3 + u3)
-            v2 += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
-            v3 += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
-            t += h
+        n = self.spec.substeps
+        x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / n, n)
+        # A velocity that changes sign inside the period switches the Coulomb term there:
+        # redo the period in finer steps so the switch is resolved (RK4 is first order across it).
+        if (x[2] > 0.0) != (v2 > 0.0) or (x[3] > 0.0) != (v3 > 0.0):
+            m = self.spec.switch_substeps
+            x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / m, m)
+        q2, q3, v2, v3 = x
+        t += self.period_s
         if not all(math.isfinite(x) for x in (q2, q3, v2, v3)):
             raise FloatingPointError(f"plant state diverged at t = {t:.4f} s")
         self.q = [q2, q3]
@@ -123,6 +120,24 @@ class Plant:
         self.t_s = t
 
     # -- sensing --------------------------------------------------------------------------
+    def _rk4(self, t, q2, q3, v2, v3, tau2, tau3, h, n):
+        """n classical RK4 steps of size h under constant torque; returns (q2, q3, v2, v3)."""
+        acc = self._accel
+        hh = 0.5 * h
+        for _ in range(n):
+            a1 = acc(t, q2, q3, v2, v3, tau2, tau3)
+            a2 = acc(t + hh, q2 + hh * v2, q3 + hh * v3, v2 + hh * a1[0], v3 + hh * a1[1], tau2, tau3)
+            w2, w3 = v2 + hh * a2[0], v3 + hh * a2[1]
+            a3 = acc(t + hh, q2 + hh * (v2 + hh * a1[0]), q3 + hh * (v3 + hh * a1[1]), w2, w3, tau2, tau3)
+            u2, u3 = v2 + h * a3[0], v3 + h * a3[1]
+            a4 = acc(t + h, q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3)
+            q2 += h / 6.0 * (v2 + 2.0 * (v2 + hh * a1[0]) + 2.0 * w2 + u2)
+            q3 += h / 6.0 * (v3 + 2.0 * (v3 + hh * a1[1]) + 2.0 * w3 + u3)
+            v2 += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
+            v3 += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
+            t += h
+        return q2, q3, v2, v3
+
     def sample(self) -> PlantSample:
         e2, e3 = self.encoders
         c2, c3 = e2.counts(self.q[0]), e3.counts(self.q[1])

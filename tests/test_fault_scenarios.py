@@ -35,7 +35,12 @@ def test_paper_fault_is_detected_and_accommodated(cfg, paper):
     r = _report(cfg, paper)
     assert r["detected"] and r["false_alarms"] == 0
     assert r["detection_delay_s"] < 0.050
+    # Reconfigured within a supervisor period of the detection: the error has no time to grow
+    # (without accommodation this fault takes the error out of the tolerance only ~0.5 s later,
+    # so the accommodation delay alone could not tell a fast reaction from a slow one).
+    assert r["reconfiguration_time_s"] - r["fault_time_s"] < r["detection_delay_s"] + 0.011
     assert r["accommodation_delay_s"] is not None and r["accommodation_delay_s"] < 0.34
+    assert r["supervisor_phase"] == "accommodated"
     tol = r["tolerance_rad"]
     assert all(e <= t for e, t in zip(r["error_by_phase_rad"]["post_accommodation"], tol))
     assert r["hypothesis_order"][0] == "dynamics"
@@ -48,6 +53,7 @@ def test_other_link3_mass_faults_are_detected(cfg, paper, scale, profile):
     sc = dataclasses.replace(paper, faults=(fault,), name=f"mass-{scale}-{profile.value}")
     r = _report(cfg, sc)
     assert r["detected"] and r["false_alarms"] == 0, r
+    assert r["detection_delay_s"] < 0.3, r["detection_delay_s"]
 
 
 @pytest.mark.slow
@@ -65,10 +71,10 @@ def test_fuzzy_order_is_the_faster_and_the_wrong_one_still_recovers(cfg, scenari
     auto, forced_wrong = _report(cfg, sc, priority="auto"), _report(cfg, sc, priority=wrong)
     assert auto["hypothesis_order"][0] == right
     assert forced_wrong["hypothesis_order"][0] == wrong
+    # Back inside the tolerance for at least a work cycle before the run ends (None otherwise).
     assert auto["accommodation_delay_s"] is not None and forced_wrong["accommodation_delay_s"] is not None
     assert auto["accommodation_delay_s"] < forced_wrong["accommodation_delay_s"]
+    assert auto["supervisor_phase"] == forced_wrong["supervisor_phase"] == "accommodated"
     assert [a["hypothesis"] for a in forced_wrong["remedies_applied"]] == [wrong, right]
-    # Replanning is off the control thread: no cycle's control work waited for it.
     for r in (auto, forced_wrong):
-        if r.get("replanning"):
-            assert all(p["ok"] for p in r["replanning"])
+        assert all(p["ok"] for p in r.get("replanning", []))

@@ -25,7 +25,7 @@ def test_lockstep_swap_happens_exactly_after_the_latency():
     rp.request(100, (0.1, 0.1), (0.5, 0.5), (60.0, 90.0), _loop())
     assert all(rp.poll(k) is None for k in range(100, 150))
     t0 = time.perf_counter()
-    traj = rp.poll(150)                       # waits for the worker: the plan lands here, always
+    traj = rp.poll(150).trajectory            # waits for the worker: the plan lands here, always
     assert time.perf_counter() - t0 > 0.1
     assert traj.metadata["from_cycle"] == 100 and traj.metadata["limit"] == (60.0, 90.0)
     assert rp.results[0].planning_time_s >= 0.3
@@ -42,7 +42,8 @@ def test_wall_clock_poll_never_waits_and_the_plan_arrives_from_another_process()
         deadline = time.monotonic() + 20
         while traj is None and time.monotonic() < deadline:
             t0 = time.perf_counter()
-            traj = rp.poll(k)
+            res = rp.poll(k)
+            traj = res.trajectory if res is not None else None
             waits.append(time.perf_counter() - t0)
             k += 1
             time.sleep(0.001)
@@ -52,3 +53,13 @@ def test_wall_clock_poll_never_waits_and_the_plan_arrives_from_another_process()
         assert rp.results[0].trajectory is traj
     finally:
         rp.close()
+
+
+def test_a_failed_plan_is_reported_not_lost():
+    def failing(req):
+        raise RuntimeError("no trajectory within the limits")
+    rp = ThreadedReplanner(failing, lockstep=True, latency_cycles=3, period_s=1e-3).start()
+    rp.request(10, (0.1, 0.1), (0.5, 0.5), (60.0, 90.0), _loop())
+    res = rp.poll(13)
+    assert res.trajectory is None and "no trajectory within the limits" in res.error
+    assert rp.poll(14) is None

@@ -4,7 +4,7 @@ import pytest
 
 from rtcore.fuzzy import FaultTree, FuzzyProbability
 from rtcore.supervisor import (Decision, EvidenceSpec, Hypothesis, Phase, Priority, Signal, Supervisor,
-                               SupervisorConfig, build_tree)
+                               SupervisorConfig, build_tree, evidence_update)
 
 DT = 1e-3
 PAPER_TREE = {
@@ -42,13 +42,37 @@ def test_dynamics_evidence_tries_reconfiguration_first():
     assert sup.order == (Hypothesis.DYNAMICS, Hypothesis.SATURATION)
     remedies = [r for _, r in out if r is not None]
     assert remedies[0].hypothesis is Hypothesis.DYNAMICS
-    # The ranking is the fault tree's own (Eqs. 37-39) on the evidence-raised sets:
-    # s3 = (2.5 - 1) / (3 - 1) = 0.75, X1 and X2 at their priors.
+    # The ranking is the fault tree's own (Eqs. 37-39) on the evidence-updated sets:
+    # X3 raised by s = (2.5 - 1) / (3 - 1) = 0.75; X1 scaled by its ratio 0.5; X2 not seen: 0.
+    p1 = [0.15, 0.20, 0.25, 0.30]
     p3 = [0.012, 0.014, 0.016, 0.018]
-    raised = FuzzyProbability(*(c + 0.75 * (1 - c) for c in p3))
-    ref = build_tree(PAPER_TREE).with_events({"X3": raised}).importance()
+    updated = {"X1": FuzzyProbability(*(0.5 * c for c in p1)), "X2": FuzzyProbability(0, 0, 0, 0),
+               "X3": FuzzyProbability(*(c + 0.75 * (1 - c) for c in p3))}
+    ref = build_tree(PAPER_TREE).with_events(updated).importance()
     assert ev[0].importance == pytest.approx(ref)
     assert ev[0].ranking[0] == ["X3"]
+
+
+def test_an_alarm_just_at_the_threshold_still_means_dynamics_when_nothing_saturates():
+    # The priors rank X1 = X2 above X3; evidence that there is no saturation must win.
+    for resid in (0.8, 1.0, 1.002):
+        sup = _sup()
+        _feed(sup, 50, track=0.5, resid=resid, alarm=True)
+        assert sup.order[0] is Hypothesis.DYNAMICS, resid
+
+
+def test_evidence_update_is_monotone_and_stays_a_trapezoid():
+    prior = FuzzyProbability(0.05, 0.06, 0.07, 0.10)
+    last = None
+    for ratio in (0.0, 0.3, 0.99, 1.0, 1.5, 2.9, 3.0, 10.0):
+        p = evidence_update(prior, ratio, 3.0)
+        assert 0.0 <= p.qL <= p.pL <= p.pR <= p.qR <= 1.0
+        if last is not None:
+            assert all(a <= b for a, b in zip(last.corners, p.corners))
+        last = p
+    assert evidence_update(prior, 0.0, 3.0).corners == (0.0, 0.0, 0.0, 0.0)
+    assert evidence_update(prior, 1.0, 3.0) == prior
+    assert evidence_update(prior, 3.0, 3.0).corners == (1.0, 1.0, 1.0, 1.0)
 
 
 def test_saturation_evidence_tries_replanning_with_the_delivered_torque():
@@ -130,3 +154,13 @@ def test_config_must_name_tree_events():
         Supervisor(SupervisorConfig(hypotheses={"X9": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION}),
                    build_tree(PAPER_TREE), DT, (90, 90))
     assert isinstance(build_tree(PAPER_TREE), FaultTree)
+
+
+def test_a_remedy_that_cannot_be_carried_out_switches_at_once():
+    sup = _sup()
+    _feed(sup, 20, track=1.4, sat=0b01, tau=(45.0, 5.0))            # saturation first
+    assert sup.phase is Phase.TRYING_FIRST and sup.order[0] is Hypothesis.SATURATION
+    rem = sup.remedy_failed(0.05, "replanning failed: static torque beyond a limit")
+    assert rem.hypothesis is Hypothesis.DYNAMICS and sup.phase is Phase.TRYING_SECOND
+    assert sup.events[-2].decision is Decision.SWITCH and "static torque" in sup.events[-2].reason
+    assert sup.remedy_failed(0.06, "again") is None and sup.phase is Phase.FAILED

@@ -246,8 +246,8 @@ def print_info(r: dict) -> None:
         print(f"    after seq {g[0]}: {g[1]} missing")
     for f in r.get("faults", []):
         print(f"  fault {f['kind']} at t = {f['time_s']:g} s: detected {_fmt(f['detected_t_s'], '.3f')} s "
-              f"(delay {_fmt(f['detection_delay_s'], '.3f')} s), accommodated "
-              f"{_fmt(f['accommodated_t_s'], '.3f')} s (delay {_fmt(f['accommodation_delay_s'], '.3f')} s)")
+              f"(delay {_fmt(f['detection_delay_s'], '.3f')} s), first remedy "
+              f"{_fmt(f['remedy_t_s'], '.3f')} s (delay {_fmt(f['remedy_delay_s'], '.3f')} s)")
     fa = r.get("first_alarm")
     print(f"  alarms: {r['alarm_onsets']} onset(s)" + (f", first at t = {fa['t_s']:.3f} s (mask {fa['mask']})"
                                                        if fa else ""))

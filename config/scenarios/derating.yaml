@@ -5,7 +5,7 @@ description: >
   drive limit in the plant, unknown to the controller), which makes the planned
   trajectory infeasible. The right remedy is replanning within the torque that is
   really available.
-duration_s: 6.0
+duration_s: 7.0
 seed: 1
 reference: planned
 path:

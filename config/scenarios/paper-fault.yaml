@@ -5,7 +5,7 @@ description: >
   t = 4 s the mass of link 3 rises by 10 % (plant only: the controller's model does not
   know). The healthy robot already differs from the model (5 % friction on joint 2, 3 %
   heavier forearm) and the encoders quantise with a little count noise.
-duration_s: 6.0
+duration_s: 7.0
 seed: 1
 reference: planned
 path:
