@@ -36,7 +36,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-from rtcore.fuzzy import FaultTree, FuzzyProbability, probability
+from rtcore.fuzzy import EventRef, FaultTree, FuzzyProbability, Gate, GateKind, Not
 from rtcore.schema import ConfigError, spec
 
 
@@ -144,7 +144,7 @@ class Supervisor:
             for ev in getattr(cfg, section):
                 if ev not in names:
                     raise ConfigError(None, f"supervisor.{section}.{ev}", f"no event {ev!r} in the fault tree")
-        self._top = tree.expr
+        self._top = crisp_predicate(tree.expr)
         self._n_window = max(1, round(cfg.evidence_window_s / period_s))
         # Constant-memory evidence: ring buffers over the evidence window.
         n = self._n_window
@@ -180,19 +180,20 @@ class Supervisor:
             self._inside_since = None
 
     # -- at the supervisor's rate ------------------------------------------------------------
-    def _flags(self) -> dict[str, float]:
-        """Crisp truth (0/1) of each event on the recent evidence."""
+    def _flags(self) -> dict[str, bool]:
+        """Crisp truth of each event on the recent evidence."""
         c = self.cfg
         ratios = self._ratios()
         truth = {Signal.TRACKING_ERROR: ratios[Signal.TRACKING_ERROR] >= c.tracking_trigger,
                  Signal.SATURATION: ratios[Signal.SATURATION] >= 1.0,
                  Signal.RESIDUAL: self._alarm}
-        flags = dict.fromkeys(self.tree.names, 0.0)     # an event with no evidence is not observed
-        flags.update({ev: float(truth[es.signal]) for ev, es in c.evidence.items()})
+        flags = dict.fromkeys(self.tree.names, False)   # an event with no evidence is not observed
+        for ev, es in c.evidence.items():
+            flags[ev] = truth[es.signal]
         return flags
 
     def _ratios(self) -> dict[Signal, float]:
-        sat_fraction = sum(1 for m in self._sat if m) / self._n_window
+        sat_fraction = (self._n_window - self._sat.count(0)) / self._n_window
         return {Signal.TRACKING_ERROR: max(self._track),
                 Signal.SATURATION: sat_fraction / self.cfg.saturation_trigger,
                 Signal.RESIDUAL: max(self._resid)}
@@ -245,7 +246,7 @@ class Supervisor:
         remedy = None
         if self.phase is Phase.MONITORING:
             flags = self._flags()
-            if probability(self._top, flags) >= 0.5:
+            if self._top(flags):
                 order, importance, ranking = self._rank()
                 if self.priority is Priority.DYNAMICS:
                     order = (Hypothesis.DYNAMICS, Hypothesis.SATURATION)
@@ -306,6 +307,21 @@ class Supervisor:
             new.append(self._emit(t_s, Decision.APPLY_REPLANNING, h,
                                   f"replanning within the torque delivered: ({lim}) N m"))
         return r
+
+
+def crisp_predicate(expr):
+    """The fault tree's top expression as a function of a mapping event -> bool (the
+    accommodation signal evaluated on crisp evidence; compiled once, cheap per call)."""
+    if isinstance(expr, EventRef):
+        name = expr.name
+        return lambda v: v[name]
+    if isinstance(expr, Not):
+        inner = crisp_predicate(expr.operand)
+        return lambda v: not inner(v)
+    parts = tuple(crisp_predicate(e) for e in expr.operands)
+    if expr.kind is GateKind.AND:
+        return lambda v: all(p(v) for p in parts)
+    return lambda v: any(p(v) for p in parts)
 
 
 def evidence_update(prior: FuzzyProbability, ratio: float, full_at: float) -> FuzzyProbability:
