@@ -82,6 +82,8 @@ def add_parser(sub) -> None:
                    help="cycles of position hold before disabling on a stop (default: bus.stop_hold_cycles)")
     p.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                    help="seconds between status lines (0: none; default 1)")
+    p.add_argument("--log", metavar="FILE.mcap",
+                   help="record every cycle and every CAN frame to this MCAP log (writer in its own process)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
     p.set_defaults(func=run)
 
@@ -248,6 +250,17 @@ def run(args) -> int:
     loop.sink = monitor
     executive = loop.make_executive(WallClock(cfg.timing.spin_us), on_warning=log)
     stop.executive = executive
+    recorder = None
+    if args.log:
+        from drivers.mcap_log import RecorderError, start_run_log
+
+        try:
+            recorder = start_run_log(args.log, cfg, scenario, loop, backend="can")
+        except RecorderError as exc:
+            log(f"error: {exc}; exit {EXIT_USAGE}")
+            return EXIT_USAGE
+        hal.frame_sink = recorder      # raw frames on /rtcore/can
+        log(f"recording to {args.log}")
 
     def on_signal(signum, frame):
         name = signal.Signals(signum).name
@@ -283,7 +296,13 @@ def run(args) -> int:
                 f"SIGINT/SIGTERM stops (hold {cfg.bus.stop_hold_cycles} cycles, then disable)")
             result = executive.run()
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
+            if recorder is not None:
+                recorder.close_run(loop, result)
+                recorder = None
+                report["log"] = args.log
     finally:
+        if recorder is not None:
+            recorder.close_run(loop, None)
         for s, h in previous.items():
             signal.signal(s, h)
     if args.json:

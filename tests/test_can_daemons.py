@@ -516,3 +516,25 @@ def test_rtcore_run_refuses_an_arm_away_from_the_path_start(tmp_path, channel, c
     assert "start-up failed: the arm is at (0.0500, 0.0000) rad, the path starts at (0.0000, 0.0000)" in err
     assert [d.state for d in plant.drives.nodes] == [S.READY_TO_SWITCH_ON] * 2
     assert plant.plant.t_s == 0.0  # never released from the brakes
+
+
+def test_rtcore_run_log_records_every_cycle_and_the_bus(tmp_path, channel, capsys):
+    from mcap.reader import make_reader
+
+    cfg = _daemon_config(tmp_path)
+    log_path = tmp_path / "run.mcap"
+    plant = PlantThread(cfg, channel)
+    try:
+        code = _run_daemon(cfg, channel, "--duration", "0.5", "--hold-cycles", "10", "--log", str(log_path))
+    finally:
+        plant.stop()
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert code == 0 and report["log"] == str(log_path), out.err
+    counts = {}
+    with open(log_path, "rb") as fh:
+        for _, channel_, _ in make_reader(fh).iter_messages():
+            counts[channel_.topic] = counts.get(channel_.topic, 0) + 1
+    assert counts["/rtcore/cycle"] == report["cycles"] == 50 + 10
+    # Every cycle: SYNC and two RPDOs out, two TPDOs in, at the least.
+    assert counts["/rtcore/can"] >= 5 * report["cycles"]
