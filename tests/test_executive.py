@@ -350,3 +350,22 @@ def test_bad_tasks_and_policies_are_rejected():
         Executive([t, t], P, FakeClock(), OverrunPolicy(600.0))
     with pytest.raises(ValueError, match="period"):
         Executive([t], 0, FakeClock(), OverrunPolicy(600.0))
+
+
+def test_lockstep_never_skips_optional_tasks_on_cpu_time():
+    # A cycle budget below any real CPU time: on a wall clock this would skip every time, but
+    # under a lockstep clock the run must not depend on the machine's speed.
+    ex, s, _ = make(lambda s: [s.task("read", 0), s.task("supervise", 0, optional=True)],
+                    cycle_budget_us=0.001, clock=SimClock())
+    ex.run(max_cycles=20)
+    assert s.cycles_of("supervise") == list(range(20))
+    assert ex.stats.tasks["supervise"].skipped == 0
+
+
+def test_a_task_that_did_not_run_shows_zero_time_in_that_cycle():
+    seen = {}
+    ex, _s, _ = make(lambda s: [
+        s.task("plan", 40 * US, every=2),
+        s.task("record", 0, action=lambda k, ex: seen.__setitem__(k, ex.task_time_ns("plan")))])
+    ex.run(max_cycles=4)
+    assert seen == {0: 40 * US, 1: 0, 2: 40 * US, 3: 0}
