@@ -9,7 +9,8 @@ order, times each one, and applies the overrun policy:
   suppressed, and not even formatted);
 - an optional task is skipped when, at its turn, the time since the release (wake-up
   latency included) already exceeds ``cycle_budget_us``; it is counted per task and in
-  the cycle's skipped mask;
+  the cycle's skipped mask (never under a lockstep clock, where the result must not depend
+  on the machine's speed);
 - a cycle that ends after its deadline (release + period) is a deadline miss; the
   next cycle then runs at once, late, unless its release too has passed by a whole
   period or more: such periods are skipped (counted in ``skipped_periods``, never run
