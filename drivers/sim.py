@@ -3,6 +3,10 @@
 Same sampling semantics as the CAN drives: a read at cycle k first lets the
 physics run one period under the torque written at cycle k-1 (zero-order hold),
 then samples the encoders, as a drive does on SYNC.
+
+Under a wall clock (``clock`` given) the physics runs as many periods as have really
+passed since the last read, so a missed deadline is time the arm moved on under the
+last torque, as a real arm does, not a pause of the world.
 """
 
 from __future__ import annotations
@@ -15,9 +19,12 @@ from sim_plant.plant import Plant
 class SimJointIO(JointIO):
     name = "sim"
 
-    def __init__(self, plant: Plant, torque_limit_nm):
+    def __init__(self, plant: Plant, torque_limit_nm, clock=None):
         super().__init__(torque_limit_nm)
         self.plant = plant
+        self.clock = clock if clock is not None and not clock.is_lockstep else None
+        self._period_ns = round(plant.period_s * 1e9)
+        self._last_read_ns: int | None = None
         self._pending: tuple[float, float] | None = None
         self._enabled = False
         self._seq = 0
@@ -28,8 +35,15 @@ class SimJointIO(JointIO):
 
     def _read(self) -> Measurement:
         plant = self.plant
+        periods = 1
+        if self.clock is not None:
+            now = self.clock.now_ns()
+            if self._last_read_ns is not None:
+                periods = max(1, round((now - self._last_read_ns) / self._period_ns))
+            self._last_read_ns = now
         if self._pending is not None:
-            plant.step(self._pending)
+            for _ in range(periods):
+                plant.step(self._pending)
             self._pending = None
         s = plant.sample()
         self._seq += 1

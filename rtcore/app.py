@@ -232,13 +232,13 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     q0 = (traj.q[0, 0], traj.q[0, 1])
     plant = build_plant(cfg, scenario, model, q0=q0)
     limits = cfg.control.torque_limit_nm
+    clock = clock if clock is not None else SimClock()
     if backend == "sim":
-        hal = create_backend("sim", plant=plant, torque_limit_nm=limits)
+        hal = create_backend("sim", plant=plant, torque_limit_nm=limits, clock=clock)
     else:
         hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
     duration = duration_s if duration_s is not None else scenario.duration_s
     cycles = int(round(duration * cfg.timing.rate_hz))
-    clock = clock if clock is not None else SimClock()
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
     loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
                        accommodation=accommodation, supervisor=supervisor, replanner=replanner)

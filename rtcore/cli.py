@@ -41,6 +41,9 @@ def _add_sim(sub) -> None:
     p.add_argument("--priority", choices=("auto", "dynamics", "saturation"),
                    help="which remedy the supervisor tries first: auto (the fuzzy fault tree, "
                         "the config's default), or a forced order")
+    p.add_argument("--wall-clock", action="store_true",
+                   help="pace the loop at its real rate (WallClock) instead of lockstep: replanning then "
+                        "runs in a forked process and is swapped in when ready, as on the robot")
     p.add_argument("--no-accommodation", action="store_true",
                    help="detect faults but never reconfigure (to see what the fault does)")
     p.add_argument("--log", metavar="FILE.mcap",
@@ -81,6 +84,12 @@ def sim_report(run) -> dict:
         out["false_alarms"] = int(run.loop.alarm_time_s is not None)
     out["accommodation"] = run.loop.accommodation
     sup = run.loop.supervisor
+    if run.loop.replanned_at_s is not None:
+        # What the cycle that swapped the new trajectory in cost (the estimate task swaps it).
+        k = int(round(run.loop.replanned_at_s * cfg.timing.rate_hz))
+        if 0 <= k < len(rows):
+            out["swap_cycle_task_us"] = {n: float(rows[k, layout.index[f"{n}_us"]])
+                                         for n in run.loop.TASK_ORDER}
     if sup is not None:
         out["priority"] = sup.priority.value
         out["hypothesis_order"] = [h.value for h in sup.order] if sup.order else None
@@ -145,9 +154,14 @@ def _cmd_sim(args) -> int:
         kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
+    clock = None
+    if args.wall_clock:
+        from rtcore.clock import WallClock
+
+        clock = WallClock(cfg.timing.spin_us)
     run = _run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
                       kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
-                      backend=args.backend)
+                      backend=args.backend, clock=clock)
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)

@@ -109,8 +109,11 @@ class ThreadedReplanner:
         return result
 
 
-def _serve(plan, conn) -> None:
+def _serve(plan, conn, parent_end) -> None:
     """The replanning process: one request in, one result out, until the pipe closes."""
+    # The fork inherited the parent's end too: close it, or the parent closing its own
+    # copy would never reach this process as end-of-file.
+    parent_end.close()
     while True:
         try:
             req = conn.recv()
@@ -141,7 +144,8 @@ class ProcessReplanner:
 
         ctx = mp.get_context("fork")      # the child inherits the plan closure, no pickling of it
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(self.plan, child), name="rtcore-replan", daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(self.plan, child, self._conn), name="rtcore-replan",
+                                 daemon=True)
         self._proc.start()
         child.close()
         return self
