@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import abc
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from rtcore.records import Command, DriveStatus, Measurement  # noqa: F401  (the HAL's data types)
 
@@ -59,7 +59,7 @@ class JointIO(abc.ABC):
             command = Command((0.0, 0.0), enable=command.enable)
         self._write(command)
 
-    def __enter__(self) -> "JointIO":
+    def __enter__(self) -> JointIO:
         self.start()
         return self
 

@@ -54,8 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rtcore.schema import spec
 from rtcore.records import Mode, RecordLayout
+from rtcore.schema import spec
 from rtcore.timing import Histogram
 
 TOPIC_CYCLE = "/rtcore/cycle"
@@ -79,8 +79,7 @@ LOG_CHANNEL_DOCS = f"""\
   {TOPIC_EVENTS:<16} json (rtcore.Event): run start/end, safe stops, alarms, mode changes, decisions, drops
   {TOPIC_CAN:<16} json (rtcore.CanFrame): raw CAN frames, rx and tx (only when on a bus)
   {TOPIC_TIMING:<16} json (rtcore.Timing): per-window wake-up latency, task-time percentiles, overruns
-  metadata: {", ".join(("rtcore.software", "rtcore.config", "rtcore.scenario", "rtcore.layout", "rtcore.run",
-                        "rtcore.summary"))}"""
+  metadata: {"rtcore.software, rtcore.config, rtcore.scenario, rtcore.layout, rtcore.run, rtcore.summary"}"""
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # Column names that hold integers (counts, masks, enums); every other column is a float.
@@ -914,7 +913,7 @@ class LogWriter:
         win = self._window
         interval = self.log.timing_interval_s
         for r in rows.tolist():
-            vals = [None if v != v else (int(v) if is_int else v) for v, is_int in zip(r, int_cols)]
+            vals = [None if v != v else (int(v) if is_int else v) for v, is_int in zip(r, int_cols)]  # noqa: PLR0124  NaN test on floats, fast
             stamp = int(r[i_stamp]) if r[i_stamp] == r[i_stamp] else self._last_stamp
             self._last_stamp = stamp
             seq = int(r[i_seq])

@@ -238,7 +238,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     else:
         hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
     duration = duration_s if duration_s is not None else scenario.duration_s
-    cycles = int(round(duration * cfg.timing.rate_hz))
+    cycles = round(duration * cfg.timing.rate_hz)
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
     loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
                        accommodation=accommodation, supervisor=supervisor, replanner=replanner)

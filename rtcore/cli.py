@@ -63,7 +63,7 @@ def sim_report(run) -> dict:
     out = {
         "scenario": run.scenario.name,
         "rate_hz": cfg.timing.rate_hz,
-        "cycles": int(len(rows)),
+        "cycles": len(rows),
         "duration_s": len(rows) / cfg.timing.rate_hz,
         "stop_reason": run.result.reason.value,
         "stop_detail": run.result.detail,
@@ -86,7 +86,7 @@ def sim_report(run) -> dict:
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
         # What the cycle that swapped the new trajectory in cost (the estimate task swaps it).
-        k = int(round(run.loop.replanned_at_s * cfg.timing.rate_hz))
+        k = round(run.loop.replanned_at_s * cfg.timing.rate_hz)
         if 0 <= k < len(rows):
             out["swap_cycle_task_us"] = {n: float(rows[k, layout.index[f"{n}_us"]])
                                          for n in run.loop.TASK_ORDER}

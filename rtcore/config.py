@@ -10,6 +10,10 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+# -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
+from rtcore.estimator import EstimatorConfig
+from rtcore.filters import KalmanTuning
+from rtcore.planner import PlannerConfig
 from rtcore.schema import (  # noqa: F401  (re-exported)
     CONFIG_DIR,
     ConfigError,
@@ -19,13 +23,7 @@ from rtcore.schema import (  # noqa: F401  (re-exported)
     spec,
     to_plain,
 )
-
-# -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
-
-from rtcore.estimator import EstimatorConfig  # noqa: E402  (section types live beside their code)
-from rtcore.filters import KalmanTuning  # noqa: E402
-from rtcore.planner import PlannerConfig  # noqa: E402
-from rtcore.supervisor import SupervisorConfig, build_tree  # noqa: E402
+from rtcore.supervisor import SupervisorConfig, build_tree
 
 
 @dataclasses.dataclass(frozen=True)

@@ -256,7 +256,7 @@ class ControlLoop:
         self.mode = Mode.SAFE_STOP
         try:
             self.hal.write(Command(_ZERO2, enable=False))
-        except Exception:  # the bus may be the reason we are stopping; nothing more to do here
+        except Exception:  # noqa: BLE001, S110  the bus may be why we stop; nothing more to do
             pass
 
     def make_executive(self, clock, on_warning=None) -> Executive:

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from rtcore.trajectory import Trajectory
 
@@ -80,10 +80,10 @@ class ThreadedReplanner:
         try:
             traj = self.plan(req)
             self._result = ReplanResult(traj, time.perf_counter() - t0)
-        except Exception as exc:  # reported through poll(); the loop keeps its trajectory
+        except Exception as exc:  # noqa: BLE001  reported through poll(); the loop keeps its trajectory
             self._result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
 
-    def start(self) -> "ThreadedReplanner":
+    def start(self) -> ThreadedReplanner:
         return self
 
     def close(self) -> None:
@@ -122,7 +122,7 @@ def _serve(plan, conn, parent_end) -> None:
         t0 = time.perf_counter()
         try:
             result = ReplanResult(plan(req), time.perf_counter() - t0)
-        except Exception as exc:  # travels back; the loop keeps its trajectory
+        except Exception as exc:  # noqa: BLE001  travels back; the loop keeps its trajectory
             result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
         conn.send(result)
 
@@ -139,7 +139,7 @@ class ProcessReplanner:
         self._busy = False
         self._proc = self._conn = None
 
-    def start(self) -> "ProcessReplanner":
+    def start(self) -> ProcessReplanner:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork")      # the child inherits the plan closure, no pickling of it

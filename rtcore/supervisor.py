@@ -36,7 +36,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-from rtcore.fuzzy import EventRef, FaultTree, FuzzyProbability, Gate, GateKind, Not
+from rtcore.fuzzy import EventRef, FaultTree, FuzzyProbability, GateKind, Not
 from rtcore.schema import ConfigError, spec
 
 

@@ -41,7 +41,7 @@ class Summary:
 class Histogram:
     """Running statistics of a duration in microseconds; add() is O(1), no allocation."""
 
-    __slots__ = ("counts", "n", "total", "lo", "hi")
+    __slots__ = ("counts", "hi", "lo", "n", "total")
 
     def __init__(self):
         self.counts = [0] * _NBINS
@@ -53,10 +53,8 @@ class Histogram:
     def add(self, us: float) -> None:
         self.n += 1
         self.total += us
-        if us < self.lo:
-            self.lo = us
-        if us > self.hi:
-            self.hi = us
+        self.lo = min(self.lo, us)
+        self.hi = max(self.hi, us)
         if us <= _MIN_US:
             i = 0
         else:
@@ -65,7 +63,7 @@ class Histogram:
                 i = _NBINS - 1
         self.counts[i] += 1
 
-    def merge(self, other: "Histogram") -> None:
+    def merge(self, other: Histogram) -> None:
         for i, c in enumerate(other.counts):
             self.counts[i] += c
         self.n += other.n

@@ -124,7 +124,7 @@ class Trajectory:
         q, qd, qdd = (np.ascontiguousarray(a, float) for a in (q, qd, qdd))
         if not (q.shape == qd.shape == qdd.shape and q.ndim == 2 and q.shape[1] == 2 and len(q) >= 2):
             raise ValueError("q, qd, qdd must all have shape (N >= 2, 2)")
-        n_dwell = int(round(dwell_s * rate_hz))
+        n_dwell = round(dwell_s * rate_hz)
         if s is not None:
             s = np.asarray(s, float)
             if s.shape != (len(q),):
@@ -194,7 +194,7 @@ class Trajectory:
         return int(np.argmin((dq ** 2).sum(axis=1) + (dv ** 2).sum(axis=1)))
 
     @classmethod
-    def then_repeat(cls, prefix: "Trajectory", cycle: "Trajectory") -> "Trajectory":
+    def then_repeat(cls, prefix: Trajectory, cycle: Trajectory) -> Trajectory:
         """``prefix`` once, then ``cycle`` as a work cycle (the prefix must end where it starts)."""
         if abs(prefix.rate_hz - cycle.rate_hz) > 1e-9:
             raise ValueError("both parts must have the same rate")
@@ -211,16 +211,16 @@ class Trajectory:
         return np.array([self.row(k) for k in range(cycles)])
 
     @classmethod
-    def from_timing(cls, path: Path, rate_hz: float, s, sd, sdd, **kw) -> "Trajectory":
+    def from_timing(cls, path: Path, rate_hz: float, s, sd, sdd, **kw) -> Trajectory:
         """From a timing s(t) sampled at the control rate (arrays of shape (N,))."""
         s, sd, sdd = (np.asarray(a, float) for a in (s, sd, sdd))
         fs, fd, fdd = path.eval(s), path.d(s), path.dd(s)
         return cls(rate_hz, fs, fd * sd[:, None], fdd * (sd ** 2)[:, None] + fd * sdd[:, None], s=s, **kw)
 
     @classmethod
-    def nominal(cls, path: Path, rate_hz: float, period_s: float, **kw) -> "Trajectory":
+    def nominal(cls, path: Path, rate_hz: float, period_s: float, **kw) -> Trajectory:
         """The trial timing s = t / T (the paper's 10 s traversal)."""
-        n = int(round(period_s * rate_hz)) + 1
+        n = round(period_s * rate_hz) + 1
         t = np.arange(n) / rate_hz
         return cls.from_timing(path, rate_hz, t / period_s, np.full(n, 1.0 / period_s), np.zeros(n), **kw)
 
@@ -235,7 +235,7 @@ class Trajectory:
             np.savetxt(fh, data, delimiter=",", fmt="%.17g")
 
     @classmethod
-    def load(cls, path: str | FsPath) -> "Trajectory":
+    def load(cls, path: str | FsPath) -> Trajectory:
         path = FsPath(path)
         try:
             with open(path) as fh:

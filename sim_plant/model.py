@@ -92,7 +92,7 @@ class RobotParams:
             )
 
     def scaled(self, *, mass_scale=(1.0, 1.0), viscous_scale=(1.0, 1.0),
-               coulomb_scale=(1.0, 1.0), payload_kg: float | None = None) -> "RobotParams":
+               coulomb_scale=(1.0, 1.0), payload_kg: float | None = None) -> RobotParams:
         """A perturbed copy: per-link mass scale (mass and inertia tensor together, as a
         density change), per-joint friction scales, and optionally another payload mass."""
         links = tuple(
@@ -111,7 +111,7 @@ class RobotParams:
 
 def _axis_inertia(inertia6, alpha: float) -> float:
     """n^T I n for the joint axis n = [0, sin alpha, cos alpha] in the link frame."""
-    ixx, iyy, izz, ixy, iyz, ixz = inertia6
+    _ixx, iyy, izz, _ixy, iyz, _ixz = inertia6
     s, c = math.sin(alpha), math.cos(alpha)
     return iyy * s * s + izz * c * c + 2.0 * iyz * s * c
 
@@ -161,7 +161,7 @@ class PumaArm:
         self._coul_neg = (abs(l2.gear_ratio) * l2.coulomb_nm[1], abs(l3.gear_ratio) * l3.coulomb_nm[1])
 
     @classmethod
-    def from_yaml(cls, path: str | Path | None = None) -> "PumaArm":
+    def from_yaml(cls, path: str | Path | None = None) -> PumaArm:
         """Load the parameters from YAML (None: the shipped ``config/puma560.yaml``)."""
         path = DEFAULT_ROBOT_YAML if path is None else Path(path)
         return cls(parse(RobotParams, load_yaml(path), file=path))

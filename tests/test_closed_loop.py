@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-import rtcore.app as app
+from rtcore import app
 from rtcore.app import load_scenario, run_sim
 from rtcore.cli import sim_report
 from rtcore.loop import ControlLoop
@@ -61,7 +61,10 @@ def test_clamping_is_counted(cfg):
     assert run.loop.controller.clamp_counts[0] == r["clamped_cycles_per_joint"][0] > 0
 
 
-def _plant(substeps, faults=(), sensors=SensorSpec(ideal=True)):
+IDEAL_SENSORS = SensorSpec(ideal=True)
+
+
+def _plant(substeps, faults=(), sensors=IDEAL_SENSORS):
     arm = PumaArm.from_yaml()
     return Plant(arm.params, PlantSpec(substeps=substeps), sensors, faults, 1e-3, (0.1, -0.2),
                  counts_per_motor_rev=1000)

@@ -88,7 +88,7 @@ def test_cli_exit_2_and_no_traceback(tmp_path):
     p = _write(tmp_path, _mutate(["control", "kv"], "x"))
     assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
     proc = subprocess.run([sys.executable, "-m", "rtcore.cli", "sim", "--config", str(p)],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, check=False)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert f"{p}: control.kv: expected a list" in proc.stderr

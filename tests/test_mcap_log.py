@@ -14,8 +14,20 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from drivers.mcap_log import (
-    META_CONFIG, META_LAYOUT, META_RUN, META_SOFTWARE, META_SUMMARY, TOPIC_CAN, TOPIC_CYCLE, TOPIC_EVENTS,
-    TOPIC_JOINT_STATES, TOPIC_TIMING, LogConfig, McapRecorder, RecorderError, read_log,
+    META_CONFIG,
+    META_LAYOUT,
+    META_RUN,
+    META_SOFTWARE,
+    META_SUMMARY,
+    TOPIC_CAN,
+    TOPIC_CYCLE,
+    TOPIC_EVENTS,
+    TOPIC_JOINT_STATES,
+    TOPIC_TIMING,
+    LogConfig,
+    McapRecorder,
+    RecorderError,
+    read_log,
 )
 from rtcore.app import load_scenario, run_sim
 from rtcore.cli import main as rtcore_main

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_plant.model import PumaArm, Payload
+from sim_plant.model import Payload, PumaArm
 from tests.rne_oracle import rne
 
 TOL_NM = 1e-9

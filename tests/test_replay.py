@@ -52,7 +52,7 @@ def test_replay_cli_json_fields(fault_log, capsys):
 
 
 def test_what_if_config_acts_differently(fault_log, tmp_path):
-    run, path = fault_log
+    _run, path = fault_log
     plain = yaml.safe_load((CONFIG_DIR / "rtcore.yaml").read_text())
     plain["control"]["robot"] = str(CONFIG_DIR / plain["control"]["robot"])
     est = plain.get("estimator", {})

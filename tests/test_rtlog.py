@@ -12,9 +12,9 @@ from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 
-import tools.rtlog as rtlog
 from drivers.mcap_log import read_log
 from rtcore.app import load_scenario, run_sim
+from tools import rtlog
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +76,8 @@ def test_truncated_logs_are_recovered_chunk_for_chunk(log, tmp_path):
         bad = tmp_path / f"cut{cut}.mcap"
         bad.write_bytes(data[:cut])
         # The default indexed reader gets nothing from it...
-        with open(bad, "rb") as fh:
-            with pytest.raises(Exception):
-                list(make_reader(fh).iter_messages())
+        with open(bad, "rb") as fh, pytest.raises(Exception):  # noqa: B017  any error: the reader fails
+            list(make_reader(fh).iter_messages())
         # ...doctor names the damage...
         report = rtlog.doctor(bad)
         assert not report["ok"], what

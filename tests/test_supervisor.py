@@ -3,8 +3,18 @@
 import pytest
 
 from rtcore.fuzzy import FaultTree, FuzzyProbability
-from rtcore.supervisor import (Decision, EvidenceSpec, Hypothesis, Phase, Priority, Signal, Supervisor,
-                               SupervisorConfig, build_tree, evidence_update)
+from rtcore.supervisor import (
+    Decision,
+    EvidenceSpec,
+    Hypothesis,
+    Phase,
+    Priority,
+    Signal,
+    Supervisor,
+    SupervisorConfig,
+    build_tree,
+    evidence_update,
+)
 
 DT = 1e-3
 PAPER_TREE = {

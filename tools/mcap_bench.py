@@ -37,7 +37,7 @@ def make_log(out, duration_s: float, *, lossless: bool = True, progress=True) ->
                                      extra={"synthetic": True})
     rec = McapRecorder(out, layout, lossless=lossless, metadata=meta, attachments=att, scenario_faults=faults,
                        rate_hz=cfg.timing.rate_hz).start()
-    n = int(round(duration_s * cfg.timing.rate_hz))
+    n = round(duration_s * cfg.timing.rate_hz)
     put_us = Histogram()
     clock = time.perf_counter_ns
     t0 = time.monotonic()

@@ -589,7 +589,7 @@ def recover(src, dst, *, progress=None) -> dict:
                 if ch is not None:
                     try:
                         take(chunk_records(ch, partial=True)[0], salvaged=True)
-                    except Exception:  # noqa: BLE001  (nothing decodable in the cut-off chunk)
+                    except Exception:  # noqa: BLE001, S110  (nothing decodable in the cut-off chunk)
                         pass
             break
         try:
