@@ -28,5 +28,8 @@ test-slow: install
 test-all: install
 	$(BIN)/pytest -q -rs
 
+bench: install
+	$(BIN)/rtcore bench --duration 60 --plot $(OUT)/bench.png
+
 clean:
 	rm -rf $(VENV) $(OUT) build *.egg-info .pytest_cache
