@@ -36,6 +36,7 @@ class PlantSpec:
     torque_limit_nm: tuple[float, float] = spec((90.0, 90.0), gt=0.0, doc="drive limits, Eq. 7")
     substeps: int = spec(1, min=1, max=1000, doc="RK4 steps per control period")
     switch_substeps: int = spec(8, min=1, max=1000, doc="RK4 steps for a period in which a velocity changes sign")
+    max_step_s: float = spec(1e-3, gt=0.0, doc="largest RK4 step, whatever the control rate (a 25 Hz loop: 40 steps)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +61,7 @@ class Plant:
         self.spec = plant
         self.sensors = sensors
         self.period_s = period_s
+        self._steps = max(plant.substeps, math.ceil(period_s / plant.max_step_s - 1e-9))
         healthy = nominal.scaled(mass_scale=plant.mass_scale, viscous_scale=plant.viscous_scale,
                                  coulomb_scale=plant.coulomb_scale, payload_kg=plant.payload_kg)
         self.arm = PumaArm(healthy)
@@ -104,12 +106,12 @@ class Plant:
         q2, q3 = self.q
         v2, v3 = self.qd
         t = self.t_s
-        n = self.spec.substeps
+        n = self._steps
         x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / n, n)
         # A velocity that changes sign inside the period switches the Coulomb term there:
         # redo the period in finer steps so the switch is resolved (RK4 is first order across it).
         if (x[2] > 0.0) != (v2 > 0.0) or (x[3] > 0.0) != (v3 > 0.0):
-            m = self.spec.switch_substeps
+            m = self._steps * self.spec.switch_substeps
             x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / m, m)
         q2, q3, v2, v3 = x
         t += self.period_s

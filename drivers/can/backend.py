@@ -501,12 +501,17 @@ class CanJointIO(JointIO):
             for node in self.nodes:
                 self._send(encode_rpdo(node, Cw.SHUTDOWN, 0.0, 0))
             self._drain(False)
-            self._send_sync()
-            # No deadline to keep any more: wait for the answers to this SYNC, not a late one.
-            self._collect(wait_s=max(self.period_s, 0.25), whole_window=True)
-            self.final_states = {
-                node: (cia402.state_from_statusword(rec.statusword) if rec is not None else None)
-                for node, rec in zip(self.nodes, self._tpdo)}
+            # No deadline to keep any more: wait for the answers to each SYNC, not a late one.
+            # A drive applies the SHUTDOWN at a SYNC and may answer that SYNC with its state
+            # from before it (a slow host, a TCG guest): read back up to three SYNCs.
+            for _ in range(3):
+                self._send_sync()
+                self._collect(wait_s=max(self.period_s, 0.25), whole_window=True)
+                self.final_states = {
+                    node: (cia402.state_from_statusword(rec.statusword) if rec is not None else None)
+                    for node, rec in zip(self.nodes, self._tpdo)}
+                if all(st is not cia402.DriveState.OPERATION_ENABLED for st in self.final_states.values()):
+                    break
             for node in self.nodes:
                 self._send(encode_nmt(NmtCommand.ENTER_PRE_OPERATIONAL, node))
             if self.drives is not None:

@@ -697,8 +697,11 @@ def run_vm(args: argparse.Namespace) -> int:
     cwd = os.getcwd()
     shadow = next((d for d in SHADOWED if cwd == d or cwd.startswith(d + "/")), None)
     if shadow and not any(cwd == p or cwd.startswith(p + "/") for _, p in rw):
-        say(f"warning: the working directory {cwd} is under {shadow}, which is a fresh "
-            f"file system in the guest; pass --rw {cwd} to share it")  # fmt: skip
+        # A checkout under /tmp (CI clones anywhere) would vanish under the guest's fresh
+        # /tmp: share it at the same path, as --rw would.
+        say(f"the working directory {cwd} is under {shadow}, a fresh file system in the guest: "
+            f"sharing it")
+        rw.append((f"rw{len(rw)}", cwd))
 
     with tempfile.TemporaryDirectory(prefix="rtcore-vm-") as tmp:
         results = Path(tmp)
