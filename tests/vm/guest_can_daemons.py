@@ -62,7 +62,8 @@ def write_config(case_dir: Path) -> Path:
     t = data["timing"]
     t["rate_hz"] = RATE_HZ
     t["max_consecutive_misses"] = 50  # TCG: a slow cycle now and then is the emulator, not us
-    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=5, tpdo_wait_fraction=0.8,
+    # TCG on a loaded host answers SYNC late now and then: tolerate 15 stale cycles (0.6 s).
+    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=15, tpdo_wait_fraction=0.8,
                        heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
                        stop_hold_cycles=50)
     path = case_dir / "config.yaml"

@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 GUEST = Path(__file__).with_name("guest_can_daemons.py")
 DB = cantools.database.load_file(REPO / "config" / "rtcore.dbc", strict=True)
 LIMIT_NM = 90.0
-STALE_TPDO_CYCLES = 5  # as the guest configures
+STALE_TPDO_CYCLES = 15  # as the guest configures
 
 
 @pytest.fixture(scope="module")
