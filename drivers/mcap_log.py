@@ -646,22 +646,6 @@ class WriterSpec:
     rate_hz: float
 
 
-def histogram_to_dict(h: Histogram) -> dict:
-    """A Histogram's state as JSON-able data (sparse bin counts)."""
-    return {"n": h.n, "total": h.total, "lo": h.lo if h.n else None, "hi": h.hi if h.n else None,
-            "bins": {str(i): c for i, c in enumerate(h.counts) if c}}
-
-
-def histogram_from_dict(d: dict) -> Histogram:
-    h = Histogram()
-    h.n, h.total = int(d["n"]), float(d["total"])
-    if h.n:
-        h.lo, h.hi = float(d["lo"]), float(d["hi"])
-    for i, c in d["bins"].items():
-        h.counts[int(i)] = int(c)
-    return h
-
-
 def _pct(h: Histogram) -> dict:
     if h.n == 0:
         return {"median": None, "p99": None, "max": None}
@@ -808,9 +792,9 @@ class RunSummary:
             "faults": self.fault_report(), "events": self.events, "safe_stops": self.safe_stops,
             "stop": self.stop,
             "timing": {
-                "wake_latency_us": dict(self.wake.summary().as_dict(), histogram=histogram_to_dict(self.wake)),
+                "wake_latency_us": dict(self.wake.summary().as_dict(), histogram=self.wake.to_dict()),
                 "tasks": {t: dict(h.summary().as_dict(), overruns=self.overruns[t], skipped=self.skipped[t],
-                                  histogram=histogram_to_dict(h)) for t, h in self.task_h.items()},
+                                  histogram=h.to_dict()) for t, h in self.task_h.items()},
             },
             **extra,
         }

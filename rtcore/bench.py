@@ -56,22 +56,6 @@ def count_over(h: Histogram, threshold_us: float) -> int:
     return sum(c for e, c in zip(edges, counts) if e / ratio >= threshold_us * (1 - 1e-9))
 
 
-def _hist_to_dict(h: Histogram) -> dict:
-    return {"counts": h.counts, "n": h.n, "total": h.total,
-            "lo": h.lo if h.n else None, "hi": h.hi if h.n else None}
-
-
-def _hist_from_dict(d: dict) -> Histogram:
-    h = Histogram()
-    if len(d["counts"]) != len(h.counts):
-        raise ValueError("histogram layout differs")
-    h.counts = [int(c) for c in d["counts"]]
-    h.n, h.total = int(d["n"]), float(d["total"])
-    if h.n:
-        h.lo, h.hi = float(d["lo"]), float(d["hi"])
-    return h
-
-
 # -- baselines --------------------------------------------------------------------------------
 @dataclass
 class Baseline:
@@ -155,7 +139,7 @@ def _python_baseline_main() -> None:
     rt = RealtimeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in args["realtime"].items()})
     with RealtimeSession(rt) as session:
         stats, clock = idle_loop_stats(args["duration_s"], args["period_ns"], args["spin_us"])
-    json.dump({"wake_latency_us": _hist_to_dict(stats.wake_latency_us),
+    json.dump({"wake_latency_us": stats.wake_latency_us.to_dict(),
                "deadline_misses": stats.deadline_misses, "late_sleeps": clock.late_sleeps,
                "realtime": session.as_list()}, sys.stdout)
 
@@ -224,7 +208,7 @@ class BaselineProcess:
                 base.wake_latency_us, base.detail = parse_cyclictest(out)
             else:
                 d = json.loads(out)
-                base.wake_latency_us = _hist_from_dict(d["wake_latency_us"])
+                base.wake_latency_us = Histogram.from_dict(d["wake_latency_us"])
                 base.realtime = d["realtime"]
                 base.detail = f"{d['deadline_misses']} deadline misses, {d['late_sleeps']} late sleeps"
         except (ValueError, KeyError) as exc:

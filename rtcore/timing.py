@@ -95,6 +95,24 @@ class Histogram:
         return Summary(self.n, self.lo, self.percentile(50), self.percentile(99),
                        self.percentile(99.9), self.hi, self.total / self.n)
 
+    def to_dict(self) -> dict:
+        """The state as JSON-able data, sparse bin counts (the log's and the bench's format)."""
+        return {"n": self.n, "total": self.total, "lo": self.lo if self.n else None,
+                "hi": self.hi if self.n else None,
+                "bins": {str(i): c for i, c in enumerate(self.counts) if c}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Histogram:
+        h = cls()
+        h.n, h.total = int(d["n"]), float(d["total"])
+        if h.n:
+            h.lo, h.hi = float(d["lo"]), float(d["hi"])
+        for i, c in d["bins"].items():
+            if not 0 <= int(i) < _NBINS:
+                raise ValueError(f"histogram bin {i} outside the layout")
+            h.counts[int(i)] = int(c)
+        return h
+
     def bins(self) -> tuple[list[float], list[int]]:
         """(upper edges in us, counts) of the non-empty range, for plots."""
         nz = [i for i, c in enumerate(self.counts) if c]

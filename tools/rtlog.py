@@ -40,13 +40,13 @@ from drivers.mcap_log import (
     LogError,
     RunSummary,
     chunk_records,
-    histogram_from_dict,
     iter_raw_records,
     parse_record,
     partial_chunk,
     read_log,
     scan,
 )
+from rtcore.timing import Histogram
 
 EXIT_OK, EXIT_DAMAGED, EXIT_USAGE = 0, 1, 2
 _OPCODE_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message",
@@ -318,10 +318,10 @@ def jitter_data(path, *, progress=None) -> dict:
     tm = run["timing"]
     budgets = {t: (v or {}).get("budget_us") for t, v in
                (_config_plain(metadata).get("timing", {}).get("tasks", {}) or {}).items()}
-    series = {"wake_latency": histogram_from_dict(tm["wake_latency_us"]["histogram"])}
+    series = {"wake_latency": Histogram.from_dict(tm["wake_latency_us"]["histogram"])}
     overruns = {}
     for t, v in tm["tasks"].items():
-        series[t] = histogram_from_dict(v["histogram"])
+        series[t] = Histogram.from_dict(v["histogram"])
         overruns[t] = v.get("overruns", 0)
     return {"series": series, "overruns": overruns, "budgets": budgets, "source": source,
             "overrun_cycles": run.get("overrun_cycles"), "records": run.get("records")}
