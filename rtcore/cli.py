@@ -222,7 +222,7 @@ def _add_demo(sub) -> None:
 def _cmd_demo(args) -> int:
     from pathlib import Path
 
-    from rtcore.app import load_scenario, plan_scenario, planned_trajectory, run_sim
+    from rtcore.app import load_scenario, plan_scenario, run_sim
     from rtcore.plots import fault_figure, tracking_figure
 
     out = Path(args.out)
@@ -232,7 +232,7 @@ def _cmd_demo(args) -> int:
     print(f"rtcore demo: scenario {scenario.name}: Cahill's Steps 1-4 (toppra), then the fault run",
           file=sys.stderr)
     plan = plan_scenario(cfg, scenario)
-    traj, kp, kv = planned_trajectory(cfg, scenario)
+    traj, kp, kv = plan.trajectory, plan.kp, plan.kv
     log_path = args.log or str(out / "run.mcap")
     run = _run_logged(run_sim, log_path, cfg, scenario, trajectory=traj, kp=kp, kv=kv)
     if run is None:

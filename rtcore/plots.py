@@ -17,6 +17,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, out_png, title: str, dpi: int) -> None:
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=dpi)
+    plt.close(fig)
+
+
 def tracking_figure(rows: np.ndarray, layout: RecordLayout, tolerance_rad, out_png, *, title: str = "",
                     torque_limit_nm=None, fault_time_s=None) -> None:
     """Joint angles desired vs actual (the paper's Figs. 4a / 5a), the error against its tolerance,
@@ -52,11 +60,7 @@ def tracking_figure(rows: np.ndarray, layout: RecordLayout, tolerance_rad, out_p
         if fault_time_s is not None:
             for a in axes[:, j]:
                 a.axvline(fault_time_s, color="k", ls="-.", lw=0.8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_png, title, dpi=110)
 
 
 def fault_figure(with_acc, without_acc, layout: RecordLayout, tolerance_rad, fault_time_s, out_png, *,
@@ -98,8 +102,4 @@ def fault_figure(with_acc, without_acc, layout: RecordLayout, tolerance_rad, fau
         ax.legend(loc="upper left", fontsize=7)
         for a in axes[:, j]:
             a.axvline(fault_time_s, color="k", ls="-.", lw=0.8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, out_png, title, dpi=100)
