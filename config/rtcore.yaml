@@ -93,6 +93,7 @@ bus:                             # the CAN bus of `rtcore run` (drivers/can/back
   heartbeat_timeout_s: 0.5       # CiA 301 consumer heartbeat time (the drives beat every 0.1 s)
   startup_timeout_s: 10.0        # start-up waits this long for every drive's heartbeat
   enable_timeout_s: 2.0          # the CiA 402 enable sequence must end within this
+  disable_timeout_s: 1.0         # stop: SYNC and read the states back until no drive is enabled
   stop_hold_cycles: 200          # SIGINT/SIGTERM: hold position (gravity compensated) 200 cycles, then disable
   max_speed_rad_s: 10.0          # a TPDO implying a faster joint is a malformed frame
 

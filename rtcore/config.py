@@ -91,6 +91,7 @@ class BusConfig:
     heartbeat_timeout_s: float = spec(0.5, gt=0.0, doc="a drive heard no longer than this ago is lost")
     startup_timeout_s: float = spec(10.0, gt=0.0, doc="start-up waits this long for every drive's heartbeat")
     enable_timeout_s: float = spec(2.0, gt=0.0, doc="the CiA 402 enable sequence must end within this")
+    disable_timeout_s: float = spec(1.0, gt=0.0, doc="stop: read the drives' states back this long at most")
     stop_hold_cycles: int = spec(200, min=0, doc="rtcore run on SIGINT/SIGTERM: hold this many cycles, then disable")
     max_speed_rad_s: float = spec(10.0, gt=0.0, doc="a TPDO implying a faster joint is malformed")
 

@@ -596,6 +596,34 @@ def test_stop_shuts_the_drives_down_and_ends_their_pdos(rig):
     assert all(d.nmt is p.NmtState.PRE_OPERATIONAL for d in r.drive_set.nodes)
 
 
+def test_stop_reads_back_until_the_disable_timeout_when_a_drive_stays_enabled(lcfg, rig):
+    timeout_s = 0.6
+    r = rig(bus_cfg=dataclasses.replace(lcfg.bus, disable_timeout_s=timeout_s),
+            spec=DriveSpec(rpdo_timeout_syncs=10_000))  # no RPDO watchdog fault meanwhile
+    r.hal.start()
+    r.hal.read()
+    stuck = r.drive_set.nodes[1]
+    real_on_rpdo = r.drive_set._on_rpdo
+
+    def ignore_disabling(d, data):  # node 3 takes every command as "enable operation"
+        if d is stuck:
+            rec = p.decode_rpdo(data)
+            data = p.encode_rpdo(d.node, Cw.ENABLE_OPERATION, 0.0, rec.sync_counter)[1]
+        real_on_rpdo(d, data)
+
+    r.drive_set._on_rpdo = ignore_disabling
+    t0_s = r.pumped.now_s
+    r.sniffed()
+    r.hal.stop()
+    took_s = r.pumped.now_s - t0_s    # in-process drives: the bus's virtual time
+    syncs = [m for m in r.sniffed() if m.arbitration_id == 0x080]
+    # SYNC after SYNC until the timeout has passed: not one, not forever.
+    assert len(syncs) - round(timeout_s * lcfg.timing.rate_hz) in (0, 1)
+    assert timeout_s <= took_s <= timeout_s + 2 / lcfg.timing.rate_hz
+    assert r.hal.final_states == {2: S.READY_TO_SWITCH_ON, 3: S.OPERATION_ENABLED}
+    assert "node 3 OPERATION_ENABLED" in r.hal.describe_final_states()
+
+
 def test_factory_in_process_and_on_a_given_bus(lcfg):
     model = nominal_model(lcfg)
     plant = build_plant(lcfg, load_scenario("nominal"), model)

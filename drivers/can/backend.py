@@ -36,8 +36,8 @@ with zero torque (``enable_timeout_s``; ``HalError`` naming the drives that did 
 The first ``read`` then finds them OPERATION_ENABLED, the arm at rest where start-up found it.
 
 Shutdown (``stop``): RPDO SHUTDOWN with zero torque (drives to READY_TO_SWITCH_ON, power
-stage off; the controller's last disabled command already applied the brakes), one more SYNC
-to read back their states (``final_states``), NMT ENTER_PRE_OPERATIONAL (no PDOs, no SYNC
+stage off; the controller's last disabled command already applied the brakes), SYNCs to
+read back their states (``final_states``) until none is enabled or ``disable_timeout_s``, NMT ENTER_PRE_OPERATIONAL (no PDOs, no SYNC
 watchdog, so the drives do not fault when the controller goes away), close the bus.
 """
 
@@ -503,14 +503,17 @@ class CanJointIO(JointIO):
             self._drain(False)
             # No deadline to keep any more: wait for the answers to each SYNC, not a late one.
             # A drive applies the SHUTDOWN at a SYNC and may answer that SYNC with its state
-            # from before it (a slow host, a TCG guest): read back up to three SYNCs.
-            for _ in range(3):
+            # from before it, or answer several SYNCs late (a slow host, a TCG guest): read
+            # back SYNC after SYNC until none is enabled, for disable_timeout_s at most.
+            give_up = self._now() + self.cfg.disable_timeout_s
+            while True:
                 self._send_sync()
                 self._collect(wait_s=max(self.period_s, 0.25), whole_window=True)
                 self.final_states = {
                     node: (cia402.state_from_statusword(rec.statusword) if rec is not None else None)
                     for node, rec in zip(self.nodes, self._tpdo)}
-                if all(st is not cia402.DriveState.OPERATION_ENABLED for st in self.final_states.values()):
+                if (all(st is not cia402.DriveState.OPERATION_ENABLED for st in self.final_states.values())
+                        or self._now() >= give_up):
                     break
             for node in self.nodes:
                 self._send(encode_nmt(NmtCommand.ENTER_PRE_OPERATIONAL, node))

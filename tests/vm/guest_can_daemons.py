@@ -8,7 +8,8 @@ nominal     the console scripts themselves (exec); error frames, unknown ids and
 burst       10 000 seeded random frames sent as fast as vcan takes them, mid-run.
 sync_loss   rtcore run stopped (SIGSTOP) for 1.5 s: the drives lose SYNC, then SIGCONT.
 drive_loss  sim-plant killed (SIGKILL) mid-run.
-link_down   vcan0 set down for 0.5 s mid-run (every send fails), then up again.
+link_down   vcan0 set down mid-run for twice the stale-TPDO tolerance (every send fails),
+            then up again.
 
 Python under TCG imports numpy/scipy in about a minute, so only the ``nominal`` case pays
 that for every process; the fault cases run the same ``main`` functions in processes forked
@@ -42,6 +43,8 @@ CHANNEL = "vcan0"
 RATE_HZ = 25
 GAINS = {"kp": [20.0, 50.0], "kv": [8.9, 14.1]}
 BURST_SEED = 20240601
+# TCG on a loaded host answers SYNC late now and then: tolerate 15 stale cycles (0.6 s).
+STALE_TPDO_CYCLES = 15
 
 
 def say(text: str) -> None:
@@ -61,10 +64,13 @@ def write_config(case_dir: Path) -> Path:
     data.setdefault("supervisor", {})["enabled"] = False
     t = data["timing"]
     t["rate_hz"] = RATE_HZ
-    t["max_consecutive_misses"] = 50  # TCG: a slow cycle now and then is the emulator, not us
-    # TCG on a loaded host answers SYNC late now and then: tolerate 15 stale cycles (0.6 s).
-    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=15, tpdo_wait_fraction=0.8,
+    # Under TCG on a busy host most 40 ms cycles can miss (a 2.5x slower host than usual made
+    # 167 of 240 miss, 50 in a row in the hold): deadlines measure the emulator here, so the
+    # deadline safe stop is left to the fake-clock tests and the benchmark.
+    t["max_consecutive_misses"] = 1 << 30
+    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=STALE_TPDO_CYCLES, tpdo_wait_fraction=0.8,
                        heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
+                       disable_timeout_s=20.0,
                        stop_hold_cycles=50)
     path = case_dir / "config.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -309,7 +315,9 @@ def _link_down(plant, ctrl, result) -> None:
     ip = "/sbin/ip" if Path("/sbin/ip").exists() else "ip"
     down = subprocess.run([ip, "link", "set", CHANNEL, "down"], capture_output=True, text=True,
                           check=False)
-    time.sleep(0.5)
+    # Down for longer than the controller tolerates stale TPDOs, so that it is the failed
+    # SYNCs that stop it and not the drives' own SYNC-timeout FAULT seen once the link is up.
+    time.sleep(2 * STALE_TPDO_CYCLES / RATE_HZ)
     up = subprocess.run([ip, "link", "set", CHANNEL, "up"], capture_output=True, text=True,
                         check=False)
     result["ip"] = [down.returncode, up.returncode, down.stderr + up.stderr]
@@ -325,7 +333,8 @@ def main() -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # no BLAS threads in a process that forks
     RESULTS.mkdir(parents=True, exist_ok=True)
     wanted = sys.argv[1:] or list(CASES)
-    report = {"in_vm": os.environ.get("RTCORE_IN_VM"), "rate_hz": RATE_HZ, "cases": {}}
+    report = {"in_vm": os.environ.get("RTCORE_IN_VM"), "rate_hz": RATE_HZ,
+              "stale_tpdo_cycles": STALE_TPDO_CYCLES, "cases": {}}
     t = time.monotonic()
     import rtcore.cli  # noqa: F401  (once here: the forked cases start without re-importing)
     import sim_plant.daemon  # noqa: F401

@@ -27,7 +27,6 @@ REPO = Path(__file__).resolve().parents[2]
 GUEST = Path(__file__).with_name("guest_can_daemons.py")
 DB = cantools.database.load_file(REPO / "config" / "rtcore.dbc", strict=True)
 LIMIT_NM = 90.0
-STALE_TPDO_CYCLES = 15  # as the guest configures
 
 
 @pytest.fixture(scope="module")
@@ -191,14 +190,15 @@ def test_drive_loss_stops_the_controller(vm):
     c = Case(vm, "drive_loss")
     assert c.result["rtcore_exit"] == 1, c.err[-3000:]
     assert c.result["plant_exit"] == -9
-    assert f"no TPDO for {STALE_TPDO_CYCLES + 1} cycles" in c.summary["stop_detail"]
+    stale = vm[1]["stale_tpdo_cycles"]
+    assert f"no TPDO for {stale + 1} cycles" in c.summary["stop_detail"]
     frames = c.decoded()
     last_tpdo = max(i for i, (name, n, s) in enumerate(frames) if _kind(name) == "TPDO1")
     after = frames[last_tpdo + 1:]
     disable = next(i for i, (name, n, s) in enumerate(after)
                    if _kind(name) == "RPDO1" and s["controlword"] == 0x07)
     syncs = sum(1 for name, n, s in after[:disable] if _kind(name) == "SYNC")
-    assert syncs <= STALE_TPDO_CYCLES + 1  # the safe stop follows the last tolerated cycle
+    assert syncs <= stale + 1  # the safe stop follows the last tolerated cycle
     _check_torques(frames)
 
 
