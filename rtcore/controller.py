@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from rtcore.dynamics import DynamicsModel
 
 
-@dataclass(frozen=True, slots=True)
+# Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
+# one object.__setattr__ per field). Never mutated after construction.
+@dataclass(slots=True)
 class TorqueCommand:
     """One cycle's control output. ``tau_cmd_nm`` before the clamp, ``tau_nm`` as sent."""
 
@@ -58,8 +60,7 @@ class ComputedTorqueController:
     def update(self, q, qd, q_r, qd_r, qdd_r, eta=(0.0, 0.0)) -> TorqueCommand:
         """One control step. All arguments are length-2 (joint 2, joint 3), SI units."""
         q2, q3 = q
-        m11, m12, m22 = self.model.mass_matrix_f(q2, q3)
-        n2, n3 = self.model.bias_torque_f(q2, q3, qd[0], qd[1], qd_r[0], qd_r[1])
+        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, qd[0], qd[1], qd_r[0], qd_r[1])
         self.last_mass = (m11, m12, m22)
         self.last_bias = (n2, n3)
         kp, kv = self.kp, self.kv

@@ -17,3 +17,7 @@ class DynamicsModel(Protocol):
                       vs2: float | None = None, vs3: float | None = None) -> tuple[float, float]:
         """n(q, q'): Coriolis, centripetal, friction and gravity torques, N*m; the Coulomb
         term takes its sign from (vs2, vs3) when given, else from q'."""
+
+    def dynamics_f(self, q2: float, q3: float, qd2: float, qd3: float,
+                   vs2: float, vs3: float) -> tuple[float, float, float, float, float]:
+        """(M11, M12, M22, n2, n3) in one evaluation, Coulomb sign from (vs2, vs3)."""

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from scipy.special import expit as _sigmoid  # one ufunc call for 1 / (1 + exp(-z))
 
 from rtcore.schema import ConfigError, spec
 
@@ -81,7 +82,9 @@ class Detection(enum.IntEnum):
     ALARM = 2        # a fault is declared (latched)
 
 
-@dataclass(frozen=True, slots=True)
+# Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
+# one object.__setattr__ per field). Never mutated after construction.
+@dataclass(slots=True)
 class EstimatorOutput:
     residual_rad_s: tuple[float, float]      # E
     beta_hat_rad_s2: tuple[float, float]     # network output beta_hat = eta
@@ -111,12 +114,18 @@ class NNFaultEstimator:
         self._xv, self._hv = self._x[:n_in], self._h[:H]
         self._y = np.zeros(2)
         # Work arrays of the adaptive law: no allocation per cycle.
-        self._W2a, self._W2b = self.W2[0, :H], self.W2[1, :H]
+        self._W2h = self.W2[:, :H]
+        self._ge = np.zeros(2)               # Gamma dt E
         self._back, self._tmp = np.zeros(H), np.zeros(H)
         self._outer = np.zeros((H, n_in + 1))
-        self._hbuf = np.zeros(H + 1)
-        self._off = np.asarray(cfg.input_offset, float)
-        self._inv_scale = 1.0 / np.asarray(cfg.input_scale, float)
+        self._outer2 = np.zeros((2, H + 1))
+        self._n_in = n_in
+        self._off = [float(v) for v in cfg.input_offset]
+        self._inv_scale = [1.0 / v for v in cfg.input_scale]
+        self._p = cfg.filter_pole
+        self._arm_after_s = cfg.arm_after_s
+        self._baseline_from_s = cfg.baseline_from_s
+        self._debounce = cfg.debounce_cycles
         self._a = math.exp(-cfg.filter_pole * dt_s)
         self._c = (1.0 - self._a) / cfg.filter_pole
         self._delta = cfg.threshold_rad_s
@@ -139,7 +148,7 @@ class NNFaultEstimator:
         self._streak = 0
         self.t_s = 0.0
         self.residual_lp = (0.0, 0.0)
-        self._base_sum = self._base_n = None
+        self._base_sum2 = self._base_sum3 = self._base_n = None
         self._base_covered = 0
 
     def _baseline_complete(self) -> bool:
@@ -155,27 +164,25 @@ class NNFaultEstimator:
         (None: it does not repeat, or it was replaced): the per-row residual baseline is
         learned over them, or dropped. Arming waits until each repeating row has one."""
         if rows is None or not self.cfg.phase_baseline:
-            self._base_sum = self._base_n = None
+            self._base_sum2 = self._base_sum3 = self._base_n = None
             return
-        self._base_sum = np.zeros((rows, 2))
-        self._base_n = np.zeros(rows)
+        # Lists of floats: the step reads one row a cycle, and numpy scalar indexing costs more.
+        self._base_sum2, self._base_sum3 = [0.0] * rows, [0.0] * rows
+        self._base_n = [0] * rows
         self._base_covered = 0
         self._base_first = first_repeating_row
 
     # -- the network --------------------------------------------------------------------
     def _forward(self, raw_inputs) -> tuple[float, float]:
         xv, hv = self._xv, self._hv          # preallocated views: no slicing per call
-        xv[:] = raw_inputs
-        xv -= self._off
-        xv *= self._inv_scale
+        off, inv = self._off, self._inv_scale
+        for i in range(self._n_in):          # element-wise on floats: cheaper than a ufunc on a list
+            xv[i] = (raw_inputs[i] - off[i]) * inv[i]
         np.dot(self.W1, self._x, out=hv)
-        np.negative(hv, out=hv)
-        np.exp(hv, out=hv)
-        hv += 1.0
-        np.reciprocal(hv, out=hv)
+        _sigmoid(hv, out=hv)
         np.dot(self.W2, self._h, out=self._y)
-        y = self._y
-        return float(y[0]), float(y[1])
+        y2, y3 = self._y.tolist()
+        return y2, y3
 
     def output_at(self, raw_inputs) -> tuple[float, float]:
         """beta_hat at the given raw inputs (no adaptation): eta(q, q'; theta) of Eq. 26."""
@@ -201,27 +208,22 @@ class NNFaultEstimator:
         if abs(e2) < dz and abs(e3) < dz:
             return
         state = self.state
-        if state is Detection.LEARNING and self._base_sum is not None and self.t_s >= self.cfg.baseline_from_s:
+        if state is Detection.LEARNING and self._base_n is not None and self.t_s >= self._baseline_from_s:
             state = Detection.ARMED     # the baseline is averaged with the network held still
         g = self.dt * self._gain[state]
         if g == 0.0:
             return
-        h, hv, x, W2 = self._h, self._hv, self._x, self.W2
-        back, outer, tmp = self._back, self._outer, self._tmp
+        hv, tmp, back, ge = self._hv, self._tmp, self._back, self._ge
+        ge[0], ge[1] = g * e2, g * e3
         # Hidden-layer term first: it uses W2 before this step's change (one gradient, Eq. 25).
-        np.multiply(self._W2a, e2, out=back)
-        np.multiply(self._W2b, e3, out=tmp)
-        back += tmp
-        back *= hv
+        np.dot(ge, self._W2h, out=back)
         np.subtract(1.0, hv, out=tmp)
+        tmp *= hv
         back *= tmp
-        back *= g
-        np.multiply.outer(back, x, out=outer)
-        self.W1 += outer
-        np.multiply(h, g * e2, out=self._hbuf)
-        W2[0] += self._hbuf
-        np.multiply(h, g * e3, out=self._hbuf)
-        W2[1] += self._hbuf
+        np.multiply.outer(back, self._x, out=self._outer)
+        self.W1 += self._outer
+        np.multiply.outer(ge, self._h, out=self._outer2)
+        self.W2 += self._outer2
         norm = math.sqrt(float(self.theta @ self.theta))
         if norm > self.cfg.projection_radius:
             self.theta *= self.cfg.projection_radius / norm
@@ -237,19 +239,20 @@ class NNFaultEstimator:
                                  acceleration, (2,); ignored on the first call
         """
         self.t_s = t_s
-        p = self.cfg.filter_pole
         qd2, qd3 = qd_rad_s
-        if self.w is None:
-            self.w = [qd2, qd3]                                    # omega(0) = q'(0)
+        w = self.w
+        if w is None:
+            self.w = w = [qd2, qd3]                                # omega(0) = q'(0)
         else:
             # b of Eq. 24 at the previous sample, held over the period.
+            p = self._p
             qp2, qp3 = self._qd_prev
             bp2, bp3 = self.beta_hat
             am2, am3 = accel_model_prev_rad_s2
             a, c = self._a, self._c
-            self.w[0] = a * self.w[0] + c * (p * qp2 + am2 + bp2)
-            self.w[1] = a * self.w[1] + c * (p * qp3 + am3 + bp3)
-        e2, e3 = qd2 - self.w[0], qd3 - self.w[1]
+            w[0] = a * w[0] + c * (p * qp2 + am2 + bp2)
+            w[1] = a * w[1] + c * (p * qp3 + am3 + bp3)
+        e2, e3 = qd2 - w[0], qd3 - w[1]
         bh2, bh3 = self._forward(raw_inputs)
         self._adapt(e2, e3)
         self.beta_hat = (bh2, bh3)
@@ -258,34 +261,36 @@ class NNFaultEstimator:
         # Detection statistic: E less its healthy mean at this point of the work cycle (the
         # healthy model error the network has not absorbed repeats with the path), through a
         # first-order low-pass (quantisation noise is the floor that remains).
-        if self.state is Detection.LEARNING and t_s >= self.cfg.arm_after_s and self._baseline_complete():
-            self.state = Detection.ARMED
+        state = self.state
+        if state is Detection.LEARNING and t_s >= self._arm_after_s and self._baseline_complete():
+            self.state = state = Detection.ARMED
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
-        if self._base_sum is not None and 0 <= row < len(self._base_n):
-            n = self._base_n[row]
-            if self.state is Detection.LEARNING:
-                if t_s >= self.cfg.baseline_from_s:
-                    self._base_sum[row, 0] += e2
-                    self._base_sum[row, 1] += e3
-                    self._base_n[row] = n + 1
+        base_n = self._base_n
+        if base_n is not None and 0 <= row < len(base_n):
+            n = base_n[row]
+            if state is Detection.LEARNING:
+                if t_s >= self._baseline_from_s:
+                    self._base_sum2[row] += e2
+                    self._base_sum3[row] += e3
+                    base_n[row] = n + 1
                     if n == 0 and row >= self._base_first:
                         self._base_covered += 1
             elif n > 0:
-                d2 -= self._base_sum[row, 0] / n
-                d3 -= self._base_sum[row, 1] / n
+                d2 -= self._base_sum2[row] / n
+                d3 -= self._base_sum3[row] / n
         lp = self._lp
         f2, f3 = self.residual_lp
         f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
         self.residual_lp = (f2, f3)
         d2, d3 = self._delta
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
-        if self.state is Detection.ARMED:
+        if state is Detection.ARMED:
             self._streak = self._streak + 1 if mask else 0
-            if self._streak >= self.cfg.debounce_cycles:
-                self.state = Detection.ALARM
+            if self._streak >= self._debounce:
+                self.state = state = Detection.ALARM
                 self.alarm_time_s = t_s
-        return EstimatorOutput(self.residual, self.beta_hat, mask, self.state, self.alarm_time_s)
+        return EstimatorOutput(self.residual, self.beta_hat, mask, state, self.alarm_time_s)
 
     @property
     def theta_norm(self) -> float:

@@ -223,15 +223,16 @@ class Executive:
             self.cycle_skipped_mask = self.cycle_overrun_mask = 0
             ran_mask = 0
             response_ns = -1
-            cycle_t0 = timer()
+            cycle_t0 = t0 = timer()
             # Time since the release, on the task timer: latency + (t - cycle_t0).
             since_release0 = latency - cycle_t0
             try:
+                # One timer read per task: a task's time runs from the end of the one before,
+                # so the executive's bookkeeping between them (well under 1 us) counts in it.
                 for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
                     if every != 1 and k % every:
                         ts.last_ns = 0          # the record shows it did not run this cycle
                         continue
-                    t0 = timer()
                     # Under a lockstep clock nothing is late, and skipping on the CPU's
                     # time would make the run depend on the machine: never skip there.
                     if optional and not lockstep and since_release0 + t0 > cycle_budget_ns:
@@ -253,6 +254,7 @@ class Executive:
                                             f"(budget {ts.budget_us:g} us)")
                     if is_response:
                         response_ns = t1 - release
+                    t0 = t1
             except Exception as exc:  # noqa: BLE001  a bug in a task: stop safely, report it
                 self._stop = (StopReason.TASK_ERROR,
                               (f"cycle {k}: task {task.name} raised "

@@ -43,6 +43,9 @@ class ControlLoop:
         self.state_filter = JointStateFilter(self.period_s, rad_per_count, c.state_filter)
         self.layout = RecordLayout(self.TASK_ORDER)
         self.sink = sink
+        # k -> whether cycle k is recorded (None: every cycle): rtcore bench switches the
+        # recording on and off with it to compare the two within one run.
+        self.record_gate = None
         self.executive: Executive | None = None
         self.mode = Mode.NOMINAL
         self.decision = 0
@@ -219,12 +222,12 @@ class ControlLoop:
         self.hal.write(Command(self.cmd.tau_nm))
 
     def _record(self, k: int) -> None:
-        if self.sink is None:
+        if self.sink is None or (self.record_gate is not None and not self.record_gate(k)):
             return
         ex, m, cmd, r = self.executive, self.meas, self.cmd, self.ref
         tp = m.true_position_rad or _NAN2
         tv = m.true_velocity_rad_s or _NAN2
-        t = ex.stats.tasks
+        task_us = [ts.last_ns * 1e-3 for ts in self._task_stats]
         self.sink.put((
             ex.stats.cycles, k * self.period_s, m.stamp_ns, ex.wake_latency_ns / 1000.0,
             m.counts[0], m.counts[1], m.position_rad[0], m.position_rad[1],
@@ -238,8 +241,8 @@ class ControlLoop:
             int(self.mode), self.decision,
             tp[0], tp[1], tv[0], tv[1],
             ex.cycle_overrun_mask, ex.cycle_skipped_mask,
-            sum(t[n].last_ns for n in self.TASK_ORDER[:-1]) / 1000.0,
-            *(t[n].last_ns / 1000.0 for n in self.TASK_ORDER),
+            sum(task_us[:-1]),
+            *task_us,
         ))
 
     # -- assembly -----------------------------------------------------------------------
@@ -264,4 +267,5 @@ class ControlLoop:
         policy = OverrunPolicy(t.cycle_budget_us, t.max_consecutive_misses, t.warn_interval_s)
         self.executive = Executive(self.tasks(), t.period_ns, clock, policy,
                                    on_safe_stop=self.safe_stop, on_warning=on_warning)
+        self._task_stats = [self.executive.stats.tasks[n] for n in self.TASK_ORDER]
         return self.executive

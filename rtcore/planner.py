@@ -579,8 +579,7 @@ def identify_disturbance(rows, layout, model, rate_hz: float, rad_per_count,
 
 def _nominal_accel(model, q, qd, vref, tau) -> np.ndarray:
     """M^-1(q) (tau - n(q, q')), the Coulomb sign from the reference velocity."""
-    m11, m12, m22 = model.mass_matrix_f(q[0], q[1])
-    n2, n3 = model.bias_torque_f(q[0], q[1], qd[0], qd[1], vref[0], vref[1])
+    m11, m12, m22, n2, n3 = model.dynamics_f(q[0], q[1], qd[0], qd[1], vref[0], vref[1])
     r2, r3 = tau[0] - n2, tau[1] - n3
     det = m11 * m22 - m12 * m12
     return np.array([(m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det])

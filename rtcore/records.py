@@ -27,7 +27,9 @@ class DriveStatus(enum.Enum):
     ENDED = "ended"                  # replay: the log has no more cycles
 
 
-@dataclass(frozen=True, slots=True)
+# Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
+# one object.__setattr__ per field). Never mutated after construction.
+@dataclass(slots=True)
 class Measurement:
     """One sampling instant of joints 2 and 3.
 
@@ -48,7 +50,7 @@ class Measurement:
     detail: str = ""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)   # built every cycle, as Measurement
 class Command:
     torque_nm: tuple[float, float]
     enable: bool = True

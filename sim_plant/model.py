@@ -167,34 +167,25 @@ class PumaArm:
         return cls(parse(RobotParams, load_yaml(path), file=path))
 
     # -- float hot path ---------------------------------------------------------------
-    def mass_matrix_f(self, q2: float, q3: float) -> tuple[float, float, float]:
-        """(M11, M12, M22) of the symmetric 2x2 mass matrix, armature included."""
-        c3x, c3y = self._c3
-        h = self._a2 * (c3x * math.cos(q3) - c3y * math.sin(q3))
-        m3 = self._m3
-        return self._k11 + 2.0 * m3 * h, self._k12 + m3 * h, self._k22
-
-    def bias_torque_f(self, q2: float, q3: float, qd2: float, qd3: float,
-                      vs2: float | None = None, vs3: float | None = None) -> tuple[float, float]:
-        """n(q, q') = Coriolis/centripetal + friction + gravity, per joint, N*m.
-
-        ``vs2``, ``vs3``: the velocities whose signs select the Coulomb term (default:
-        qd itself); a controller passes the reference velocity here (see controller.py).
-        """
-        if vs2 is None:
-            vs2 = qd2
-        if vs3 is None:
-            vs3 = qd3
+    def dynamics_f(self, q2: float, q3: float, qd2: float, qd3: float,
+                   vs2: float, vs3: float) -> tuple[float, float, float, float, float]:
+        """(M11, M12, M22, n2, n3): M(q) (armature included) and n(q, q') of Eq. 1 in one
+        evaluation (they share their trigonometry). The Coulomb term takes its sign from
+        (vs2, vs3); pass q' for the physical friction (see ``bias_torque_f``)."""
         c3x, c3y = self._c3
         c2x, c2y = self._c2
+        a2, m3 = self._a2, self._m3
         s3, k3 = math.sin(q3), math.cos(q3)
-        hp = -self._a2 * (c3x * s3 + c3y * k3) * self._m3
+        h = a2 * (c3x * k3 - c3y * s3)
+        hp = -a2 * (c3x * s3 + c3y * k3) * m3
         s2, k2 = math.sin(q2), math.cos(q2)
         s23, k23 = math.sin(q2 + q3), math.cos(q2 + q3)
-        g3 = self._g0 * self._m3 * (k23 * c3x - s23 * c3y)
-        g2 = self._g0 * (self._m2 * (k2 * c2x - s2 * c2y) + self._m3 * k2 * self._a2) + g3
-        n2 = hp * (2.0 * qd2 * qd3 + qd3 * qd3) + g2 + self._visc[0] * qd2
-        n3 = -hp * qd2 * qd2 + g3 + self._visc[1] * qd3
+        g0 = self._g0
+        g3 = g0 * m3 * (k23 * c3x - s23 * c3y)
+        g2 = g0 * (self._m2 * (k2 * c2x - s2 * c2y) + m3 * k2 * a2) + g3
+        visc = self._visc
+        n2 = hp * (2.0 * qd2 * qd3 + qd3 * qd3) + g2 + visc[0] * qd2
+        n3 = -hp * qd2 * qd2 + g3 + visc[1] * qd3
         if vs2 > 0.0:
             n2 += self._coul_pos[0]
         elif vs2 < 0.0:
@@ -203,12 +194,25 @@ class PumaArm:
             n3 += self._coul_pos[1]
         elif vs3 < 0.0:
             n3 += self._coul_neg[1]
-        return n2, n3
+        return self._k11 + 2.0 * m3 * h, self._k12 + m3 * h, self._k22, n2, n3
+
+    def mass_matrix_f(self, q2: float, q3: float) -> tuple[float, float, float]:
+        """(M11, M12, M22) of the symmetric 2x2 mass matrix, armature included."""
+        return self.dynamics_f(q2, q3, 0.0, 0.0, 0.0, 0.0)[:3]
+
+    def bias_torque_f(self, q2: float, q3: float, qd2: float, qd3: float,
+                      vs2: float | None = None, vs3: float | None = None) -> tuple[float, float]:
+        """n(q, q') = Coriolis/centripetal + friction + gravity, per joint, N*m.
+
+        ``vs2``, ``vs3``: the velocities whose signs select the Coulomb term (default:
+        qd itself); a controller passes the reference velocity here (see controller.py).
+        """
+        return self.dynamics_f(q2, q3, qd2, qd3, qd2 if vs2 is None else vs2,
+                               qd3 if vs3 is None else vs3)[3:]
 
     def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3) -> tuple[float, float]:
         """q'' = M^-1 (tau - n), by the closed-form 2x2 inverse."""
-        m11, m12, m22 = self.mass_matrix_f(q2, q3)
-        n2, n3 = self.bias_torque_f(q2, q3, qd2, qd3)
+        m11, m12, m22, n2, n3 = self.dynamics_f(q2, q3, qd2, qd3, qd2, qd3)
         r2, r3 = tau2 - n2, tau3 - n3
         det = m11 * m22 - m12 * m12
         return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
@@ -229,8 +233,8 @@ class PumaArm:
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """tau = M(q) q'' + n(q, q'), shape (2,), N*m."""
-        m11, m12, m22 = self.mass_matrix_f(float(q[0]), float(q[1]))
-        n2, n3 = self.bias_torque_f(float(q[0]), float(q[1]), float(qd[0]), float(qd[1]))
+        v2, v3 = float(qd[0]), float(qd[1])
+        m11, m12, m22, n2, n3 = self.dynamics_f(float(q[0]), float(q[1]), v2, v3, v2, v3)
         a2, a3 = float(qdd[0]), float(qdd[1])
         return np.array([m11 * a2 + m12 * a3 + n2, m12 * a2 + m22 * a3 + n3])
 

@@ -39,7 +39,9 @@ class PlantSpec:
     max_step_s: float = spec(1e-3, gt=0.0, doc="largest RK4 step, whatever the control rate (a 25 Hz loop: 40 steps)")
 
 
-@dataclass(frozen=True, slots=True)
+# Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
+# one object.__setattr__ per field). Never mutated after construction.
+@dataclass(slots=True)
 class PlantSample:
     """What the drives observe at one sampling instant."""
 
@@ -115,7 +117,7 @@ class Plant:
             x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / m, m)
         q2, q3, v2, v3 = x
         t += self.period_s
-        if not all(math.isfinite(x) for x in (q2, q3, v2, v3)):
+        if not (math.isfinite(q2) and math.isfinite(q3) and math.isfinite(v2) and math.isfinite(v3)):
             raise FloatingPointError(f"plant state diverged at t = {t:.4f} s")
         self.q = [q2, q3]
         self.qd = [v2, v3]
