@@ -217,7 +217,8 @@ class SimRun:
 def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
             accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
-            around_run=contextlib.nullcontext, log_path=None, priority: str | None = None) -> SimRun:
+            around_run=contextlib.nullcontext, log_path=None, priority: str | None = None,
+            on_loop=None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
 
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
@@ -226,6 +227,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     recording; the run's ``trace`` is then None). ``log_path``: also record every cycle to
     this MCAP file (drivers.mcap_log; lossless under a lockstep clock). ``priority``
     overrides the supervisor's hypothesis order (auto | dynamics | saturation).
+    ``on_loop(loop)`` is called once the loop and its executive are built, before the run.
     """
     model = nominal_model(cfg)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
@@ -245,6 +247,8 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     trace = make_sink(loop.layout, cycles) if make_sink is not None else None
     loop.sink = trace
     executive = loop.make_executive(clock)
+    if on_loop is not None:
+        on_loop(loop)
     recorder = result = None
     if log_path is not None:
         from drivers.mcap_log import start_run_log

@@ -319,13 +319,13 @@ def _progress_process(duration_s: float) -> subprocess.Popen | None:
 def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = "sim",
               recording: str | None = "trace", log_path=None, baseline: str | None = "auto",
               on_setup: Callable[[RealtimeSession], None] | None = None,
-              progress: bool = True) -> BenchResult:
+              progress: bool = True, on_loop=None) -> BenchResult:
     """Run the controller on the WallClock for ``duration_s`` and measure a baseline beside it.
 
     ``recording``: "mcap" (the MCAP recorder writing ``log_path`` from its writer process,
     rows dropped rather than waited for), "trace" (the in-memory TraceBuffer) or None (off).
     ``on_setup`` is called with the real-time session once it is in force, just before
-    the first cycle (to print its items).
+    the first cycle (to print its items); ``on_loop`` is ``run_sim``'s.
     """
     from rtcore.app import run_sim
 
@@ -360,7 +360,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     try:
         run = run_sim(cfg, scenario, duration_s=duration_s, backend=backend, clock=clock,
                       make_sink=TraceBuffer if recording == "trace" else None,
-                      log_path=log_path if recording == "mcap" else None, around_run=around_run)
+                      log_path=log_path if recording == "mcap" else None, around_run=around_run,
+                      on_loop=on_loop)
         base = base_proc.finish(timeout_s=duration_s + 30.0) if base_proc is not None else None
     finally:
         if base_proc is not None:
@@ -410,39 +411,107 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     return BenchResult(report, stats, clock, base)
 
 
-def compare_recording(cfg: RtcoreConfig, scenario, *, pairs: int, segment_s: float, recording: str,
-                      log_path=None, backend: str = "sim",
-                      on_segment: Callable[[int, str], None] | None = None) -> dict:
-    """Recording on against off: ``pairs`` pairs of ``segment_s`` runs, alternating
-    (on-off, off-on, ...) so that a drift of the machine's load weighs on both alike, each
-    mode's histograms pooled. No baseline: the two modes are each other's."""
-    pooled = {m: {"wake": Histogram(), "response": Histogram(), "compute": Histogram(),
-                  "cycles": 0, "misses": 0, "skipped": 0, "segments": []} for m in ("on", "off")}
-    order = []
-    for i in range(pairs):
-        order += [("on", "off"), ("off", "on")][i % 2]
-    for j, mode in enumerate(order):
-        if on_segment is not None:
-            on_segment(j, mode)
-        r = run_bench(cfg, scenario, duration_s=segment_s, backend=backend,
-                      recording=recording if mode == "on" else None, log_path=log_path,
-                      baseline=None, progress=False)
-        p, st = pooled[mode], r.stats
-        p["wake"].merge(st.wake_latency_us)
-        p["response"].merge(st.response_time_us)
-        p["compute"].merge(st.cycle_compute_us)
-        p["cycles"] += st.cycles
-        p["misses"] += st.deadline_misses
-        p["skipped"] += st.skipped_periods
-        p["segments"].append({"wake_p99_us": st.wake_latency_us.percentile(99),
-                              "other_cpu_pct": (r.report["load"] or {}).get("other_cpu_pct")})
-    out = {"pairs": pairs, "segment_s": segment_s, "recorder": recording, "order": order}
-    for m, p in pooled.items():
-        out[m] = {"cycles": p["cycles"], "deadline_misses": p["misses"], "skipped_periods": p["skipped"],
-                  "wake_latency_us": figures(p["wake"]), "response_time_us": figures(p["response"]),
-                  "cycle_compute_us": figures(p["compute"]), "segments": p["segments"]}
+class RecordingSwitch:
+    """The record gate of ``compare_recording``: recording on in segments 0, 3, 4, 7, 8, ...
+    and off in 1, 2, 5, 6, ... Each block of two segments holds one of each, on first and off
+    first in turn (ABBA), so that a drift of the machine's load weighs on both modes alike.
+    Each cycle's wake-up latency goes to its segment's histogram, the record task's time to
+    its mode's."""
+
+    def __init__(self, executive: Executive, segment_cycles: int, segments: int):
+        self.executive = executive
+        self.segment_cycles = segment_cycles
+        self.wake_us = [Histogram() for _ in range(segments)]
+        self.record_us = {True: Histogram(), False: Histogram()}
+        self._record_stats = executive.stats.tasks["record"]
+        self._previous_on: bool | None = None
+
+    @staticmethod
+    def is_on(segment: int) -> bool:
+        return ((segment + 1) >> 1) & 1 == 0
+
+    def __call__(self, k: int) -> bool:
+        i = k // self.segment_cycles
+        if i < len(self.wake_us):
+            self.wake_us[i].add(self.executive.wake_latency_ns * 1e-3)
+        if self._previous_on is not None:   # the record task's last time is the cycle before's
+            self.record_us[self._previous_on].add(self._record_stats.last_ns * 1e-3)
+        self._previous_on = on = self.is_on(i)
+        return on
+
+
+def _pooled(hists: list[Histogram]) -> Histogram:
+    out = Histogram()
+    for h in hists:
+        if h.n:
+            out.merge(h)
+    return out
+
+
+def p99_change_interval(on: list[Histogram], off: list[Histogram], *, resamples: int = 1000,
+                        seed: int = 0) -> tuple[float, float]:
+    """95 % interval of the p99 change on vs off, %, by resampling the blocks (one on and
+    one off segment each) with replacement: how far the machine's own variation from block
+    to block moves the comparison."""
+    import numpy as np
+
+    on_counts = np.array([h.counts for h in on])
+    off_counts = np.array([h.counts for h in off])
+    bounds = np.array([[h.lo, h.hi, g.lo, g.hi] for h, g in zip(on, off)])
+    rng = np.random.default_rng(seed)
+    changes = []
+    for _ in range(resamples):
+        idx = rng.integers(0, len(on), len(on))
+        b = bounds[idx]
+        p_on = Histogram.from_counts(on_counts[idx].sum(axis=0), b[:, 0].min(), b[:, 1].max()).percentile(99)
+        p_off = Histogram.from_counts(off_counts[idx].sum(axis=0), b[:, 2].min(), b[:, 3].max()).percentile(99)
+        if p_off > 0:
+            changes.append(100.0 * (p_on - p_off) / p_off)
+    if not changes:
+        return math.nan, math.nan
+    lo, hi = np.percentile(changes, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment_s: float,
+                      recording: str, log_path=None, backend: str = "sim", resamples: int = 1000) -> dict:
+    """Recording on against off within one run: the recording is switched on and off every
+    ``segment_s`` (``RecordingSwitch``, ABBA order) over ``duration_s`` rounded to whole
+    blocks of two segments; each mode's wake-up latency pooled, with a block-bootstrap 95 %
+    interval of the p99 change. "Off" is the record task returning at once, the recorder
+    (its writer process) idle; "on" is every row put and written. No baseline: the two
+    modes are each other's."""
+    period_s = cfg.timing.period_ns * 1e-9
+    segment_cycles = max(1, round(segment_s / period_s))
+    blocks = max(1, round(duration_s / (2 * segment_cycles * period_s)))
+    segments = 2 * blocks
+    switch: list[RecordingSwitch] = []
+
+    def install(loop):
+        switch.append(RecordingSwitch(loop.executive, segment_cycles, segments))
+        loop.record_gate = switch[0]
+
+    r = run_bench(cfg, scenario, duration_s=segments * segment_cycles * period_s, backend=backend,
+                  recording=recording, log_path=log_path, baseline=None, progress=True, on_loop=install)
+    sw = switch[0]
+    modes = {"on": [h for i, h in enumerate(sw.wake_us) if sw.is_on(i)],
+             "off": [h for i, h in enumerate(sw.wake_us) if not sw.is_on(i)]}
+    out = {"duration_s": r.report["duration_s"], "segment_s": segment_cycles * period_s,
+           "blocks": blocks, "order": "ABBA (on, off, off, on, ...)", "recorder": recording,
+           "stop_reason": r.report["stop_reason"], "cycles": r.report["cycles"],
+           "deadline_misses": r.report["deadline_misses"], "skipped_periods": r.report["skipped_periods"],
+           "cycle_compute_us": r.report["cycle_compute_us"], "recording": r.report["recording"],
+           "machine": r.report["machine"], "date": r.report["date"], "load": r.report["load"]}
+    for m, on in (("on", True), ("off", False)):
+        pooled = _pooled(modes[m])
+        out[m] = {"cycles": pooled.n, "wake_latency_us": figures(pooled),
+                  "record_task_us": figures(sw.record_us[on]),
+                  "segment_wake_p99_us": [h.percentile(99) for h in modes[m]]}
     on99, off99 = out["on"]["wake_latency_us"]["p99"], out["off"]["wake_latency_us"]["p99"]
     out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan
+    lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples)
+    out["wake_p99_change_ci95_pct"] = [lo, hi]
+    out["bootstrap_resamples"] = resamples
     return out
 
 

@@ -75,9 +75,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="override timing.spin_us: spin this long before each release (0: plain sleep)")
     p.add_argument("--no-realtime", action="store_true",
                    help="apply none of the timing.realtime set-up (to see what it buys)")
-    p.add_argument("--compare-recording", type=int, metavar="PAIRS",
-                   help="instead: PAIRS pairs of --duration runs with recording on and off, "
-                        "alternating, each mode's histograms pooled (no baseline)")
+    p.add_argument("--compare-recording", action="store_true",
+                   help="instead: one --duration run with the recording switched on and off every "
+                        "--segment-s (ABBA order), each mode's wake-up latency pooled, and a "
+                        "bootstrap 95 %% interval of the p99 change (no baseline)")
+    p.add_argument("--segment-s", type=_positive_float, default=0.5, metavar="S",
+                   help="--compare-recording: length of an on or off segment, s (default: 0.5)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
@@ -152,7 +155,7 @@ def run(args) -> int:
         for item in session.items:
             print(f"  realtime {item}", file=sys.stderr)
 
-    if args.compare_recording is not None:
+    if args.compare_recording:
         return _compare(args, cfg, scenario, recording, log_path, temporary)
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
@@ -186,19 +189,16 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     from drivers.base import HalError
     from rtcore.bench import compare_recording
 
-    if args.compare_recording < 1:
-        return _fail("--compare-recording: give at least 1 pair")
     if recording is None:
         return _fail("--compare-recording needs recording (drop --no-log)")
-    n = 2 * args.compare_recording
-
-    def progress(j, mode):
-        print(f"rtcore bench: segment {j + 1} / {n}: recording {mode}", file=sys.stderr)
-
+    if 2 * args.segment_s > args.duration:
+        return _fail(f"--compare-recording: --duration {args.duration:g} s holds no block of two "
+                     f"--segment-s {args.segment_s:g} s segments")
+    print(f"rtcore bench: recording on / off every {args.segment_s:g} s for {args.duration:g} s, "
+          f"recorder {recording}", file=sys.stderr)
     try:
-        out = compare_recording(cfg, scenario, pairs=args.compare_recording, segment_s=args.duration,
-                                recording=recording, log_path=log_path, backend=args.backend,
-                                on_segment=progress)
+        out = compare_recording(cfg, scenario, duration_s=args.duration, segment_s=args.segment_s,
+                                recording=recording, log_path=log_path, backend=args.backend)
     except (HalError, RuntimeError, OSError) as exc:
         return _fail(str(exc))
     finally:
@@ -206,17 +206,18 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
             Path(log_path).unlink(missing_ok=True)
     if args.json:
         print(json.dumps(out, indent=2, default=float))
-        return EXIT_OK
-    print(f"recording on vs off: {args.compare_recording} pairs of {args.duration:g} s, alternating, "
-          f"recorder {recording}")
+        return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
+    print(f"recording on vs off: {out['blocks']} blocks of two {out['segment_s']:g}-s segments, "
+          f"{out['order']}, recorder {recording}; {out['cycles']} cycles, "
+          f"{out['deadline_misses']} deadline misses")
     print(f"  {'[us]':<20}{'min':>9}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
     for m in ("on", "off"):
-        r = out[m]
-        print(_row(f"wake-up, {m}", r["wake_latency_us"]))
-        print(_row(f"compute, {m}", r["cycle_compute_us"]) +
-              f"  misses {r['deadline_misses']} of {r['cycles']}")
-    print(f"  p99 wake-up latency change, on vs off: {out['wake_p99_change_pct']:+.1f} %")
-    return EXIT_OK
+        print(_row(f"wake-up, {m}", out[m]["wake_latency_us"]) + f"  ({out[m]['cycles']} cycles)")
+        print(_row(f"record task, {m}", out[m]["record_task_us"]))
+    lo, hi = out["wake_p99_change_ci95_pct"]
+    print(f"  p99 wake-up latency change, on vs off: {out['wake_p99_change_pct']:+.1f} % "
+          f"(95 % interval over blocks {lo:+.1f} .. {hi:+.1f} %)")
+    return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
 
 
 def _row(name: str, f: dict) -> str:

@@ -8,6 +8,7 @@ import contextlib
 import gc
 import json
 import math
+import random
 import shutil
 
 import numpy as np
@@ -222,15 +223,59 @@ def test_spin_and_realtime_overrides(capsys):
     assert r["late_sleeps"] == r["sleep_overshoot_us"]["count"]
 
 
-def test_compare_recording_alternates_and_pools(capsys):
-    rc = cli.main(["bench", "--duration", "0.2", "--compare-recording", "2", "--json"])
+def test_recording_switch_is_abba_and_attributes_each_cycle():
+    from rtcore.bench import RecordingSwitch
+    from rtcore.clock import FakeClock
+    from rtcore.executive import Executive, OverrunPolicy, Task
+
+    assert [RecordingSwitch.is_on(i) for i in range(8)] == [True, False, False, True] * 2
+    clock = FakeClock()
+    ex = Executive([Task("record", lambda k: None, budget_us=100.0)], 1_000_000, clock, OverrunPolicy(1000.0))
+    sw = RecordingSwitch(ex, segment_cycles=3, segments=4)
+    for k in range(12):
+        ex.wake_latency_ns = 1000 * (k + 1)
+        ex.stats.tasks["record"].last_ns = 10_000 if sw._previous_on else 500
+        assert sw(k) is RecordingSwitch.is_on(k // 3)
+    assert [h.n for h in sw.wake_us] == [3, 3, 3, 3]
+    assert [(h.lo, h.hi) for h in sw.wake_us] == [(1.0, 3.0), (4.0, 6.0), (7.0, 9.0), (10.0, 12.0)]
+    # The record task's time of cycle k-1 goes to cycle k-1's mode: cycles 0-10, 5 on, 6 off.
+    assert (sw.record_us[True].n, sw.record_us[False].n) == (5, 6)
+    assert sw.record_us[True].lo == sw.record_us[True].hi == 10.0
+    assert sw.record_us[False].lo == sw.record_us[False].hi == 0.5
+
+
+def test_p99_change_interval_brackets_a_known_shift():
+    from rtcore.bench import p99_change_interval
+    from rtcore.timing import Histogram
+
+    rng = random.Random(1)
+    on, off = [], []
+    for _ in range(20):
+        a, b = Histogram(), Histogram()
+        for _ in range(500):
+            x = rng.lognormvariate(3.0, 0.5)
+            a.add(1.5 * x)   # "on" is 50 % later throughout
+            b.add(x)
+        on.append(a)
+        off.append(b)
+    lo, hi = p99_change_interval(on, off, resamples=300)
+    assert lo < 50.0 < hi and hi - lo < 40.0
+    lo, hi = p99_change_interval(off, off, resamples=50)
+    assert lo == hi == 0.0
+
+
+def test_compare_recording_interleaves_within_one_run(capsys):
+    rc = cli.main(["bench", "--duration", "0.4", "--segment-s", "0.1", "--compare-recording", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0
-    assert out["order"] == ["on", "off", "off", "on"]
-    for m in ("on", "off"):
-        r = out[m]
-        assert len(r["segments"]) == 2
-        assert r["wake_latency_us"]["count"] == r["cycles"] == r["cycle_compute_us"]["count"]
-        assert r["cycles"] + r["skipped_periods"] == 400
-    assert "wake_p99_change_pct" in out
-    assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "1", "--no-log"]) == 2
+    assert rc == 0 and out["blocks"] == 2
+    assert out["on"]["cycles"] + out["off"]["cycles"] == out["cycles"]
+    assert out["cycles"] + out["skipped_periods"] == 400
+    assert len(out["on"]["segment_wake_p99_us"]) == len(out["off"]["segment_wake_p99_us"]) == 2
+    # Off, the record task returns at once; on, it builds and puts the row.
+    assert out["off"]["record_task_us"]["median"] < out["on"]["record_task_us"]["median"]
+    lo, hi = out["wake_p99_change_ci95_pct"]
+    assert lo <= hi and "wake_p99_change_pct" in out
+    # Every recorded row is one of an "on" segment's cycles.
+    assert out["recording"]["dropped"] == 0
+    assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "--no-log"]) == 2
+    assert cli.main(["bench", "--duration", "0.2", "--segment-s", "0.2", "--compare-recording"]) == 2

@@ -1,5 +1,6 @@
 """Replay: recorded measurements through the same loop give the recorded commands back exactly."""
 
+import dataclasses
 import json
 
 import pytest
@@ -100,7 +101,10 @@ def test_ideal_velocity_sensor_run_replays_exactly(tmp_path, cfg):
 def test_paced_replay_runs_on_the_wall_clock(fault_log, tmp_path, cfg):
     sc = dict(FAULT_SCENARIO, name="short", duration_s=0.2, faults=[])
     path = tmp_path / "short.mcap"
-    run_sim(cfg, parse(Scenario, sc), log_path=path)
+    # Pacing is under test, not the overrun policy: a loaded machine misses 250-us periods
+    # in a row, and the recorded config is the one the replay runs.
+    patient = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, max_consecutive_misses=1 << 30))
+    run_sim(patient, parse(Scenario, sc), log_path=path)
     r = replay(path, speed=4.0)
     assert r["timing"]["clock"] == "wall x4" and r["stop_reason"] == "requested"
     # A period the machine could not keep is lost with its sample, as on the real drives.
