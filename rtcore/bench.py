@@ -245,6 +245,30 @@ def machine_info() -> dict:
             "python": f"{platform.python_implementation()} {platform.python_version()}"}
 
 
+def _reference_workload() -> float:
+    """A fixed piece of pure-Python float work (1000 multiply-adds and sines), independent
+    of rtcore's code: its time measures how fast this CPU runs CPython right now."""
+    x = 0.0
+    for i in range(1000):
+        x += math.sin(i * 1e-3) * 1.0001
+    return x
+
+
+def cpu_reference_us(repeats: int = 200) -> float:
+    """Median time of ``_reference_workload``, us. On a shared virtual machine the same
+    code runs up to twice as slow from one hour to the next; a cycle-compute figure is
+    comparable across runs only beside this one (README, "Real time")."""
+    import time
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        _reference_workload()
+        times.append(time.perf_counter_ns() - t0)
+    times.sort()
+    return times[len(times) // 2] / 1000.0
+
+
 def _process_cpu_s(pid: int) -> float:
     """User + system CPU time of process ``pid`` (a zombie keeps its times until reaped)."""
     try:
@@ -338,6 +362,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                  if kind is not None else None)
     snaps: list[CpuSnapshot] = []
     started = _dt.datetime.now(_dt.UTC)
+    reference_before = cpu_reference_us()
 
     @contextlib.contextmanager
     def around_run():
@@ -366,6 +391,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     finally:
         if base_proc is not None:
             base_proc.kill()
+    reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
     sink = run.loop.sink
     if recording == "mcap":
@@ -397,6 +423,10 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "wake_later_than_period": count_over(stats.wake_latency_us, t.period_ns / 1000.0),
         "response_time_us": figures(stats.response_time_us),
         "cycle_compute_us": figures(stats.cycle_compute_us),
+        # The CPU's speed before and after, and the compute median in units of it.
+        "cpu_reference_us": {"before": reference_before, "after": reference_after},
+        "cycle_compute_per_reference": (stats.cycle_compute_us.percentile(50)
+                                        / (0.5 * (reference_before + reference_after))),
         "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
                           skipped=s.skipped) for n, s in stats.tasks.items()},
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),

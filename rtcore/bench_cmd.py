@@ -43,6 +43,9 @@ figures (us; min, median, p99, p999, max):
   cycle_compute_us  wake-up -> end of the last task, the executive's accounting included
   tasks             each task's time per run
   deadline misses   cycles that ended after release + period; skipped periods counted apart
+  cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's
+                    speed then (a shared VM's varies up to 2x by the hour); compare compute
+                    across runs as cycle_compute_per_reference
 
 examples:
   rtcore bench --duration 60
@@ -249,6 +252,9 @@ def print_summary(r: dict) -> None:
             print(_row(f"  baseline ({b['name']})", b["wake_latency_us"]))
     print(_row("response time", r["response_time_us"]))
     print(_row("cycle compute", r["cycle_compute_us"]))
+    ref = r["cpu_reference_us"]
+    print(f"  CPU reference workload {ref['before']:.1f} us before, {ref['after']:.1f} us after: "
+          f"median cycle compute = {r['cycle_compute_per_reference']:.2f} x the reference")
     for n, t in r["tasks"].items():
         print(_row(f"  {n}", t) + f"  budget {t['budget_us']:g}, overruns {t['overruns']}"
               + (f", skipped {t['skipped']}" if t["skipped"] else ""))

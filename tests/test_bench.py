@@ -10,6 +10,7 @@ import json
 import math
 import random
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -143,6 +144,10 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
     assert r["recording"]["on"] and r["recording"]["recorder"]
     assert r["recording"]["rows"] == r["cycles"] - r["recording"]["dropped"]
     assert not math.isnan(r["load"]["cpu_busy_pct"])
+    ref = r["cpu_reference_us"]
+    assert ref["before"] > 0 and ref["after"] > 0
+    assert r["cycle_compute_per_reference"] == pytest.approx(
+        r["cycle_compute_us"]["median"] / (0.5 * (ref["before"] + ref["after"])), rel=0.07)
     assert png.stat().st_size > 10_000
     assert "realtime sched_fifo" in err               # the set-up is shown at the start
 
@@ -200,6 +205,16 @@ def test_the_cycle_makes_no_reference_cycles():
     run = run_sim(load_config(), load_scenario("nominal"), duration_s=2.5, around_run=collector_off)
     assert run.result.cycles == 2500
     assert found == [0]
+
+
+def test_cpu_reference_times_a_fixed_workload():
+    from rtcore.bench import _reference_workload, cpu_reference_us
+
+    assert _reference_workload() == pytest.approx(1.0001 * sum(math.sin(i * 1e-3) for i in range(1000)))
+    t = time.perf_counter()
+    us = cpu_reference_us(repeats=21)
+    took_us = (time.perf_counter() - t) * 1e6
+    assert 0 < us < took_us   # the median of 21 runs is less than all 21 together
 
 
 def test_count_over_a_bin_edge_is_exact():
