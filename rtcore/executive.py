@@ -194,16 +194,16 @@ class Executive:
         lockstep = clock.is_lockstep
         timer = clock.task_timer
         stats = self.stats
-        wake_add = stats.wake_latency_us.add
-        response_add = stats.response_time_us.add
-        compute_add = stats.cycle_compute_us.add
+        wake_add = stats.wake_latency_us.add_ns
+        response_add = stats.response_time_us.add_ns
+        compute_add = stats.cycle_compute_us.add_ns
         cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
         max_misses = self.policy.max_consecutive_misses
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
         # but the ints and floats of its arithmetic.
         plan = tuple(
             (1 << i, t, t.run, t.every, t.optional, stats.tasks[t.name],
-             stats.tasks[t.name].time_us.add, t.budget_us * 1000.0,
+             stats.tasks[t.name].time_us.add_ns, t.budget_us * 1000.0,
              t.name == self.response_task and not lockstep)
             for i, t in enumerate(self.tasks))
         limit = max_cycles if max_cycles is not None else -1
@@ -262,22 +262,22 @@ class Executive:
                 ran += 1
                 last_k = k
                 break
-            # The histograms (about 1 us each) are filled after the last task, off the path
+            # The histograms (add_ns, ~0.4 us each) are filled after the last task, off the path
             # from the release to the write.
             for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
                 if ran_mask & bit:
-                    add(ts.last_ns * 1e-3)
+                    add(ts.last_ns)
             if response_ns >= 0:
-                response_add(response_ns * 1e-3)
+                response_add(response_ns)
             end = timer()
-            compute_add((end - cycle_t0) * 1e-3)
+            compute_add(end - cycle_t0)
             ran += 1
             last_k = k
             stats.cycles = ran
             k += 1
             if lockstep:
                 continue
-            wake_add(latency * 1e-3)
+            wake_add(latency)
             if end > release + period:
                 stats.deadline_misses += 1
                 self.consecutive_misses += 1

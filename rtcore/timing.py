@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 _BINS_PER_DECADE = 40
 _MIN_US = 0.01
 _DECADES = 8
@@ -16,6 +18,32 @@ _NBINS = _BINS_PER_DECADE * _DECADES + 2       # + underflow and overflow bins
 _LOG_MIN = math.log10(_MIN_US)
 _TOP = _NBINS - 1
 _log10 = math.log10
+
+
+def _bin_of_us(us: float) -> int:
+    if us <= _MIN_US:
+        return 0
+    i = int((_log10(us) - _LOG_MIN) * _BINS_PER_DECADE) + 1
+    return min(_TOP, i)
+
+
+# add_ns looks the bin up: every ns below 4.096 us, then cells of 16 ns up to 1.049 ms (an
+# edge inside a cell puts at most 16 ns of values one bin low: 0.4 % of a value there; the
+# cells start on 1000 us, so that edge stays exact). Beyond, it computes the bin as add().
+_FINE_NS, _CELL_SHIFT, _TABLE_NS = 1 << 12, 4, 1 << 20
+
+
+def _bins_of_ns(start_ns: np.ndarray) -> list[int]:
+    """_bin_of_us of each value, vectorised (an import-time table: 2 ms instead of 90)."""
+    us = start_ns * 1e-3
+    with np.errstate(divide="ignore", invalid="ignore"):   # log10(0) for the 0-ns entry
+        i = ((np.log10(us) - _LOG_MIN) * _BINS_PER_DECADE).astype(np.int64, copy=False) + 1
+    i = np.where(us <= _MIN_US, 0, np.minimum(i, _TOP))
+    return i.tolist()
+
+
+_FINE = _bins_of_ns(np.arange(_FINE_NS, dtype=np.float64))
+_CELLS = _bins_of_ns(np.arange(0, _TABLE_NS, 1 << _CELL_SHIFT, dtype=np.float64))
 
 
 def _edge_us(i: int) -> float:
@@ -64,6 +92,21 @@ class Histogram:
             self.counts[min(_TOP, i)] += 1
         else:
             self.counts[0] += 1
+
+    def add_ns(self, ns: int) -> None:
+        """``add(ns / 1000)`` for an integer duration in ns, the bin from a table: about a
+        third of add()'s cost, for the executive's ~10 samples a cycle."""
+        us = ns * 1e-3
+        self.n += 1
+        self.total += us
+        self.lo = min(self.lo, us)
+        self.hi = max(self.hi, us)
+        if 0 <= ns < _FINE_NS:
+            self.counts[_FINE[ns]] += 1
+        elif _FINE_NS <= ns < _TABLE_NS:
+            self.counts[_CELLS[ns >> _CELL_SHIFT]] += 1
+        else:
+            self.counts[_bin_of_us(us)] += 1
 
     def merge(self, other: Histogram) -> None:
         for i, c in enumerate(other.counts):
