@@ -64,6 +64,8 @@ timing:
   max_consecutive_misses: 10     # consecutive deadline misses before a safe stop
   warn_interval_s: 1.0
   spin_us: 150                   # WallClock: sleep to this long before each release, then spin
+  sleep_slice_us: 100            # ... sleeping at most 100 us at a time: a VM's vCPU idle longer than the
+                                 # host's halt polling is descheduled and wakes late, caches cold (README)
   realtime:                      # wall-clock runs (rtcore bench, the daemon); each reported at start
     sched_fifo: true             # SCHED_FIFO for the control thread, where permitted
     priority: 80

@@ -355,7 +355,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
 
     t = cfg.timing
     rt = t.realtime
-    clock = WallClock(t.spin_us)
+    clock = WallClock.from_timing(t)
     session = RealtimeSession(rt)
     kind = choose_baseline(baseline) if baseline is not None else None
     base_proc = (BaselineProcess(kind, duration_s, t.period_ns, t.spin_us, rt, other_cpus(rt.cpus))
@@ -410,6 +410,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "duration_s": duration_s,
         "rate_hz": t.rate_hz,
         "spin_us": t.spin_us,
+        "sleep_slice_us": t.sleep_slice_us,
+        "sleeps": clock.sleeps,
         "stop_reason": run.result.reason.value,
         "stop_detail": run.result.detail,
         "recording": rec,

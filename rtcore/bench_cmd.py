@@ -76,6 +76,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="auto: cyclictest when installed, else the idle Python loop (default: auto)")
     p.add_argument("--spin-us", type=_nonnegative_float, metavar="US",
                    help="override timing.spin_us: spin this long before each release (0: plain sleep)")
+    p.add_argument("--sleep-slice-us", type=_nonnegative_float, metavar="US",
+                   help="override timing.sleep_slice_us: sleep in pieces no longer than this (0: one sleep)")
     p.add_argument("--no-realtime", action="store_true",
                    help="apply none of the timing.realtime set-up (to see what it buys)")
     p.add_argument("--compare-recording", action="store_true",
@@ -137,6 +139,8 @@ def run(args) -> int:
     timing = cfg.timing
     if args.spin_us is not None:
         timing = dataclasses.replace(timing, spin_us=args.spin_us)
+    if args.sleep_slice_us is not None:
+        timing = dataclasses.replace(timing, sleep_slice_us=args.sleep_slice_us)
     if args.no_realtime:
         timing = dataclasses.replace(timing, realtime=RealtimeConfig(gc_freeze=False, gc_disable=False))
     cfg = dataclasses.replace(cfg, timing=timing)

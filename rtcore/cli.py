@@ -158,7 +158,7 @@ def _cmd_sim(args) -> int:
     if args.wall_clock:
         from rtcore.clock import WallClock
 
-        clock = WallClock(cfg.timing.spin_us)
+        clock = WallClock.from_timing(cfg.timing)
     run = _run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
                       kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
                       backend=args.backend, clock=clock)

@@ -106,16 +106,26 @@ class WallClock(Clock):
     """Sleep-then-spin to absolute releases on the monotonic clock.
 
     ``spin_us`` = 0 is plain sleeping (the wake-up is then as late as the kernel makes it).
+    ``sleep_slice_us`` > 0 sleeps in pieces no longer than that (0: one sleep).
     ``sleep_overshoot_us``: per sleep, how far past its target (release - spin) the sleep
     returned; ``late_sleeps`` counts sleeps that returned after the release itself.
     """
 
-    def __init__(self, spin_us: float = 150.0):
+    def __init__(self, spin_us: float = 150.0, sleep_slice_us: float = 0.0):
         if spin_us < 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
+        if sleep_slice_us < 0:
+            raise ValueError(f"sleep_slice_us must be >= 0, got {sleep_slice_us}")
         self.spin_ns = round(spin_us * 1000)
+        self.slice_ns = round(sleep_slice_us * 1000)
         self.sleep_overshoot_us = Histogram()
         self.late_sleeps = 0
+        self.sleeps = 0           # time.sleep calls (more than one a period when sliced)
+
+    @classmethod
+    def from_timing(cls, timing) -> WallClock:
+        """The clock ``timing`` (rtcore.config.TimingConfig) asks for."""
+        return cls(timing.spin_us, timing.sleep_slice_us)
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -129,8 +139,17 @@ class WallClock(Clock):
         target = deadline_ns - self.spin_ns
         now = mono()
         if target > now:
-            time.sleep((target - now) * 1e-9)
-            now = mono()
+            # Sliced: a virtual CPU idle for longer than the host's halt polling (KVM: 200 us)
+            # is descheduled and comes back with cold caches (README, "Real time").
+            if self.slice_ns:
+                while target - now > self.slice_ns:
+                    time.sleep(self.slice_ns * 1e-9)
+                    self.sleeps += 1
+                    now = mono()
+            if target > now:
+                time.sleep((target - now) * 1e-9)
+                self.sleeps += 1
+                now = mono()
             self.sleep_overshoot_us.add((now - target) * 1e-3)
             if now >= deadline_ns:
                 self.late_sleeps += 1

@@ -56,6 +56,7 @@ class TimingConfig:
     max_consecutive_misses: int = spec(10, min=1, doc="then: safe stop")
     warn_interval_s: float = spec(1.0, min=0.0)
     spin_us: float = spec(150.0, min=0.0, doc="WallClock: spin this long before each deadline")
+    sleep_slice_us: float = spec(0.0, min=0.0, doc="WallClock: sleep in pieces no longer than this (0: one sleep)")
     realtime: RealtimeConfig = spec(RealtimeConfig(), doc="wall-clock process set-up")
 
     @property

@@ -204,7 +204,7 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     traj = _recorded_reference(ref, rate, data.meta_json(META_RUN, "trajectory"))
     hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
                          torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
-    clock = WallClock(cfg.timing.spin_us) if speed else SimClock()
+    clock = WallClock.from_timing(cfg.timing) if speed else SimClock()
     supervisor, replanner = app.build_supervision(cfg, _recorded_scenario(data), model, clock,
                                                   data.meta_json(META_RUN, "supervisor_priority"))
     if replanner is not None:

@@ -248,7 +248,7 @@ def run(args) -> int:
     monitor = RunMonitor(loop, hal, stop, log, status_cycles=status_cycles,
                          hold_cycles=cfg.bus.stop_hold_cycles, stop_after_cycles=cycles, trace=trace)
     loop.sink = monitor
-    executive = loop.make_executive(WallClock(cfg.timing.spin_us), on_warning=log)
+    executive = loop.make_executive(WallClock.from_timing(cfg.timing), on_warning=log)
     stop.executive = executive
     recorder = None
     if args.log:

@@ -294,3 +294,18 @@ def test_compare_recording_interleaves_within_one_run(capsys):
     assert out["recording"]["dropped"] == 0
     assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "--no-log"]) == 2
     assert cli.main(["bench", "--duration", "0.2", "--segment-s", "0.2", "--compare-recording"]) == 2
+
+
+def test_cycle_instructions_reads_callgrinds_total():
+    from tools.cycle_instructions import collected_instructions, main
+
+    err = ("==614== Callgrind, a call-graph generating cache profiler\n"
+           "==614== Events    : Ir\n"
+           "==614== Collected : 5349521519\n"
+           "==614== \n"
+           "==614== I   refs:      5,349,521,519\n")
+    assert collected_instructions(err) == 5_349_521_519
+    with pytest.raises(ValueError, match="Collected"):
+        collected_instructions("==1== Events    : Ir\n")
+    with pytest.raises(SystemExit):
+        main(["--cycles", "500", "500"])

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from rtcore.clock import FakeClock, SimClock, WallClock
-from rtcore.config import RealtimeConfig
+from rtcore.config import RealtimeConfig, load_config
 from rtcore.realtime import Grant, RealtimeSession
 
 
@@ -74,6 +74,21 @@ def test_wallclock_past_release_returns_at_once_without_sleeping():
     assert c.sleep_overshoot_us.n == 0 and c.late_sleeps == 0
     with pytest.raises(ValueError):
         WallClock(-1.0)
+
+
+def test_wallclock_sleeps_in_slices_no_longer_than_asked():
+    whole, sliced = WallClock(150.0), WallClock(150.0, sleep_slice_us=100.0)
+    for c in (whole, sliced):
+        release = c.now_ns() + 3_000_000
+        assert c.sleep_until(release) >= release
+    assert whole.sleeps == 1
+    # 2.85 ms to sleep in pieces of at most 100 us: however late each wakes, more than one;
+    # only the last one's lateness is the overshoot.
+    assert sliced.sleeps >= 2 and sliced.sleep_overshoot_us.n == 1
+    assert WallClock.from_timing(load_config().timing).slice_ns == round(
+        1000 * load_config().timing.sleep_slice_us)
+    with pytest.raises(ValueError):
+        WallClock(150.0, sleep_slice_us=-1.0)
 
 
 # -- real-time set-up -------------------------------------------------------------------------
