@@ -465,9 +465,9 @@ class RecordingSwitch:
     def __call__(self, k: int) -> bool:
         i = k // self.segment_cycles
         if i < len(self.wake_us):
-            self.wake_us[i].add(self.executive.wake_latency_ns * 1e-3)
+            self.wake_us[i].add_ns(self.executive.wake_latency_ns)
         if self._previous_on is not None:   # the record task's last time is the cycle before's
-            self.record_us[self._previous_on].add(self._record_stats.last_ns * 1e-3)
+            self.record_us[self._previous_on].add_ns(self._record_stats.last_ns)
         self._previous_on = on = self.is_on(i)
         return on
 
@@ -503,6 +503,27 @@ def p99_change_interval(on: list[Histogram], off: list[Histogram], *, resamples:
         return math.nan, math.nan
     lo, hi = np.percentile(changes, [2.5, 97.5])
     return float(lo), float(hi)
+
+
+def segment_p99_median_change(on_p99_us, off_p99_us, *, resamples: int = 1000,
+                              seed: int = 0) -> tuple[float, float, float]:
+    """(change %, 95 % interval) of the median over segments of each segment's p99 wake-up
+    latency, on vs off, the interval by resampling the blocks. Where a few segments hold a
+    host stall (their p99 hundreds of us, the rest's below 1 us) the pooled p99 says in which
+    mode the stalls fell; this says how the segments without one compare."""
+    import numpy as np
+
+    on, off = np.asarray(on_p99_us, float), np.asarray(off_p99_us, float)
+
+    def change(a, b):
+        mb = np.median(b)
+        return 100.0 * (np.median(a) - mb) / mb if mb > 0 else math.nan
+
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(on), (resamples, len(on)))
+    boot = [change(on[i], off[i]) for i in idx]
+    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    return float(change(on, off)), float(lo), float(hi)
 
 
 def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment_s: float,
@@ -543,6 +564,10 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
     out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan
     lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples)
     out["wake_p99_change_ci95_pct"] = [lo, hi]
+    mid, lo, hi = segment_p99_median_change(out["on"]["segment_wake_p99_us"],
+                                            out["off"]["segment_wake_p99_us"], resamples=resamples)
+    out["segment_p99_median_change_pct"] = mid
+    out["segment_p99_median_change_ci95_pct"] = [lo, hi]
     out["bootstrap_resamples"] = resamples
     return out
 

@@ -224,6 +224,9 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     lo, hi = out["wake_p99_change_ci95_pct"]
     print(f"  p99 wake-up latency change, on vs off: {out['wake_p99_change_pct']:+.1f} % "
           f"(95 % interval over blocks {lo:+.1f} .. {hi:+.1f} %)")
+    lo, hi = out["segment_p99_median_change_ci95_pct"]
+    print(f"  median over segments of each segment's p99, on vs off: "
+          f"{out['segment_p99_median_change_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f} %)")
     return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
 
 

@@ -279,6 +279,18 @@ def test_p99_change_interval_brackets_a_known_shift():
     assert lo == hi == 0.0
 
 
+def test_segment_p99_median_change_ignores_where_the_stalls_fell():
+    from rtcore.bench import segment_p99_median_change
+
+    rng = random.Random(3)
+    off = [rng.uniform(0.5, 0.7) for _ in range(40)]
+    on = [1.2 * x for x in off]                       # 20 % later in every segment
+    for i in (3, 11, 25):
+        on[i] = 900.0                                  # host stalls, all in "on" segments
+    mid, lo, hi = segment_p99_median_change(on, off, resamples=400)
+    assert mid == pytest.approx(20.0, abs=6.0) and lo < 20.0 < hi and hi - lo < 25.0
+
+
 def test_compare_recording_interleaves_within_one_run(capsys):
     rc = cli.main(["bench", "--duration", "0.4", "--segment-s", "0.1", "--compare-recording", "--json"])
     out = json.loads(capsys.readouterr().out)
@@ -290,6 +302,8 @@ def test_compare_recording_interleaves_within_one_run(capsys):
     assert out["off"]["record_task_us"]["median"] < out["on"]["record_task_us"]["median"]
     lo, hi = out["wake_p99_change_ci95_pct"]
     assert lo <= hi and "wake_p99_change_pct" in out
+    lo, hi = out["segment_p99_median_change_ci95_pct"]
+    assert lo <= hi and "segment_p99_median_change_pct" in out
     # Every recorded row is one of an "on" segment's cycles.
     assert out["recording"]["dropped"] == 0
     assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "--no-log"]) == 2
