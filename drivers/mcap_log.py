@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtcore.records import Mode, RecordLayout
+from rtcore.records import Mode, RecordLayout, row_writer
 from rtcore.schema import spec
 from rtcore.timing import Histogram
 
@@ -142,6 +142,12 @@ class ShmRing:
         self.ctl = self.shm.buf[:_CTL_BYTES].cast("q")
         self.data = np.ndarray((self.capacity, *self.item_shape), self.dtype, self.shm.buf, _CTL_BYTES)
         self._w = self.ctl[_W]
+        # Float64 rows go in by struct (rtcore.records.row_writer), structured items by numpy.
+        self._write_row = None
+        if not self.dtype.names and self.dtype == np.float64 and len(self.item_shape) == 1:
+            self._write_row = row_writer(self.item_shape[0])
+            self._buf = self.shm.buf
+            self._item_bytes = item_bytes
 
     @property
     def name(self) -> str:
@@ -162,7 +168,10 @@ class ShmRing:
         w = self._w
         if w - self.ctl[_R] >= self.capacity:
             return False
-        self.data[w % self.capacity] = item
+        if self._write_row is not None:
+            self._write_row(self._buf, _CTL_BYTES + (w % self.capacity) * self._item_bytes, *item)
+        else:
+            self.data[w % self.capacity] = item
         self._w = w + 1
         self.ctl[_W] = w + 1
         return True
@@ -190,7 +199,7 @@ class ShmRing:
         return out
 
     def close(self) -> None:
-        self.data = None
+        self.data = self._buf = self._write_row = None
         if self.ctl is not None:
             self.ctl.release()
             self.ctl = None

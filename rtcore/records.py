@@ -12,6 +12,7 @@ writer, replay) reads columns by name.
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +108,14 @@ class RecordLayout:
         return rows[:, [self.index[a], self.index[b]]]
 
 
+def row_writer(width: int):
+    """``write(buffer, byte_offset, *values)``: one row of ``width`` float64 values, native
+    order, into a writable buffer (a C-contiguous float64 array's or shared memory's).
+    ``struct.pack_into`` converts a row about twice as fast as assigning the tuple to a
+    numpy row, and the record task does it every cycle."""
+    return struct.Struct(f"={width}d").pack_into
+
+
 class TraceBuffer:
     """Preallocated (cycles, width) rows for a bounded run; put() never allocates."""
 
@@ -115,10 +124,13 @@ class TraceBuffer:
         self.rows = np.full((capacity, layout.width), np.nan)
         self.count = 0
         self.dropped = 0
+        self._write = row_writer(layout.width)
+        self._buf = memoryview(self.rows).cast("B")
+        self._row_bytes = 8 * layout.width
 
     def put(self, row: tuple) -> None:
         if self.count < len(self.rows):
-            self.rows[self.count] = row
+            self._write(self._buf, self.count * self._row_bytes, *row)
             self.count += 1
         else:
             self.dropped += 1
