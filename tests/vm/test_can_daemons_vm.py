@@ -130,7 +130,6 @@ def test_nominal_run_and_operator_stop(vm):
     for key, n in r["injected_expect"].items():
         assert s["bus"][key] == n, key
     assert s["bus"]["foreign"] == 0
-    assert s["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
     missed = _missed_fraction(s)
     if missed > 0.25:
         # TCG on a host slower than usual (two CI runs on 2026-12-16: 204 of 279 and 130 of
@@ -138,12 +137,18 @@ def test_nominal_run_and_operator_stop(vm):
         # gains it tracked to 0.41 rad, or went unstable until a position jump stopped it
         # safely. What holds then: a clean exit or a safe stop with the drives disabled, and
         # every torque sent finite and within the limits (test_nominal_capture_...).
+        # A stalled sim-plant can also lose SYNC frames (its socket queue overflows during
+        # the injected burst): the drives then fault, EMCY 0x8700, as CiA 301 asks.
         assert r["rtcore_exit"] in (0, 1), c.err[-3000:]
+        assert set(s["drives_final"].values()) <= {"READY_TO_SWITCH_ON", "FAULT"}
         if r["rtcore_exit"] == 1:
             assert s["stop_reason"] == "safe_stop" and "exit 1" in c.err
+        if "FAULT" in s["drives_final"].values():
+            assert "EMCY 0x8700" in s["stop_detail"]
         pytest.skip(f"TCG kept under the loop rate ({missed:.0%} of the periods missed): "
                     f"the operator stop and the tracking bound are not judged")
     assert r["rtcore_exit"] == 0, c.err[-3000:]
+    assert s["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
     assert s["bus"]["malformed"] == 0
     # Never at the torque limit (not the paper's tolerance: the gains are for 25 Hz, and TCG
     # makes TPDOs late and cycles miss their deadlines).
@@ -174,7 +179,11 @@ def test_nominal_capture_is_the_cia402_conversation(vm):
         assert states[:4] == [0x40, 0x21, 0x23, 0x27], (node, [hex(x) for x in states])
     # Every RPDO answers a SYNC: its echo is a counter that was sent.
     assert {s["sync_counter"] for n, s in rpdos} - {0} <= set(syncs)
-    assert not [1 for name, n, s in frames if _kind(name) == "EMCY"]
+    emcy = [s["error_code"] for name, n, s in frames if _kind(name) == "EMCY"]
+    if _missed_fraction(Case(vm, "nominal").summary) > 0.25:
+        assert set(emcy) <= {0x8700}   # SYNC lost by a stalled sim-plant (see above)
+    else:
+        assert not emcy
 
 
 def test_burst_of_random_frames(vm):
