@@ -150,7 +150,7 @@ class WallClock(Clock):
                 time.sleep((target - now) * 1e-9)
                 self.sleeps += 1
                 now = mono()
-            self.sleep_overshoot_us.add((now - target) * 1e-3)
+            self.sleep_overshoot_us.add_ns(now - target)
             if now >= deadline_ns:
                 self.late_sleeps += 1
                 return now

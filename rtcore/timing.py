@@ -81,17 +81,11 @@ class Histogram:
         self.hi = -math.inf
 
     def add(self, us: float) -> None:
-        # Called ~10 times a cycle on the control thread: comparisons instead of min/max
-        # calls and one log10 halve its cost; the bin arithmetic is the one bins() inverts.
         self.n += 1
         self.total += us
         self.lo = min(self.lo, us)
         self.hi = max(self.hi, us)
-        if us > _MIN_US:
-            i = int((_log10(us) - _LOG_MIN) * _BINS_PER_DECADE) + 1
-            self.counts[min(_TOP, i)] += 1
-        else:
-            self.counts[0] += 1
+        self.counts[_bin_of_us(us)] += 1
 
     def add_ns(self, ns: int) -> None:
         """``add(ns / 1000)`` for an integer duration in ns, the bin from a table: about a
@@ -99,8 +93,11 @@ class Histogram:
         us = ns * 1e-3
         self.n += 1
         self.total += us
-        self.lo = min(self.lo, us)
-        self.hi = max(self.hi, us)
+        # Compares, not min()/max(): ~10 times a cycle on the control thread.
+        if us < self.lo:  # noqa: PLR1730
+            self.lo = us
+        if us > self.hi:  # noqa: PLR1730
+            self.hi = us
         if 0 <= ns < _FINE_NS:
             self.counts[_FINE[ns]] += 1
         elif _FINE_NS <= ns < _TABLE_NS:
