@@ -87,24 +87,30 @@ class JointStateFilter:
             self.reset((z2, z3))
         dt = self.dt
         half = 0.5 * dt * dt
+        x2, x3 = self.x
+        p2 = x2[0] + dt * x2[1] + half * x2[2]
+        v2 = x2[1] + dt * x2[2]
+        a2 = x2[2]
+        p3 = x3[0] + dt * x3[1] + half * x3[2]
+        v3 = x3[1] + dt * x3[2]
+        a3 = x3[2]
         rp = self._ref_prev
-        out = []
-        for j, (x, z, (k0, k1, k2)) in enumerate(zip(self.x, (z2, z3), self.gains)):
-            p = x[0] + dt * x[1] + half * x[2]
-            v = x[1] + dt * x[2]
-            a = x[2]
-            if ref is not None and rp is not None:
-                rq, rv, ra = ref[j], ref[2 + j], ref[4 + j]
-                pq, pv, pa = rp[j], rp[2 + j], rp[4 + j]
-                p += rq - (pq + dt * pv + half * pa)
-                v += rv - (pv + dt * pa)
-                a += ra - pa
-            y = z - p
-            x[0], x[1], x[2] = p + k0 * y, v + k1 * y, a + k2 * y
-            out.append(x)
+        if ref is not None and rp is not None:
+            # x_pred += r_k - F r_{k-1}, per joint (columns: q2 q3 qd2 qd3 qdd2 qdd3).
+            p2 += ref[0] - (rp[0] + dt * rp[2] + half * rp[4])
+            v2 += ref[2] - (rp[2] + dt * rp[4])
+            a2 += ref[4] - rp[4]
+            p3 += ref[1] - (rp[1] + dt * rp[3] + half * rp[5])
+            v3 += ref[3] - (rp[3] + dt * rp[5])
+            a3 += ref[5] - rp[5]
         self._ref_prev = ref
-        (a0, a1, a2), (b0, b1, b2) = out
-        return (a0, b0), (a1, b1), (a2, b2)
+        (k0, k1, k2), (l0, l1, l2) = self.gains
+        y2, y3 = z2 - p2, z3 - p3
+        q2, w2, b2 = p2 + k0 * y2, v2 + k1 * y2, a2 + k2 * y2
+        q3, w3, b3 = p3 + l0 * y3, v3 + l1 * y3, a3 + l2 * y3
+        x2[0], x2[1], x2[2] = q2, w2, b2
+        x3[0], x3[1], x3[2] = q3, w3, b3
+        return (q2, q3), (w2, w3), (b2, b3)
 
 
 # -- Cahill Step 1: low-pass of the encoder-derived acceleration disturbance (Sec. VI) ------------

@@ -121,7 +121,8 @@ class PumaArm:
 
     Angles in rad, velocities in rad/s, torques in N*m at the joint. Vectors are
     length-2 sequences (joint 2, joint 3); outputs are numpy arrays of shape (2,)
-    or (2, 2). The ``*_f`` methods are the float-tuple hot path used by the loop.
+    or (2, 2). The ``*_f`` functions are the float-tuple hot path used by the loop;
+    ``dynamics_f`` and ``accel_f`` are closures built per instance (``_make_hot_path``).
     """
 
     def __init__(self, params: RobotParams):
@@ -159,6 +160,7 @@ class PumaArm:
         self._visc = (l2.viscous_nms_rad * l2.gear_ratio ** 2, l3.viscous_nms_rad * l3.gear_ratio ** 2)
         self._coul_pos = (abs(l2.gear_ratio) * l2.coulomb_nm[0], abs(l3.gear_ratio) * l3.coulomb_nm[0])
         self._coul_neg = (abs(l2.gear_ratio) * l2.coulomb_nm[1], abs(l3.gear_ratio) * l3.coulomb_nm[1])
+        self.dynamics_f, self.accel_f = self._make_hot_path()
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None) -> PumaArm:
@@ -167,35 +169,6 @@ class PumaArm:
         return cls(parse(RobotParams, load_yaml(path), file=path))
 
     # -- float hot path ---------------------------------------------------------------
-    def dynamics_f(self, q2: float, q3: float, qd2: float, qd3: float,
-                   vs2: float, vs3: float) -> tuple[float, float, float, float, float]:
-        """(M11, M12, M22, n2, n3): M(q) (armature included) and n(q, q') of Eq. 1 in one
-        evaluation (they share their trigonometry). The Coulomb term takes its sign from
-        (vs2, vs3); pass q' for the physical friction (see ``bias_torque_f``)."""
-        c3x, c3y = self._c3
-        c2x, c2y = self._c2
-        a2, m3 = self._a2, self._m3
-        s3, k3 = math.sin(q3), math.cos(q3)
-        h = a2 * (c3x * k3 - c3y * s3)
-        hp = -a2 * (c3x * s3 + c3y * k3) * m3
-        s2, k2 = math.sin(q2), math.cos(q2)
-        s23, k23 = math.sin(q2 + q3), math.cos(q2 + q3)
-        g0 = self._g0
-        g3 = g0 * m3 * (k23 * c3x - s23 * c3y)
-        g2 = g0 * (self._m2 * (k2 * c2x - s2 * c2y) + m3 * k2 * a2) + g3
-        visc = self._visc
-        n2 = hp * (2.0 * qd2 * qd3 + qd3 * qd3) + g2 + visc[0] * qd2
-        n3 = -hp * qd2 * qd2 + g3 + visc[1] * qd3
-        if vs2 > 0.0:
-            n2 += self._coul_pos[0]
-        elif vs2 < 0.0:
-            n2 += self._coul_neg[0]
-        if vs3 > 0.0:
-            n3 += self._coul_pos[1]
-        elif vs3 < 0.0:
-            n3 += self._coul_neg[1]
-        return self._k11 + 2.0 * m3 * h, self._k12 + m3 * h, self._k22, n2, n3
-
     def mass_matrix_f(self, q2: float, q3: float) -> tuple[float, float, float]:
         """(M11, M12, M22) of the symmetric 2x2 mass matrix, armature included."""
         return self.dynamics_f(q2, q3, 0.0, 0.0, 0.0, 0.0)[:3]
@@ -211,11 +184,79 @@ class PumaArm:
                                qd3 if vs3 is None else vs3)[3:]
 
     def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3) -> tuple[float, float]:
-        """q'' = M^-1 (tau - n), by the closed-form 2x2 inverse."""
-        m11, m12, m22, n2, n3 = self.dynamics_f(q2, q3, qd2, qd3, qd2, qd3)
-        r2, r3 = tau2 - n2, tau3 - n3
-        det = m11 * m22 - m12 * m12
-        return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+        """q'' = M^-1 (tau - n), by the closed-form 2x2 inverse (Eq. 1 solved for q'')."""
+        return self.accel_f(q2, q3, qd2, qd3, tau2, tau3)
+
+    def _make_hot_path(self):
+        """``(dynamics_f, accel_f)``: Eq. 1's terms as two closures over folded constants.
+
+        ``dynamics_f(q2, q3, qd2, qd3, vs2, vs3) -> (M11, M12, M22, n2, n3)``: M(q)
+        (armature included) and n(q, q') in one evaluation; the Coulomb term takes its
+        sign from (vs2, vs3) (pass q' for the physical friction, see ``bias_torque_f``).
+        ``accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0) -> (q2'', q3'')``: M^-1 (tau - n)
+        with the physical friction, by the closed-form 2x2 inverse; ``t_s`` is ignored (the
+        arm is time-invariant) and is there so that the plant's faulted, time-dependent
+        dynamics share the signature.
+
+        The controller calls the first once a cycle, the plant's RK4 the second four times
+        a period: constants in closure cells with the parameter products folded (m3 a2 c3,
+        g0 m3 c3, ...) cost about half the interpreted operations of attribute loads.
+        With c the COM offsets in the links' planes, mh = m3 a2 (c3x cos q3 - c3y sin q3):
+            M11 = k11 + 2 mh,  M12 = k12 + mh,  M22 = k22
+            n2 = g2 + b2 q2' - hn q3' (2 q2' + q3') + coulomb,  n3 = hn q2'^2 + g3 + b3 q3' + coulomb
+        with hn = m3 a2 (c3x sin q3 + c3y cos q3) and g2, g3 the gravity torques.
+        """
+        c3x, c3y = self._c3
+        c2x, c2y = self._c2
+        a2, m2, m3, g0 = self._a2, self._m2, self._m3, self._g0
+        ax, ay = m3 * a2 * c3x, m3 * a2 * c3y
+        g3x, g3y = g0 * m3 * c3x, g0 * m3 * c3y
+        g2x, g2y = g0 * (m2 * c2x + m3 * a2), g0 * m2 * c2y
+        b2, b3 = self._visc
+        cp2, cp3 = self._coul_pos
+        cn2, cn3 = self._coul_neg
+        k11, k12, k22 = self._k11, self._k12, self._k22
+        sin, cos = math.sin, math.cos
+
+        def dynamics_f(q2, q3, qd2, qd3, vs2, vs3):
+            s3, k3 = sin(q3), cos(q3)
+            mh = ax * k3 - ay * s3
+            hn = ax * s3 + ay * k3
+            q23 = q2 + q3
+            g3 = g3x * cos(q23) - g3y * sin(q23)
+            n2 = g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3)
+            n3 = hn * qd2 * qd2 + g3 + b3 * qd3
+            if vs2 > 0.0:
+                n2 += cp2
+            elif vs2 < 0.0:
+                n2 += cn2
+            if vs3 > 0.0:
+                n3 += cp3
+            elif vs3 < 0.0:
+                n3 += cn3
+            return k11 + mh + mh, k12 + mh, k22, n2, n3
+
+        def accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0):
+            s3, k3 = sin(q3), cos(q3)
+            mh = ax * k3 - ay * s3
+            hn = ax * s3 + ay * k3
+            q23 = q2 + q3
+            g3 = g3x * cos(q23) - g3y * sin(q23)
+            r2 = tau2 - (g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3))
+            r3 = tau3 - (hn * qd2 * qd2 + g3 + b3 * qd3)
+            if qd2 > 0.0:
+                r2 -= cp2
+            elif qd2 < 0.0:
+                r2 -= cn2
+            if qd3 > 0.0:
+                r3 -= cp3
+            elif qd3 < 0.0:
+                r3 -= cn3
+            m11, m12 = k11 + mh + mh, k12 + mh
+            det = m11 * k22 - m12 * m12
+            return (k22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+
+        return dynamics_f, accel_f
 
     # -- array API ----------------------------------------------------------------------
     def mass_matrix(self, q) -> np.ndarray:

@@ -71,6 +71,7 @@ class Plant:
         self._param_faults = [(f, PumaArm(_apply_fault(healthy, f))) for f in self.faults
                               if f.changes_dynamics]
         self._derating = [f for f in self.faults if not f.changes_dynamics]
+        self._accel = self._make_accel()
         rng = np.random.default_rng(seed)
         cpr = [counts_per_motor_rev * abs(lk.gear_ratio) for lk in nominal.links]
         self.encoders = tuple(Encoder(c, float(rng.uniform(-0.5, 0.5)), sensors.noise_counts_rms, rng)
@@ -83,21 +84,33 @@ class Plant:
 
     # -- dynamics -------------------------------------------------------------------------
     def torque_limit_at(self, t_s: float) -> tuple[float, float]:
+        if not self._derating:
+            return self.spec.torque_limit_nm
         lim = list(self.spec.torque_limit_nm)
         for f in self._derating:
             j = f.joint - 2
             lim[j] *= 1.0 - f.gamma(t_s) * (1.0 - f.scale)
         return lim[0], lim[1]
 
-    def _accel(self, t, q2, q3, qd2, qd3, tau2, tau3):
-        a2, a3 = self.arm.forward_dynamics_f(q2, q3, qd2, qd3, tau2, tau3)
-        for f, arm_f in self._param_faults:
-            g = f.gamma(t)
-            if g > 0.0:
-                b2, b3 = arm_f.forward_dynamics_f(q2, q3, qd2, qd3, tau2, tau3)
-                a2 += g * (b2 - a2)
-                a3 += g * (b3 - a3)
-        return a2, a3
+    def _make_accel(self):
+        """q'' of the real robot at (q, q', tau, t): the healthy arm's closure itself when no
+        fault changes the dynamics, else Eqs. 3-4's blend (1 - gamma) healthy + gamma faulted."""
+        healthy = self.arm.accel_f
+        if not self._param_faults:
+            return healthy
+        faulted = [(f.gamma, arm_f.accel_f) for f, arm_f in self._param_faults]
+
+        def accel(q2, q3, qd2, qd3, tau2, tau3, t):
+            a2, a3 = healthy(q2, q3, qd2, qd3, tau2, tau3)
+            for gamma, accel_f in faulted:
+                g = gamma(t)
+                if g > 0.0:
+                    b2, b3 = accel_f(q2, q3, qd2, qd3, tau2, tau3)
+                    a2 += g * (b2 - a2)
+                    a3 += g * (b3 - a3)
+            return a2, a3
+
+        return accel
 
     def step(self, tau_cmd_nm) -> None:
         """Apply a drive torque command for one control period (saturated to the drive limits)."""
@@ -128,18 +141,21 @@ class Plant:
         """n classical RK4 steps of size h under constant torque; returns (q2, q3, v2, v3)."""
         acc = self._accel
         hh = 0.5 * h
+        h6 = h / 6.0
         for _ in range(n):
-            a1 = acc(t, q2, q3, v2, v3, tau2, tau3)
-            a2 = acc(t + hh, q2 + hh * v2, q3 + hh * v3, v2 + hh * a1[0], v3 + hh * a1[1], tau2, tau3)
-            w2, w3 = v2 + hh * a2[0], v3 + hh * a2[1]
-            a3 = acc(t + hh, q2 + hh * (v2 + hh * a1[0]), q3 + hh * (v3 + hh * a1[1]), w2, w3, tau2, tau3)
-            u2, u3 = v2 + h * a3[0], v3 + h * a3[1]
-            a4 = acc(t + h, q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3)
-            q2 += h / 6.0 * (v2 + 2.0 * (v2 + hh * a1[0]) + 2.0 * w2 + u2)
-            q3 += h / 6.0 * (v3 + 2.0 * (v3 + hh * a1[1]) + 2.0 * w3 + u3)
-            v2 += h / 6.0 * (a1[0] + 2.0 * a2[0] + 2.0 * a3[0] + a4[0])
-            v3 += h / 6.0 * (a1[1] + 2.0 * a2[1] + 2.0 * a3[1] + a4[1])
+            th = t + hh
+            k12, k13 = acc(q2, q3, v2, v3, tau2, tau3, t)
+            p2, p3 = v2 + hh * k12, v3 + hh * k13
+            k22, k23 = acc(q2 + hh * v2, q3 + hh * v3, p2, p3, tau2, tau3, th)
+            w2, w3 = v2 + hh * k22, v3 + hh * k23
+            k32, k33 = acc(q2 + hh * p2, q3 + hh * p3, w2, w3, tau2, tau3, th)
+            u2, u3 = v2 + h * k32, v3 + h * k33
             t += h
+            k42, k43 = acc(q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3, t)
+            q2 += h6 * (v2 + 2.0 * p2 + 2.0 * w2 + u2)
+            q3 += h6 * (v3 + 2.0 * p3 + 2.0 * w3 + u3)
+            v2 += h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
+            v3 += h6 * (k13 + 2.0 * k23 + 2.0 * k33 + k43)
         return q2, q3, v2, v3
 
     def sample(self) -> PlantSample:

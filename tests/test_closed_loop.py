@@ -64,16 +64,15 @@ def test_clamping_is_counted(cfg):
 IDEAL_SENSORS = SensorSpec(ideal=True)
 
 
-def _plant(substeps, faults=(), sensors=IDEAL_SENSORS):
+def _plant(substeps, faults=(), sensors=IDEAL_SENSORS, coulomb=True):
     arm = PumaArm.from_yaml()
-    return Plant(arm.params, PlantSpec(substeps=substeps), sensors, faults, 1e-3, (0.1, -0.2),
+    params = arm.params if coulomb else arm.params.scaled(coulomb_scale=(0, 0))
+    return Plant(params, PlantSpec(substeps=substeps), sensors, faults, 1e-3, (0.1, -0.2),
                  counts_per_motor_rev=1000)
 
 
 def _final_state(substeps, coulomb=True):
-    p = _plant(substeps)
-    if not coulomb:
-        p.arm = PumaArm(p.arm.params.scaled(coulomb_scale=(0, 0)))
+    p = _plant(substeps, coulomb=coulomb)
     for k in range(500):
         p.step((30.0 * np.sin(k * 0.01), 5.0 * np.cos(k * 0.013)))
     return np.array(p.q + p.qd)

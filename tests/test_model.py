@@ -51,12 +51,18 @@ def test_matches_3d_rne_over_random_states(arm, variant):
             np.testing.assert_allclose(model.mass_matrix(q)[:, j], col, rtol=0, atol=TOL_NM)
 
 
-def test_forward_inverts_inverse(arm):
+@pytest.mark.parametrize("payload_kg", [None, 3.0])
+def test_forward_inverts_inverse(arm, payload_kg):
+    # forward_dynamics is its own closure (accel_f), inverse_dynamics goes through dynamics_f:
+    # two codings of Eq. 1, checked against each other, at rest (no Coulomb term) too.
+    model = PumaArm(arm.params.scaled(mass_scale=(1.1, 0.9), coulomb_scale=(1.0, 2.0),
+                                      payload_kg=payload_kg))
     rng = np.random.default_rng(3)
-    for _ in range(100):
+    for i in range(200):
         q, qd, tau = rng.uniform(-3, 3, 2), rng.uniform(-2, 2, 2), rng.uniform(-90, 90, 2)
-        qdd = arm.forward_dynamics(q, qd, tau)
-        np.testing.assert_allclose(arm.inverse_dynamics(q, qd, qdd), tau, atol=1e-9)
+        qd[rng.integers(0, 2)] *= i % 3 != 0        # every third state has a joint at rest
+        qdd = model.forward_dynamics(q, qd, tau)
+        np.testing.assert_allclose(model.inverse_dynamics(q, qd, qdd), tau, atol=1e-9)
 
 
 def test_mass_matrix_symmetric_positive_definite(arm):
