@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import gc
 import json
 import math
 import os
@@ -269,6 +270,54 @@ def cpu_reference_us(repeats: int = 200) -> float:
     return times[len(times) // 2] / 1000.0
 
 
+LOCKSTEP_REFERENCE_MAX_S = 10.0      # each of the two lockstep runs, before and after
+
+
+def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[int, ...] = ()):
+    """The cycle run back to back under the lockstep clock (no sleeping between cycles, the
+    in-memory TraceBuffer recording, the collector off as in the wall-clock loop) on
+    ``cpus``: the executive's stats of the code's cost with warm caches."""
+    from rtcore.app import run_sim
+
+    before = os.sched_getaffinity(0)
+    gc_was_on = gc.isenabled()
+    try:
+        if cpus:
+            with contextlib.suppress(OSError):   # as the session: a CPU not here is reported there
+                os.sched_setaffinity(0, cpus)
+        gc.collect()
+        gc.disable()
+        run = run_sim(cfg, scenario, duration_s=duration_s, make_sink=TraceBuffer)
+    finally:
+        if gc_was_on:
+            gc.enable()
+        os.sched_setaffinity(0, before)
+    return run.loop.executive.stats
+
+
+def lockstep_reference(before: ExecutiveStats, after: ExecutiveStats, wall: ExecutiveStats,
+                       duration_s: float, cpus) -> dict:
+    """The bench's ``lockstep_reference``: the same cycles back to back just before and just
+    after the wall-clock run (each ``duration_s``), pooled; the wall-clock median compute over
+    their median is what the idle time between cycles costs (README, "Real time"). The
+    medians before and after show how far the machine's speed drifted meanwhile, as
+    ``cpu_reference_us`` does."""
+    pooled = Histogram()
+    pooled.merge(before.cycle_compute_us)
+    pooled.merge(after.cycle_compute_us)
+    tasks = {}
+    for n in before.tasks:
+        h = Histogram()
+        h.merge(before.tasks[n].time_us)
+        h.merge(after.tasks[n].time_us)
+        tasks[n] = figures(h)
+    return {"duration_s": duration_s, "cycles": before.cycles + after.cycles, "cpus": list(cpus),
+            "median_before_us": before.cycle_compute_us.percentile(50),
+            "median_after_us": after.cycle_compute_us.percentile(50),
+            "cycle_compute_us": figures(pooled), "tasks": tasks,
+            "wall_to_lockstep": wall.cycle_compute_us.percentile(50) / pooled.percentile(50)}
+
+
 def _process_cpu_s(pid: int) -> float:
     """User + system CPU time of process ``pid`` (a zombie keeps its times until reaped)."""
     try:
@@ -343,13 +392,14 @@ def _progress_process(duration_s: float) -> subprocess.Popen | None:
 def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = "sim",
               recording: str | None = "trace", log_path=None, baseline: str | None = "auto",
               on_setup: Callable[[RealtimeSession], None] | None = None,
-              progress: bool = True, on_loop=None) -> BenchResult:
+              progress: bool = True, on_loop=None, lockstep: bool = True) -> BenchResult:
     """Run the controller on the WallClock for ``duration_s`` and measure a baseline beside it.
 
     ``recording``: "mcap" (the MCAP recorder writing ``log_path`` from its writer process,
     rows dropped rather than waited for), "trace" (the in-memory TraceBuffer) or None (off).
     ``on_setup`` is called with the real-time session once it is in force, just before
-    the first cycle (to print its items); ``on_loop`` is ``run_sim``'s.
+    the first cycle (to print its items); ``on_loop`` is ``run_sim``'s. ``lockstep``: run
+    the same cycles back to back before and after (``lockstep_reference``; sim backend only).
     """
     from rtcore.app import run_sim
 
@@ -363,6 +413,9 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     snaps: list[CpuSnapshot] = []
     started = _dt.datetime.now(_dt.UTC)
     reference_before = cpu_reference_us()
+    lockstep = lockstep and backend == "sim"
+    lockstep_s = min(duration_s, LOCKSTEP_REFERENCE_MAX_S)
+    lockstep_before = lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus) if lockstep else None
 
     @contextlib.contextmanager
     def around_run():
@@ -393,6 +446,9 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
             base_proc.kill()
     reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
+    back_to_back = (lockstep_reference(lockstep_before,
+                                       lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus),
+                                       stats, lockstep_s, rt.cpus) if lockstep else None)
     sink = run.loop.sink
     if recording == "mcap":
         rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",
@@ -431,6 +487,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                                         / (0.5 * (reference_before + reference_after))),
         "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
                           skipped=s.skipped) for n, s in stats.tasks.items()},
+        "lockstep_reference": back_to_back,
+        "compute_wall_to_lockstep": back_to_back["wall_to_lockstep"] if back_to_back else None,
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),
         "late_sleeps": clock.late_sleeps,
         "realtime": session.as_list(),
@@ -545,7 +603,8 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
         loop.record_gate = switch[0]
 
     r = run_bench(cfg, scenario, duration_s=segments * segment_cycles * period_s, backend=backend,
-                  recording=recording, log_path=log_path, baseline=None, progress=True, on_loop=install)
+                  recording=recording, log_path=log_path, baseline=None, progress=True, on_loop=install,
+                  lockstep=False)
     sw = switch[0]
     modes = {"on": [h for i, h in enumerate(sw.wake_us) if sw.is_on(i)],
              "off": [h for i, h in enumerate(sw.wake_us) if not sw.is_on(i)]}

@@ -46,6 +46,11 @@ figures (us; min, median, p99, p999, max):
   cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's
                     speed then (a shared VM's varies up to 2x by the hour); compare compute
                     across runs as cycle_compute_per_reference
+  lockstep_reference  the same cycles run back to back just before and after (lockstep clock, no
+                    sleep, on the loop's CPU, up to 10 s each; --backend sim): the code's cost
+                    with warm caches.
+                    compute_wall_to_lockstep = wall-clock median / that median: what the idle
+                    time between cycles costs (a sleep lets the machine cool the caches)
 
 examples:
   rtcore bench --duration 60
@@ -86,6 +91,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "bootstrap 95 %% interval of the p99 change (no baseline)")
     p.add_argument("--segment-s", type=_positive_float, default=0.5, metavar="S",
                    help="--compare-recording: length of an on or off segment, s (default: 0.5)")
+    p.add_argument("--no-lockstep", action="store_true",
+                   help="skip the back-to-back (lockstep) runs of the same cycles before and after the wall-clock one")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
@@ -167,7 +174,7 @@ def run(args) -> int:
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
                            recording=recording, log_path=log_path, baseline=args.baseline,
-                           on_setup=show_setup)
+                           on_setup=show_setup, lockstep=not args.no_lockstep)
     except HalError as exc:
         if args.backend == "can":
             return _fail(f"--backend can: {exc} (the CAN backend drivers/can/backend.py "
@@ -265,6 +272,15 @@ def print_summary(r: dict) -> None:
     for n, t in r["tasks"].items():
         print(_row(f"  {n}", t) + f"  budget {t['budget_us']:g}, overruns {t['overruns']}"
               + (f", skipped {t['skipped']}" if t["skipped"] else ""))
+    lk = r.get("lockstep_reference")
+    if lk:
+        print(_row("same, back to back", lk["cycle_compute_us"])
+              + f"  (lockstep, {lk['cycles']} cycles before and after: medians "
+                f"{lk['median_before_us']:.1f}, {lk['median_after_us']:.1f})")
+        print(f"  median cycle compute on the wall clock = {r['compute_wall_to_lockstep']:.2f} x back to back "
+              f"(per task: " + ", ".join(
+                  f"{n} {r['tasks'][n]['median'] / t['median']:.2f}" for n, t in lk["tasks"].items()
+                  if t["median"] == t["median"] and t["median"] > 0) + ")")
     if "wake_p99_ratio" in r:
         print(f"  p99 wake-up latency / baseline's p99: {r['wake_p99_ratio']:.2f}")
     if b is not None and not b.get("error"):

@@ -148,20 +148,29 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
     assert ref["before"] > 0 and ref["after"] > 0
     assert r["cycle_compute_per_reference"] == pytest.approx(
         r["cycle_compute_us"]["median"] / (0.5 * (ref["before"] + ref["after"])), rel=0.07)
+    lk = r["lockstep_reference"]                      # the same cycles, back to back, before and after
+    assert lk["cycles"] == 800 and lk["cycle_compute_us"]["count"] == 800
+    assert set(lk["tasks"]) == set(r["tasks"])
+    lo, hi = sorted((lk["median_before_us"], lk["median_after_us"]))
+    assert lo * 0.94 <= lk["cycle_compute_us"]["median"] <= hi * 1.06   # the pooled median lies between
+    assert r["compute_wall_to_lockstep"] == pytest.approx(
+        r["cycle_compute_us"]["median"] / lk["cycle_compute_us"]["median"])
     assert png.stat().st_size > 10_000
     assert "realtime sched_fifo" in err               # the set-up is shown at the start
 
 
 def test_bench_without_recording_or_baseline(capsys):
-    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none")
+    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none", "--no-lockstep")
     assert rc == 0 and r["recording"] == {"on": False, "recorder": "off", "rows": 0, "dropped": 0}
     assert r["baseline"] is None and "wake_p99_ratio" not in r
+    assert r["lockstep_reference"] is None and r["compute_wall_to_lockstep"] is None
 
 
 def test_bench_summary_is_printed(capsys):
     assert cli.main(["bench", "--duration", "0.2", "--no-log", "--baseline", "none"]) == 0
     out = capsys.readouterr().out
     assert "wake-up latency" in out and "cycle compute" in out and "deadline misses" in out
+    assert "back to back" in out
 
 
 @pytest.mark.parametrize("argv", [["--duration", "0"], ["--duration", "abc"], ["--backend", "bogus"]])
