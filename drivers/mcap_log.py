@@ -105,7 +105,7 @@ class LogConfig:
     chunk_bytes: int = spec(262144, min=4096, doc="MCAP chunk size before zstd, bytes")
     timing_interval_s: float = spec(1.0, gt=0.0, doc="one /rtcore/timing message per interval")
     joint_states: bool = spec(True, doc="also write /joint_states (sensor_msgs/JointState)")
-    poll_ms: float = spec(10.0, gt=0.0, doc="writer process: sleep between drains when idle")
+    poll_ms: float = spec(10.0, gt=0.0, doc="writer process: sleep between drains unless a full batch was pending")
 
 
 # -- shared-memory rings --------------------------------------------------------------------
@@ -1049,7 +1049,9 @@ def _writer_main(spec: WriterSpec) -> None:
                 "reason": "writer behind: ring full"}))
             reported_drops = drops
         rows = rows_ring.drain(batch)
-        worked = len(rows) > 0
+        # Behind by a full batch: drain again at once. Otherwise let rows gather for a poll:
+        # draining each row as it comes kept this process ~95 % busy on the other CPU at 1 kHz.
+        worked = len(rows) == batch
         start = 0
         for after, _cycle, _ev in held:
             cut = after - rows_seen
@@ -1065,9 +1067,9 @@ def _writer_main(spec: WriterSpec) -> None:
         frames = fr_ring.drain(4096)
         if len(frames):
             lw.write_frames(frames)
-            worked = True
-        if closed and not worked and rows_ring.pending() == 0 and ev_ring.pending() == 0 \
-                and fr_ring.pending() == 0:
+            worked = worked or len(frames) == 4096
+        if closed and not len(rows) and not len(frames) and rows_ring.pending() == 0 \
+                and ev_ring.pending() == 0 and fr_ring.pending() == 0:
             break
         if not worked:
             time.sleep(poll)

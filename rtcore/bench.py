@@ -270,7 +270,7 @@ def cpu_reference_us(repeats: int = 200) -> float:
     return times[len(times) // 2] / 1000.0
 
 
-LOCKSTEP_REFERENCE_MAX_S = 10.0      # each of the two lockstep runs, before and after
+LOCKSTEP_REFERENCE_MAX_S = 60.0      # each of the two lockstep runs, before and after
 
 
 def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[int, ...] = ()):
@@ -530,6 +530,20 @@ class RecordingSwitch:
         return on
 
 
+def complete_blocks(segments: list[Histogram], is_on) -> list[tuple[Histogram, Histogram]]:
+    """(on, off) per block of two segments (2b, 2b + 1, one of each mode by ``is_on(i)``),
+    only the blocks with cycles in both: a run that stopped early (a safe stop after
+    consecutive deadline misses) leaves the rest empty, and every statistic then compares
+    the same blocks."""
+    out = []
+    for b in range(len(segments) // 2):
+        x, y = segments[2 * b], segments[2 * b + 1]
+        on, off = (x, y) if is_on(2 * b) else (y, x)
+        if on.n and off.n:
+            out.append((on, off))
+    return out
+
+
 def _pooled(hists: list[Histogram]) -> Histogram:
     out = Histogram()
     for h in hists:
@@ -606,10 +620,11 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
                   recording=recording, log_path=log_path, baseline=None, progress=True, on_loop=install,
                   lockstep=False)
     sw = switch[0]
-    modes = {"on": [h for i, h in enumerate(sw.wake_us) if sw.is_on(i)],
-             "off": [h for i, h in enumerate(sw.wake_us) if not sw.is_on(i)]}
+    pairs = complete_blocks(sw.wake_us, RecordingSwitch.is_on)
+    modes = {"on": [a for a, _ in pairs], "off": [b for _, b in pairs]}
     out = {"duration_s": r.report["duration_s"], "segment_s": segment_cycles * period_s,
-           "blocks": blocks, "order": "ABBA (on, off, off, on, ...)", "recorder": recording,
+           "blocks": blocks, "blocks_compared": len(pairs),
+           "order": "ABBA (on, off, off, on, ...)", "recorder": recording,
            "stop_reason": r.report["stop_reason"], "cycles": r.report["cycles"],
            "deadline_misses": r.report["deadline_misses"], "skipped_periods": r.report["skipped_periods"],
            "cycle_compute_us": r.report["cycle_compute_us"], "recording": r.report["recording"],
@@ -621,10 +636,11 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
                   "segment_wake_p99_us": [h.percentile(99) for h in modes[m]]}
     on99, off99 = out["on"]["wake_latency_us"]["p99"], out["off"]["wake_latency_us"]["p99"]
     out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan
-    lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples)
+    lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples) if pairs else (math.nan,) * 2
     out["wake_p99_change_ci95_pct"] = [lo, hi]
-    mid, lo, hi = segment_p99_median_change(out["on"]["segment_wake_p99_us"],
-                                            out["off"]["segment_wake_p99_us"], resamples=resamples)
+    mid, lo, hi = (segment_p99_median_change(out["on"]["segment_wake_p99_us"],
+                                             out["off"]["segment_wake_p99_us"], resamples=resamples)
+                   if pairs else (math.nan,) * 3)
     out["segment_p99_median_change_pct"] = mid
     out["segment_p99_median_change_ci95_pct"] = [lo, hi]
     out["bootstrap_resamples"] = resamples

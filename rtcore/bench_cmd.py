@@ -47,10 +47,11 @@ figures (us; min, median, p99, p999, max):
                     speed then (a shared VM's varies up to 2x by the hour); compare compute
                     across runs as cycle_compute_per_reference
   lockstep_reference  the same cycles run back to back just before and after (lockstep clock, no
-                    sleep, on the loop's CPU, up to 10 s each; --backend sim): the code's cost
+                    sleep, on the loop's CPU, up to 60 s each; --backend sim): the code's cost
                     with warm caches.
                     compute_wall_to_lockstep = wall-clock median / that median: what the idle
-                    time between cycles costs (a sleep lets the machine cool the caches)
+                    time between cycles costs (caches and predictors cooled meanwhile; on a KVM
+                    guest 1.5-2.3x, and spinning the idle time instead did not lower it)
 
 examples:
   rtcore bench --duration 60
@@ -223,7 +224,9 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
         return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
     print(f"recording on vs off: {out['blocks']} blocks of two {out['segment_s']:g}-s segments, "
           f"{out['order']}, recorder {recording}; {out['cycles']} cycles, "
-          f"{out['deadline_misses']} deadline misses")
+          f"{out['deadline_misses']} deadline misses, stop: {out['stop_reason']}")
+    if out["blocks_compared"] < out["blocks"]:
+        print(f"  the run stopped early: {out['blocks_compared']} complete blocks compared")
     print(f"  {'[us]':<20}{'min':>9}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
     for m in ("on", "off"):
         print(_row(f"wake-up, {m}", out[m]["wake_latency_us"]) + f"  ({out[m]['cycles']} cycles)")

@@ -300,6 +300,21 @@ def test_segment_p99_median_change_ignores_where_the_stalls_fell():
     assert mid == pytest.approx(20.0, abs=6.0) and lo < 20.0 < hi and hi - lo < 25.0
 
 
+def test_an_early_stop_leaves_only_complete_blocks_compared():
+    from rtcore.bench import RecordingSwitch, complete_blocks
+    from rtcore.timing import Histogram
+
+    segs = []
+    for i in range(8):                                 # segments 0..4 ran, the stop came in 4
+        h = Histogram()
+        for _ in range(5 if i < 5 else 0):
+            h.add(float(i + 1))
+        segs.append(h)
+    pairs = complete_blocks(segs, RecordingSwitch.is_on)
+    # ABBA: blocks (0 on, 1 off), (3 on, 2 off); block 2 (4 on, 5 off) has no "off" cycles.
+    assert [(a.lo, b.lo) for a, b in pairs] == [(1.0, 2.0), (4.0, 3.0)]
+
+
 def test_compare_recording_interleaves_within_one_run(capsys):
     rc = cli.main(["bench", "--duration", "0.4", "--segment-s", "0.1", "--compare-recording", "--json"])
     out = json.loads(capsys.readouterr().out)
@@ -307,6 +322,7 @@ def test_compare_recording_interleaves_within_one_run(capsys):
     assert out["on"]["cycles"] + out["off"]["cycles"] == out["cycles"]
     assert out["cycles"] + out["skipped_periods"] == 400
     assert len(out["on"]["segment_wake_p99_us"]) == len(out["off"]["segment_wake_p99_us"]) == 2
+    assert out["blocks_compared"] == 2
     # Off, the record task returns at once; on, it builds and puts the row.
     assert out["off"]["record_task_us"]["median"] < out["on"]["record_task_us"]["median"]
     lo, hi = out["wake_p99_change_ci95_pct"]
@@ -332,3 +348,27 @@ def test_cycle_instructions_reads_callgrinds_total():
         collected_instructions("==1== Events    : Ir\n")
     with pytest.raises(SystemExit):
         main(["--cycles", "500", "500"])
+
+
+def test_cycle_opcodes_counts_each_cycle_alike():
+    # The lockstep cycle is deterministic: a task that takes the same path every cycle
+    # (write) executes the same opcodes each time, so twice the cycles count twice as many.
+    from tools.cycle_opcodes import count_opcodes, main
+
+    four, eight = count_opcodes("nominal", 40, 4), count_opcodes("nominal", 40, 8)
+    assert four["rtcore/loop.py:_write"] > 0
+    assert eight["rtcore/loop.py:_write"] == 2 * four["rtcore/loop.py:_write"]
+    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four)
+    with pytest.raises(SystemExit):
+        main(["--cycles", "0"])
+
+
+def test_idle_cost_times_every_piece_in_every_mode():
+    from tools.idle_cost import MODES, measure
+
+    out = measure(gap_us=50.0, rounds=5)
+    assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f"}
+    for modes in out.values():
+        assert tuple(modes) == MODES and modes["back_to_back"]["over_back_to_back"] == 1.0
+        for v in modes.values():
+            assert 0 < v["median_us"] <= v["p90_us"]

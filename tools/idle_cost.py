@@ -1,0 +1,121 @@
+"""What an idle stretch between calls costs: pieces of the cycle timed back to back and after a gap.
+
+    .venv/bin/python -m tools.idle_cost [--gap-us 800] [--rounds 1500] [--no-realtime] [--json]
+
+Builds the nominal loop (a lockstep ``run_sim`` of 4.2 s, so the estimator is armed) and
+times three pure pieces of its cycle: the NN estimator's forward pass (numpy), the plant's
+forward dynamics and the controller's model evaluation (closures on floats). Each round
+first idles in one way, then calls every piece once; the modes take turns round by round,
+so that a drift of the machine's speed weighs on all of them alike:
+
+  back_to_back   no gap (the piece ran a few us before)
+  spin           --gap-us spent in a Python loop on the clock
+  sliced_sleep   --gap-us of time.sleep in slices of at most 100 us (the WallClock's way)
+  sleep          one time.sleep of --gap-us
+
+With the timing.realtime set-up of config/rtcore.yaml (SCHED_FIFO, the loop's CPU,
+/dev/cpu_dma_latency at 0, the collector off) unless --no-realtime. Prints the median and
+p90 per piece and mode, and each median over back_to_back's: on a KVM guest the numpy
+forward pass costs 2-3.4x after any gap, spinning included (README, "Real time").
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import time
+
+MODES = ("back_to_back", "spin", "sliced_sleep", "sleep")
+SLICE_NS = 100_000
+
+
+def _idle(mode: str, gap_ns: int) -> None:
+    if mode == "back_to_back":
+        return
+    clock = time.perf_counter_ns
+    end = clock() + gap_ns
+    if mode == "spin":
+        while clock() < end:
+            pass
+    elif mode == "sliced_sleep":
+        while (left := end - clock()) > 0:
+            time.sleep(min(left, SLICE_NS) * 1e-9)
+    else:
+        time.sleep(gap_ns * 1e-9)
+
+
+def pieces():
+    """name -> zero-argument callable, from a nominal loop after 4.2 s (armed estimator)."""
+    from rtcore.app import load_scenario, run_sim
+    from rtcore.config import load_config
+
+    run = run_sim(load_config(), load_scenario("nominal"), duration_s=4.2)
+    loop = run.loop
+    est, arm, model = loop.fault_estimator, loop.hal.plant.arm, loop.controller.model
+    x = [loop.q[0], loop.q[1], loop.qd[0], loop.qd[1]]
+    q2, q3, v2, v3 = x
+    return {
+        "nn_forward": lambda: est._forward(x),
+        "plant_accel_f": lambda: arm.accel_f(q2, q3, v2, v3, 10.0, 5.0),
+        "model_dynamics_f": lambda: model.dynamics_f(q2, q3, v2, v3, v2, v3),
+    }
+
+
+def measure(gap_us: float, rounds: int) -> dict:
+    fns = pieces()
+    gap_ns = round(gap_us * 1000)
+    times = {m: {n: [] for n in fns} for m in MODES}
+    clock = time.perf_counter_ns
+    for r in range(rounds * len(MODES)):
+        mode = MODES[r % len(MODES)]
+        _idle(mode, gap_ns)
+        for name, fn in fns.items():
+            t0 = clock()
+            fn()
+            times[mode][name].append(clock() - t0)
+    out = {}
+    for name in fns:
+        base = None
+        out[name] = {}
+        for mode in MODES:
+            v = sorted(times[mode][name])
+            med, p90 = v[len(v) // 2] / 1000.0, v[int(0.9 * len(v))] / 1000.0
+            base = med if base is None else base
+            out[name][mode] = {"median_us": med, "p90_us": p90, "over_back_to_back": med / base}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tools.idle_cost", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--gap-us", type=float, default=800.0, help="idle time before each round, us (default 800)")
+    p.add_argument("--rounds", type=int, default=1500, help="rounds per mode (default 1500)")
+    p.add_argument("--no-realtime", action="store_true", help="apply none of timing.realtime")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    if args.gap_us < 0 or args.rounds < 1:
+        p.error("--gap-us must be >= 0 and --rounds >= 1")
+    from rtcore.config import load_config
+    from rtcore.realtime import RealtimeSession
+
+    session = contextlib.nullcontext() if args.no_realtime else RealtimeSession(load_config().timing.realtime)
+    with session:
+        result = measure(args.gap_us, args.rounds)
+    report = {"gap_us": args.gap_us, "rounds_per_mode": args.rounds, "realtime": not args.no_realtime,
+              "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pieces": result}
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"idle cost: {args.rounds} rounds per mode, gap {args.gap_us:g} us, "
+          f"realtime set-up {'off' if args.no_realtime else 'on'}; median us (p90), x back to back")
+    print(f"  {'':18}" + "".join(f"{m:>22}" for m in MODES))
+    for name, modes in result.items():
+        print(f"  {name:18}" + "".join(
+            f"{v['median_us']:9.2f} ({v['p90_us']:6.2f}) {v['over_back_to_back']:4.2f}" for v in modes.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
