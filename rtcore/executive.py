@@ -206,6 +206,7 @@ class Executive:
              stats.tasks[t.name].time_us.add_ns, t.budget_us * 1000.0,
              t.name == self.response_task and not lockstep)
             for i, t in enumerate(self.tasks))
+        histograms = tuple((bit, ts, add) for bit, _t, _r, _e, _o, ts, add, _b, _i in plan)
         limit = max_cycles if max_cycles is not None else -1
         self.start_ns = start = clock.now_ns()
         k = 0
@@ -264,7 +265,7 @@ class Executive:
                 break
             # The histograms (add_ns, ~0.4 us each) are filled after the last task, off the path
             # from the release to the write.
-            for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
+            for bit, ts, add in histograms:
                 if ran_mask & bit:
                     add(ts.last_ns)
             if response_ns >= 0:

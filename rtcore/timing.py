@@ -98,10 +98,11 @@ class Histogram:
             self.lo = us
         if us > self.hi:  # noqa: PLR1730
             self.hi = us
-        if 0 <= ns < _FINE_NS:
-            self.counts[_FINE[ns]] += 1
-        elif _FINE_NS <= ns < _TABLE_NS:
+        # Task times (4 us .. 1 ms) first: nine of the executive's ten samples a cycle.
+        if _FINE_NS <= ns < _TABLE_NS:
             self.counts[_CELLS[ns >> _CELL_SHIFT]] += 1
+        elif 0 <= ns < _FINE_NS:
+            self.counts[_FINE[ns]] += 1
         else:
             self.counts[_bin_of_us(us)] += 1
 
