@@ -105,7 +105,7 @@ class LogConfig:
     chunk_bytes: int = spec(262144, min=4096, doc="MCAP chunk size before zstd, bytes")
     timing_interval_s: float = spec(1.0, gt=0.0, doc="one /rtcore/timing message per interval")
     joint_states: bool = spec(True, doc="also write /joint_states (sensor_msgs/JointState)")
-    poll_ms: float = spec(10.0, gt=0.0, doc="writer process: sleep between drains unless a full batch was pending")
+    poll_ms: float = spec(10.0, gt=0.0, doc="writer process: sleep between drains unless more was pending than one drain took")
 
 
 # -- shared-memory rings --------------------------------------------------------------------
@@ -1049,9 +1049,9 @@ def _writer_main(spec: WriterSpec) -> None:
                 "reason": "writer behind: ring full"}))
             reported_drops = drops
         rows = rows_ring.drain(batch)
-        # Behind by a full batch: drain again at once. Otherwise let rows gather for a poll:
-        # draining each row as it comes kept this process ~95 % busy on the other CPU at 1 kHz.
-        worked = len(rows) == batch
+        # More waiting than a drain takes: drain again at once. Otherwise let rows gather for
+        # a poll: draining each row as it came kept this process ~95 % busy at 1 kHz.
+        behind = rows_ring.pending() > 0
         start = 0
         for after, _cycle, _ev in held:
             cut = after - rows_seen
@@ -1067,11 +1067,11 @@ def _writer_main(spec: WriterSpec) -> None:
         frames = fr_ring.drain(4096)
         if len(frames):
             lw.write_frames(frames)
-            worked = worked or len(frames) == 4096
-        if closed and not len(rows) and not len(frames) and rows_ring.pending() == 0 \
-                and ev_ring.pending() == 0 and fr_ring.pending() == 0:
+        behind = behind or fr_ring.pending() > 0
+        # ``closed`` was read before these drains: once set, nothing more comes.
+        if closed and not behind and ev_ring.pending() == 0:
             break
-        if not worked:
+        if not behind:
             time.sleep(poll)
     write_until(1 << 62)
     cpu = time.process_time() - cpu0

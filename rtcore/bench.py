@@ -273,10 +273,13 @@ def cpu_reference_us(repeats: int = 200) -> float:
 LOCKSTEP_REFERENCE_MAX_S = 60.0      # each of the two lockstep runs, before and after
 
 
-def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[int, ...] = ()):
-    """The cycle run back to back under the lockstep clock (no sleeping between cycles, the
-    in-memory TraceBuffer recording, the collector off as in the wall-clock loop) on
-    ``cpus``: the executive's stats of the code's cost with warm caches."""
+def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[int, ...] = (),
+                 recording: bool = True):
+    """The cycle run back to back under the lockstep clock (no sleeping between cycles) on
+    ``cpus``, the collector off when ``timing.realtime.gc_disable`` (as in the wall-clock
+    loop): the executive's stats of the code's cost with warm caches. ``recording``: into
+    the in-memory TraceBuffer (a lockstep run cannot use the MCAP recorder's lossy ring: it
+    outruns the writer), else none."""
     from rtcore.app import run_sim
 
     before = os.sched_getaffinity(0)
@@ -285,9 +288,10 @@ def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[
         if cpus:
             with contextlib.suppress(OSError):   # as the session: a CPU not here is reported there
                 os.sched_setaffinity(0, cpus)
-        gc.collect()
-        gc.disable()
-        run = run_sim(cfg, scenario, duration_s=duration_s, make_sink=TraceBuffer)
+        if cfg.timing.realtime.gc_disable:
+            gc.collect()
+            gc.disable()
+        run = run_sim(cfg, scenario, duration_s=duration_s, make_sink=TraceBuffer if recording else None)
     finally:
         if gc_was_on:
             gc.enable()
@@ -412,10 +416,11 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                  if kind is not None else None)
     snaps: list[CpuSnapshot] = []
     started = _dt.datetime.now(_dt.UTC)
-    reference_before = cpu_reference_us()
     lockstep = lockstep and backend == "sim"
     lockstep_s = min(duration_s, LOCKSTEP_REFERENCE_MAX_S)
-    lockstep_before = lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus) if lockstep else None
+    lockstep_before = (lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus,
+                                    recording=recording is not None) if lockstep else None)
+    reference_before = cpu_reference_us()        # right around the wall-clock run
 
     @contextlib.contextmanager
     def around_run():
@@ -447,8 +452,11 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
     back_to_back = (lockstep_reference(lockstep_before,
-                                       lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus),
+                                       lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus,
+                                                    recording=recording is not None),
                                        stats, lockstep_s, rt.cpus) if lockstep else None)
+    if back_to_back is not None:
+        back_to_back["recorder"] = "TraceBuffer (in memory)" if recording is not None else "off"
     sink = run.loop.sink
     if recording == "mcap":
         rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",
@@ -505,43 +513,44 @@ class RecordingSwitch:
     """The record gate of ``compare_recording``: recording on in segments 0, 3, 4, 7, 8, ...
     and off in 1, 2, 5, 6, ... Each block of two segments holds one of each, on first and off
     first in turn (ABBA), so that a drift of the machine's load weighs on both modes alike.
-    Each cycle's wake-up latency goes to its segment's histogram, the record task's time to
-    its mode's."""
+    Each cycle's wake-up latency and record-task time go to its segment's histograms;
+    ``last_k`` is the last cycle seen."""
 
     def __init__(self, executive: Executive, segment_cycles: int, segments: int):
         self.executive = executive
         self.segment_cycles = segment_cycles
         self.wake_us = [Histogram() for _ in range(segments)]
-        self.record_us = {True: Histogram(), False: Histogram()}
+        self.record_us = [Histogram() for _ in range(segments)]
+        self.last_k = -1
         self._record_stats = executive.stats.tasks["record"]
-        self._previous_on: bool | None = None
+        self._previous_segment: int | None = None
 
     @staticmethod
     def is_on(segment: int) -> bool:
         return ((segment + 1) >> 1) & 1 == 0
 
+    def segment_of(self, block: int, on: bool) -> int:
+        """The segment of ``block`` in the given mode."""
+        return 2 * block if self.is_on(2 * block) == on else 2 * block + 1
+
     def __call__(self, k: int) -> bool:
         i = k // self.segment_cycles
         if i < len(self.wake_us):
             self.wake_us[i].add_ns(self.executive.wake_latency_ns)
-        if self._previous_on is not None:   # the record task's last time is the cycle before's
-            self.record_us[self._previous_on].add_ns(self._record_stats.last_ns)
-        self._previous_on = on = self.is_on(i)
-        return on
+        j = self._previous_segment           # the record task's last time is the cycle before's
+        if j is not None and j < len(self.record_us):
+            self.record_us[j].add_ns(self._record_stats.last_ns)
+        self._previous_segment = i
+        self.last_k = k
+        return self.is_on(i)
 
-
-def complete_blocks(segments: list[Histogram], is_on) -> list[tuple[Histogram, Histogram]]:
-    """(on, off) per block of two segments (2b, 2b + 1, one of each mode by ``is_on(i)``),
-    only the blocks with cycles in both: a run that stopped early (a safe stop after
-    consecutive deadline misses) leaves the rest empty, and every statistic then compares
-    the same blocks."""
-    out = []
-    for b in range(len(segments) // 2):
-        x, y = segments[2 * b], segments[2 * b + 1]
-        on, off = (x, y) if is_on(2 * b) else (y, x)
-        if on.n and off.n:
-            out.append((on, off))
-    return out
+    def complete_blocks(self) -> list[int]:
+        """The blocks the run went through to their end, with cycles in both segments: a run
+        that stopped early (a safe stop after consecutive deadline misses) leaves its last
+        block cut and the rest empty, and every statistic compares the same blocks."""
+        return [b for b in range(len(self.wake_us) // 2)
+                if self.last_k >= (2 * b + 2) * self.segment_cycles - 1
+                and self.wake_us[2 * b].n and self.wake_us[2 * b + 1].n]
 
 
 def _pooled(hists: list[Histogram]) -> Histogram:
@@ -620,27 +629,28 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
                   recording=recording, log_path=log_path, baseline=None, progress=True, on_loop=install,
                   lockstep=False)
     sw = switch[0]
-    pairs = complete_blocks(sw.wake_us, RecordingSwitch.is_on)
-    modes = {"on": [a for a, _ in pairs], "off": [b for _, b in pairs]}
+    done = sw.complete_blocks()
+    segs = {m: [sw.segment_of(b, on) for b in done] for m, on in (("on", True), ("off", False))}
+    modes = {m: [sw.wake_us[i] for i in segs[m]] for m in segs}
     out = {"duration_s": r.report["duration_s"], "segment_s": segment_cycles * period_s,
-           "blocks": blocks, "blocks_compared": len(pairs),
+           "blocks": blocks, "blocks_compared": len(done),
            "order": "ABBA (on, off, off, on, ...)", "recorder": recording,
            "stop_reason": r.report["stop_reason"], "cycles": r.report["cycles"],
            "deadline_misses": r.report["deadline_misses"], "skipped_periods": r.report["skipped_periods"],
            "cycle_compute_us": r.report["cycle_compute_us"], "recording": r.report["recording"],
            "machine": r.report["machine"], "date": r.report["date"], "load": r.report["load"]}
-    for m, on in (("on", True), ("off", False)):
+    for m in ("on", "off"):
         pooled = _pooled(modes[m])
         out[m] = {"cycles": pooled.n, "wake_latency_us": figures(pooled),
-                  "record_task_us": figures(sw.record_us[on]),
+                  "record_task_us": figures(_pooled([sw.record_us[i] for i in segs[m]])),
                   "segment_wake_p99_us": [h.percentile(99) for h in modes[m]]}
     on99, off99 = out["on"]["wake_latency_us"]["p99"], out["off"]["wake_latency_us"]["p99"]
     out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan
-    lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples) if pairs else (math.nan,) * 2
+    lo, hi = p99_change_interval(modes["on"], modes["off"], resamples=resamples) if done else (math.nan,) * 2
     out["wake_p99_change_ci95_pct"] = [lo, hi]
     mid, lo, hi = (segment_p99_median_change(out["on"]["segment_wake_p99_us"],
                                              out["off"]["segment_wake_p99_us"], resamples=resamples)
-                   if pairs else (math.nan,) * 3)
+                   if done else (math.nan,) * 3)
     out["segment_p99_median_change_pct"] = mid
     out["segment_p99_median_change_ci95_pct"] = [lo, hi]
     out["bootstrap_resamples"] = resamples

@@ -279,7 +279,7 @@ def print_summary(r: dict) -> None:
     if lk:
         print(_row("same, back to back", lk["cycle_compute_us"])
               + f"  (lockstep, {lk['cycles']} cycles before and after: medians "
-                f"{lk['median_before_us']:.1f}, {lk['median_after_us']:.1f})")
+                f"{lk['median_before_us']:.1f}, {lk['median_after_us']:.1f}; recording {lk['recorder']})")
         print(f"  median cycle compute on the wall clock = {r['compute_wall_to_lockstep']:.2f} x back to back "
               f"(per task: " + ", ".join(
                   f"{n} {r['tasks'][n]['median'] / t['median']:.2f}" for n, t in lk["tasks"].items()

@@ -162,6 +162,10 @@ class PumaArm:
         self._coul_neg = (abs(l2.gear_ratio) * l2.coulomb_nm[1], abs(l3.gear_ratio) * l3.coulomb_nm[1])
         self.dynamics_f, self.accel_f = self._make_hot_path()
 
+    def __reduce__(self):
+        # The hot-path closures do not pickle; the parameters rebuild them.
+        return (PumaArm, (self.params,))
+
     @classmethod
     def from_yaml(cls, path: str | Path | None = None) -> PumaArm:
         """Load the parameters from YAML (None: the shipped ``config/puma560.yaml``)."""

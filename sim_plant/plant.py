@@ -66,7 +66,7 @@ class Plant:
         self._steps = max(plant.substeps, math.ceil(period_s / plant.max_step_s - 1e-9))
         healthy = nominal.scaled(mass_scale=plant.mass_scale, viscous_scale=plant.viscous_scale,
                                  coulomb_scale=plant.coulomb_scale, payload_kg=plant.payload_kg)
-        self.arm = PumaArm(healthy)
+        self._arm = PumaArm(healthy)
         self.faults = tuple(faults)
         self._param_faults = [(f, PumaArm(_apply_fault(healthy, f))) for f in self.faults
                               if f.changes_dynamics]
@@ -82,6 +82,12 @@ class Plant:
         self.qd = [0.0, 0.0]
         self.torque_applied = (0.0, 0.0)
 
+    @property
+    def arm(self) -> PumaArm:
+        """The healthy robot's dynamics. Read-only: the RK4 binds its forward dynamics at
+        construction (build another Plant for other parameters)."""
+        return self._arm
+
     # -- dynamics -------------------------------------------------------------------------
     def torque_limit_at(self, t_s: float) -> tuple[float, float]:
         if not self._derating:
@@ -95,7 +101,7 @@ class Plant:
     def _make_accel(self):
         """q'' of the real robot at (q, q', tau, t): the healthy arm's closure itself when no
         fault changes the dynamics, else Eqs. 3-4's blend (1 - gamma) healthy + gamma faulted."""
-        healthy = self.arm.accel_f
+        healthy = self._arm.accel_f
         if not self._param_faults:
             return healthy
         faulted = [(f.gamma, arm_f.accel_f) for f, arm_f in self._param_faults]

@@ -150,7 +150,7 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
         r["cycle_compute_us"]["median"] / (0.5 * (ref["before"] + ref["after"])), rel=0.07)
     lk = r["lockstep_reference"]                      # the same cycles, back to back, before and after
     assert lk["cycles"] == 800 and lk["cycle_compute_us"]["count"] == 800
-    assert set(lk["tasks"]) == set(r["tasks"])
+    assert set(lk["tasks"]) == set(r["tasks"]) and lk["recorder"].startswith("TraceBuffer")
     lo, hi = sorted((lk["median_before_us"], lk["median_after_us"]))
     assert lo * 0.94 <= lk["cycle_compute_us"]["median"] <= hi * 1.06   # the pooled median lies between
     assert r["compute_wall_to_lockstep"] == pytest.approx(
@@ -258,14 +258,15 @@ def test_recording_switch_is_abba_and_attributes_each_cycle():
     sw = RecordingSwitch(ex, segment_cycles=3, segments=4)
     for k in range(12):
         ex.wake_latency_ns = 1000 * (k + 1)
-        ex.stats.tasks["record"].last_ns = 10_000 if sw._previous_on else 500
+        ex.stats.tasks["record"].last_ns = 10_000 if k and RecordingSwitch.is_on((k - 1) // 3) else 500
         assert sw(k) is RecordingSwitch.is_on(k // 3)
     assert [h.n for h in sw.wake_us] == [3, 3, 3, 3]
     assert [(h.lo, h.hi) for h in sw.wake_us] == [(1.0, 3.0), (4.0, 6.0), (7.0, 9.0), (10.0, 12.0)]
-    # The record task's time of cycle k-1 goes to cycle k-1's mode: cycles 0-10, 5 on, 6 off.
-    assert (sw.record_us[True].n, sw.record_us[False].n) == (5, 6)
-    assert sw.record_us[True].lo == sw.record_us[True].hi == 10.0
-    assert sw.record_us[False].lo == sw.record_us[False].hi == 0.5
+    # The record task's time of cycle k-1 goes to cycle k-1's segment: cycles 0-10.
+    assert [h.n for h in sw.record_us] == [3, 3, 3, 2]
+    assert [(h.lo, h.hi) for h in sw.record_us] == [(10.0, 10.0), (0.5, 0.5), (0.5, 0.5), (10.0, 10.0)]
+    assert sw.last_k == 11 and sw.complete_blocks() == [0, 1]
+    assert [sw.segment_of(b, on) for b in (0, 1) for on in (True, False)] == [0, 1, 3, 2]
 
 
 def test_p99_change_interval_brackets_a_known_shift():
@@ -301,18 +302,21 @@ def test_segment_p99_median_change_ignores_where_the_stalls_fell():
 
 
 def test_an_early_stop_leaves_only_complete_blocks_compared():
-    from rtcore.bench import RecordingSwitch, complete_blocks
-    from rtcore.timing import Histogram
+    from rtcore.bench import RecordingSwitch
+    from rtcore.clock import FakeClock
+    from rtcore.executive import Executive, OverrunPolicy, Task
 
-    segs = []
-    for i in range(8):                                 # segments 0..4 ran, the stop came in 4
-        h = Histogram()
-        for _ in range(5 if i < 5 else 0):
-            h.add(float(i + 1))
-        segs.append(h)
-    pairs = complete_blocks(segs, RecordingSwitch.is_on)
-    # ABBA: blocks (0 on, 1 off), (3 on, 2 off); block 2 (4 on, 5 off) has no "off" cycles.
-    assert [(a.lo, b.lo) for a, b in pairs] == [(1.0, 2.0), (4.0, 3.0)]
+    ex = Executive([Task("record", lambda k: None, budget_us=100.0)], 1_000_000, FakeClock(), OverrunPolicy(1000.0))
+    sw = RecordingSwitch(ex, segment_cycles=10, segments=8)
+    for k in [*range(20), *range(24, 47)]:   # 4 periods skipped; the stop in cycle 46
+        sw(k)
+    # Blocks 0 (cycles 0-19) and 1 (20-39, its first periods skipped) ran to their end; block 2
+    # was cut in its first segment, block 3 never began.
+    assert sw.complete_blocks() == [0, 1]
+    sw(49)                                             # the last cycle of block 2's first segment
+    assert sw.complete_blocks() == [0, 1]              # its second segment has no cycle
+    sw(59)
+    assert sw.complete_blocks() == [0, 1, 2]
 
 
 def test_compare_recording_interleaves_within_one_run(capsys):
@@ -363,12 +367,20 @@ def test_cycle_opcodes_counts_each_cycle_alike():
         main(["--cycles", "0"])
 
 
-def test_idle_cost_times_every_piece_in_every_mode():
-    from tools.idle_cost import MODES, measure
+def test_idle_cost_idles_before_every_piece_in_every_mode():
+    from tools import idle_cost
 
-    out = measure(gap_us=50.0, rounds=5)
+    out = idle_cost.measure(gap_us=50.0, rounds=5)
     assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f"}
     for modes in out.values():
-        assert tuple(modes) == MODES and modes["back_to_back"]["over_back_to_back"] == 1.0
-        for v in modes.values():
-            assert 0 < v["median_us"] <= v["p90_us"]
+        assert tuple(modes) == idle_cost.MODES
+        assert all(v["samples"] == 5 and v["median_us"] > 0 for v in modes.values())
+    # Each idling mode takes at least its gap; back_to_back none.
+    calls = []
+    t0 = time.perf_counter_ns()
+    idle_cost._idle("back_to_back", 10**9)
+    for mode in ("spin", "sliced_sleep", "sleep"):
+        t1 = time.perf_counter_ns()
+        idle_cost._idle(mode, 3_000_000)
+        calls.append(time.perf_counter_ns() - t1)
+    assert time.perf_counter_ns() - t0 < 10**9 and all(c >= 3_000_000 for c in calls)

@@ -125,3 +125,9 @@ def test_derating_limits_the_drive():
     p = _plant(2, faults=(f,))
     p.step((80.0, 80.0))
     assert p.torque_applied == (45.0, 80.0)
+
+
+def test_the_plants_arm_cannot_be_swapped_under_its_integrator():
+    p = _plant(1)
+    with pytest.raises(AttributeError):
+        p.arm = PumaArm(p.arm.params.scaled(coulomb_scale=(0, 0)))

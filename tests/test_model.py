@@ -79,3 +79,12 @@ def test_coulomb_sign_override(arm):
     b = np.array(arm.bias_torque_f(*q, *qd, -1.0, 1.0))
     (p2, n2), (p3, n3) = arm.coulomb_torques()
     np.testing.assert_allclose(b - a, [n2 - p2, p3 - n3], atol=1e-12)
+
+
+def test_arm_pickles_and_its_copy_computes_the_same(arm):
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(arm))
+    assert copy.params == arm.params
+    assert copy.accel_f(0.3, -0.2, 0.5, -0.4, 10.0, 3.0) == arm.accel_f(0.3, -0.2, 0.5, -0.4, 10.0, 3.0)
+    assert copy.dynamics_f(0.3, -0.2, 0.5, 0.0, 0.5, 0.0) == arm.dynamics_f(0.3, -0.2, 0.5, 0.0, 0.5, 0.0)

@@ -10,7 +10,8 @@ opcode executed, by the function it ran in. It is the interpreted part of
 CALL that reached them) and, like it, the same on any machine. Tracing slows the run ~50x;
 under tracing every task overruns its budget, so the executive's warning path counts in
 ``_warn_allowed``, and every duration is beyond the histograms' table, so ``add_ns`` falls
-back to ``_bin_of_us``: both appear here and not in a real run.
+back to ``_bin_of_us``: both appear here and not in a real run. This tool's own wrapper
+(around the first task, to open the counting window) is not counted.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> collections.Co
 
     def tracer(frame, event, arg):
         frame.f_trace_opcodes = True
-        if event == "opcode" and window["on"]:
+        if event == "opcode" and window["on"] and frame.f_code.co_filename != __file__:
             code = frame.f_code
             name = code.co_filename
             if name.startswith(str(REPO)):

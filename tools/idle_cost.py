@@ -4,11 +4,13 @@
 
 Builds the nominal loop (a lockstep ``run_sim`` of 4.2 s, so the estimator is armed) and
 times three pure pieces of its cycle: the NN estimator's forward pass (numpy), the plant's
-forward dynamics and the controller's model evaluation (closures on floats). Each round
-first idles in one way, then calls every piece once; the modes take turns round by round,
-so that a drift of the machine's speed weighs on all of them alike:
+forward dynamics and the controller's model evaluation (closures on floats). A sample is
+one untimed call of a piece, an idle stretch, then the timed call: the cost of a call after
+that much idle time since the piece last ran. In each round every piece gives one sample;
+the modes take turns round by round, so that a drift of the machine's speed weighs on all
+of them alike:
 
-  back_to_back   no gap (the piece ran a few us before)
+  back_to_back   no gap (the untimed call just before)
   spin           --gap-us spent in a Python loop on the clock
   sliced_sleep   --gap-us of time.sleep in slices of at most 100 us (the WallClock's way)
   sleep          one time.sleep of --gap-us
@@ -16,7 +18,7 @@ so that a drift of the machine's speed weighs on all of them alike:
 With the timing.realtime set-up of config/rtcore.yaml (SCHED_FIFO, the loop's CPU,
 /dev/cpu_dma_latency at 0, the collector off) unless --no-realtime. Prints the median and
 p90 per piece and mode, and each median over back_to_back's: on a KVM guest the numpy
-forward pass costs 2-3.4x after any gap, spinning included (README, "Real time").
+forward pass cost ~3x after an 800-us sleep and ~2x after an 800-us spin (README, "Real time").
 """
 
 from __future__ import annotations
@@ -70,8 +72,9 @@ def measure(gap_us: float, rounds: int) -> dict:
     clock = time.perf_counter_ns
     for r in range(rounds * len(MODES)):
         mode = MODES[r % len(MODES)]
-        _idle(mode, gap_ns)
         for name, fn in fns.items():
+            fn()
+            _idle(mode, gap_ns)
             t0 = clock()
             fn()
             times[mode][name].append(clock() - t0)
@@ -83,7 +86,8 @@ def measure(gap_us: float, rounds: int) -> dict:
             v = sorted(times[mode][name])
             med, p90 = v[len(v) // 2] / 1000.0, v[int(0.9 * len(v))] / 1000.0
             base = med if base is None else base
-            out[name][mode] = {"median_us": med, "p90_us": p90, "over_back_to_back": med / base}
+            out[name][mode] = {"median_us": med, "p90_us": p90, "over_back_to_back": med / base,
+                               "samples": len(v)}
     return out
 
 
