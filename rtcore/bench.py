@@ -300,22 +300,16 @@ def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[
 
 
 def lockstep_reference(before: ExecutiveStats, after: ExecutiveStats, wall: ExecutiveStats,
-                       duration_s: float, cpus) -> dict:
+                       duration_s: float, cpus, recorder: str) -> dict:
     """The bench's ``lockstep_reference``: the same cycles back to back just before and just
     after the wall-clock run (each ``duration_s``), pooled; the wall-clock median compute over
     their median is what the idle time between cycles costs (README, "Real time"). The
     medians before and after show how far the machine's speed drifted meanwhile, as
     ``cpu_reference_us`` does."""
-    pooled = Histogram()
-    pooled.merge(before.cycle_compute_us)
-    pooled.merge(after.cycle_compute_us)
-    tasks = {}
-    for n in before.tasks:
-        h = Histogram()
-        h.merge(before.tasks[n].time_us)
-        h.merge(after.tasks[n].time_us)
-        tasks[n] = figures(h)
+    pooled = _pooled([before.cycle_compute_us, after.cycle_compute_us])
+    tasks = {n: figures(_pooled([before.tasks[n].time_us, after.tasks[n].time_us])) for n in before.tasks}
     return {"duration_s": duration_s, "cycles": before.cycles + after.cycles, "cpus": list(cpus),
+            "recorder": recorder,
             "median_before_us": before.cycle_compute_us.percentile(50),
             "median_after_us": after.cycle_compute_us.percentile(50),
             "cycle_compute_us": figures(pooled), "tasks": tasks,
@@ -454,9 +448,9 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     back_to_back = (lockstep_reference(lockstep_before,
                                        lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus,
                                                     recording=recording is not None),
-                                       stats, lockstep_s, rt.cpus) if lockstep else None)
-    if back_to_back is not None:
-        back_to_back["recorder"] = "TraceBuffer (in memory)" if recording is not None else "off"
+                                       stats, lockstep_s, rt.cpus,
+                                       "TraceBuffer (in memory)" if recording is not None else "off")
+                    if lockstep else None)
     sink = run.loop.sink
     if recording == "mcap":
         rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",

@@ -202,11 +202,11 @@ class Executive:
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
         # but the ints and floats of its arithmetic.
         plan = tuple(
-            (1 << i, t, t.run, t.every, t.optional, stats.tasks[t.name],
-             stats.tasks[t.name].time_us.add_ns, t.budget_us * 1000.0,
+            (1 << i, t, t.run, t.every, t.optional, stats.tasks[t.name], t.budget_us * 1000.0,
              t.name == self.response_task and not lockstep)
             for i, t in enumerate(self.tasks))
-        histograms = tuple((bit, ts, add) for bit, _t, _r, _e, _o, ts, add, _b, _i in plan)
+        histograms = tuple((1 << i, stats.tasks[t.name], stats.tasks[t.name].time_us.add_ns)
+                           for i, t in enumerate(self.tasks))
         limit = max_cycles if max_cycles is not None else -1
         self.start_ns = start = clock.now_ns()
         k = 0
@@ -230,7 +230,7 @@ class Executive:
             try:
                 # One timer read per task: a task's time runs from the end of the one before,
                 # so the executive's bookkeeping between them (well under 1 us) counts in it.
-                for bit, task, run, every, optional, ts, add, budget_ns, is_response in plan:
+                for bit, task, run, every, optional, ts, budget_ns, is_response in plan:
                     if every != 1 and k % every:
                         ts.last_ns = 0          # the record shows it did not run this cycle
                         continue

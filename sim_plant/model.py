@@ -204,7 +204,9 @@ class PumaArm:
 
         The controller calls the first once a cycle, the plant's RK4 the second four times
         a period: constants in closure cells with the parameter products folded (m3 a2 c3,
-        g0 m3 c3, ...) cost about half the interpreted operations of attribute loads.
+        g0 m3 c3, ...) cost about half the interpreted operations of attribute loads. The
+        two share their first lines on purpose: ``accel_f`` calling ``dynamics_f`` would add a
+        frame to every RK4 stage (tests/test_model.py checks one against the other).
         With c the COM offsets in the links' planes, mh = m3 a2 (c3x cos q3 - c3y sin q3):
             M11 = k11 + 2 mh,  M12 = k12 + mh,  M22 = k22
             n2 = g2 + b2 q2' - hn q3' (2 q2' + q3') + coulomb,  n3 = hn q2'^2 + g3 + b3 q3' + coulomb
