@@ -7,6 +7,15 @@ then samples the encoders, as a drive does on SYNC.
 Under a wall clock (``clock`` given) the physics runs as many periods as have really
 passed since the last read, so a missed deadline is time the arm moved on under the
 last torque, as a real arm does, not a pause of the world.
+
+The physics of a period runs in ``between_cycles``, which the executive calls in the
+slack after each cycle: the arm moves under the torque just written and the drives
+sample the encoders at the period's end, as the hardware does while the controller
+sleeps. The controller's cycle is then charged what it would cost against real drives
+(a read of the sampled values), not the simulator's integration. A read finds that
+sample (a period the executive did not give the slack to is integrated there, as are the
+extra periods of a missed deadline); the order of steps and samples, and so every
+result, is the same as integrating in the read.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ from sim_plant.plant import Plant
 @register_backend("sim")
 class SimJointIO(JointIO):
     name = "sim"
+    runs_between_cycles = True
 
     def __init__(self, plant: Plant, torque_limit_nm, clock=None):
         super().__init__(torque_limit_nm)
@@ -25,13 +35,22 @@ class SimJointIO(JointIO):
         self.clock = clock if clock is not None and not clock.is_lockstep else None
         self._period_ns = round(plant.period_s * 1e9)
         self._last_read_ns: int | None = None
-        self._pending: tuple[float, float] | None = None
+        self._pending: tuple[float, float] | None = None   # written, not yet integrated
+        self._held: tuple[float, float] = (0.0, 0.0)       # the zero-order hold: the last write
+        self._sample = None             # taken by between_cycles at the end of the next period
         self._enabled = False
         self._seq = 0
 
     def _start(self) -> None:
         self._pending = None
+        self._sample = None
         self._enabled = True
+
+    def between_cycles(self) -> None:
+        if self._pending is not None:
+            self.plant.step(self._pending)
+            self._held, self._pending = self._pending, None
+            self._sample = self.plant.sample()
 
     def _read(self) -> Measurement:
         plant = self.plant
@@ -41,11 +60,18 @@ class SimJointIO(JointIO):
             if self._last_read_ns is not None:
                 periods = max(1, round((now - self._last_read_ns) / self._period_ns))
             self._last_read_ns = now
-        if self._pending is not None:
-            for _ in range(periods):
-                plant.step(self._pending)
-            self._pending = None
-        s = plant.sample()
+        s, self._sample = self._sample, None
+        if self._pending is not None:           # written, and no between_cycles since
+            self._held, self._pending = self._pending, None
+            plant.step(self._held)
+            s = None
+        elif s is None:                         # no write since the last read (the first)
+            periods = 1
+        for _ in range(periods - 1):
+            plant.step(self._held)
+            s = None
+        if s is None:
+            s = plant.sample()
         self._seq += 1
         return Measurement(
             seq=self._seq,

@@ -41,6 +41,9 @@ figures (us; min, median, p99, p999, max):
   wake_latency_us   wake-up time - release time (after sleep then spin)
   response_time_us  release -> end of the write task (the torque reached the HAL)
   cycle_compute_us  wake-up -> end of the last task, the executive's accounting included
+  between_cycles_us the HAL's simulated hardware after each cycle, before the sleep (--backend
+                    sim: the arm's physics over the period and the encoder sample, which the
+                    real drives do while the controller sleeps); not in the cycle compute
   tasks             each task's time per run
   deadline misses   cycles that ended after release + period; skipped periods counted apart
   cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's
@@ -269,6 +272,8 @@ def print_summary(r: dict) -> None:
             print(_row(f"  baseline ({b['name']})", b["wake_latency_us"]))
     print(_row("response time", r["response_time_us"]))
     print(_row("cycle compute", r["cycle_compute_us"]))
+    if r["between_cycles_us"]["count"]:
+        print(_row("between cycles", r["between_cycles_us"]) + "  (the simulated plant, after each cycle)")
     ref = r["cpu_reference_us"]
     print(f"  CPU reference workload {ref['before']:.1f} us before, {ref['after']:.1f} us after: "
           f"median cycle compute = {r['cycle_compute_per_reference']:.2f} x the reference")

@@ -110,6 +110,7 @@ def sim_report(run) -> dict:
         for n, s in stats.tasks.items()
     }
     out["cycle_compute_us"] = stats.cycle_compute_us.summary().as_dict()
+    out["between_cycles_us"] = stats.between_cycles_us.summary().as_dict()   # the sim backend's plant
     out["wall_time_s"] = run.wall_s
     out["realtime_factor"] = out["duration_s"] / run.wall_s if run.wall_s > 0 else None
     return out
@@ -241,7 +242,7 @@ def _cmd_demo(args) -> int:
     report = sim_report(run)
     report["plan"] = plan.report()
     report["without_accommodation"] = {k: v for k, v in sim_report(bare).items()
-                                       if k not in ("timing", "cycle_compute_us")}
+                                       if k not in ("timing", "cycle_compute_us", "between_cycles_us")}
     report["log"] = log_path
     png = out / "tracking.png"
     tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, png,

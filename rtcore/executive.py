@@ -29,6 +29,13 @@ wake-up latency (wake - release), response time (release -> end of the
 and the executive's own accounting, which is done after the last task) and each
 task's time. On a lockstep clock
 release times are simulated, so only the compute times are measured.
+
+``between_cycles`` (optional): work that belongs to the period rather than to the cycle,
+run after a cycle's accounting and before sleeping to the next release, whenever the loop
+goes on: a HAL that simulates its hardware in this thread lets the arm move there
+(drivers/sim.py). Its time is measured apart (``between_cycles_us``), not in the cycle
+compute; it delays the next wake-up if it runs past the release, and the wake-up latency
+shows that. If it raises, the executive stops as for a task that raises.
 """
 
 from __future__ import annotations
@@ -92,6 +99,7 @@ class ExecutiveStats:
     wake_latency_us: Histogram = field(default_factory=Histogram)
     response_time_us: Histogram = field(default_factory=Histogram)
     cycle_compute_us: Histogram = field(default_factory=Histogram)
+    between_cycles_us: Histogram = field(default_factory=Histogram)
     cycles: int = 0                     # cycles run (skipped periods are not cycles)
     deadline_misses: int = 0
     skipped_periods: int = 0
@@ -112,6 +120,7 @@ class ExecutiveStats:
             "wake_latency_us": self.wake_latency_us.summary().as_dict(),
             "response_time_us": self.response_time_us.summary().as_dict(),
             "cycle_compute_us": self.cycle_compute_us.summary().as_dict(),
+            "between_cycles_us": self.between_cycles_us.summary().as_dict(),
             "tasks": {
                 n: dict(s.time_us.summary().as_dict(), budget_us=s.budget_us,
                         overruns=s.overruns, skipped=s.skipped)
@@ -134,7 +143,8 @@ class Executive:
     def __init__(self, tasks: list[Task], period_ns: int, clock: Clock, policy: OverrunPolicy,
                  *, response_task: str = "write",
                  on_safe_stop: Callable[[str], None] | None = None,
-                 on_warning: Callable[[str], None] | None = None):
+                 on_warning: Callable[[str], None] | None = None,
+                 between_cycles: Callable[[], None] | None = None):
         names = [t.name for t in tasks]
         if len(set(names)) != len(names):
             raise ValueError(f"task names must be unique: {names}")
@@ -149,6 +159,7 @@ class Executive:
         self.response_task = response_task
         self.on_safe_stop = on_safe_stop
         self.on_warning = on_warning
+        self.between_cycles = between_cycles
         self.stats = ExecutiveStats({t.name: TaskStats(t.name, t.budget_us) for t in tasks})
         self._stop: tuple[StopReason, str] | None = None
         self._last_warn_ns: int | None = None
@@ -197,6 +208,7 @@ class Executive:
         wake_add = stats.wake_latency_us.add_ns
         response_add = stats.response_time_us.add_ns
         compute_add = stats.cycle_compute_us.add_ns
+        between, between_add = self.between_cycles, stats.between_cycles_us.add_ns
         cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
         max_misses = self.policy.max_consecutive_misses
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
@@ -217,6 +229,16 @@ class Executive:
             if 0 <= limit <= k:
                 self._stop = (StopReason.COMPLETED, "")
                 break
+            if between is not None and ran:
+                b0 = timer()
+                try:
+                    between()
+                except Exception as exc:  # noqa: BLE001  as a task that raises
+                    self._stop = (StopReason.TASK_ERROR,
+                                  (f"after cycle {last_k}: between_cycles raised "
+                                   f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                    break
+                between_add(timer() - b0)
             release = start + k * period
             wake = clock.sleep_until(release)
             latency = wake - release

@@ -369,3 +369,57 @@ def test_a_task_that_did_not_run_shows_zero_time_in_that_cycle():
         s.task("record", 0, action=lambda k, ex: seen.__setitem__(k, ex.task_time_ns("plan")))])
     ex.run(max_cycles=4)
     assert seen == {0: 40 * US, 1: 0, 2: 40 * US, 3: 0}
+
+
+# -- work between cycles ----------------------------------------------------------------------
+def test_between_cycles_runs_after_each_cycle_the_loop_goes_on_from_and_is_timed_apart():
+    clock = FakeClock()
+    calls = []
+    stops = []
+
+    def between():
+        calls.append(clock.now_ns())
+        clock.advance(400 * US)
+
+    s = Script(clock)
+    ex = Executive([s.task("read", 100 * US), s.task("write", 50 * US)], P, clock,
+                   OverrunPolicy(600.0, 10, 1.0), on_safe_stop=stops.append, between_cycles=between)
+    s.ex = ex
+    res = ex.run(max_cycles=6)
+    assert res.reason is StopReason.COMPLETED and res.cycles == 6
+    # After cycles 0..4 (not after the last one), right where each cycle's accounting ended.
+    assert calls == [k * P + 150 * US for k in range(5)]
+    st = ex.stats
+    assert st.between_cycles_us.n == 5 and (st.between_cycles_us.lo, st.between_cycles_us.hi) == (400.0, 400.0)
+    assert (st.cycle_compute_us.lo, st.cycle_compute_us.hi) == (150.0, 150.0)
+    assert st.deadline_misses == 0 and st.wake_latency_us.hi == 0.0 and not stops
+
+
+def test_between_cycles_running_past_the_release_shows_as_a_late_wake_up():
+    clock = FakeClock()
+    s = Script(clock)
+    ex = Executive([s.task("read", 100 * US)], P, clock, OverrunPolicy(600.0, 10, 1.0),
+                   between_cycles=lambda: clock.advance(_at({1}, P + 200 * US - 100 * US)(len(s.ran))))
+    s.ex = ex
+    ex.run(max_cycles=4)
+    # The work after cycle 0 (len(ran) == 1) ends 200 us past release 1: cycle 1 wakes late.
+    assert [t for _, _, t in s.ran] == [0, P + 200 * US, 2 * P, 3 * P]
+    assert ex.stats.wake_latency_us.hi == 200.0 and ex.stats.deadline_misses == 0
+
+
+def test_between_cycles_raising_stops_safely_and_says_where():
+    clock = FakeClock()
+    stops = []
+    s = Script(clock)
+
+    def between():
+        if len(s.ran) == 3:
+            raise FloatingPointError("plant state diverged")
+
+    ex = Executive([s.task("read", 10 * US)], P, clock, OverrunPolicy(600.0, 10, 1.0),
+                   on_safe_stop=stops.append, between_cycles=between)
+    s.ex = ex
+    res = ex.run(max_cycles=10)
+    assert res.reason is StopReason.TASK_ERROR and res.cycles == 3 and res.last_cycle == 2
+    assert "after cycle 2: between_cycles raised FloatingPointError: plant state diverged" in res.detail
+    assert stops == [res.detail]

@@ -1,0 +1,73 @@
+"""The in-process ``sim`` backend: the period's physics between cycles changes no result, and
+under a wall clock a read integrates the periods that really passed."""
+
+import numpy as np
+import pytest
+
+from drivers.base import Command
+from drivers.sim import SimJointIO
+from rtcore.app import build_plant, load_scenario, nominal_model, run_sim
+from rtcore.clock import FakeClock
+
+LIMITS = (90.0, 90.0)
+
+
+def _rows(run):
+    cols = run.loop.layout.columns
+    # Leave out what depends on the machine (the task times and the masks made from them).
+    keep = [i for i, n in enumerate(cols)
+            if not n.endswith("_us") and n not in ("overrun_mask", "skipped_mask")]
+    return run.rows[:, keep]
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "paper-fault"])
+def test_physics_between_cycles_gives_the_same_run_as_physics_in_the_read(cfg, scenario, monkeypatch):
+    sc = load_scenario(scenario)
+    between = run_sim(cfg, sc, duration_s=5.0)
+    assert between.loop.executive.stats.between_cycles_us.n == between.result.cycles - 1
+    monkeypatch.setattr(SimJointIO, "runs_between_cycles", False)
+    in_read = run_sim(cfg, sc, duration_s=5.0)
+    assert in_read.loop.executive.stats.between_cycles_us.n == 0
+    a, b = _rows(between), _rows(in_read)
+    assert a.shape == b.shape and len(a) == 5000
+    assert np.array_equal(a, b, equal_nan=True)
+    assert np.ptp(a[:, list(between.loop.layout.columns).index("q2_true_rad")]) > 0.1   # it moved
+
+
+def _plant(cfg, scenario="nominal"):
+    sc = load_scenario(scenario)
+    return build_plant(cfg, sc, nominal_model(cfg), q0=sc.path.start_rad)
+
+
+def test_a_wall_clock_read_integrates_every_period_that_passed(cfg):
+    P = round(1e9 / cfg.timing.rate_hz)
+    clock = FakeClock()
+    hal = SimJointIO(_plant(cfg), LIMITS, clock=clock)
+    twin = _plant(cfg)                       # stepped by hand: the oracle
+    hal.start()
+    m = hal.read()
+    assert m.stamp_ns == 0
+    for tau, gap, between in (((20.0, -5.0), 1, True), ((-30.0, 8.0), 3, True),
+                              ((5.0, 1.0), 1, False), ((12.0, 0.0), 4, False)):
+        hal.write(Command(tau))
+        if between:
+            hal.between_cycles()
+        clock.advance(gap * P)
+        m = hal.read()
+        for _ in range(gap):
+            twin.step(tau)
+        assert m.stamp_ns == round(twin.t_s * 1e9)
+        assert m.true_position_rad == (twin.q[0], twin.q[1])
+        assert m.true_velocity_rad_s == (twin.qd[0], twin.qd[1])
+        assert m.torque_actual_nm == tau
+    assert twin.t_s == pytest.approx(9 * P * 1e-9)
+
+
+def test_a_read_without_a_write_does_not_move_the_arm(cfg):
+    hal = SimJointIO(_plant(cfg), LIMITS)
+    hal.start()
+    first = hal.read()
+    hal.between_cycles()                     # nothing written: nothing to integrate
+    again = hal.read()
+    assert again.stamp_ns == first.stamp_ns == 0
+    assert again.true_position_rad == first.true_position_rad
