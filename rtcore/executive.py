@@ -25,9 +25,12 @@ safe-stop hook runs. Outcomes are ``RunResult`` records, not exceptions.
 
 Measured per cycle (constant memory: ``Histogram`` plus counters, nothing grows):
 wake-up latency (wake - release), response time (release -> end of the
-``response_task``, the HAL write), cycle compute (wake -> end of the cycle: the tasks
-and the executive's own accounting, which is done after the last task) and each
-task's time. On a lockstep clock
+``response_task``, the HAL write), cycle compute (wake -> end of the last task; the
+executive's bookkeeping between tasks counts in the task after it) and each task's time.
+The cycle stores these raw in a preallocated ``SampleBatch``; they reach the histograms
+in the slack after later cycles, one series a cycle with numpy (timed as
+``accounting_us``), and all of them when ``run`` returns: read the histograms after a
+run, counters (cycles, misses, overruns) at any time. On a lockstep clock
 release times are simulated, so only the compute times are measured.
 
 ``between_cycles`` (optional): work that belongs to the period rather than to the cycle,
@@ -46,7 +49,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from rtcore.clock import Clock
-from rtcore.timing import Histogram
+from rtcore.timing import Histogram, SampleBatch
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,7 @@ class ExecutiveStats:
     response_time_us: Histogram = field(default_factory=Histogram)
     cycle_compute_us: Histogram = field(default_factory=Histogram)
     between_cycles_us: Histogram = field(default_factory=Histogram)
+    accounting_us: Histogram = field(default_factory=Histogram)   # folding the raw times, in the slack
     cycles: int = 0                     # cycles run (skipped periods are not cycles)
     deadline_misses: int = 0
     skipped_periods: int = 0
@@ -121,6 +125,7 @@ class ExecutiveStats:
             "response_time_us": self.response_time_us.summary().as_dict(),
             "cycle_compute_us": self.cycle_compute_us.summary().as_dict(),
             "between_cycles_us": self.between_cycles_us.summary().as_dict(),
+            "accounting_us": self.accounting_us.summary().as_dict(),
             "tasks": {
                 n: dict(s.time_us.summary().as_dict(), budget_us=s.budget_us,
                         overruns=s.overruns, skipped=s.skipped)
@@ -205,122 +210,134 @@ class Executive:
         lockstep = clock.is_lockstep
         timer = clock.task_timer
         stats = self.stats
-        wake_add = stats.wake_latency_us.add_ns
-        response_add = stats.response_time_us.add_ns
-        compute_add = stats.cycle_compute_us.add_ns
         between, between_add = self.between_cycles, stats.between_cycles_us.add_ns
+        accounting_add = stats.accounting_us.add_ns
         cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
         max_misses = self.policy.max_consecutive_misses
+        # The cycle stores its times raw (series: wake-up, response, compute, then the tasks);
+        # the histograms are filled from them in the slack after later cycles.
+        batch = SampleBatch((stats.wake_latency_us, stats.response_time_us, stats.cycle_compute_us,
+                             *(stats.tasks[t.name].time_us for t in self.tasks)))
+        buf, stride = batch.rows, batch.stride
+        end_of_buf = batch.capacity * stride
+        wake_bit, response_bit, compute_bit, first_task_bit = 1, 2, 4, 3
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
         # but the ints and floats of its arithmetic.
         plan = tuple(
-            (1 << i, t, t.run, t.every, t.optional, stats.tasks[t.name], t.budget_us * 1000.0,
+            (1 << i, 4 + i, t, t.run, t.every, t.optional, stats.tasks[t.name], t.budget_us * 1000.0,
              t.name == self.response_task and not lockstep)
             for i, t in enumerate(self.tasks))
-        histograms = tuple((1 << i, stats.tasks[t.name], stats.tasks[t.name].time_us.add_ns)
-                           for i, t in enumerate(self.tasks))
         limit = max_cycles if max_cycles is not None else -1
         self.start_ns = start = clock.now_ns()
         k = 0
         ran = 0
         last_k = -1
+        b = 0
         task = None
-        while self._stop is None:
-            if 0 <= limit <= k:
-                self._stop = (StopReason.COMPLETED, "")
-                break
-            if between is not None and ran:
-                b0 = timer()
-                try:
-                    between()
-                except Exception as exc:  # noqa: BLE001  as a task that raises
-                    self._stop = (StopReason.TASK_ERROR,
-                                  (f"after cycle {last_k}: between_cycles raised "
-                                   f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+        try:
+            while self._stop is None:
+                if 0 <= limit <= k:
+                    self._stop = (StopReason.COMPLETED, "")
                     break
-                between_add(timer() - b0)
-            release = start + k * period
-            wake = clock.sleep_until(release)
-            latency = wake - release
-            self.cycle, self.release_ns, self.wake_latency_ns = k, release, latency
-            self.cycle_skipped_mask = self.cycle_overrun_mask = 0
-            ran_mask = 0
-            response_ns = -1
-            cycle_t0 = t0 = timer()
-            # Time since the release, on the task timer: latency + (t - cycle_t0).
-            since_release0 = latency - cycle_t0
-            try:
-                # One timer read per task: a task's time runs from the end of the one before,
-                # so the executive's bookkeeping between them (well under 1 us) counts in it.
-                for bit, task, run, every, optional, ts, budget_ns, is_response in plan:
-                    if every != 1 and k % every:
-                        ts.last_ns = 0          # the record shows it did not run this cycle
-                        continue
-                    # Under a lockstep clock nothing is late, and skipping on the CPU's
-                    # time would make the run depend on the machine: never skip there.
-                    if optional and not lockstep and since_release0 + t0 > cycle_budget_ns:
-                        ts.skipped += 1
-                        ts.last_ns = 0
-                        self.cycle_skipped_mask |= bit
-                        continue
-                    run(k)
-                    t1 = timer()
-                    dt = t1 - t0
-                    ts.last_ns = dt
-                    ran_mask |= bit
-                    if dt > budget_ns:
-                        ts.overruns += 1
-                        stats.overruns += 1
-                        self.cycle_overrun_mask |= bit
-                        if self._warn_allowed() and self.on_warning is not None:
-                            self.on_warning(f"cycle {k}: task {task.name} took {dt / 1000:.1f} us "
-                                            f"(budget {ts.budget_us:g} us)")
-                    if is_response:
-                        response_ns = t1 - release
-                    t0 = t1
-            except Exception as exc:  # noqa: BLE001  a bug in a task: stop safely, report it
-                self._stop = (StopReason.TASK_ERROR,
-                              (f"cycle {k}: task {task.name} raised "
-                               f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                if ran:
+                    if between is not None:
+                        b0 = timer()
+                        try:
+                            between()
+                        except Exception as exc:  # noqa: BLE001  as a task that raises
+                            self._stop = (StopReason.TASK_ERROR,
+                                          (f"after cycle {last_k}: between_cycles raised "
+                                           f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                            break
+                        between_add(timer() - b0)
+                    if batch.pending:
+                        a0 = timer()
+                        batch.fold_step()
+                        accounting_add(timer() - a0)
+                release = start + k * period
+                wake = clock.sleep_until(release)
+                latency = wake - release
+                self.cycle, self.release_ns, self.wake_latency_ns = k, release, latency
+                self.cycle_skipped_mask = self.cycle_overrun_mask = 0
+                ran_mask = 0
+                response_ns = -1
+                cycle_t0 = t0 = timer()
+                # Time since the release, on the task timer: latency + (t - cycle_t0).
+                since_release0 = latency - cycle_t0
+                try:
+                    # One timer read per task: a task's time runs from the end of the one before,
+                    # so the executive's bookkeeping between them (well under 1 us) counts in it.
+                    for bit, slot, task, run, every, optional, ts, budget_ns, is_response in plan:
+                        if every != 1 and k % every:
+                            ts.last_ns = 0          # the record shows it did not run this cycle
+                            continue
+                        # Under a lockstep clock nothing is late, and skipping on the CPU's
+                        # time would make the run depend on the machine: never skip there.
+                        if optional and not lockstep and since_release0 + t0 > cycle_budget_ns:
+                            ts.skipped += 1
+                            ts.last_ns = 0
+                            self.cycle_skipped_mask |= bit
+                            continue
+                        run(k)
+                        t1 = timer()
+                        dt = t1 - t0
+                        ts.last_ns = buf[b + slot] = dt
+                        ran_mask |= bit
+                        if dt > budget_ns:
+                            ts.overruns += 1
+                            stats.overruns += 1
+                            self.cycle_overrun_mask |= bit
+                            if self._warn_allowed() and self.on_warning is not None:
+                                self.on_warning(f"cycle {k}: task {task.name} took {dt / 1000:.1f} us "
+                                                f"(budget {ts.budget_us:g} us)")
+                        if is_response:
+                            response_ns = t1 - release
+                        t0 = t1
+                except Exception as exc:  # noqa: BLE001  a bug in a task: stop safely, report it
+                    self._stop = (StopReason.TASK_ERROR,
+                                  (f"cycle {k}: task {task.name} raised "
+                                   f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                    ran += 1
+                    last_k = k
+                    break
+                end = timer()
+                buf[b + 3] = end - cycle_t0
+                buf[b + 2] = response_ns
+                buf[b + 1] = latency
+                buf[b] = ((ran_mask << first_task_bit) | compute_bit
+                          | (response_bit if response_ns >= 0 else 0) | (0 if lockstep else wake_bit))
+                b += stride
+                if b == end_of_buf:
+                    buf = batch.full()
+                    b = 0
                 ran += 1
                 last_k = k
-                break
-            # The histograms (add_ns, ~0.4 us each) are filled after the last task, off the path
-            # from the release to the write.
-            for bit, ts, add in histograms:
-                if ran_mask & bit:
-                    add(ts.last_ns)
-            if response_ns >= 0:
-                response_add(response_ns)
-            end = timer()
-            compute_add(end - cycle_t0)
-            ran += 1
-            last_k = k
-            stats.cycles = ran
-            k += 1
-            if lockstep:
-                continue
-            wake_add(latency)
-            if end > release + period:
-                stats.deadline_misses += 1
-                self.consecutive_misses += 1
-                stats.longest_miss_streak = max(stats.longest_miss_streak, self.consecutive_misses)
-                if self.consecutive_misses >= max_misses:
-                    if self._stop is None or self._stop[0] is StopReason.REQUESTED:
-                        self._stop = (StopReason.DEADLINE_MISSES,
-                                      (f"{self.consecutive_misses} consecutive deadline misses "
-                                       f"at cycle {k - 1}"))
-                    break
-                # The latest release that has passed: every period before it is lost (within
-                # the run: periods past its end are not skipped ones).
-                latest = (end - start) // period
-                if 0 <= limit < latest:
-                    latest = limit
-                if latest > k:
-                    stats.skipped_periods += latest - k
-                    k = latest
-            else:
-                self.consecutive_misses = 0
+                stats.cycles = ran
+                k += 1
+                if lockstep:
+                    continue
+                if end > release + period:
+                    stats.deadline_misses += 1
+                    self.consecutive_misses += 1
+                    stats.longest_miss_streak = max(stats.longest_miss_streak, self.consecutive_misses)
+                    if self.consecutive_misses >= max_misses:
+                        if self._stop is None or self._stop[0] is StopReason.REQUESTED:
+                            self._stop = (StopReason.DEADLINE_MISSES,
+                                          (f"{self.consecutive_misses} consecutive deadline misses "
+                                           f"at cycle {k - 1}"))
+                        break
+                    # The latest release that has passed: every period before it is lost (within
+                    # the run: periods past its end are not skipped ones).
+                    latest = (end - start) // period
+                    if 0 <= limit < latest:
+                        latest = limit
+                    if latest > k:
+                        stats.skipped_periods += latest - k
+                        k = latest
+                else:
+                    self.consecutive_misses = 0
+        finally:
+            batch.flush(b)
         stats.cycles = ran
         reason, detail = self._stop
         if reason in SAFE_STOP_REASONS and self.on_safe_stop is not None:

@@ -44,6 +44,8 @@ def _bins_of_ns(start_ns: np.ndarray) -> list[int]:
 
 _FINE = _bins_of_ns(np.arange(_FINE_NS, dtype=np.float64))
 _CELLS = _bins_of_ns(np.arange(0, _TABLE_NS, 1 << _CELL_SHIFT, dtype=np.float64))
+_FINE_ARR = np.asarray(_FINE, dtype=np.intp)
+_CELLS_ARR = np.asarray(_CELLS, dtype=np.intp)
 
 
 def _edge_us(i: int) -> float:
@@ -105,6 +107,31 @@ class Histogram:
             self.counts[_FINE[ns]] += 1
         else:
             self.counts[_bin_of_us(us)] += 1
+
+    def add_many_ns(self, ns: np.ndarray) -> None:
+        """``add_ns`` of each integer duration in ``ns`` (1-D int64), vectorised: the same bins,
+        n, min and max; ``total`` gains the exact integer sum once (add_ns rounds per sample)."""
+        if ns.size == 0:
+            return
+        self.n += int(ns.size)
+        self.total += int(ns.sum()) * 1e-3
+        lo, hi = int(ns.min()) * 1e-3, int(ns.max()) * 1e-3
+        if lo < self.lo:  # noqa: PLR1730
+            self.lo = lo
+        if hi > self.hi:  # noqa: PLR1730
+            self.hi = hi
+        bins = np.empty(ns.size, dtype=np.intp)
+        cell = (ns >= _FINE_NS) & (ns < _TABLE_NS)
+        fine = (ns >= 0) & (ns < _FINE_NS)
+        bins[cell] = _CELLS_ARR[ns[cell] >> _CELL_SHIFT]
+        bins[fine] = _FINE_ARR[ns[fine]]
+        rest = np.flatnonzero(~(cell | fine))
+        for i in rest.tolist():
+            bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
+        counts = self.counts
+        tally = np.bincount(bins, minlength=_NBINS)
+        for i in np.flatnonzero(tally).tolist():
+            counts[i] += int(tally[i])
 
     def merge(self, other: Histogram) -> None:
         for i, c in enumerate(other.counts):
@@ -174,3 +201,69 @@ class Histogram:
             return [], []
         r = range(nz[0], nz[-1] + 1)
         return [_edge_us(max(i, 1)) for i in r], [self.counts[i] for i in r]
+
+
+class SampleBatch:
+    """Integer durations (ns) of several series, one row per cycle, kept raw where they are
+    measured and folded into their ``Histogram``s later, a series at a time.
+
+    For a loop whose cycle should not pay for its own statistics: the cycle stores a row
+    into ``rows`` (a preallocated flat list: slot ``base`` the mask of the series sampled
+    this row, bit j for series j, slots ``base + 1 + j`` the samples) and moves ``base`` on
+    by ``stride``; when ``base`` reaches ``capacity * stride`` it calls ``full()`` and goes on
+    in the other list it returns. ``fold_step()`` (while ``pending``) then folds one series of
+    the full list, with numpy (``Histogram.add_many_ns``), wherever the loop has slack;
+    ``flush(base)`` folds everything, the partial list included. Constant memory: two lists.
+    """
+
+    __slots__ = ("_fold_mask", "_fold_next", "_fold_rows", "_fold_src", "_spare", "capacity",
+                 "histograms", "pending", "rows", "stride")
+
+    def __init__(self, histograms, capacity: int = 512):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.histograms = tuple(histograms)
+        self.stride = 1 + len(self.histograms)
+        self.capacity = int(capacity)
+        self.rows = [0] * (self.capacity * self.stride)
+        self._spare = [0] * (self.capacity * self.stride)
+        self.pending = False
+        self._fold_src = self._fold_mask = None
+        self._fold_rows = self._fold_next = 0
+
+    def full(self) -> list:
+        """The current list is full: schedule it for folding, return the other one."""
+        self._finish()
+        self._schedule(self.rows, self.capacity)
+        self.rows, self._spare = self._spare, self.rows
+        return self.rows
+
+    def fold_step(self) -> None:
+        """Fold the next series of the scheduled list (nothing when none is pending)."""
+        if not self.pending:
+            return
+        src, n, s = self._fold_src, self._fold_rows, self.stride
+        if self._fold_mask is None:
+            self._fold_mask = np.array(src[0:n * s:s], dtype=np.int64)
+        j = self._fold_next
+        col = np.array(src[1 + j:n * s:s], dtype=np.int64)
+        self.histograms[j].add_many_ns(col[((self._fold_mask >> j) & 1).astype(bool)])
+        self._fold_next = j + 1
+        if self._fold_next == len(self.histograms):
+            self.pending = False
+            self._fold_src = self._fold_mask = None
+
+    def flush(self, base: int) -> None:
+        """Fold everything: what is pending, and the first ``base // stride`` rows of ``rows``."""
+        self._finish()
+        if base:
+            self._schedule(self.rows, base // self.stride)
+            self._finish()
+
+    def _schedule(self, src: list, n: int) -> None:
+        self._fold_src, self._fold_rows, self._fold_next, self._fold_mask = src, n, 0, None
+        self.pending = bool(self.histograms)
+
+    def _finish(self) -> None:
+        while self.pending:
+            self.fold_step()

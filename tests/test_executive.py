@@ -423,3 +423,28 @@ def test_between_cycles_raising_stops_safely_and_says_where():
     assert res.reason is StopReason.TASK_ERROR and res.cycles == 3 and res.last_cycle == 2
     assert "after cycle 2: between_cycles raised FloatingPointError: plant state diverged" in res.detail
     assert stops == [res.detail]
+
+
+def test_statistics_are_complete_when_a_run_ends_mid_batch_by_error_or_interrupt():
+    # 700 cycles: one batch (512 rows) folded in the slack, the rest flushed at the end.
+    ex, _s, _ = make(lambda s: [s.task("read", 20 * US, action=lambda k, ex: k == 700 and 1 / 0)])
+    res = ex.run(max_cycles=2000)
+    st = ex.stats
+    assert res.reason is StopReason.TASK_ERROR and res.cycles == 701
+    # The cycle that raised is not measured; the 700 before it all are.
+    assert st.tasks["read"].time_us.n == st.cycle_compute_us.n == st.wake_latency_us.n == 700
+    assert st.accounting_us.n == 4          # the first batch's four series, one per slack
+
+    stop_at = {"k": 600}
+
+    class Interrupting(FakeClock):
+        def sleep_until(self, deadline_ns):
+            if deadline_ns >= stop_at["k"] * P:
+                raise KeyboardInterrupt
+            return super().sleep_until(deadline_ns)
+
+    clock = Interrupting()
+    ex2, _s2, _ = make(lambda s: [s.task("read", 20 * US)], clock=clock)
+    with pytest.raises(KeyboardInterrupt):
+        ex2.run(max_cycles=2000)
+    assert ex2.stats.tasks["read"].time_us.n == ex2.stats.cycle_compute_us.n == 600
