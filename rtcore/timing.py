@@ -115,19 +115,22 @@ class Histogram:
             return
         self.n += int(ns.size)
         self.total += int(ns.sum()) * 1e-3
-        lo, hi = int(ns.min()) * 1e-3, int(ns.max()) * 1e-3
+        mn, mx = int(ns.min()), int(ns.max())
+        lo, hi = mn * 1e-3, mx * 1e-3
         if lo < self.lo:  # noqa: PLR1730
             self.lo = lo
         if hi > self.hi:  # noqa: PLR1730
             self.hi = hi
-        bins = np.empty(ns.size, dtype=np.intp)
-        cell = (ns >= _FINE_NS) & (ns < _TABLE_NS)
-        fine = (ns >= 0) & (ns < _FINE_NS)
-        bins[cell] = _CELLS_ARR[ns[cell] >> _CELL_SHIFT]
-        bins[fine] = _FINE_ARR[ns[fine]]
-        rest = np.flatnonzero(~(cell | fine))
-        for i in rest.tolist():
-            bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
+        if _FINE_NS <= mn and mx < _TABLE_NS:    # the usual case: task times
+            bins = _CELLS_ARR[ns >> _CELL_SHIFT]
+        else:
+            bins = np.empty(ns.size, dtype=np.intp)
+            cell = (ns >= _FINE_NS) & (ns < _TABLE_NS)
+            fine = (ns >= 0) & (ns < _FINE_NS)
+            bins[cell] = _CELLS_ARR[ns[cell] >> _CELL_SHIFT]
+            bins[fine] = _FINE_ARR[ns[fine]]
+            for i in np.flatnonzero(~(cell | fine)).tolist():
+                bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
         counts = self.counts
         tally = np.bincount(bins, minlength=_NBINS)
         for i in np.flatnonzero(tally).tolist():
@@ -242,12 +245,13 @@ class SampleBatch:
         """Fold the next series of the scheduled list (nothing when none is pending)."""
         if not self.pending:
             return
-        src, n, s = self._fold_src, self._fold_rows, self.stride
+        # A column at a time: converting the whole list (~60 ns an element on a slow host) in
+        # one step would take a period's slack.
+        src, n, s, j = self._fold_src, self._fold_rows, self.stride, self._fold_next
         if self._fold_mask is None:
             self._fold_mask = np.array(src[0:n * s:s], dtype=np.int64)
-        j = self._fold_next
         col = np.array(src[1 + j:n * s:s], dtype=np.int64)
-        self.histograms[j].add_many_ns(col[((self._fold_mask >> j) & 1).astype(bool)])
+        self.histograms[j].add_many_ns(col[(self._fold_mask >> j) & 1 == 1])
         self._fold_next = j + 1
         if self._fold_next == len(self.histograms):
             self.pending = False
