@@ -485,6 +485,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "cycle_compute_us": figures(stats.cycle_compute_us),
         # The HAL's simulated hardware, run after each cycle (the sim backend's physics).
         "between_cycles_us": figures(stats.between_cycles_us),
+        # The executive folding a batch of raw times into the histograms (a series a slack).
+        "accounting_us": figures(stats.accounting_us),
         # The CPU's speed before and after, and the compute median in units of it.
         "cpu_reference_us": {"before": reference_before, "after": reference_after},
         "cycle_compute_per_reference": (stats.cycle_compute_us.percentile(50)

@@ -40,10 +40,13 @@ what it does:
 figures (us; min, median, p99, p999, max):
   wake_latency_us   wake-up time - release time (after sleep then spin)
   response_time_us  release -> end of the write task (the torque reached the HAL)
-  cycle_compute_us  wake-up -> end of the last task, the executive's accounting included
+  cycle_compute_us  wake-up -> end of the last task (the executive's bookkeeping between tasks
+                    included; the cycle stores its times raw, the histograms are filled later)
   between_cycles_us the HAL's simulated hardware after each cycle, before the sleep (--backend
                     sim: the arm's physics over the period and the encoder sample, which the
                     real drives do while the controller sleeps); not in the cycle compute
+  accounting_us     the executive filling the histograms from a batch of 512 cycles' raw
+                    times, one series in the slack after a cycle; not in the cycle compute
   tasks             each task's time per run
   deadline misses   cycles that ended after release + period; skipped periods counted apart
   cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's
@@ -274,6 +277,8 @@ def print_summary(r: dict) -> None:
     print(_row("cycle compute", r["cycle_compute_us"]))
     if r["between_cycles_us"]["count"]:
         print(_row("between cycles", r["between_cycles_us"]) + "  (the simulated plant, after each cycle)")
+    if r["accounting_us"]["count"]:
+        print(_row("accounting", r["accounting_us"]) + "  (histograms from the raw times, in the slack)")
     ref = r["cpu_reference_us"]
     print(f"  CPU reference workload {ref['before']:.1f} us before, {ref['after']:.1f} us after: "
           f"median cycle compute = {r['cycle_compute_per_reference']:.2f} x the reference")

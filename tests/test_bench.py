@@ -131,6 +131,9 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
         assert FIGURES <= set(r[key]) and r[key]["count"] == r["cycles"]
         assert r[key]["min"] <= r[key]["median"] <= r[key]["p99"] <= r[key]["p999"] <= r[key]["max"]
     assert {"read", "estimate", "control", "write", "record"} <= set(r["tasks"])
+    # The sim backend's plant after every cycle but the last, outside the cycle compute.
+    assert FIGURES <= set(r["between_cycles_us"]) and r["between_cycles_us"]["count"] == r["cycles"] - 1
+    assert FIGURES <= set(r["accounting_us"])     # < 512 cycles: folded only when the run ended
     for t in r["tasks"].values():
         assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
     assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
