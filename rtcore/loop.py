@@ -228,18 +228,16 @@ class ControlLoop:
         tp = m.true_position_rad or _NAN2
         tv = m.true_velocity_rad_s or _NAN2
         task_us = [ts.last_ns * 1e-3 for ts in self._task_stats]
+        # BASE_COLUMNS' order; each pair (and the reference row's six) unpacked whole: one
+        # opcode a pair instead of four a value. A wrong length fails the row's struct.
+        cl = cmd.clamped
         self.sink.put((
             ex.stats.cycles, k * self.period_s, m.stamp_ns, ex.wake_latency_ns / 1000.0,
-            m.counts[0], m.counts[1], m.position_rad[0], m.position_rad[1],
-            self.qd[0], self.qd[1], self.qdd[0], self.qdd[1],
-            r[0], r[1], r[2], r[3], r[4], r[5],
-            cmd.tau_cmd_nm[0], cmd.tau_cmd_nm[1], cmd.tau_nm[0], cmd.tau_nm[1],
-            m.torque_actual_nm[0], m.torque_actual_nm[1], cmd.tau_cm_nm[0], cmd.tau_cm_nm[1],
-            cmd.clamped[0] | (cmd.clamped[1] << 1),
-            self.residual[0], self.residual[1], self.residual_detect[0], self.residual_detect[1],
-            self.beta_hat[0], self.beta_hat[1], self.alarm_mask,
-            int(self.mode), self.decision,
-            tp[0], tp[1], tv[0], tv[1],
+            *m.counts, *m.position_rad, *self.qd, *self.qdd, *r,
+            *cmd.tau_cmd_nm, *cmd.tau_nm, *m.torque_actual_nm, *cmd.tau_cm_nm,
+            cl[0] | (cl[1] << 1),
+            *self.residual, *self.residual_detect, *self.beta_hat, self.alarm_mask,
+            int(self.mode), self.decision, *tp, *tv,
             ex.cycle_overrun_mask, ex.cycle_skipped_mask,
             sum(task_us[:-1]),
             *task_us,

@@ -363,9 +363,14 @@ def test_cycle_opcodes_counts_each_cycle_alike():
     from tools.cycle_opcodes import count_opcodes, main
 
     four, eight = count_opcodes("nominal", 40, 4), count_opcodes("nominal", 40, 8)
-    assert four["rtcore/loop.py:_write"] > 0
-    assert eight["rtcore/loop.py:_write"] == 2 * four["rtcore/loop.py:_write"]
-    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four)
+    for c4, c8 in ((four.whole, eight.whole), (four.compute, eight.compute)):
+        assert c4["rtcore/loop.py:_write"] > 0
+        assert c8["rtcore/loop.py:_write"] == 2 * c4["rtcore/loop.py:_write"]
+    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four.whole)
+    # The plant moves between cycles (drivers/sim.py): in the whole cycle, not in its compute.
+    assert four.compute["sim_plant/model.py:accel_f"] == 0 < four.whole["sim_plant/model.py:accel_f"]
+    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_record"} <= set(four.compute)
+    assert four.compute.total() < four.whole.total()
     with pytest.raises(SystemExit):
         main(["--cycles", "0"])
 

@@ -10,8 +10,13 @@ opcode executed, by the function it ran in. It is the interpreted part of
 CALL that reached them) and, like it, the same on any machine. Tracing slows the run ~50x;
 under tracing every task overruns its budget, so the executive's warning path counts in
 ``_warn_allowed``, and every duration is beyond the histograms' table, so ``add_ns`` falls
-back to ``_bin_of_us``: both appear here and not in a real run. This tool's own wrapper
-(around the first task, to open the counting window) is not counted.
+back to ``_bin_of_us``: both appear here and not in a real run. This tool's own wrappers
+(around the first and the last task, to open and close the counting windows) are not counted.
+
+Two windows: the whole cycle (from its first task to the next cycle's first task: the
+executive's sleep, the HAL's ``between_cycles`` - the sim backend's plant - and the slack's
+histogram folding included) and the cycle compute (the first task's start to the last
+task's end: what ``cycle_compute_us`` times).
 """
 
 from __future__ import annotations
@@ -20,18 +25,27 @@ import argparse
 import collections
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> collections.Counter:
+@dataclass
+class OpcodeCounts:
+    """Opcodes by function ("path:function"), summed over the counted cycles."""
+
+    whole: collections.Counter        # the whole cycle, first task to the next one's
+    compute: collections.Counter      # the first task's start to the last task's end
+
+
+def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> OpcodeCounts:
     from rtcore.app import load_scenario, run_sim
     from rtcore.config import load_config
 
     cfg = load_config()
-    counts: collections.Counter = collections.Counter()
-    window = {"on": False}
+    out = OpcodeCounts(collections.Counter(), collections.Counter())
+    window = {"on": False, "compute": False}
 
     def tracer(frame, event, arg):
         frame.f_trace_opcodes = True
@@ -40,18 +54,28 @@ def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> collections.Co
             name = code.co_filename
             if name.startswith(str(REPO)):
                 name = name[len(str(REPO)) + 1:]
-            counts[f"{name}:{code.co_name}"] += 1
+            key = f"{name}:{code.co_name}"
+            out.whole[key] += 1
+            if window["compute"]:
+                out.compute[key] += 1
         return tracer
 
     def on_loop(loop):
-        first = loop.executive.tasks[0]
-        run = first.run
+        tasks = loop.executive.tasks
+        first, last = tasks[0], tasks[-1]
+        run_first, run_last = first.run, last.run
 
-        def gated(k, run=run):
-            window["on"] = from_cycle <= k < from_cycle + cycles
-            return run(k)
+        def opening(k):
+            window["on"] = window["compute"] = from_cycle <= k < from_cycle + cycles
+            return run_first(k)
 
-        object.__setattr__(first, "run", gated)    # Task is frozen; this wraps the first task only
+        def closing(k):
+            run_last(k)
+            window["compute"] = False
+
+        # Task is frozen; this wraps the first and the last task only.
+        object.__setattr__(first, "run", opening)
+        object.__setattr__(last, "run", closing)
 
     sys.settrace(tracer)
     try:
@@ -59,7 +83,7 @@ def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> collections.Co
                 on_loop=on_loop)
     finally:
         sys.settrace(None)
-    return counts
+    return out
 
 
 def main(argv=None) -> int:
@@ -73,16 +97,21 @@ def main(argv=None) -> int:
     if args.from_cycle < 0 or args.cycles < 1:
         p.error("--from-cycle must be >= 0 and --cycles >= 1")
     counts = count_opcodes(args.scenario, args.from_cycle, args.cycles)
-    total = sum(counts.values())
-    per = {k: v / args.cycles for k, v in counts.most_common()}
+    n = args.cycles
+    whole, compute = sum(counts.whole.values()), sum(counts.compute.values())
+    per = {k: v / n for k, v in counts.whole.most_common()}
     if args.json:
-        print(json.dumps({"scenario": args.scenario, "from_cycle": args.from_cycle, "cycles": args.cycles,
-                          "opcodes_per_cycle": total / args.cycles, "by_function": per}, indent=2))
+        print(json.dumps({"scenario": args.scenario, "from_cycle": args.from_cycle, "cycles": n,
+                          "opcodes_per_cycle": whole / n, "compute_opcodes_per_cycle": compute / n,
+                          "by_function": per,
+                          "compute_by_function": {k: v / n for k, v in counts.compute.most_common()}},
+                         indent=2))
         return 0
-    print(f"{total / args.cycles:.0f} opcodes per cycle ({args.scenario}, cycles {args.from_cycle}.."
-          f"{args.from_cycle + args.cycles - 1})")
+    print(f"{whole / n:.0f} opcodes per cycle, {compute / n:.0f} of them in the cycle compute "
+          f"({args.scenario}, cycles {args.from_cycle}..{args.from_cycle + n - 1})")
+    print(f"  {'whole':>8} {'':>7}  {'compute':>8}")
     for name, v in list(per.items())[: args.top]:
-        print(f"  {v:8.1f} {100 * v * args.cycles / total:5.1f} %  {name}")
+        print(f"  {v:8.1f} {100 * v * n / whole:5.1f} %  {counts.compute[name] / n:8.1f}  {name}")
     return 0
 
 
