@@ -131,10 +131,9 @@ class Histogram:
             bins[fine] = _FINE_ARR[ns[fine]]
             for i in np.flatnonzero(~(cell | fine)).tolist():
                 bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
-        counts = self.counts
-        tally = np.bincount(bins, minlength=_NBINS)
-        for i in np.flatnonzero(tally).tolist():
-            counts[i] += int(tally[i])
+        # One vector add and back to the list (add_ns increments list items): a loop over the
+        # non-empty bins costs more, by numpy scalar access, than the three calls.
+        self.counts[:] = (np.bincount(bins, minlength=_NBINS) + np.array(self.counts, dtype=np.int64)).tolist()
 
     def merge(self, other: Histogram) -> None:
         for i, c in enumerate(other.counts):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -30,12 +31,15 @@ REPO = Path(__file__).resolve().parents[1]
 _COLLECTED = re.compile(r"^==\d+== Collected : (\d+)\s*$", re.MULTILINE)
 
 # The program valgrind runs: a lockstep run of argv[2] cycles of scenario argv[1].
+# The collector off, as in the real-time loop (timing.realtime.gc_disable): a collection
+# falls in one run and not the other by chance (one full one is millions of instructions).
 _RUN = (
-    "import sys\n"
+    "import gc, sys\n"
     "from rtcore.app import load_scenario, run_sim\n"
     "from rtcore.config import load_config\n"
     "cfg = load_config()\n"
     "n = int(sys.argv[2])\n"
+    "gc.collect(); gc.freeze(); gc.disable()\n"
     "run = run_sim(cfg, load_scenario(sys.argv[1]), duration_s=n / cfg.timing.rate_hz)\n"
     "assert run.result.cycles == n, run.result\n"
 )
@@ -52,7 +56,9 @@ def collected_instructions(valgrind_stderr: str) -> int:
 def _start(scenario: str, cycles: int) -> subprocess.Popen:
     cmd = ["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null",
            sys.executable, "-c", _RUN, scenario, str(cycles)]
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = dict(os.environ, PYTHONHASHSEED="0")      # the same dict and set layouts in both runs
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
 
 
 def measure(scenario: str, cycles_a: int, cycles_b: int) -> dict:
