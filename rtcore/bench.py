@@ -519,8 +519,12 @@ class RecordingSwitch:
         self.segment_cycles = segment_cycles
         self.wake_us = [Histogram() for _ in range(segments)]
         self.record_us = [Histogram() for _ in range(segments)]
+        # The tasks before the record, this cycle: does the writer process, busy in an "on"
+        # segment on the other CPU, slow the cycle itself?
+        self.before_record_us = [Histogram() for _ in range(segments)]
         self.last_k = -1
         self._record_stats = executive.stats.tasks["record"]
+        self._before_record = [ts for n, ts in executive.stats.tasks.items() if n != "record"]
         self._previous_segment: int | None = None
 
     @staticmethod
@@ -535,6 +539,7 @@ class RecordingSwitch:
         i = k // self.segment_cycles
         if i < len(self.wake_us):
             self.wake_us[i].add_ns(self.executive.wake_latency_ns)
+            self.before_record_us[i].add_ns(sum(ts.last_ns for ts in self._before_record))
         j = self._previous_segment           # the record task's last time is the cycle before's
         if j is not None and j < len(self.record_us):
             self.record_us[j].add_ns(self._record_stats.last_ns)
@@ -641,6 +646,7 @@ def compare_recording(cfg: RtcoreConfig, scenario, *, duration_s: float, segment
         pooled = _pooled(modes[m])
         out[m] = {"cycles": pooled.n, "wake_latency_us": figures(pooled),
                   "record_task_us": figures(_pooled([sw.record_us[i] for i in segs[m]])),
+                  "compute_before_record_us": figures(_pooled([sw.before_record_us[i] for i in segs[m]])),
                   "segment_wake_p99_us": [h.percentile(99) for h in modes[m]]}
     on99, off99 = out["on"]["wake_latency_us"]["p99"], out["off"]["wake_latency_us"]["p99"]
     out["wake_p99_change_pct"] = 100.0 * (on99 - off99) / off99 if off99 > 0 else math.nan

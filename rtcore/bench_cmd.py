@@ -237,6 +237,7 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     for m in ("on", "off"):
         print(_row(f"wake-up, {m}", out[m]["wake_latency_us"]) + f"  ({out[m]['cycles']} cycles)")
         print(_row(f"record task, {m}", out[m]["record_task_us"]))
+        print(_row(f"tasks before it, {m}", out[m]["compute_before_record_us"]))
     lo, hi = out["wake_p99_change_ci95_pct"]
     print(f"  p99 wake-up latency change, on vs off: {out['wake_p99_change_pct']:+.1f} % "
           f"(95 % interval over blocks {lo:+.1f} .. {hi:+.1f} %)")

@@ -322,6 +322,24 @@ def test_an_early_stop_leaves_only_complete_blocks_compared():
     assert sw.complete_blocks() == [0, 1, 2]
 
 
+def test_recording_switch_times_the_tasks_before_the_record_per_segment():
+    from rtcore.bench import RecordingSwitch
+    from rtcore.clock import FakeClock
+    from rtcore.executive import Executive, OverrunPolicy, Task
+
+    tasks = [Task(n, lambda k: None, budget_us=100.0) for n in ("read", "control", "record")]
+    ex = Executive(tasks, 1_000_000, FakeClock(), OverrunPolicy(1000.0))
+    sw = RecordingSwitch(ex, segment_cycles=10, segments=2)
+    st = ex.stats.tasks
+    for k in range(20):
+        st["read"].last_ns, st["control"].last_ns, st["record"].last_ns = 1000 * (k + 1), 500, 10**6
+        sw(k)
+    # Segment 0: cycles 0-9, read 1..10 us + control 0.5 us each; the record's time not in it.
+    assert sw.before_record_us[0].n == sw.before_record_us[1].n == 10
+    assert (sw.before_record_us[0].lo, sw.before_record_us[0].hi) == (1.5, 10.5)
+    assert (sw.before_record_us[1].lo, sw.before_record_us[1].hi) == (11.5, 20.5)
+
+
 def test_compare_recording_interleaves_within_one_run(capsys):
     rc = cli.main(["bench", "--duration", "0.4", "--segment-s", "0.1", "--compare-recording", "--json"])
     out = json.loads(capsys.readouterr().out)
@@ -332,6 +350,8 @@ def test_compare_recording_interleaves_within_one_run(capsys):
     assert out["blocks_compared"] == 2
     # Off, the record task returns at once; on, it builds and puts the row.
     assert out["off"]["record_task_us"]["median"] < out["on"]["record_task_us"]["median"]
+    for m in ("on", "off"):                           # the tasks before the record, every cycle
+        assert out[m]["compute_before_record_us"]["count"] == out[m]["cycles"]
     lo, hi = out["wake_p99_change_ci95_pct"]
     assert lo <= hi and "wake_p99_change_pct" in out
     lo, hi = out["segment_p99_median_change_ci95_pct"]
