@@ -29,7 +29,8 @@ wake-up latency (wake - release), response time (release -> end of the
 executive's bookkeeping between tasks counts in the task after it) and each task's time.
 The cycle stores these raw in a preallocated ``SampleBatch``; they reach the histograms
 in the slack after later cycles, one series a cycle with numpy (timed as
-``accounting_us``), and all of them when ``run`` returns: read the histograms after a
+``accounting_us``; a step only where twice the last step's time remains before the next
+release), and all of them when ``run`` returns: read the histograms after a
 run, counters (cycles, misses, overruns) at any time. On a lockstep clock
 release times are simulated, so only the compute times are measured.
 
@@ -219,6 +220,7 @@ class Executive:
         batch = SampleBatch((stats.wake_latency_us, stats.response_time_us, stats.cycle_compute_us,
                              *(stats.tasks[t.name].time_us for t in self.tasks)))
         buf, stride = batch.rows, batch.stride
+        fold_slack_ns = 0
         end_of_buf = batch.capacity * stride
         wake_bit, response_bit, compute_bit, first_task_bit = 1, 2, 4, 3
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
@@ -250,10 +252,14 @@ class Executive:
                                            f"{''.join(traceback.format_exception_only(exc)).strip()}"))
                             break
                         between_add(timer() - b0)
-                    if batch.pending:
+                    # A fold step only where it fits twice before the next release (else a
+                    # later cycle's slack: a batch has 512 cycles for its ~10 steps).
+                    if batch.pending and (lockstep or start + k * period - clock.now_ns() >= fold_slack_ns):
                         a0 = timer()
                         batch.fold_step()
-                        accounting_add(timer() - a0)
+                        fold_ns = timer() - a0
+                        accounting_add(fold_ns)
+                        fold_slack_ns = 2 * fold_ns
                 release = start + k * period
                 wake = clock.sleep_until(release)
                 latency = wake - release

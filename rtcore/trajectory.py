@@ -147,7 +147,21 @@ class Trajectory:
         # so a replanned trajectory crosses a pipe and is swapped in within microseconds.
         self._table = np.ascontiguousarray(np.hstack([q, qd, qdd]))
         self._n = len(self._table)
-        self._rest = [float(q[-1, 0]), float(q[-1, 1]), 0.0, 0.0, 0.0, 0.0]
+        self._rest = (float(q[-1, 0]), float(q[-1, 1]), 0.0, 0.0, 0.0, 0.0)
+        self._rows = [None] * self._n
+
+    # Each row becomes a tuple the first time it is asked for, and is then indexed without
+    # numpy: a work cycle repeats its rows, and a numpy index and tolist() after the loop's
+    # idle time cost ~7 us against ~3 (tools.idle_cost's way). Built lazily, not here nor
+    # when unpickled: a replanned trajectory is unpickled in the control thread at its swap.
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        del state["_rows"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._rows = [None] * self._n
 
     @property
     def samples(self) -> int:
@@ -163,16 +177,19 @@ class Trajectory:
         """Duration of one traversal (rows - 1 periods)."""
         return (self.samples - 1) / self.rate_hz
 
-    def row(self, k: int) -> list[float]:
+    def row(self, k: int) -> tuple[float, ...]:
         """(q2, q3, qd2, qd3, qdd2, qdd3) at cycle k."""
         n = self._n
-        if k < n:
-            return self._table[k].tolist()
-        if self.repeat:
+        if k >= n:
+            if not self.repeat:
+                return self._rest
             # The last row of a traversal equals the first of the next: skip it when wrapping.
             ls = self.loop_start
-            return self._table[ls + 1 + (k - n) % (n - 1 - ls)].tolist()
-        return self._rest
+            k = ls + 1 + (k - n) % (n - 1 - ls)
+        r = self._rows[k]
+        if r is None:
+            r = self._rows[k] = tuple(self._table[k].tolist())
+        return r
 
     def index(self, k: int) -> int:
         """The row that ``row(k)`` returns (len(rows) - 1 past the end of a single traversal)."""

@@ -448,3 +448,32 @@ def test_statistics_are_complete_when_a_run_ends_mid_batch_by_error_or_interrupt
     with pytest.raises(KeyboardInterrupt):
         ex2.run(max_cycles=2000)
     assert ex2.stats.tasks["read"].time_us.n == ex2.stats.cycle_compute_us.n == 600
+
+
+def test_a_fold_step_runs_only_where_twice_its_last_time_remains_before_the_release(monkeypatch):
+    from rtcore import timing
+
+    clock = FakeClock()
+    steps = []
+    fold_step = timing.SampleBatch.fold_step
+
+    def costly_step(self):                       # each step takes 300 us of scripted time
+        if self.pending:
+            steps.append(clock.now_ns())
+            clock.advance(300 * US)
+        fold_step(self)
+
+    monkeypatch.setattr(timing.SampleBatch, "fold_step", costly_step)
+    long_cycles = set(range(512, 531))           # 999 us: 1 us left before the next release
+    ex, _s, _ = make(lambda s: [s.task("read", _at(long_cycles, 999 * US, 10 * US))], clock=clock)
+    ex.run(max_cycles=540)
+    st = ex.stats
+    # The first batch (cycles 0..511) is full after cycle 511: its first step runs then (no
+    # step timed yet), the other three (4 series: wake-up, response, compute, read) wait out
+    # the long cycles, which leave 1 us < 2 x 300 us, and run after cycles 531, 532, 533.
+    assert steps[:4] == [511 * P + 10 * US, 531 * P + 10 * US, 532 * P + 10 * US, 533 * P + 10 * US]
+    assert st.accounting_us.n == 4 and st.accounting_us.hi == 300.0
+    assert st.deadline_misses == 0
+    # Nothing lost: the partial second batch is folded when the run ends.
+    assert st.tasks["read"].time_us.n == st.cycle_compute_us.n == st.wake_latency_us.n == 540
+    assert st.tasks["read"].time_us.hi == 999.0

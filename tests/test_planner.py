@@ -257,3 +257,31 @@ def test_plan_is_memoised_per_process(cfg):
     a = plan_scenario(cfg, sc)
     b = plan_scenario(cfg, faulty)
     assert a is b
+
+
+@pytest.mark.parametrize("repeat", [True, False])
+def test_rows_are_the_table_whatever_the_order_they_are_asked_in_and_after_a_pickle(paper_solution, repeat):
+    import pickle
+
+    traj = paper_solution.trajectory(repeat=repeat)
+    n, ls = traj.samples, traj.loop_start
+    table = np.hstack([traj.q, traj.qd, traj.qdd])
+
+    def expected(k):
+        if k < n:
+            return table[k]
+        if not repeat:
+            return np.r_[traj.q[-1], 0.0, 0.0, 0.0, 0.0]
+        return table[ls + 1 + (k - n) % (n - 1 - ls)]
+
+    ks = [0, 5, n - 1, n, n + 3, 3 * n + 7, 5, 0, n + 3]          # cached and fresh, wrapped
+    size_fresh = len(pickle.dumps(traj))
+    for k in range(3 * n):
+        traj.row(k)
+    assert len(pickle.dumps(traj)) == size_fresh                   # the row cache stays home
+    wire = pickle.loads(pickle.dumps(traj))                        # the replanner's way
+    for t in (traj, wire):
+        for k in ks:
+            r = t.row(k)
+            assert isinstance(r, tuple) and len(r) == 6
+            assert np.array_equal(r, expected(k)), k
