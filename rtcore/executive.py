@@ -29,8 +29,8 @@ wake-up latency (wake - release), response time (release -> end of the
 executive's bookkeeping between tasks counts in the task after it) and each task's time.
 The cycle stores these raw in a preallocated ``SampleBatch``; they reach the histograms
 in the slack after later cycles, one series a cycle with numpy (timed as
-``accounting_us``; a step only where twice the last step's time remains before the next
-release), and all of them when ``run`` returns: read the histograms after a
+``accounting_us``; a step only where twice the last step's time, or half a period,
+remains before the next release), and all of them when ``run`` returns: read the histograms after a
 run, counters (cycles, misses, overruns) at any time. On a lockstep clock
 release times are simulated, so only the compute times are measured.
 
@@ -252,14 +252,15 @@ class Executive:
                                            f"{''.join(traceback.format_exception_only(exc)).strip()}"))
                             break
                         between_add(timer() - b0)
-                    # A fold step only where it fits twice before the next release (else a
-                    # later cycle's slack: a batch has 512 cycles for its ~10 steps).
+                    # A fold step only where it fits twice before the next release, or half a
+                    # period remains (else a later cycle's slack: a batch has 512 cycles for
+                    # its ~10 steps; one that the next batch finds unfinished is finished then).
                     if batch.pending and (lockstep or start + k * period - clock.now_ns() >= fold_slack_ns):
                         a0 = timer()
                         batch.fold_step()
                         fold_ns = timer() - a0
                         accounting_add(fold_ns)
-                        fold_slack_ns = 2 * fold_ns
+                        fold_slack_ns = min(2 * fold_ns, period // 2)
                 release = start + k * period
                 wake = clock.sleep_until(release)
                 latency = wake - release

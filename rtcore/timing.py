@@ -6,6 +6,7 @@ error of a reported percentile is below 6 % of its value whatever the run length
 
 from __future__ import annotations
 
+import array
 import math
 from dataclasses import dataclass
 
@@ -113,27 +114,35 @@ class Histogram:
         n, min and max; ``total`` gains the exact integer sum once (add_ns rounds per sample)."""
         if ns.size == 0:
             return
-        self.n += int(ns.size)
-        self.total += int(ns.sum()) * 1e-3
+        bins = self._add_moments_many_ns(ns)
+        # One vector add and back to the list (add_ns increments list items): a loop over the
+        # non-empty bins costs more, by numpy scalar access, than the three calls.
+        self.add_bin_counts(np.bincount(bins, minlength=_NBINS))
+
+    def _add_moments_many_ns(self, ns: np.ndarray) -> np.ndarray:
+        """n, total, min and max of a non-empty int64 array of ns; returns each one's bin."""
         mn, mx = int(ns.min()), int(ns.max())
         lo, hi = mn * 1e-3, mx * 1e-3
+        self.n += int(ns.size)
+        self.total += int(ns.sum()) * 1e-3
         if lo < self.lo:  # noqa: PLR1730
             self.lo = lo
         if hi > self.hi:  # noqa: PLR1730
             self.hi = hi
         if _FINE_NS <= mn and mx < _TABLE_NS:    # the usual case: task times
-            bins = _CELLS_ARR[ns >> _CELL_SHIFT]
-        else:
-            bins = np.empty(ns.size, dtype=np.intp)
-            cell = (ns >= _FINE_NS) & (ns < _TABLE_NS)
-            fine = (ns >= 0) & (ns < _FINE_NS)
-            bins[cell] = _CELLS_ARR[ns[cell] >> _CELL_SHIFT]
-            bins[fine] = _FINE_ARR[ns[fine]]
-            for i in np.flatnonzero(~(cell | fine)).tolist():
-                bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
-        # One vector add and back to the list (add_ns increments list items): a loop over the
-        # non-empty bins costs more, by numpy scalar access, than the three calls.
-        self.counts[:] = (np.bincount(bins, minlength=_NBINS) + np.array(self.counts, dtype=np.int64)).tolist()
+            return _CELLS_ARR[ns >> _CELL_SHIFT]
+        bins = np.empty(ns.size, dtype=np.intp)
+        cell = (ns >= _FINE_NS) & (ns < _TABLE_NS)
+        fine = (ns >= 0) & (ns < _FINE_NS)
+        bins[cell] = _CELLS_ARR[ns[cell] >> _CELL_SHIFT]
+        bins[fine] = _FINE_ARR[ns[fine]]
+        for i in np.flatnonzero(~(cell | fine)).tolist():
+            bins[i] = _bin_of_us(int(ns[i]) * 1e-3)
+        return bins
+
+    def add_bin_counts(self, tally: np.ndarray) -> None:
+        """Add per-bin counts (length ``_NBINS``) to ``counts``; n and the moments not touched."""
+        self.counts[:] = (tally + np.array(self.counts, dtype=np.int64)).tolist()
 
     def merge(self, other: Histogram) -> None:
         for i, c in enumerate(other.counts):
@@ -210,15 +219,18 @@ class SampleBatch:
     measured and folded into their ``Histogram``s later, a series at a time.
 
     For a loop whose cycle should not pay for its own statistics: the cycle stores a row
-    into ``rows`` (a preallocated flat list: slot ``base`` the mask of the series sampled
+    into ``rows`` (a preallocated ``array('q')``: slot ``base`` the mask of the series sampled
     this row, bit j for series j, slots ``base + 1 + j`` the samples) and moves ``base`` on
     by ``stride``; when ``base`` reaches ``capacity * stride`` it calls ``full()`` and goes on
-    in the other list it returns. ``fold_step()`` (while ``pending``) then folds one series of
-    the full list, with numpy (``Histogram.add_many_ns``), wherever the loop has slack;
-    ``flush(base)`` folds everything, the partial list included. Constant memory: two lists.
+    in the other array it returns. ``fold_step()`` (while ``pending``) then folds one series
+    of the full array, with numpy on a view of it (no conversion), wherever the loop has
+    slack: the histogram's n, total, min and max at once, its bin counts into an
+    accumulator that ``flush(base)`` adds to the histograms, after folding everything, the
+    partial array included. The histograms are complete after ``flush`` (their counts lag
+    until then). Constant memory: two arrays and the accumulator.
     """
 
-    __slots__ = ("_fold_mask", "_fold_next", "_fold_rows", "_fold_src", "_spare", "capacity",
+    __slots__ = ("_acc", "_arrays", "_fold_all", "_fold_next", "_fold_rows", "_fold_view", "_views", "capacity",
                  "histograms", "pending", "rows", "stride")
 
     def __init__(self, histograms, capacity: int = 512):
@@ -227,44 +239,53 @@ class SampleBatch:
         self.histograms = tuple(histograms)
         self.stride = 1 + len(self.histograms)
         self.capacity = int(capacity)
-        self.rows = [0] * (self.capacity * self.stride)
-        self._spare = [0] * (self.capacity * self.stride)
+        self._arrays = [array.array("q", bytes(8 * self.capacity * self.stride)) for _ in range(2)]
+        self._views = [np.frombuffer(a, dtype=np.int64).reshape(self.capacity, self.stride)
+                       for a in self._arrays]
+        self._acc = np.zeros((len(self.histograms), _NBINS), dtype=np.int64)
+        self.rows = self._arrays[0]
         self.pending = False
-        self._fold_src = self._fold_mask = None
+        self._fold_view = self._fold_all = None
         self._fold_rows = self._fold_next = 0
 
-    def full(self) -> list:
-        """The current list is full: schedule it for folding, return the other one."""
+    def full(self) -> array.array:
+        """The current array is full: schedule it for folding, return the other one."""
         self._finish()
-        self._schedule(self.rows, self.capacity)
-        self.rows, self._spare = self._spare, self.rows
+        i = 0 if self.rows is self._arrays[0] else 1
+        self._schedule(self._views[i], self.capacity)
+        self.rows = self._arrays[1 - i]
         return self.rows
 
     def fold_step(self) -> None:
-        """Fold the next series of the scheduled list (nothing when none is pending)."""
+        """Fold the next series of the scheduled array (nothing when none is pending)."""
         if not self.pending:
             return
-        # A column at a time: converting the whole list (~60 ns an element on a slow host) in
-        # one step would take a period's slack.
-        src, n, s, j = self._fold_src, self._fold_rows, self.stride, self._fold_next
-        if self._fold_mask is None:
-            self._fold_mask = np.array(src[0:n * s:s], dtype=np.int64)
-        col = np.array(src[1 + j:n * s:s], dtype=np.int64)
-        self.histograms[j].add_many_ns(col[(self._fold_mask >> j) & 1 == 1])
+        rows, j = self._fold_view, self._fold_next
+        if self._fold_all is None:      # the series sampled in every row: no selection needed
+            self._fold_all = int(np.bitwise_and.reduce(rows[:, 0])) if len(rows) else 0
+        bit = 1 << j
+        col = rows[:, 1 + j] if self._fold_all & bit else rows[rows[:, 0] & bit != 0, 1 + j]
+        if col.size:
+            self._acc[j] += np.bincount(self.histograms[j]._add_moments_many_ns(col), minlength=_NBINS)
         self._fold_next = j + 1
         if self._fold_next == len(self.histograms):
             self.pending = False
-            self._fold_src = self._fold_mask = None
+            self._fold_view = self._fold_all = None
 
     def flush(self, base: int) -> None:
-        """Fold everything: what is pending, and the first ``base // stride`` rows of ``rows``."""
+        """Fold everything: what is pending, and the first ``base // stride`` rows of ``rows``;
+        then the accumulated bin counts go into the histograms."""
         self._finish()
         if base:
-            self._schedule(self.rows, base // self.stride)
+            i = 0 if self.rows is self._arrays[0] else 1
+            self._schedule(self._views[i], base // self.stride)
             self._finish()
+        for h, tally in zip(self.histograms, self._acc):
+            h.add_bin_counts(tally)
+        self._acc[:] = 0
 
-    def _schedule(self, src: list, n: int) -> None:
-        self._fold_src, self._fold_rows, self._fold_next, self._fold_mask = src, n, 0, None
+    def _schedule(self, view: np.ndarray, n: int) -> None:
+        self._fold_view, self._fold_rows, self._fold_next, self._fold_all = view[:n], n, 0, None
         self.pending = bool(self.histograms)
 
     def _finish(self) -> None:
