@@ -399,7 +399,8 @@ def test_idle_cost_idles_before_every_piece_in_every_mode():
     from tools import idle_cost
 
     out = idle_cost.measure(gap_us=50.0, rounds=5)
-    assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f"}
+    assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f", "numpy_dot_35x5",
+                        "histogram_fold_step"}
     for modes in out.values():
         assert tuple(modes) == idle_cost.MODES
         assert all(v["samples"] == 5 and v["median_us"] > 0 for v in modes.values())
