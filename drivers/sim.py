@@ -14,8 +14,11 @@ sample the encoders at the period's end, as the hardware does while the controll
 sleeps. The controller's cycle is then charged what it would cost against real drives
 (a read of the sampled values), not the simulator's integration. A read finds that
 sample (a period the executive did not give the slack to is integrated there, as are the
-extra periods of a missed deadline); the order of steps and samples, and so every
-result, is the same as integrating in the read.
+extra periods of a missed deadline, and the sample is taken again, the noise generator set
+back to where it was before the discarded one); the order of steps, samples and noise
+draws, and so every result, is the same as integrating in the read. One outcome differs: a
+plant that diverges now raises in ``between_cycles``, so the run stops after the cycle
+before (TASK_ERROR "after cycle k: between_cycles raised ..."), not in cycle k's read.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class SimJointIO(JointIO):
         self._pending: tuple[float, float] | None = None   # written, not yet integrated
         self._held: tuple[float, float] = (0.0, 0.0)       # the zero-order hold: the last write
         self._sample = None             # taken by between_cycles at the end of the next period
+        self._rng_state = None          # the sensor noise generator's state before that sample
         self._enabled = False
         self._seq = 0
 
@@ -50,6 +54,10 @@ class SimJointIO(JointIO):
         if self._pending is not None:
             self.plant.step(self._pending)
             self._held, self._pending = self._pending, None
+            if self.clock is not None:
+                # A read that finds more periods passed takes its own sample: the sensor noise
+                # drawn for this one must be drawn again there, as if this one never was.
+                self._rng_state = self.plant.rng_state()
             self._sample = self.plant.sample()
 
     def _read(self) -> Measurement:
@@ -67,8 +75,11 @@ class SimJointIO(JointIO):
             s = None
         elif s is None:                         # no write since the last read (the first)
             periods = 1
-        for _ in range(periods - 1):
-            plant.step(self._held)
+        if periods > 1:
+            if s is not None:                   # the sample of between_cycles is not the last
+                plant.set_rng_state(self._rng_state)
+            for _ in range(periods - 1):
+                plant.step(self._held)
             s = None
         if s is None:
             s = plant.sample()

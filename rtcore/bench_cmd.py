@@ -46,7 +46,9 @@ figures (us; min, median, p99, p999, max):
                     sim: the arm's physics over the period and the encoder sample, which the
                     real drives do while the controller sleeps); not in the cycle compute
   accounting_us     the executive filling the histograms from a batch of 512 cycles' raw
-                    times, one series in the slack after a cycle; not in the cycle compute
+                    times: one series in the slack after a cycle, or what the slack did not
+                    reach when the next batch fills (that cycle's deadline counts it); not in
+                    the cycle compute (the fold at the end of the run is not timed)
   tasks             each task's time per run
   deadline misses   cycles that ended after release + period; skipped periods counted apart
   cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's

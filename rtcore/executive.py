@@ -315,8 +315,13 @@ class Executive:
                           | (response_bit if response_ns >= 0 else 0) | (0 if lockstep else wake_bit))
                 b += stride
                 if b == end_of_buf:
-                    buf = batch.full()
-                    b = 0
+                    # One statement: no signal can fall between the swap and the reset (the
+                    # finally's flush(b) would take the fresh array for a full one).
+                    forced, f0 = batch.pending, timer()
+                    buf, b = batch.full(), 0
+                    if forced:      # the slack never reached some series: they were folded now
+                        end = timer()
+                        accounting_add(end - f0)
                 ran += 1
                 last_k = k
                 stats.cycles = ran

@@ -229,7 +229,8 @@ class ControlLoop:
         tv = m.true_velocity_rad_s or _NAN2
         task_us = [ts.last_ns * 1e-3 for ts in self._task_stats]
         # BASE_COLUMNS' order; each pair (and the reference row's six) unpacked whole: one
-        # opcode a pair instead of four a value. A wrong length fails the row's struct.
+        # opcode a pair instead of four a value. Only a wrong total length fails the row's
+        # struct: every one of these is a pair by its type (records.py, controller.py).
         cl = cmd.clamped
         self.sink.put((
             ex.stats.cycles, k * self.period_s, m.stamp_ns, ex.wake_latency_ns / 1000.0,

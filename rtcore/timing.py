@@ -230,7 +230,7 @@ class SampleBatch:
     until then). Constant memory: two arrays and the accumulator.
     """
 
-    __slots__ = ("_acc", "_arrays", "_fold_all", "_fold_next", "_fold_rows", "_fold_view", "_views", "capacity",
+    __slots__ = ("_acc", "_arrays", "_fold_all", "_fold_next", "_fold_view", "_views", "capacity",
                  "histograms", "pending", "rows", "stride")
 
     def __init__(self, histograms, capacity: int = 512):
@@ -246,15 +246,19 @@ class SampleBatch:
         self.rows = self._arrays[0]
         self.pending = False
         self._fold_view = self._fold_all = None
-        self._fold_rows = self._fold_next = 0
+        self._fold_next = 0
 
     def full(self) -> array.array:
-        """The current array is full: schedule it for folding, return the other one."""
+        """The current array is full: schedule it for folding, return the other one. (What
+        the slack did not fold of the one before is folded first, here.)"""
         self._finish()
         i = 0 if self.rows is self._arrays[0] else 1
-        self._schedule(self._views[i], self.capacity)
-        self.rows = self._arrays[1 - i]
-        return self.rows
+        view, fresh = self._views[i][:self.capacity], self._arrays[1 - i]
+        # The new state in one statement, no call inside it: a signal handler that raises
+        # (Ctrl-C) cannot leave the array both scheduled and current, to be folded twice.
+        self._fold_view, self._fold_next, self._fold_all, self.rows, self.pending = (
+            view, 0, None, fresh, bool(self.histograms))
+        return fresh
 
     def fold_step(self) -> None:
         """Fold the next series of the scheduled array (nothing when none is pending)."""
@@ -263,14 +267,17 @@ class SampleBatch:
         rows, j = self._fold_view, self._fold_next
         if self._fold_all is None:      # the series sampled in every row: no selection needed
             self._fold_all = int(np.bitwise_and.reduce(rows[:, 0])) if len(rows) else 0
-        bit = 1 << j
-        col = rows[:, 1 + j] if self._fold_all & bit else rows[rows[:, 0] & bit != 0, 1 + j]
-        if col.size:
-            self._acc[j] += np.bincount(self.histograms[j]._add_moments_many_ns(col), minlength=_NBINS)
+        all_rows = self._fold_all
+        # On to the next series before this one reaches its histogram: interrupted halfway
+        # (Ctrl-C), a series is lost in part rather than counted twice by the final flush.
         self._fold_next = j + 1
         if self._fold_next == len(self.histograms):
             self.pending = False
             self._fold_view = self._fold_all = None
+        bit = 1 << j
+        col = rows[:, 1 + j] if all_rows & bit else rows[rows[:, 0] & bit != 0, 1 + j]
+        if col.size:
+            self._acc[j] += np.bincount(self.histograms[j]._add_moments_many_ns(col), minlength=_NBINS)
 
     def flush(self, base: int) -> None:
         """Fold everything: what is pending, and the first ``base // stride`` rows of ``rows``;
@@ -285,7 +292,7 @@ class SampleBatch:
         self._acc[:] = 0
 
     def _schedule(self, view: np.ndarray, n: int) -> None:
-        self._fold_view, self._fold_rows, self._fold_next, self._fold_all = view[:n], n, 0, None
+        self._fold_view, self._fold_next, self._fold_all = view[:n], 0, None
         self.pending = bool(self.histograms)
 
     def _finish(self) -> None:

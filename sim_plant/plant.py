@@ -143,6 +143,13 @@ class Plant:
         self.t_s = t
 
     # -- sensing --------------------------------------------------------------------------
+    def rng_state(self) -> dict:
+        """The sensor noise generator's state (``set_rng_state`` puts it back)."""
+        return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state
+
     def _rk4(self, t, q2, q3, v2, v3, tau2, tau3, h, n):
         """n classical RK4 steps of size h under constant torque; returns (q2, q3, v2, v3)."""
         acc = self._accel

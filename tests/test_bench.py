@@ -133,7 +133,8 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
     assert {"read", "estimate", "control", "write", "record"} <= set(r["tasks"])
     # The sim backend's plant after every cycle but the last, outside the cycle compute.
     assert FIGURES <= set(r["between_cycles_us"]) and r["between_cycles_us"]["count"] == r["cycles"] - 1
-    assert FIGURES <= set(r["accounting_us"])     # < 512 cycles: folded only when the run ended
+    # Fewer than 512 cycles: no batch filled, its rows were folded when the run ended (untimed).
+    assert FIGURES <= set(r["accounting_us"]) and r["accounting_us"]["count"] == 0
     for t in r["tasks"].values():
         assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
     assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
@@ -400,7 +401,7 @@ def test_idle_cost_idles_before_every_piece_in_every_mode():
 
     out = idle_cost.measure(gap_us=50.0, rounds=5)
     assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f", "numpy_dot_35x5",
-                        "histogram_fold_step"}
+                        "histogram_fold_batch"}
     for modes in out.values():
         assert tuple(modes) == idle_cost.MODES
         assert all(v["samples"] == 5 and v["median_us"] > 0 for v in modes.values())

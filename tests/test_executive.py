@@ -431,8 +431,10 @@ def test_statistics_are_complete_when_a_run_ends_mid_batch_by_error_or_interrupt
     res = ex.run(max_cycles=2000)
     st = ex.stats
     assert res.reason is StopReason.TASK_ERROR and res.cycles == 701
-    # The cycle that raised is not measured; the 700 before it all are.
+    # The cycle that raised is not measured; the 700 before it all are, in the bins too.
     assert st.tasks["read"].time_us.n == st.cycle_compute_us.n == st.wake_latency_us.n == 700
+    for h in (st.tasks["read"].time_us, st.cycle_compute_us, st.wake_latency_us, st.response_time_us):
+        assert sum(h.counts) == h.n
     assert st.accounting_us.n == 4          # the first batch's four series, one per slack
 
     stop_at = {"k": 600}
@@ -448,6 +450,7 @@ def test_statistics_are_complete_when_a_run_ends_mid_batch_by_error_or_interrupt
     with pytest.raises(KeyboardInterrupt):
         ex2.run(max_cycles=2000)
     assert ex2.stats.tasks["read"].time_us.n == ex2.stats.cycle_compute_us.n == 600
+    assert sum(ex2.stats.tasks["read"].time_us.counts) == 600
 
 
 def test_a_fold_step_runs_only_where_twice_its_last_time_remains_before_the_release(monkeypatch):
@@ -477,3 +480,41 @@ def test_a_fold_step_runs_only_where_twice_its_last_time_remains_before_the_rele
     # Nothing lost: the partial second batch is folded when the run ends.
     assert st.tasks["read"].time_us.n == st.cycle_compute_us.n == st.wake_latency_us.n == 540
     assert st.tasks["read"].time_us.hi == 999.0
+    assert sum(st.tasks["read"].time_us.counts) == 540
+    assert st.tasks["read"].time_us.counts == _histogram_of([999.0 if k in long_cycles else 10.0
+                                                             for k in range(540)]).counts
+
+
+def _histogram_of(us_values):
+    from rtcore.timing import Histogram
+
+    h = Histogram()
+    for v in us_values:
+        h.add_ns(round(v * 1000))
+    return h
+
+
+def test_a_batch_the_slack_never_reached_is_folded_when_the_next_fills_and_timed(monkeypatch):
+    from rtcore import timing
+
+    clock = FakeClock()
+    fold_step = timing.SampleBatch.fold_step
+
+    def costly_step(self):
+        if self.pending:
+            clock.advance(300 * US)
+        fold_step(self)
+
+    monkeypatch.setattr(timing.SampleBatch, "fold_step", costly_step)
+    # 999-us cycles from just after the first batch's end to past the second's: after the
+    # first step (300 us, after short cycle 511) no slack holds twice that.
+    ex, _s, _ = make(lambda s: [s.task("read", _at(set(range(512, 1030)), 999 * US, 10 * US))],
+                     clock=clock, max_misses=10**6)
+    ex.run(max_cycles=1040)
+    st = ex.stats
+    # The second batch filled after cycle 1023 with three of the first one's 4 series unfolded:
+    # folded there at once (3 x 300 us), timed as one accounting sample, and that cycle (999 us
+    # of task, on time until then) missed its deadline.
+    assert st.accounting_us.lo == 300.0 and st.accounting_us.hi == 900.0
+    assert st.deadline_misses >= 1 and st.cycles == 1040
+    assert st.tasks["read"].time_us.n == sum(st.tasks["read"].time_us.counts) == st.cycles

@@ -39,11 +39,14 @@ def _plant(cfg, scenario="nominal"):
     return build_plant(cfg, sc, nominal_model(cfg), q0=sc.path.start_rad)
 
 
-def test_a_wall_clock_read_integrates_every_period_that_passed(cfg):
+@pytest.mark.parametrize("scenario", ["nominal", "paper-fault"])   # paper-fault: encoder noise
+def test_a_wall_clock_read_integrates_every_period_that_passed(cfg, scenario):
     P = round(1e9 / cfg.timing.rate_hz)
     clock = FakeClock()
-    hal = SimJointIO(_plant(cfg), LIMITS, clock=clock)
-    twin = _plant(cfg)                       # stepped by hand: the oracle
+    hal = SimJointIO(_plant(cfg, scenario), LIMITS, clock=clock)
+    twin = _plant(cfg, scenario)             # stepped and sampled by hand: the oracle
+    assert (twin.sensors.noise_counts_rms > 0) == (scenario == "paper-fault")
+    twin.sample()                            # the first read's
     hal.start()
     m = hal.read()
     assert m.stamp_ns == 0
@@ -56,6 +59,9 @@ def test_a_wall_clock_read_integrates_every_period_that_passed(cfg):
         m = hal.read()
         for _ in range(gap):
             twin.step(tau)
+        want = twin.sample()                 # one sample per read, whatever the gap
+        assert m.counts == want.counts
+        assert hal.plant.rng_state() == twin.rng_state()      # the same noise draws, no more
         assert m.stamp_ns == round(twin.t_s * 1e9)
         assert m.true_position_rad == (twin.q[0], twin.q[1])
         assert m.true_velocity_rad_s == (twin.qd[0], twin.qd[1])

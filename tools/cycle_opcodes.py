@@ -9,8 +9,11 @@ opcode executed, by the function it ran in. It is the interpreted part of
 ``tools.cycle_instructions``'s figure (C functions - numpy, math, struct - count as the one
 CALL that reached them) and, like it, the same on any machine. Tracing slows the run ~50x;
 under tracing every task overruns its budget, so the executive's warning path counts in
-``_warn_allowed``, and every duration is beyond the histograms' table, so ``add_ns`` falls
-back to ``_bin_of_us``: both appear here and not in a real run. This tool's own wrappers
+``_warn_allowed``, and every duration is beyond the histograms' table, so the fold of a
+batch of times (``SampleBatch``, in the slack) takes its per-value ``_bin_of_us`` path:
+both appear here and not in a real run. The fold runs once every 512 cycles, so the whole
+window's count depends on whether it holds such a boundary (the default 4000..4199 holds
+the one after cycle 4095). This tool's own wrappers
 (around the first and the last task, to open and close the counting windows) are not counted.
 
 Two windows: the whole cycle (from its first task to the next cycle's first task: the

@@ -5,7 +5,8 @@
 Builds the nominal loop (a lockstep ``run_sim`` of 4.2 s, so the estimator is armed) and
 times pieces of its cycle: the NN estimator's forward pass (numpy), the plant's forward
 dynamics and the controller's model evaluation (closures on floats), one numpy call alone
-(np.dot of the NN's first layer's size) and one step of the executive's histogram fold. A sample is
+(np.dot of the NN's first layer's size) and the executive's histogram fold of one batch (512
+cycles of this run, its ~10 series in turn; the executive spreads them over ~10 slacks). A sample is
 one untimed call of a piece, an idle stretch, then the timed call: the cost of a call after
 that much idle time since the piece last ran. In each round every piece gives one sample;
 the modes take turns round by round, so that a drift of the machine's speed weighs on all
@@ -59,35 +60,43 @@ def pieces():
     est, arm, model = loop.fault_estimator, loop.hal.plant.arm, loop.controller.model
     x = [loop.q[0], loop.q[1], loop.qd[0], loop.qd[1]]
     q2, q3, v2, v3 = x
-    # One numpy call alone (the size of the NN's first layer), and one step of the
-    # executive's histogram fold on a full batch of this run's own times (rtcore.timing).
+    # One numpy call alone (the size of the NN's first layer), and the executive's histogram
+    # fold (rtcore.timing.SampleBatch) of a full batch of this run's own cycles: the rows as
+    # the executive stores them, the supervisor absent from 9 rows in 10 as in the loop.
     import numpy as np
 
     from rtcore.timing import Histogram, SampleBatch
 
     w, v, out = est.W1.copy(), est._x.copy(), np.empty(est.W1.shape[0])
-    stats = loop.executive.stats
-    series = [stats.wake_latency_us, stats.response_time_us, stats.cycle_compute_us,
-              *(t.time_us for t in stats.tasks.values())]
-    batch = SampleBatch([Histogram() for _ in series])
-    rng = np.random.default_rng(0)
-    for r in range(batch.capacity):
-        batch.rows[r * batch.stride] = (1 << len(series)) - 1
-        for j in range(len(series)):
-            batch.rows[r * batch.stride + 1 + j] = int(rng.integers(5_000, 300_000))
+    names = list(loop.executive.stats.tasks)
+    rows = run.trace.view()[-512:]
+    lay = loop.layout
+    batch = SampleBatch([Histogram() for _ in range(3 + len(names))])
+    for r, rec in enumerate(rows):
+        task_ns = [round(rec[lay.index[f"{n}_us"]] * 1000) for n in names]
+        ran = sum(1 << i for i, t in enumerate(task_ns) if t > 0)
+        base = r * batch.stride
+        batch.rows[base] = (ran << 3) | 0b111
+        batch.rows[base + 1] = 100 * r % 20_000                       # a wake-up latency, ns
+        batch.rows[base + 2] = sum(task_ns[:names.index("write") + 1])
+        batch.rows[base + 3] = sum(task_ns)
+        for i, t in enumerate(task_ns):
+            batch.rows[base + 4 + i] = t
     full = batch._views[0]
+    series = len(batch.histograms)
 
-    def fold_step():
-        if not batch.pending:
-            batch._schedule(full, batch.capacity)
-        batch.fold_step()
+    def fold_batch():
+        """A whole batch's fold, its series one step after another (first-step set-up included)."""
+        batch._schedule(full, batch.capacity)
+        for _ in range(series):
+            batch.fold_step()
 
     return {
         "nn_forward": lambda: est._forward(x),
         "plant_accel_f": lambda: arm.accel_f(q2, q3, v2, v3, 10.0, 5.0),
         "model_dynamics_f": lambda: model.dynamics_f(q2, q3, v2, v3, v2, v3),
         "numpy_dot_35x5": lambda: np.dot(w, v, out=out),
-        "histogram_fold_step": fold_step,
+        "histogram_fold_batch": fold_batch,
     }
 
 
