@@ -1,8 +1,8 @@
 """In-process simulation backend: the plant without a bus (the fast path for batch runs).
 
-Same sampling semantics as the CAN drives: a read at cycle k first lets the
-physics run one period under the torque written at cycle k-1 (zero-order hold),
-then samples the encoders, as a drive does on SYNC.
+Same sampling semantics as the CAN drives: the read at cycle k returns the encoders
+sampled after the physics ran one period under the torque written at cycle k-1
+(zero-order hold), as a drive samples on SYNC.
 
 Under a wall clock (``clock`` given) the physics runs as many periods as have really
 passed since the last read, so a missed deadline is time the arm moved on under the
