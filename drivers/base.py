@@ -27,10 +27,11 @@ class JointIO(abc.ABC):
     """Read / write the two joint drives. Lifecycle: start() -> (read, write)* -> stop()."""
 
     name = "abstract"
-    # A backend whose hardware is simulated in the controller's own thread sets this and
-    # implements ``between_cycles``: the executive then runs it in the slack after each
-    # cycle (the period the hardware lives through between a write and the next read).
-    runs_between_cycles = False
+    # What the hardware does between a cycle's write and the next read, for a backend that
+    # simulates it in the controller's own thread: that backend defines the method
+    # ``between_cycles()``, and the executive runs it in the slack after each cycle. None:
+    # the hardware lives its period elsewhere (real drives, another process, a log).
+    between_cycles: Callable[[], None] | None = None
 
     def __init__(self, torque_limit_nm: tuple[float, float]):
         self.torque_limit_nm = (float(torque_limit_nm[0]), float(torque_limit_nm[1]))
@@ -62,10 +63,6 @@ class JointIO(abc.ABC):
             self.rejected_commands += 1
             command = Command((0.0, 0.0), enable=command.enable)
         self._write(command)
-
-    def between_cycles(self) -> None:
-        """What the hardware does between this cycle's write and the next read, for
-        backends that simulate it in this thread (``runs_between_cycles``); else nothing."""
 
     def __enter__(self) -> JointIO:
         self.start()

@@ -30,7 +30,6 @@ from sim_plant.plant import Plant
 @register_backend("sim")
 class SimJointIO(JointIO):
     name = "sim"
-    runs_between_cycles = True
 
     def __init__(self, plant: Plant, torque_limit_nm, clock=None):
         super().__init__(torque_limit_nm)

@@ -412,8 +412,11 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     started = _dt.datetime.now(_dt.UTC)
     lockstep = lockstep and backend == "sim"
     lockstep_s = min(duration_s, LOCKSTEP_REFERENCE_MAX_S)
-    lockstep_before = (lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus,
-                                    recording=recording is not None) if lockstep else None)
+
+    def back_to_back_run():
+        return lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus, recording=recording is not None)
+
+    lockstep_before = back_to_back_run() if lockstep else None
     reference_before = cpu_reference_us()        # right around the wall-clock run
 
     @contextlib.contextmanager
@@ -445,10 +448,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
             base_proc.kill()
     reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
-    back_to_back = (lockstep_reference(lockstep_before,
-                                       lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus,
-                                                    recording=recording is not None),
-                                       stats, lockstep_s, rt.cpus,
+    back_to_back = (lockstep_reference(lockstep_before, back_to_back_run(), stats, lockstep_s, rt.cpus,
                                        "TraceBuffer (in memory)" if recording is not None else "off")
                     if lockstep else None)
     sink = run.loop.sink

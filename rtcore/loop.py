@@ -264,9 +264,8 @@ class ControlLoop:
     def make_executive(self, clock, on_warning=None) -> Executive:
         t = self.cfg.timing
         policy = OverrunPolicy(t.cycle_budget_us, t.max_consecutive_misses, t.warn_interval_s)
-        between = self.hal.between_cycles if getattr(self.hal, "runs_between_cycles", False) else None
         self.executive = Executive(self.tasks(), t.period_ns, clock, policy,
                                    on_safe_stop=self.safe_stop, on_warning=on_warning,
-                                   between_cycles=between)
+                                   between_cycles=getattr(self.hal, "between_cycles", None))
         self._task_stats = [self.executive.stats.tasks[n] for n in self.TASK_ORDER]
         return self.executive

@@ -230,8 +230,8 @@ class SampleBatch:
     until then). Constant memory: two arrays and the accumulator.
     """
 
-    __slots__ = ("_acc", "_arrays", "_fold_all", "_fold_next", "_fold_view", "_views", "capacity",
-                 "histograms", "pending", "rows", "stride")
+    __slots__ = ("_acc", "_arrays", "_current", "_fold_all", "_fold_next", "_fold_view", "_views",
+                 "capacity", "histograms", "pending", "rows", "stride")
 
     def __init__(self, histograms, capacity: int = 512):
         if capacity < 1:
@@ -243,6 +243,7 @@ class SampleBatch:
         self._views = [np.frombuffer(a, dtype=np.int64).reshape(self.capacity, self.stride)
                        for a in self._arrays]
         self._acc = np.zeros((len(self.histograms), _NBINS), dtype=np.int64)
+        self._current = 0               # rows is _arrays[_current]
         self.rows = self._arrays[0]
         self.pending = False
         self._fold_view = self._fold_all = None
@@ -252,12 +253,12 @@ class SampleBatch:
         """The current array is full: schedule it for folding, return the other one. (What
         the slack did not fold of the one before is folded first, here.)"""
         self._finish()
-        i = 0 if self.rows is self._arrays[0] else 1
+        i = self._current
         view, fresh = self._views[i][:self.capacity], self._arrays[1 - i]
         # The new state in one statement, no call inside it: a signal handler that raises
         # (Ctrl-C) cannot leave the array both scheduled and current, to be folded twice.
-        self._fold_view, self._fold_next, self._fold_all, self.rows, self.pending = (
-            view, 0, None, fresh, bool(self.histograms))
+        self._fold_view, self._fold_next, self._fold_all, self.rows, self._current, self.pending = (
+            view, 0, None, fresh, 1 - i, bool(self.histograms))
         return fresh
 
     def fold_step(self) -> None:
@@ -284,8 +285,7 @@ class SampleBatch:
         then the accumulated bin counts go into the histograms."""
         self._finish()
         if base:
-            i = 0 if self.rows is self._arrays[0] else 1
-            self._schedule(self._views[i], base // self.stride)
+            self._schedule(self._views[self._current], base // self.stride)
             self._finish()
         for h, tally in zip(self.histograms, self._acc):
             h.add_bin_counts(tally)

@@ -25,7 +25,7 @@ def test_physics_between_cycles_gives_the_same_run_as_physics_in_the_read(cfg, s
     sc = load_scenario(scenario)
     between = run_sim(cfg, sc, duration_s=5.0)
     assert between.loop.executive.stats.between_cycles_us.n == between.result.cycles - 1
-    monkeypatch.setattr(SimJointIO, "runs_between_cycles", False)
+    monkeypatch.setattr(SimJointIO, "between_cycles", None)   # the physics in the read
     in_read = run_sim(cfg, sc, duration_s=5.0)
     assert in_read.loop.executive.stats.between_cycles_us.n == 0
     a, b = _rows(between), _rows(in_read)
