@@ -54,6 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rtcore import jsonout
+from rtcore.jsonout import json_safe
 from rtcore.records import Mode, RecordLayout, row_writer
 from rtcore.schema import spec
 from rtcore.timing import Histogram
@@ -393,7 +395,7 @@ class McapRecorder:
                     "last_cycle": result.last_cycle}
         ex = getattr(loop, "executive", None)
         if ex is not None:
-            stop["executive"] = _json_safe(ex.stats.as_dict())
+            stop["executive"] = json_safe(ex.stats.as_dict())
         for name in ("status_faults", "alarm_time_s", "reconfigured_at_s"):
             if hasattr(loop, name):
                 stop[name] = getattr(loop, name)
@@ -812,17 +814,6 @@ class RunSummary:
 _MODE_NAMES = {m.value: m.name.lower() for m in Mode}
 
 
-def _json_safe(obj):
-    """NaN / inf to None, recursively (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 class LogWriter:
     """Encodes rows, events, frames and timing windows into an MCAP file (the writer process's
     work, also used directly by ``rtlog recover`` and the synthetic benchmark)."""
@@ -947,7 +938,7 @@ class LogWriter:
                "cycles": win["cycles"], "wake_latency_us": _pct(win["wake"]),
                "tasks": {t: _pct(h) for t, h in win["tasks"].items()}, "overruns": win["overruns"],
                "overrun_cycles": win["overrun_cycles"], "missing_records": win["missing"]}
-        self.mcap.add_message(self.ch_timing, log_time, json.dumps(_json_safe(msg)).encode(), log_time)
+        self.mcap.add_message(self.ch_timing, log_time, jsonout.dumps(msg).encode(), log_time)
         self.messages += 1
 
     # -- events and frames ------------------------------------------------------------------------
@@ -956,7 +947,7 @@ class LogWriter:
         ev.setdefault("cycle", int(cycle) if cycle >= 0 else self.summary.last_seq or 0)
         ev["stamp_ns"] = int(ev.get("stamp_ns", stamp_ns if stamp_ns is not None else self._last_stamp))
         ev.setdefault("t_s", ev["cycle"] * self.period_s)
-        ev = _json_safe(ev)
+        ev = json_safe(ev)
         if count:
             self.summary.add_event(ev)
         t = max(ev["stamp_ns"], 0)
@@ -987,7 +978,7 @@ class LogWriter:
     def finish(self, extra_summary: dict | None = None) -> dict:
         self._emit_window(self._window, self._last_stamp)
         result = self.summary.result(**(extra_summary or {}))
-        self.mcap.add_metadata(META_SUMMARY, {"json": json.dumps(_json_safe(result))})
+        self.mcap.add_metadata(META_SUMMARY, {"json": jsonout.dumps(result)})
         self.mcap.finish()
         self._fh.close()
         return result

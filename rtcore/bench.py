@@ -43,7 +43,7 @@ FIGURE_KEYS = ("min", "median", "p99", "p999", "max")
 
 
 def figures(h: Histogram) -> dict:
-    """{count, min, median, p99, p999, max, mean} in us (NaN when empty)."""
+    """{count, min, median, p99, p999, max, mean} in us (NaN when empty: null in the JSON output)."""
     return h.summary().as_dict()
 
 

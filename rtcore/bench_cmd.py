@@ -10,13 +10,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import json
 import math
 import os
 import sys
 import tempfile
 from pathlib import Path
 
+from rtcore import jsonout
 from rtcore.config import RealtimeConfig, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -202,7 +202,7 @@ def run(args) -> int:
                      title=f"rtcore bench: {report['machine']['kernel']}, {report['date']}")
         report["plot"] = args.plot
     if args.json:
-        print(json.dumps(report, indent=2, default=float))
+        print(jsonout.dumps(report, indent=2))
     else:
         print_summary(report)
     return EXIT_OK if report["stop_reason"] == "completed" else EXIT_FAILED
@@ -228,7 +228,7 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
         if temporary:
             Path(log_path).unlink(missing_ok=True)
     if args.json:
-        print(json.dumps(out, indent=2, default=float))
+        print(jsonout.dumps(out, indent=2))
         return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
     print(f"recording on vs off: {out['blocks']} blocks of two {out['segment_s']:g}-s segments, "
           f"{out['order']}, recorder {recording}; {out['cycles']} cycles, "

@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from rtcore import jsonout
 from rtcore.config import load_config
 
 
@@ -118,7 +118,7 @@ def run(args) -> int:
                                   + yaml.safe_dump(doc, sort_keys=False))
         result["out"] = args.out
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(jsonout.dumps(result, indent=2))
     else:
         d, m = result["threshold_rad_s"], result["max_abs_residual_rad_s"]
         print(f"healthy max |E| over {args.runs} runs: ({m[0]:.4g}, {m[1]:.4g}) rad/s")

@@ -7,16 +7,16 @@ prints one line naming it and exits with status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+from rtcore import jsonout
 from rtcore.config import ConfigError, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
 def _print_json(obj) -> None:
-    print(json.dumps(obj, indent=2, sort_keys=False, default=float))
+    print(jsonout.dumps(obj, indent=2))
 
 
 def _fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
@@ -254,7 +254,7 @@ def _cmd_demo(args) -> int:
                  title="paper-fault: +10 % link-3 mass at t = 4 s (cf. the paper's Figs. 4-6)",
                  window_s=(report["fault_time_s"] - 1.0, scenario.duration_s))
     report["plots"] = [str(png), str(fig)]
-    (out / "summary.json").write_text(json.dumps(report, indent=2, default=float))
+    (out / "summary.json").write_text(jsonout.dumps(report, indent=2))
     _print_sim_summary(report)
     b = report["without_accommodation"]
     print(f"  without accommodation: max |e| after the fault "

@@ -8,13 +8,13 @@ V(P_Ai, P_A) (Eqs. 36-39) with the ranking, ties shown as ties. Exit status: 0 o
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
+from rtcore import jsonout
 from rtcore.config import ConfigError, load_yaml
 from rtcore.fuzzy import FaultTree
 
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         report["plot"] = str(args.plot)
     if args.json:
-        print(json.dumps(report))
+        print(jsonout.dumps(report))
     else:
         print(_table(report))
         if args.plot is not None:

@@ -9,10 +9,11 @@ of ``rtcore.trajectory``, with ``kp``, ``kv`` and ``tolerance_rad`` in its metad
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
+
+from rtcore import jsonout
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -161,7 +162,7 @@ def run(args) -> int:
                     torque_limit_nm=cfg.control.torque_limit_nm)
         report["plot"] = args.plot
     if args.json:
-        print(json.dumps(report, indent=2, default=float))
+        print(jsonout.dumps(report, indent=2))
     else:
         print_summary(report)
         for key in ("out", "plot"):

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
 import sys
 import tempfile
 import time
@@ -24,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rtcore import jsonout
 from rtcore.clock import SimClock, WallClock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -292,11 +291,6 @@ def _progress(done: int, total: int, _last=[0.0]) -> None:  # noqa: B006  (a rat
         print(f"\rreading log: {100.0 * done / total:5.1f} %", end="", file=sys.stderr, flush=True)
 
 
-def _json_default(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return float(o)
-
 
 def run(args) -> int:
     from drivers.base import HalError
@@ -314,7 +308,7 @@ def run(args) -> int:
     if sys.stderr.isatty():
         print("\r" + " " * 30 + "\r", end="", file=sys.stderr)
     if args.json:
-        print(json.dumps(report, indent=2, default=_json_default))
+        print(jsonout.dumps(report, indent=2))
     else:
         r = report
         kind = f"what-if config {r['config']}" if r["what_if"] else "the recording's own config"

@@ -34,13 +34,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import json
 import signal
 import sys
 import time
 
 import numpy as np
 
+from rtcore import jsonout
 from rtcore.config import load_config
 
 EXIT_OK, EXIT_SAFE_STOP, EXIT_USAGE, EXIT_STARTUP = 0, 1, 2, 3
@@ -307,7 +307,7 @@ def run(args) -> int:
             signal.signal(s, h)
     if args.json:
         report["exit_status"] = code
-        print(json.dumps(report, indent=2, default=float))
+        print(jsonout.dumps(report, indent=2))
     return code
 
 

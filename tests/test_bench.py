@@ -6,7 +6,6 @@ no test asserts a latency or a compute time (the README reports those, measured)
 
 import contextlib
 import gc
-import json
 import math
 import random
 import shutil
@@ -18,6 +17,7 @@ import pytest
 from rtcore import cli
 from rtcore.bench import BaselineProcess, choose_baseline, other_cpus, parse_cyclictest
 from rtcore.config import RealtimeConfig
+from tests import strict_json
 
 FIGURES = {"min", "median", "p99", "p999", "max"}
 BIN = 10 ** (1 / 40) - 1           # the Histogram's bin width (relative)
@@ -119,7 +119,7 @@ def no_safe_stop_on_a_busy_machine(monkeypatch):
 def _bench_json(capsys, *argv):
     rc = cli.main(["bench", "--json", *argv])
     out = capsys.readouterr()
-    return rc, json.loads(out.out), out.err
+    return rc, strict_json.loads(out.out), out.err
 
 
 def test_bench_report_has_every_figure(capsys, tmp_path):
@@ -343,7 +343,7 @@ def test_recording_switch_times_the_tasks_before_the_record_per_segment():
 
 def test_compare_recording_interleaves_within_one_run(capsys):
     rc = cli.main(["bench", "--duration", "0.4", "--segment-s", "0.1", "--compare-recording", "--json"])
-    out = json.loads(capsys.readouterr().out)
+    out = strict_json.loads(capsys.readouterr().out)
     assert rc == 0 and out["blocks"] == 2
     assert out["on"]["cycles"] + out["off"]["cycles"] == out["cycles"]
     assert out["cycles"] + out["skipped_periods"] == 400

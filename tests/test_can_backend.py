@@ -9,7 +9,6 @@ known from what the test itself sent.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import random
 import uuid
@@ -43,6 +42,7 @@ from rtcore.loop import ControlLoop
 from rtcore.records import TraceBuffer
 from sim_plant.drive import DriveSet, DriveSpec, InProcessDrives
 from sim_plant.faults import FaultKind, FaultSpec
+from tests import strict_json
 
 TIMING_COLUMNS_SUFFIX = "_us"
 TIMING_COLUMNS = {"overrun_mask", "skipped_mask"}
@@ -152,7 +152,7 @@ def test_rtcore_sim_backend_flag(capsys):
     outs = {}
     for backend in ("sim", "can"):
         assert rtcore_main(["sim", "--backend", backend, "--duration", "0.5", "--json"]) == 0
-        outs[backend] = json.loads(capsys.readouterr().out)
+        outs[backend] = strict_json.loads(capsys.readouterr().out)
     assert set(outs["sim"]) == set(outs["can"])
     assert outs["can"]["cycles"] == outs["sim"]["cycles"] == 500
     assert outs["can"]["stop_reason"] == "completed"

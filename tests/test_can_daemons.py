@@ -11,7 +11,6 @@ as separate processes on real SocketCAN are tests/vm/test_can_daemons_vm.py.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import random
 import signal
@@ -36,6 +35,7 @@ from rtcore.config import load_config
 from sim_plant import daemon
 from sim_plant.drive import COMMUNICATION_ABORTED, DriveSet, DriveSpec
 from sim_plant.faults import FaultKind, FaultSpec
+from tests import strict_json
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -427,7 +427,7 @@ def test_rtcore_run_tracks_then_holds_and_disables(tmp_path, channel, capsys):
     finally:
         plant.stop()
     out = capsys.readouterr()
-    report = json.loads(out.out)
+    report = strict_json.loads(out.out)
     assert code == 0 and report["exit_status"] == 0, out.err
     assert report["stop_reason"] == "requested" and report["hold_cycles"] == 30
     assert report["cycles"] == 150 + 30
@@ -454,7 +454,7 @@ def _run_against_plant(tmp_path, channel, capsys, event, *extra, **bus):
         timer.cancel()
         plant.stop()
     out = capsys.readouterr()
-    return code, json.loads(out.out), out.err
+    return code, strict_json.loads(out.out), out.err
 
 
 def test_rtcore_run_stops_on_sigterm(tmp_path, channel, capsys):
@@ -529,7 +529,7 @@ def test_rtcore_run_log_records_every_cycle_and_the_bus(tmp_path, channel, capsy
     finally:
         plant.stop()
     out = capsys.readouterr()
-    report = json.loads(out.out)
+    report = strict_json.loads(out.out)
     assert code == 0 and report["log"] == str(log_path), out.err
     counts = {}
     with open(log_path, "rb") as fh:

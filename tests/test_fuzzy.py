@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import re
 from pathlib import Path
 
@@ -41,6 +40,7 @@ from rtcore.fuzzy import (
     to_text,
     v_index,
 )
+from tests import strict_json
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 PAPER_TREE = CONFIG / "fault_tree.yaml"
@@ -414,7 +414,7 @@ def _cli(argv: list[str]) -> int:
 def test_cli_json_on_shipped_tree(capsys):
     assert _cli(["fault-tree", str(PAPER_TREE), "--json"]) == 0
     out = capsys.readouterr().out
-    report = json.loads(out)                     # exactly one JSON document
+    report = strict_json.loads(out)                     # exactly one JSON document
     tree = load_tree(PAPER_TREE)
     assert report["top_event"] == pytest.approx(list(tree.top_event().corners))
     assert report["importance"] == pytest.approx(tree.importance())
@@ -443,7 +443,7 @@ def test_cli_bad_file_exit_2_one_line(tmp_path, capsys, content):
 def test_cli_plot(tmp_path, capsys):
     png = tmp_path / "tree.png"
     assert _cli(["fault-tree", str(OTHER_TREE), "--json", "--plot", str(png)]) == 0
-    assert json.loads(capsys.readouterr().out)["plot"] == str(png)
+    assert strict_json.loads(capsys.readouterr().out)["plot"] == str(png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert _cli(["fault-tree", str(OTHER_TREE), "--plot", str(tmp_path / "no" / "x.png")]) == 2
 

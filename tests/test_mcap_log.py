@@ -32,6 +32,7 @@ from drivers.mcap_log import (
 from rtcore.app import load_scenario, run_sim
 from rtcore.cli import main as rtcore_main
 from rtcore.records import RecordLayout
+from tests import strict_json
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -67,12 +68,12 @@ def test_official_reader_reads_every_channel_and_counts_match(logged_run):
     seqs = [m.sequence for _, _, m in msgs[TOPIC_CYCLE]]
     assert seqs == list(range(cycles))                  # gap-free
     assert len(msgs[TOPIC_TIMING]) == 2                 # one per second of loop time
-    kinds = [json.loads(m.data)["kind"] for _, _, m in msgs[TOPIC_EVENTS]]
+    kinds = [strict_json.loads(m.data)["kind"] for _, _, m in msgs[TOPIC_EVENTS]]
     assert kinds[-1] == "run_end"
     assert {META_SOFTWARE, META_CONFIG, META_LAYOUT, META_RUN, META_SUMMARY} <= set(metadata)
     assert json.loads(metadata[META_LAYOUT]["columns"]) == list(run.loop.layout.columns)
     assert "config.yaml" in attachments and "scenario.yaml" in attachments
-    s = json.loads(metadata[META_SUMMARY]["json"])
+    s = strict_json.loads(metadata[META_SUMMARY]["json"])
     assert s["records"] == cycles and s["missing_records"] == 0 and s["dropped_rows"] == 0
 
 
@@ -85,10 +86,10 @@ def test_each_schema_decodes_with_independent_decoders(logged_run):
         validator = jsonschema.Draft202012Validator(json.loads(schema.data))
         for _, channel, message in msgs[topic]:
             assert channel.message_encoding == "json"
-            validator.validate(json.loads(message.data))
+            validator.validate(strict_json.loads(message.data))
     # The cycle channel carries every column of the trace, exactly (NaN as null).
     layout = run.loop.layout
-    decoded = np.array([[np.nan if (v := json.loads(m.data)[c]) is None else v for c in layout.columns]
+    decoded = np.array([[np.nan if (v := strict_json.loads(m.data)[c]) is None else v for c in layout.columns]
                         for _, _, m in msgs[TOPIC_CYCLE]])
     np.testing.assert_array_equal(decoded, run.rows)
     # JointState through mcap_ros2's own CDR decoder.
@@ -141,11 +142,11 @@ def test_events_and_frames_land_on_their_channels(tmp_path):
         rec.put(_row(layout, k))
     rec.close(stop={"reason": "completed"})
     _, msgs, _, _ = _read_all(path)
-    evs = [json.loads(m.data) for _, _, m in msgs[TOPIC_EVENTS]]
+    evs = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_EVENTS]]
     sup = [e for e in evs if e["kind"] == "supervisor"]
     assert sup == [{"kind": "supervisor", "decision": "RECONFIGURE", "reason": "residual over threshold",
                     "cycle": 20, "stamp_ns": 19_000_000, "t_s": 0.02}]
-    frames = [json.loads(m.data) for _, _, m in msgs[TOPIC_CAN]]
+    frames = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_CAN]]
     assert frames[0] == {"stamp_ns": 20_000_000, "cycle": 20, "id": 0x181, "extended": False, "dlc": 3,
                          "data": "010203", "direction": "rx"}
     assert frames[1]["direction"] == "tx" and frames[1]["data"] == "00" * 8

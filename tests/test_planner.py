@@ -7,7 +7,6 @@ control cycle, and the simulated plant's true state.
 """
 
 import dataclasses
-import json
 import math
 
 import numpy as np
@@ -29,6 +28,7 @@ from rtcore.planner import (
 )
 from rtcore.trajectory import BumpPath, Trajectory, WaypointPath
 from sim_plant.model import PumaArm
+from tests import strict_json
 from tests.bobrow_oracle import bobrow_time, uniform_scaling_time
 
 PAPER_PATH = BumpPath(np.radians([0.0, 0.0]), np.radians([20.0, 20.0]))
@@ -227,7 +227,7 @@ def test_plan_for_another_path_keeps_its_tolerance(cfg):
 def test_plan_cli_json_out_and_sim_round_trip(cfg, tmp_path, capsys):
     out = tmp_path / "step4.csv"
     rc = main(["plan", "--scenario", "nominal", "--out", str(out), "--json"])
-    report = json.loads(capsys.readouterr().out)
+    report = strict_json.loads(capsys.readouterr().out)
     assert rc == 0
     for key in ("kp", "kv", "duration_nominal_s", "duration_optimal_s", "duration_with_reserve_s",
                 "tau_cm_margin_nm", "max_abs_error_rad", "max_abs_torque_nm", "within_tolerance",
@@ -239,7 +239,7 @@ def test_plan_cli_json_out_and_sim_round_trip(cfg, tmp_path, capsys):
     assert traj.metadata["tolerance_rad"] == list(cfg.control.tolerance_rad)
     assert traj.duration_s == pytest.approx(report["duration_with_reserve_s"])
     rc = main(["sim", "--scenario", "nominal", "--trajectory", str(out), "--duration", "2", "--json"])
-    sim = json.loads(capsys.readouterr().out)
+    sim = strict_json.loads(capsys.readouterr().out)
     assert rc == 0 and sim["kp"] == report["kp"] and sim["within_tolerance"] and sim["clamped_cycles"] == 0
 
 

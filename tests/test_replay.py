@@ -1,7 +1,6 @@
 """Replay: recorded measurements through the same loop give the recorded commands back exactly."""
 
 import dataclasses
-import json
 
 import pytest
 import yaml
@@ -13,6 +12,7 @@ from rtcore.cli import main as rtcore_main
 from rtcore.config import CONFIG_DIR, parse
 from rtcore.records import DriveStatus
 from rtcore.replay_cmd import replay
+from tests import strict_json
 
 FAULT_SCENARIO = {
     # The estimator arms at estimator.arm_after_s (3 s): the fault comes after it.
@@ -46,7 +46,7 @@ def test_replay_with_the_recorded_config_reproduces_every_command(fault_log):
 def test_replay_cli_json_fields(fault_log, capsys):
     _, path = fault_log
     assert rtcore_main(["replay", str(path), "--json"]) == 0
-    r = json.loads(capsys.readouterr().out)
+    r = strict_json.loads(capsys.readouterr().out)
     assert {"cycles", "max_abs_torque_diff_nm", "first_divergence_cycle", "timing"} <= set(r)
     assert r["max_abs_torque_diff_nm"] == 0 and r["first_divergence_cycle"] is None
     assert {"wall_s", "realtime_factor", "tasks"} <= set(r["timing"])

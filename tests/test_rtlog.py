@@ -14,6 +14,7 @@ from mcap.stream_reader import StreamReader
 
 from drivers.mcap_log import read_log
 from rtcore.app import load_scenario, run_sim
+from tests import strict_json
 from tools import rtlog
 
 
@@ -134,7 +135,7 @@ def test_info_reads_the_index_not_the_messages(log, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "/rtcore/cycle" in out and "3000" in out
     assert rtlog.main(["jitter", str(path), "--json"]) == 0
-    j = json.loads(capsys.readouterr().out)
+    j = strict_json.loads(capsys.readouterr().out)
     assert j["source"] == "summary"
     assert set(j["series"]) == {"wake_latency", *run.loop.layout.task_names}
     assert j["series"]["wake_latency"]["count"] == 0      # lockstep: not measured

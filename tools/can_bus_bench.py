@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import sys
 import time
@@ -37,6 +36,7 @@ from drivers.can import cia402
 from drivers.can import protocol as p
 from drivers.can.backend import CanJointIO
 from drivers.can.cia402 import DriveState as S
+from rtcore import jsonout
 from rtcore.app import build_plant, load_scenario, nominal_model, rad_per_count
 from rtcore.config import load_config
 from rtcore.timing import Histogram
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
         print(f"can_bus_bench: {kind}, {args.cycles} cycles ...", file=sys.stderr, flush=True)
         out[kind] = measure(kind, cfg, args.cycles)
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(jsonout.dumps(out, indent=2))
     else:
         print("read + write per cycle, us     median      p99     p999      max")
         for kind, s in out.items():

@@ -18,13 +18,14 @@ valgrind is a Debian package (``apt-get install valgrind``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from rtcore import jsonout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
         print(f"cycle_instructions: {exc}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(r))
+        print(jsonout.dumps(r))
     else:
         print(f"{r['instructions_per_cycle']:,.0f} instructions per cycle "
               f"({args.scenario}, cycles {a}..{b}: {r['instructions'][0]:,} -> {r['instructions'][1]:,})")

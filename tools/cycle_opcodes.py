@@ -26,10 +26,11 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from rtcore import jsonout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -104,7 +105,7 @@ def main(argv=None) -> int:
     whole, compute = sum(counts.whole.values()), sum(counts.compute.values())
     per = {k: v / n for k, v in counts.whole.most_common()}
     if args.json:
-        print(json.dumps({"scenario": args.scenario, "from_cycle": args.from_cycle, "cycles": n,
+        print(jsonout.dumps({"scenario": args.scenario, "from_cycle": args.from_cycle, "cycles": n,
                           "opcodes_per_cycle": whole / n, "compute_opcodes_per_cycle": compute / n,
                           "by_function": per,
                           "compute_by_function": {k: v / n for k, v in counts.compute.most_common()}},

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 
+from rtcore import jsonout
 from rtcore.app import load_scenario, planned_trajectory, run_sim
 from rtcore.cli import sim_report
 from rtcore.config import load_config
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
                             **{f: s["report"].get(f) for f in ("hypothesis_order", "remedies_applied",
                                                                 "accommodation_delay_s", "error_by_phase_rad")}}
                            for s in out["supervisor"]]}
-        print(json.dumps(slim, indent=2))
+        print(jsonout.dumps(slim, indent=2))
         return 0
     print("| link-3 fault at t = 4 s | detected | detection delay | false alarms | accommodation delay "
           "| max abs e after the fault, with / without accommodation [mrad] |")

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 import time
+
+from rtcore import jsonout
 
 MODES = ("back_to_back", "spin", "sliced_sleep", "sleep")
 SLICE_NS = 100_000
@@ -145,7 +146,7 @@ def main(argv=None) -> int:
     report = {"gap_us": args.gap_us, "rounds_per_mode": args.rounds, "realtime": not args.no_realtime,
               "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pieces": result}
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(jsonout.dumps(report, indent=2))
         return 0
     print(f"idle cost: {args.rounds} rounds per mode, gap {args.gap_us:g} us, "
           f"realtime set-up {'off' if args.no_realtime else 'on'}; median us (p90), x back to back")

@@ -12,10 +12,11 @@ cycle, the file size (and per hour at the rate), and how long ``rtlog info`` tak
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
+
+from rtcore import jsonout
 
 
 def make_log(out, duration_s: float, *, lossless: bool = True, progress=True) -> dict:
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="/tmp/rtcore-bench.mcap", metavar="FILE.mcap")
     p.add_argument("--lossy", action="store_true", help="drop when the ring is full instead of waiting")
     args = p.parse_args(argv)
-    print(json.dumps(make_log(args.out, args.duration, lossless=not args.lossy), indent=2))
+    print(jsonout.dumps(make_log(args.out, args.duration, lossless=not args.lossy), indent=2))
     return 0
 
 

@@ -46,6 +46,7 @@ from drivers.mcap_log import (
     read_log,
     scan,
 )
+from rtcore import jsonout
 from rtcore.timing import Histogram
 
 EXIT_OK, EXIT_DAMAGED, EXIT_USAGE = 0, 1, 2
@@ -640,17 +641,11 @@ def recover(src, dst, *, progress=None) -> dict:
             if run is not None:
                 run["recovered_from"] = str(src)
                 run["truncated_at"] = size if truncated is not None else None
-                w.add_metadata(META_SUMMARY, {"json": json.dumps(_json_safe_local(run))})
+                w.add_metadata(META_SUMMARY, {"json": jsonout.dumps(run)})
         w.finish()
     return {"source": str(src), "output": str(dst), "messages": kept, **stats,
             "truncated_at": size if truncated is not None else None,
             "channels": len(channels), "metadata": [m[0] for m in metadata]}
-
-
-def _json_safe_local(obj):
-    from drivers.mcap_log import _json_safe
-
-    return _json_safe(obj)
 
 
 # -- the command -----------------------------------------------------------------------------
@@ -713,7 +708,7 @@ def _cmd_info(args) -> int:
     r = log_info(args.log, progress=prog)
     prog.done()
     if args.json:
-        print(json.dumps(r, indent=2, default=_jdefault))
+        print(jsonout.dumps(r, indent=2))
     else:
         print_info(r)
     return EXIT_OK
@@ -791,8 +786,8 @@ def _cmd_jitter(args) -> int:
     if args.out:
         jitter_figure(j["series"], j["budgets"], args.out, title=Path(args.log).name)
     if args.json:
-        print(json.dumps({"source": j["source"], "records": j["records"], "overrun_cycles": j["overrun_cycles"],
-                          "series": table, "plot": args.out}, indent=2, default=_jdefault))
+        print(jsonout.dumps({"source": j["source"], "records": j["records"], "overrun_cycles": j["overrun_cycles"],
+                          "series": table, "plot": args.out}, indent=2))
         return EXIT_OK
     print(f"{args.log}: {j['records']} cycles, {j['overrun_cycles']} with an overrun (from the {j['source']})")
     print("  [us]             count      min   median      p99    p99.9      max   budget  overruns")
@@ -812,7 +807,7 @@ def _cmd_doctor(args) -> int:
     r = doctor(args.log, progress=prog)
     prog.done()
     if args.json:
-        print(json.dumps(r, indent=2))
+        print(jsonout.dumps(r, indent=2))
     else:
         print(f"{r['file']}: {'OK' if r['ok'] else 'DAMAGED'}: {r['size_bytes']} bytes, {r['chunks']} chunks, "
               f"{r['messages']} messages")
@@ -830,7 +825,7 @@ def _cmd_recover(args) -> int:
     r = recover(args.log, args.out, progress=prog)
     prog.done()
     if args.json:
-        print(json.dumps(r, indent=2))
+        print(jsonout.dumps(r, indent=2))
     else:
         cut = f", source cut off at byte {r['truncated_at']}" if r["truncated_at"] is not None else ""
         print(f"{r['output']}: {r['messages']} messages from {r['complete_chunks']} complete chunk(s)"
@@ -838,13 +833,6 @@ def _cmd_recover(args) -> int:
               + (f"; {r['bad_chunks']} damaged chunk(s) skipped" if r["bad_chunks"] else ""))
     return EXIT_OK
 
-
-def _jdefault(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, (np.integer, np.floating)):
-        return o.item()
-    return str(o)
 
 
 def main(argv=None) -> int:
