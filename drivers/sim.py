@@ -23,7 +23,8 @@ before (TASK_ERROR "after cycle k: between_cycles raised ..."), not in cycle k's
 
 from __future__ import annotations
 
-from drivers.base import Command, DriveStatus, JointIO, Measurement, register_backend
+from drivers.base import Command, JointIO, Measurement, register_backend
+from rtcore.records import DRIVE_DISABLED, DRIVE_ENABLED
 from sim_plant.plant import Plant
 
 
@@ -89,7 +90,7 @@ class SimJointIO(JointIO):
             counts=s.counts,
             position_rad=s.q_meas_rad,
             torque_actual_nm=s.torque_actual_nm,
-            status=DriveStatus.ENABLED if self._enabled else DriveStatus.DISABLED,
+            status=DRIVE_ENABLED if self._enabled else DRIVE_DISABLED,
             velocity_rad_s=s.qd_rad_s if plant.sensors.ideal else None,
             true_position_rad=s.q_rad,
             true_velocity_rad_s=s.qd_rad_s,

@@ -57,17 +57,22 @@ class ComputedTorqueController:
         self.kp = (float(kp[0]), float(kp[1]))
         self.kv = (float(kv[0]), float(kv[1]))
 
-    def update(self, q, qd, q_r, qd_r, qdd_r, eta=(0.0, 0.0)) -> TorqueCommand:
-        """One control step. All arguments are length-2 (joint 2, joint 3), SI units."""
+    def update(self, q, qd, ref, eta=(0.0, 0.0)) -> TorqueCommand:
+        """One control step, SI units. ``q``, ``qd``, ``eta``: (joint 2, joint 3); ``ref``: the
+        trajectory's row at this sample, (q2_r, q3_r, qd2_r, qd3_r, qdd2_r, qdd3_r)
+        (rtcore.trajectory.Trajectory.row), taken whole: one unpacking, no pair tuples."""
         q2, q3 = q
-        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, qd[0], qd[1], qd_r[0], qd_r[1])
+        w2, w3 = qd
+        r2, r3, rv2, rv3, ra2, ra3 = ref
+        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, w2, w3, rv2, rv3)
         self.last_mass = (m11, m12, m22)
         self.last_bias = (n2, n3)
-        kp, kv = self.kp, self.kv
-        v2 = kv[0] * (qd_r[0] - qd[0]) + kp[0] * (q_r[0] - q2)
-        v3 = kv[1] * (qd_r[1] - qd[1]) + kp[1] * (q_r[1] - q3)
-        a2 = qdd_r[0] + v2 - eta[0]
-        a3 = qdd_r[1] + v3 - eta[1]
+        (kp2, kp3), (kv2, kv3) = self.kp, self.kv
+        v2 = kv2 * (rv2 - w2) + kp2 * (r2 - q2)
+        v3 = kv3 * (rv3 - w3) + kp3 * (r3 - q3)
+        e2, e3 = eta
+        a2 = ra2 + v2 - e2
+        a3 = ra3 + v3 - e3
         tau2 = m11 * a2 + m12 * a3 + n2
         tau3 = m12 * a2 + m22 * a3 + n3
         tau_cm = (m11 * v2 + m12 * v3, m12 * v2 + m22 * v3)

@@ -82,6 +82,10 @@ class Detection(enum.IntEnum):
     ALARM = 2        # a fault is declared (latched)
 
 
+# The members as module constants for the per-cycle code (why: rtcore.records, DRIVE_ENABLED).
+LEARNING, ARMED, ALARM = Detection.LEARNING, Detection.ARMED, Detection.ALARM
+
+
 # Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
 # one object.__setattr__ per field). Never mutated after construction.
 @dataclass(slots=True)
@@ -178,9 +182,10 @@ class NNFaultEstimator:
         off, inv = self._off, self._inv_scale
         for i in range(self._n_in):          # element-wise on floats: cheaper than a ufunc on a list
             xv[i] = (raw_inputs[i] - off[i]) * inv[i]
-        np.dot(self.W1, self._x, out=hv)
-        _sigmoid(hv, out=hv)
-        np.dot(self.W2, self._h, out=self._y)
+        # The array's own dot: np.dot's __array_function__ dispatch costs ~0.7 us a call more.
+        self.W1.dot(self._x, out=hv)
+        _sigmoid(hv, hv)
+        self.W2.dot(self._h, out=self._y)
         y2, y3 = self._y.tolist()
         return y2, y3
 
@@ -208,16 +213,16 @@ class NNFaultEstimator:
         if abs(e2) < dz and abs(e3) < dz:
             return
         state = self.state
-        if state is Detection.LEARNING and self._base_n is not None and self.t_s >= self._baseline_from_s:
-            state = Detection.ARMED     # the baseline is averaged with the network held still
+        if state is LEARNING and self._base_n is not None and self.t_s >= self._baseline_from_s:
+            state = ARMED     # the baseline is averaged with the network held still
         g = self.dt * self._gain[state]
         if g == 0.0:
             return
         hv, tmp, back, ge = self._hv, self._tmp, self._back, self._ge
         ge[0], ge[1] = g * e2, g * e3
         # Hidden-layer term first: it uses W2 before this step's change (one gradient, Eq. 25).
-        np.dot(ge, self._W2h, out=back)
-        np.subtract(1.0, hv, out=tmp)
+        ge.dot(self._W2h, out=back)
+        np.subtract(1.0, hv, tmp)
         tmp *= hv
         back *= tmp
         np.multiply.outer(back, self._x, out=self._outer)
@@ -262,14 +267,14 @@ class NNFaultEstimator:
         # healthy model error the network has not absorbed repeats with the path), through a
         # first-order low-pass (quantisation noise is the floor that remains).
         state = self.state
-        if state is Detection.LEARNING and t_s >= self._arm_after_s and self._baseline_complete():
-            self.state = state = Detection.ARMED
+        if state is LEARNING and t_s >= self._arm_after_s and self._baseline_complete():
+            self.state = state = ARMED
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
         base_n = self._base_n
         if base_n is not None and 0 <= row < len(base_n):
             n = base_n[row]
-            if state is Detection.LEARNING:
+            if state is LEARNING:
                 if t_s >= self._baseline_from_s:
                     self._base_sum2[row] += e2
                     self._base_sum3[row] += e3
@@ -285,10 +290,10 @@ class NNFaultEstimator:
         self.residual_lp = (f2, f3)
         d2, d3 = self._delta
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
-        if state is Detection.ARMED:
+        if state is ARMED:
             self._streak = self._streak + 1 if mask else 0
             if self._streak >= self._debounce:
-                self.state = state = Detection.ALARM
+                self.state = state = ALARM
                 self.alarm_time_s = t_s
         return EstimatorOutput(self.residual, self.beta_hat, mask, state, self.alarm_time_s)
 

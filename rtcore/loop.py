@@ -14,10 +14,10 @@ import math
 
 from rtcore.config import RtcoreConfig
 from rtcore.controller import ComputedTorqueController
-from rtcore.estimator import Detection, NNFaultEstimator
+from rtcore.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
 from rtcore.executive import Executive, OverrunPolicy, Task
 from rtcore.filters import JointStateFilter
-from rtcore.records import Command, DriveStatus, Measurement, Mode, RecordLayout
+from rtcore.records import DRIVE_ENABLED, Command, DriveStatus, Measurement, Mode, RecordLayout
 from rtcore.trajectory import Trajectory
 
 _NAN2 = (math.nan, math.nan)
@@ -88,7 +88,7 @@ class ControlLoop:
     def _read(self, k: int) -> None:
         m = self.hal.read()
         self.meas = m
-        if m.status is not DriveStatus.ENABLED:
+        if m.status is not DRIVE_ENABLED:
             self.status_faults += 1
             if m.status is DriveStatus.ENDED:
                 self.executive.request_stop(m.detail or "input ended")
@@ -130,10 +130,11 @@ class ControlLoop:
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
-        over = out.over_threshold_mask if out.state is not Detection.LEARNING else 0
-        self.alarm_mask = over | ((out.state is Detection.ALARM) << 2)
-        self.detection = out.state
-        if out.state is Detection.ALARM:
+        state = out.state
+        over = out.over_threshold_mask if state is not LEARNING else 0
+        self.alarm_mask = over | ((state is ALARM) << 2)
+        self.detection = state
+        if state is ALARM:
             if self.alarm_time_s is None:
                 self.alarm_time_s = out.alarm_time_s
             if self.accommodation and self.supervisor is None and not self.reconfigured:
@@ -210,8 +211,8 @@ class ControlLoop:
             d = self.threshold
             resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
             self.supervisor.observe(k * self.period_s, track, sat, resid,
-                                    self.detection is Detection.ALARM, act)
-        cmd = self.controller.update(self.q, self.qd, (r[0], r[1]), (r[2], r[3]), (r[4], r[5]), self.eta)
+                                    self.detection is ALARM, act)
+        cmd = self.controller.update(self.q, self.qd, r, self.eta)
         self.cmd = cmd
         self._tau_sent_prev = cmd.tau_nm
         self._clamped_prev = cmd.clamped

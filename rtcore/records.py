@@ -28,6 +28,12 @@ class DriveStatus(enum.Enum):
     ENDED = "ended"                  # replay: the log has no more cycles
 
 
+# Members the per-cycle code compares with, as module constants: EnumType defines __getattr__,
+# so CPython 3.11 looks up every attribute of an enum class through its slow generic hook
+# (DriveStatus.ENABLED ~0.3 us; a module global ~15 ns).
+DRIVE_ENABLED, DRIVE_DISABLED = DriveStatus.ENABLED, DriveStatus.DISABLED
+
+
 # Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,
 # one object.__setattr__ per field). Never mutated after construction.
 @dataclass(slots=True)
