@@ -897,7 +897,9 @@ class LogWriter:
         win = self._window
         interval = self.log.timing_interval_s
         for r in rows.tolist():
-            vals = [None if v != v else (int(v) if is_int else v) for v, is_int in zip(r, int_cols)]  # noqa: PLR0124  NaN test on floats, fast
+            # v - v is 0.0 for a finite float and NaN for NaN and +-inf: one test, and the row
+            # of a non-finite torque (the cycle that stops safely) is still strict JSON.
+            vals = [None if v - v != 0.0 else (int(v) if is_int else v) for v, is_int in zip(r, int_cols)]
             stamp = int(r[i_stamp]) if r[i_stamp] == r[i_stamp] else self._last_stamp
             self._last_stamp = stamp
             seq = int(r[i_seq])

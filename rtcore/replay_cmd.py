@@ -291,7 +291,6 @@ def _progress(done: int, total: int, _last=[0.0]) -> None:  # noqa: B006  (a rat
         print(f"\rreading log: {100.0 * done / total:5.1f} %", end="", file=sys.stderr, flush=True)
 
 
-
 def run(args) -> int:
     from drivers.base import HalError
     from drivers.mcap_log import LogError, RecorderError

@@ -52,6 +52,7 @@ def test_an_empty_histogram_summary_is_null_not_nan():
     assert strict_json.loads(jsonout.dumps(s)) == {k: 0 if k == "count" else None for k in s}
 
 
-def test_the_strict_parser_rejects_nan():
-    with pytest.raises(ValueError, match="NaN"):
-        strict_json.loads('{"x": NaN}')
+@pytest.mark.parametrize("text", ['{"x": NaN}', '[Infinity]', '{"x": [1, -Infinity]}'])
+def test_the_strict_parser_rejects_non_finite_constants(text):
+    with pytest.raises(ValueError, match="not JSON"):
+        strict_json.loads(text)

@@ -155,6 +155,28 @@ def test_events_and_frames_land_on_their_channels(tmp_path):
         validator.validate(f)
 
 
+def test_a_non_finite_row_is_written_as_strict_json(tmp_path):
+    # The cycle with a non-finite torque (the one that stops safely) records tau_cmd as it was:
+    # +-inf and NaN must reach the log as null, in float and in integer columns alike.
+    layout = RecordLayout(("read", "record"))
+    path = tmp_path / "inf.mcap"
+    rec = _recorder(path, layout, lossless=True).start()
+    ix = layout.index
+    for k in range(5):
+        r = list(_row(layout, k))
+        if k == 3:
+            r[ix["tau2_cmd_nm"]], r[ix["tau3_cmd_nm"]] = float("inf"), float("-inf")
+            r[ix["E2_rad_s"]], r[ix["mode"]] = float("nan"), float("inf")
+        rec.put(tuple(r))
+    rec.close(stop={"reason": "safe_stop"})
+    _, msgs, _, _ = _read_all(path)
+    rows = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_CYCLE]]
+    assert [r["seq"] for r in rows] == list(range(5))
+    bad = rows[3]
+    assert (bad["tau2_cmd_nm"], bad["tau3_cmd_nm"], bad["E2_rad_s"], bad["mode"]) == (None, None, None, None)
+    assert rows[2]["tau2_cmd_nm"] == 0.0 and rows[2]["mode"] == 0
+
+
 def test_a_full_ring_drops_counts_and_the_sequence_shows_the_gap(tmp_path):
     layout = RecordLayout(("read", "record"))
     path = tmp_path / "drop.mcap"

@@ -59,6 +59,18 @@ def test_intact_log_is_healthy(log, capsys):
     assert "OK" in capsys.readouterr().out
 
 
+def test_json_outputs_are_strict_json(log, tmp_path, capsys):
+    _, path = log
+    assert rtlog.main(["doctor", str(path), "--json"]) == 0
+    assert strict_json.loads(capsys.readouterr().out)["ok"] is True
+    assert rtlog.main(["info", str(path), "--json"]) == 0
+    strict_json.loads(capsys.readouterr().out)
+    out = tmp_path / "copy.mcap"
+    assert rtlog.main(["recover", str(path), str(out), "--json"]) == 0
+    r = strict_json.loads(capsys.readouterr().out)
+    assert r["truncated_at"] is None and r["output"] == str(out)
+
+
 def test_truncated_logs_are_recovered_chunk_for_chunk(log, tmp_path):
     _, path = log
     chunks, summary = _chunks_of(path)

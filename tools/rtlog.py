@@ -834,7 +834,6 @@ def _cmd_recover(args) -> int:
     return EXIT_OK
 
 
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
