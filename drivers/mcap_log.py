@@ -92,6 +92,23 @@ def is_integer_column(name: str) -> bool:
     return name in _INT_COLUMNS or name.startswith("counts") or name.endswith("_mask")
 
 
+def cycle_json_encoder(columns, int_columns):
+    """``encode(row) -> bytes`` of one /rtcore/cycle message: the bytes of
+    ``json.dumps(dict(zip(columns, values)))`` with NaN and +-inf as null and the integer
+    columns as ints, from one format string built here. Half the writer's time per row of the
+    dict-and-dumps way; the float reprs are most of what remains (json writes floats with
+    ``float.__repr__`` too). ``row``: the column values as Python floats."""
+    fmt = "{" + ", ".join(json.dumps(c).replace("%", "%%") + ": %s" for c in columns) + "}"
+    flags = tuple(bool(i) for i in int_columns)
+
+    def encode(row) -> bytes:
+        # v - v is 0.0 for a finite float and NaN for NaN and +-inf: one test, and the row of
+        # a non-finite torque (the cycle that stops safely) is still strict JSON.
+        return (fmt % tuple(["null" if v - v != 0.0 else (str(int(v)) if i else repr(v))
+                             for v, i in zip(row, flags)])).encode()
+    return encode
+
+
 class RecorderError(RuntimeError):
     """The log cannot be written (bad path, writer process died)."""
 
@@ -853,7 +870,7 @@ class LogWriter:
         self.lockstep = lockstep
         self.summary = RunSummary(self.columns, self.task_names, scenario_faults, self.period_s, lockstep=lockstep)
         self._jsc = JointStateCdr()
-        self._int_cols = [is_integer_column(c) for c in self.columns]
+        self._encode_row = cycle_json_encoder(self.columns, [is_integer_column(c) for c in self.columns])
         jc = [("q2_meas_rad", "q3_meas_rad"), ("qd2_est_rad_s", "qd3_est_rad_s"),
               ("tau2_actual_nm", "tau3_actual_nm")]
         self._joint_ix = [tuple(self.ix.get(c) for c in pair) for pair in jc]
@@ -888,23 +905,19 @@ class LogWriter:
         i_wake = ix.get("wake_latency_us")
         i_om, i_sm = ix.get("overrun_mask"), ix.get("skipped_mask")
         task_cols = [(t, ix.get(f"{t}_us"), b) for b, t in enumerate(self.task_names)]
-        cols, int_cols = self.columns, self._int_cols
+        encode_row = self._encode_row
         add_msg, ch_cycle, ch_joints = self.mcap.add_message, self.ch_cycle, self.ch_joints
-        dumps = json.dumps
         enc = self._jsc.encode
         (p2, p3), (v2, v3), (e2, e3) = self._joint_ix
         joints_ok = ch_joints is not None and None not in (p2, p3, v2, v3, e2, e3)
         win = self._window
         interval = self.log.timing_interval_s
         for r in rows.tolist():
-            # v - v is 0.0 for a finite float and NaN for NaN and +-inf: one test, and the row
-            # of a non-finite torque (the cycle that stops safely) is still strict JSON.
-            vals = [None if v - v != 0.0 else (int(v) if is_int else v) for v, is_int in zip(r, int_cols)]
             stamp = int(r[i_stamp]) if r[i_stamp] == r[i_stamp] else self._last_stamp
             self._last_stamp = stamp
             seq = int(r[i_seq])
             log_time = max(stamp, 0)
-            add_msg(ch_cycle, log_time, dumps(dict(zip(cols, vals))).encode(), log_time, seq & 0xFFFFFFFF)
+            add_msg(ch_cycle, log_time, encode_row(r), log_time, seq & 0xFFFFFFFF)
             if joints_ok:
                 add_msg(ch_joints, log_time, enc(log_time, (r[p2], r[p3]), (r[v2], r[v3]), (r[e2], r[e3])),
                         log_time, seq & 0xFFFFFFFF)

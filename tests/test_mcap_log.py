@@ -155,6 +155,26 @@ def test_events_and_frames_land_on_their_channels(tmp_path):
         validator.validate(f)
 
 
+def test_the_row_encoder_gives_json_dumps_bytes():
+    # Oracle: json.dumps of the row as a dict (NaN and +-inf as None, integer columns as int).
+    import math
+
+    from drivers.mcap_log import cycle_json_encoder, is_integer_column
+
+    cols = RecordLayout(("read", "detect", "record")).columns + ("odd%name", 'quote"d')
+    ints = [is_integer_column(c) for c in cols]
+    rng = np.random.default_rng(7)
+    specials = [0.0, -0.0, 1e300, -5e-324, 0.1, 2.0 ** 53, -7.0, math.nan, math.inf, -math.inf]
+    encode = cycle_json_encoder(cols, ints)
+    for _ in range(300):
+        row = [float(rng.choice(specials)) if rng.random() < 0.3 else
+               (float(rng.integers(-2**40, 2**40)) if i else float(rng.normal() * 10.0 ** rng.integers(-12, 12)))
+               for i in ints]
+        oracle = json.dumps({c: None if not math.isfinite(v) else (int(v) if i else v)
+                             for c, v, i in zip(cols, row, ints)}).encode()
+        assert encode(row) == oracle
+
+
 def test_a_non_finite_row_is_written_as_strict_json(tmp_path):
     # The cycle with a non-finite torque (the one that stops safely) records tau_cmd as it was:
     # +-inf and NaN must reach the log as null, in float and in integer columns alike.
