@@ -11,6 +11,7 @@ objects it is given. It depends on no backend: ``hal`` is anything with
 from __future__ import annotations
 
 import math
+import operator
 
 from rtcore.config import RtcoreConfig
 from rtcore.controller import ComputedTorqueController
@@ -22,6 +23,8 @@ from rtcore.trajectory import Trajectory
 
 _NAN2 = (math.nan, math.nan)
 _ZERO2 = (0.0, 0.0)
+_LAST_NS = operator.attrgetter("last_ns")
+_NS_TO_US = (1e-3).__mul__
 
 
 class ControlLoop:
@@ -228,7 +231,7 @@ class ControlLoop:
         ex, m, cmd, r = self.executive, self.meas, self.cmd, self.ref
         tp = m.true_position_rad or _NAN2
         tv = m.true_velocity_rad_s or _NAN2
-        task_us = [ts.last_ns * 1e-3 for ts in self._task_stats]
+        task_us = [*map(_NS_TO_US, map(_LAST_NS, self._task_stats))]   # no comprehension frame
         # BASE_COLUMNS' order; each pair (and the reference row's six) unpacked whole: one
         # opcode a pair instead of four a value. Only a wrong total length fails the row's
         # struct: every one of these is a pair by its type (records.py, controller.py).
