@@ -55,7 +55,6 @@ from pathlib import Path
 import numpy as np
 
 from rtcore import jsonout
-from rtcore.jsonout import json_safe
 from rtcore.records import Mode, RecordLayout, row_writer
 from rtcore.schema import spec
 from rtcore.timing import Histogram
@@ -95,8 +94,8 @@ def is_integer_column(name: str) -> bool:
 def cycle_json_encoder(columns, int_columns):
     """``encode(row) -> bytes`` of one /rtcore/cycle message: the bytes of
     ``json.dumps(dict(zip(columns, values)))`` with NaN and +-inf as null and the integer
-    columns as ints, from one format string built here. Half the writer's time per row of the
-    dict-and-dumps way; the float reprs are most of what remains (json writes floats with
+    columns as ints, from one format string built here: about half the time of building the
+    dict and dumping it; the float reprs are most of what remains (json writes floats with
     ``float.__repr__`` too). ``row``: the column values as Python floats."""
     fmt = "{" + ", ".join(json.dumps(c).replace("%", "%%") + ": %s" for c in columns) + "}"
     flags = tuple(bool(i) for i in int_columns)
@@ -412,7 +411,7 @@ class McapRecorder:
                     "last_cycle": result.last_cycle}
         ex = getattr(loop, "executive", None)
         if ex is not None:
-            stop["executive"] = json_safe(ex.stats.as_dict())
+            stop["executive"] = jsonout.json_safe(ex.stats.as_dict())
         for name in ("status_faults", "alarm_time_s", "reconfigured_at_s"):
             if hasattr(loop, name):
                 stop[name] = getattr(loop, name)
@@ -962,7 +961,7 @@ class LogWriter:
         ev.setdefault("cycle", int(cycle) if cycle >= 0 else self.summary.last_seq or 0)
         ev["stamp_ns"] = int(ev.get("stamp_ns", stamp_ns if stamp_ns is not None else self._last_stamp))
         ev.setdefault("t_s", ev["cycle"] * self.period_s)
-        ev = json_safe(ev)
+        ev = jsonout.json_safe(ev)
         if count:
             self.summary.add_event(ev)
         t = max(ev["stamp_ns"], 0)

@@ -223,6 +223,8 @@ class Executive:
         fold_slack_ns = 0
         end_of_buf = batch.capacity * stride
         wake_bit, response_bit, compute_bit, first_task_bit = 1, 2, 4, 3
+        # The series every cycle samples: the compute, and the wake-up unless time is simulated.
+        row_mask = compute_bit | (0 if lockstep else wake_bit)
         # Everything a cycle needs per task, resolved once: the loop itself allocates nothing
         # but the ints and floats of its arithmetic.
         plan = tuple(
@@ -311,8 +313,7 @@ class Executive:
                 buf[b + 3] = end - cycle_t0
                 buf[b + 2] = response_ns
                 buf[b + 1] = latency
-                buf[b] = ((ran_mask << first_task_bit) | compute_bit
-                          | (response_bit if response_ns >= 0 else 0) | (0 if lockstep else wake_bit))
+                buf[b] = (ran_mask << first_task_bit) | row_mask | (response_bit if response_ns >= 0 else 0)
                 b += stride
                 if b == end_of_buf:
                     # One statement: no signal can fall between the swap and the reset (the
