@@ -55,6 +55,7 @@ class ControlLoop:
         self.meas: Measurement | None = None
         self.q = self.qd = self.qdd = _ZERO2
         self.ref = (0.0,) * 6
+        self.ref_index = 0            # the trajectory table row of self.ref (Trajectory.lookup)
         self.cmd = None
         self.eta = _ZERO2
         self.beta_hat = _ZERO2
@@ -107,7 +108,8 @@ class ControlLoop:
                     self._replan_failed(k, result.error)
                 else:
                     self._swap_in(k, result.trajectory)
-        self.ref = r = self.trajectory.row(k - self.traj_k0)
+        self.ref_index, r = self.trajectory.lookup(k - self.traj_k0)
+        self.ref = r
         m = self.meas
         q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r)
         if m.velocity_rad_s is not None:
@@ -129,7 +131,7 @@ class ControlLoop:
             x[4], x[5] = tau_act
         # Over the last period the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
-                       self.trajectory.index(k - self.traj_k0))
+                       self.ref_index)
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.

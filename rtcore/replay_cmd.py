@@ -115,11 +115,9 @@ def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
         def samples(self) -> int:
             return self._shape.samples if self._shape is not None else self._n
 
-        def index(self, k: int) -> int:
-            return self._shape.index(k) if self._shape is not None else super().index(k)
-
-        def row(self, k: int):
-            return self._table[min(k, self._n - 1)].tolist()
+        def lookup(self, k: int):
+            row = self._table[min(k, self._n - 1)].tolist()
+            return (self._shape.index(k) if self._shape is not None else min(k, self._n - 1)), row
 
     return RecordedReference()
 

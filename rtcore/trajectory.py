@@ -177,29 +177,32 @@ class Trajectory:
         """Duration of one traversal (rows - 1 periods)."""
         return (self.samples - 1) / self.rate_hz
 
-    def row(self, k: int) -> tuple[float, ...]:
-        """(q2, q3, qd2, qd3, qdd2, qdd3) at cycle k."""
-        n = self._n
-        if k >= n:
-            if not self.repeat:
-                return self._rest
-            # The last row of a traversal equals the first of the next: skip it when wrapping.
-            ls = self.loop_start
-            k = ls + 1 + (k - n) % (n - 1 - ls)
-        r = self._rows[k]
-        if r is None:
-            r = self._rows[k] = tuple(self._table[k].tolist())
-        return r
-
-    def index(self, k: int) -> int:
-        """The row that ``row(k)`` returns (len(rows) - 1 past the end of a single traversal)."""
+    def lookup(self, k: int) -> tuple[int, tuple[float, ...]]:
+        """(i, row) at cycle k: the table row i in force (the work cycle wrapped; past the end
+        of a single traversal, len(rows) - 1) and (q2, q3, qd2, qd3, qdd2, qdd3) there (past
+        that end, the rest row: the last angles, zero velocity and acceleration). One call of
+        the loop per cycle: the reference and the estimator's baseline row come from it."""
         n = self._n
         if k < n:
-            return k
-        if self.repeat:
+            i = k
+        elif self.repeat:
+            # The last row of a traversal equals the first of the next: skip it when wrapping.
             ls = self.loop_start
-            return ls + 1 + (k - n) % (n - 1 - ls)
-        return n - 1
+            i = ls + 1 + (k - n) % (n - 1 - ls)
+        else:
+            return n - 1, self._rest
+        r = self._rows[i]
+        if r is None:
+            r = self._rows[i] = tuple(self._table[i].tolist())
+        return i, r
+
+    def row(self, k: int) -> tuple[float, ...]:
+        """(q2, q3, qd2, qd3, qdd2, qdd3) at cycle k (``lookup``)."""
+        return self.lookup(k)[1]
+
+    def index(self, k: int) -> int:
+        """The table row in force at cycle k (``lookup``)."""
+        return self.lookup(k)[0]
 
     def nearest_row(self, q_rad, qd_rad_s, rows: int | None = None, horizon_s: float = 0.02) -> int:
         """The row among the first ``rows`` closest to the state (q, q'): distance in angle,

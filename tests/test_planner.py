@@ -285,3 +285,20 @@ def test_rows_are_the_table_whatever_the_order_they_are_asked_in_and_after_a_pic
             r = t.row(k)
             assert isinstance(r, tuple) and len(r) == 6
             assert np.array_equal(r, expected(k)), k
+            i, r2 = t.lookup(k)
+            assert r2 is r and t.index(k) == i
+            assert i == (k if k < n else ls + 1 + (k - n) % (n - 1 - ls) if repeat else n - 1), k
+
+
+def test_lookup_wraps_a_work_cycle_that_starts_after_a_prefix():
+    """A prefix of 4 rows, then a work cycle of rows 3..9 repeated (row 9 is row 3's twin)."""
+    from rtcore.trajectory import Trajectory
+
+    q = np.column_stack([np.arange(10.0), -np.arange(10.0)])
+    q[9] = q[3]
+    z = np.zeros((10, 2))
+    traj = Trajectory(1000.0, q, z, z, repeat=True, loop_start=3)
+    seen = [traj.lookup(k)[0] for k in range(30)]
+    # 0..9 once, then 4..9 over and over (6 rows a traversal of the work cycle).
+    assert seen == list(range(10)) + [4, 5, 6, 7, 8, 9] * 3 + [4, 5]
+    assert all(traj.lookup(k)[1][:2] == tuple(q[i]) for k, i in enumerate(seen))
