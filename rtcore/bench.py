@@ -57,6 +57,54 @@ def count_over(h: Histogram, threshold_us: float) -> int:
     return sum(c for e, c in zip(edges, counts) if e / ratio >= threshold_us * (1 - 1e-9))
 
 
+# Budgets from a run: a task's p99.9 on this machine, with a margin for the slower hours of a
+# shared host, rounded up. A budget below the p99 is overrun every hundredth cycle or more, and
+# its overrun count and warnings then say nothing about an anomaly.
+BUDGET_PERCENTILE = 99.9
+BUDGET_MARGIN = 1.25
+BUDGET_STEP_US = 10.0
+
+
+def suggest_budgets(stats: ExecutiveStats, period_us: float, *, percentile: float = BUDGET_PERCENTILE,
+                    margin: float = BUDGET_MARGIN, step_us: float = BUDGET_STEP_US) -> dict:
+    """Per-task budgets measured in ``stats``: ceil(p<percentile> x margin / step) x step, us.
+
+    Returns {rule, tasks: {name: {budget_us, measured_us, configured_us, overruns}}, sum_us,
+    period_us, fits_period}; a task that never ran gets budget_us None (keep the configured
+    one) and is left out of the sum. ``sum_us`` is a cycle in which every task runs at its
+    budget: ``fits_period`` says whether that still ends inside the period.
+    """
+    if not (margin >= 1.0 and step_us > 0.0 and 0.0 < percentile < 100.0):
+        raise ValueError(f"margin {margin} (>= 1), step {step_us} (> 0), percentile {percentile} (0..100)")
+    tasks, total = {}, 0.0
+    for name, ts in stats.tasks.items():
+        budget = None
+        p = ts.time_us.percentile(percentile) if ts.time_us.n else math.nan
+        if not math.isnan(p):
+            budget = math.ceil(p * margin / step_us - 1e-9) * step_us
+            total += budget
+        tasks[name] = {"budget_us": budget, "measured_us": p, "configured_us": ts.budget_us,
+                       "overruns": ts.overruns}
+    return {"rule": f"p{percentile:g} x {margin:g}, rounded up to {step_us:g} us", "tasks": tasks,
+            "sum_us": total, "period_us": period_us, "fits_period": total <= period_us}
+
+
+def budgets_yaml(suggested: dict, configured: dict) -> str:
+    """The ``timing.tasks`` block of config/rtcore.yaml with the suggested budgets (``configured``:
+    TimingConfig.tasks, whose ``every`` / ``optional`` are kept; a task without a suggestion keeps
+    its budget)."""
+    lines = ["  tasks:"]
+    for name, tb in configured.items():
+        got = suggested["tasks"].get(name, {}).get("budget_us")
+        fields = [f"budget_us: {got if got is not None else tb.budget_us:g}"]
+        if tb.every != 1:
+            fields.append(f"every: {tb.every}")
+        if tb.optional:
+            fields.append("optional: true")
+        lines.append(f"    {name + ':':<10} {{{', '.join(fields)}}}")
+    return "\n".join(lines)
+
+
 # -- baselines --------------------------------------------------------------------------------
 @dataclass
 class Baseline:
@@ -493,6 +541,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                                         / (0.5 * (reference_before + reference_after))),
         "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
                           skipped=s.skipped) for n, s in stats.tasks.items()},
+        "suggested_budgets": suggest_budgets(stats, t.period_ns / 1000.0),
         "lockstep_reference": back_to_back,
         "compute_wall_to_lockstep": back_to_back["wall_to_lockstep"] if back_to_back else None,
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),

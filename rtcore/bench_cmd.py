@@ -65,6 +65,7 @@ examples:
   rtcore bench --duration 60
   rtcore bench --duration 60 --no-log --json > off.json
   rtcore bench --duration 10 --plot bench.png
+  rtcore bench --duration 60 --suggest-budgets    # budgets for config/rtcore.yaml, from this machine
   rtcore bench --duration 30 --no-log --spin-us 0 --no-realtime     # plain sleeping, no set-up
 """
 
@@ -102,6 +103,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="--compare-recording: length of an on or off segment, s (default: 0.5)")
     p.add_argument("--no-lockstep", action="store_true",
                    help="skip the back-to-back (lockstep) runs of the same cycles before and after the wall-clock one")
+    p.add_argument("--suggest-budgets", action="store_true",
+                   help="after the summary, print the timing.tasks block of config/rtcore.yaml with "
+                        "budgets measured in this run (each task's p99.9 with a margin, rounded up; the "
+                        "rule is printed with them; the JSON output always has them as suggested_budgets)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
@@ -205,6 +210,8 @@ def run(args) -> int:
         print(jsonout.dumps(report, indent=2))
     else:
         print_summary(report)
+        if args.suggest_budgets:
+            print_budgets(report["suggested_budgets"], cfg.timing.tasks)
     return EXIT_OK if report["stop_reason"] == "completed" else EXIT_FAILED
 
 
@@ -247,6 +254,16 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     print(f"  median over segments of each segment's p99, on vs off: "
           f"{out['segment_p99_median_change_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f} %)")
     return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
+
+
+def print_budgets(suggested: dict, configured: dict) -> None:
+    from rtcore.bench import budgets_yaml
+
+    fits = "fits in" if suggested["fits_period"] else "does NOT fit in"
+    print(f"budgets measured in this run ({suggested['rule']}): all tasks at their budgets "
+          f"take {suggested['sum_us']:g} us, which {fits} the {suggested['period_us']:g}-us period")
+    print("timing:")
+    print(budgets_yaml(suggested, configured))
 
 
 def _row(name: str, f: dict) -> str:

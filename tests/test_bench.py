@@ -414,3 +414,75 @@ def test_idle_cost_idles_before_every_piece_in_every_mode():
         idle_cost._idle(mode, 3_000_000)
         calls.append(time.perf_counter_ns() - t1)
     assert time.perf_counter_ns() - t0 < 10**9 and all(c >= 3_000_000 for c in calls)
+
+
+def _stats_with(samples_us: dict, budgets_us: dict):
+    from rtcore.executive import ExecutiveStats, TaskStats
+
+    stats = ExecutiveStats({n: TaskStats(n, budgets_us[n]) for n in budgets_us})
+    for n, xs in samples_us.items():
+        for x in xs:
+            stats.tasks[n].time_us.add(x)
+    return stats
+
+
+def test_suggested_budgets_follow_the_measured_percentile():
+    from rtcore.bench import suggest_budgets
+
+    rng = np.random.default_rng(7)
+    samples = {"read": rng.lognormal(3.0, 0.4, 20_000), "detect": rng.lognormal(4.0, 0.6, 20_000),
+               "supervise": []}
+    stats = _stats_with(samples, {"read": 150.0, "detect": 80.0, "supervise": 100.0})
+    s = suggest_budgets(stats, 1000.0)
+    for name in ("read", "detect"):
+        got = s["tasks"][name]
+        p999 = np.percentile(samples[name], 99.9)       # numpy's, on the raw samples
+        assert got["measured_us"] == pytest.approx(p999, rel=2 * BIN)
+        # Rounded up to 10 us from p99.9 x 1.25: never below it, less than one step above.
+        assert got["budget_us"] % 10 == 0
+        assert got["measured_us"] * 1.25 <= got["budget_us"] < got["measured_us"] * 1.25 + 10
+        # Measured that way, a budget is overrun in well under 0.1 % of runs.
+        assert np.mean(samples[name] > got["budget_us"]) < 1e-3
+    assert s["tasks"]["supervise"]["budget_us"] is None          # never ran: no suggestion
+    assert s["tasks"]["detect"]["configured_us"] == 80.0
+    assert s["sum_us"] == s["tasks"]["read"]["budget_us"] + s["tasks"]["detect"]["budget_us"]
+    assert s["fits_period"] == (s["sum_us"] <= 1000.0)
+    tight = suggest_budgets(stats, 50.0, margin=1.0, step_us=1.0)
+    assert not tight["fits_period"] and tight["rule"] == "p99.9 x 1, rounded up to 1 us"
+    with pytest.raises(ValueError):
+        suggest_budgets(stats, 1000.0, margin=0.5)
+
+
+def test_suggested_budgets_block_loads_as_the_config(tmp_path):
+    """The printed timing.tasks block, pasted into the config, parses and gives those budgets;
+    every / optional are kept, a task without a suggestion keeps its budget."""
+    import yaml
+
+    from rtcore.bench import budgets_yaml, suggest_budgets
+    from rtcore.config import DEFAULT_CONFIG, load_config
+
+    cfg = load_config()
+    names = list(cfg.timing.tasks)
+    samples = {n: [10.0 + i] * 100 for i, n in enumerate(names) if n != "supervise"}
+    stats = _stats_with({**samples, "supervise": []}, {n: tb.budget_us for n, tb in cfg.timing.tasks.items()})
+    s = suggest_budgets(stats, cfg.timing.period_ns / 1000.0)
+    block = yaml.safe_load("timing:\n" + budgets_yaml(s, cfg.timing.tasks))["timing"]["tasks"]
+    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    data["timing"]["tasks"] = block
+    path = tmp_path / "rtcore.yaml"
+    path.write_text(yaml.safe_dump(data))
+    thresholds = data["estimator"]["threshold_file"]      # a file beside the config
+    (tmp_path / thresholds).write_text((DEFAULT_CONFIG.parent / thresholds).read_text())
+    got = load_config(path).timing.tasks
+    for n in names:
+        want = s["tasks"][n]["budget_us"] or cfg.timing.tasks[n].budget_us
+        assert got[n].budget_us == want
+        assert (got[n].every, got[n].optional) == (cfg.timing.tasks[n].every, cfg.timing.tasks[n].optional)
+
+
+def test_bench_prints_budgets_on_request(capsys):
+    assert cli.main(["bench", "--duration", "0.2", "--no-log", "--baseline", "none", "--no-lockstep",
+                     "--suggest-budgets"]) == 0
+    out = capsys.readouterr().out
+    assert "budgets measured in this run (p99.9 x 1.25, rounded up to 10 us)" in out
+    assert "\ntiming:\n  tasks:\n    read:" in out and "every: 10, optional: true" in out
