@@ -4,9 +4,12 @@ Same sampling semantics as the CAN drives: the read at cycle k returns the encod
 sampled after the physics ran one period under the torque written at cycle k-1
 (zero-order hold), as a drive samples on SYNC.
 
-Under a wall clock (``clock`` given) the physics runs as many periods as have really
-passed since the last read, so a missed deadline is time the arm moved on under the
-last torque, as a real arm does, not a pause of the world.
+Under a wall clock (``clock`` given) the physics runs as many periods as there are
+releases since the last read, and the drives sample at the release (the clock's
+``release_ns``), as drives sample on a SYNC that the bus master's timer sends on time
+whatever the controller's wake-up latency. A missed deadline's skipped periods are time
+the arm moved on under the last torque, as a real arm does, not a pause of the world; a
+late wake-up alone moves nothing, and the sample's stamp is always its release.
 
 The physics of a period runs in ``between_cycles``, which the executive calls in the
 slack after each cycle: the arm moves under the torque just written and the drives
@@ -64,7 +67,9 @@ class SimJointIO(JointIO):
         plant = self.plant
         periods = 1
         if self.clock is not None:
-            now = self.clock.now_ns()
+            now = self.clock.release_ns
+            if now is None:                     # a read before any release: time 0's
+                now = 0
             if self._last_read_ns is not None:
                 periods = max(1, round((now - self._last_read_ns) / self._period_ns))
             self._last_read_ns = now

@@ -25,7 +25,14 @@ from rtcore.timing import Histogram
 
 
 class Clock:
-    """now_ns() and sleep_until(release_ns) -> wake time in ns."""
+    """now_ns() and sleep_until(release_ns) -> wake time in ns.
+
+    ``release_ns``: the release the last ``sleep_until`` slept to (the cycle in progress,
+    late or not; None before the first): the instant a bus master's SYNC timer would have
+    sampled the drives, which the simulated drives sample at (drivers/sim.py).
+    """
+
+    release_ns: int | None = None
 
     def now_ns(self) -> int:
         raise NotImplementedError
@@ -53,6 +60,7 @@ class SimClock(Clock):
         return self._now
 
     def sleep_until(self, deadline_ns: int) -> int:
+        self.release_ns = deadline_ns
         self._now = max(self._now, deadline_ns)
         return self._now
 
@@ -88,6 +96,7 @@ class FakeClock(SimClock):
 
     def sleep_until(self, deadline_ns: int) -> int:
         self.sleeps += 1
+        self.release_ns = deadline_ns
         self._now = max(self._now, deadline_ns)
         self._now += self._late_ns
         self._late_ns = 0
@@ -135,6 +144,7 @@ class WallClock(Clock):
         return time.monotonic_ns
 
     def sleep_until(self, deadline_ns: int) -> int:
+        self.release_ns = deadline_ns
         mono = time.monotonic_ns
         target = deadline_ns - self.spin_ns
         now = mono()

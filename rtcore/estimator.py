@@ -234,7 +234,8 @@ class NNFaultEstimator:
             self.theta *= self.cfg.projection_radius / norm
 
     # -- one cycle ----------------------------------------------------------------------
-    def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float, row: int = -1) -> EstimatorOutput:
+    def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float, row: int = -1,
+             periods: int = 1) -> EstimatorOutput:
         """Advance the filter over the last period to sample k, then adapt.
 
         qd_rad_s                 q'_k, the controller's velocity estimate, (2,)
@@ -242,6 +243,13 @@ class NNFaultEstimator:
         accel_model_prev_rad_s2  M^-1(q_{k-1}) (tau - n(q_{k-1}, q'_{k-1})) with tau the torque
                                  actually applied over the last period: the nominal model's
                                  acceleration, (2,); ignored on the first call
+        row                      the reference's table row (Trajectory.lookup), for the
+                                 per-row residual baseline; -1: none
+        periods                  sampling periods since the last step: more than 1 after a
+                                 missed deadline, when the drives held the torque that long.
+                                 Eq. 24's filter and the detection low-pass then span them
+                                 (b held: a^n and (1 - a^n) / p), so the late sample is not
+                                 read as a fault
         """
         self.t_s = t_s
         qd2, qd3 = qd_rad_s
@@ -255,6 +263,9 @@ class NNFaultEstimator:
             bp2, bp3 = self.beta_hat
             am2, am3 = accel_model_prev_rad_s2
             a, c = self._a, self._c
+            if periods != 1:
+                a = a ** periods
+                c = (1.0 - a) / p
             w[0] = a * w[0] + c * (p * qp2 + am2 + bp2)
             w[1] = a * w[1] + c * (p * qp3 + am3 + bp3)
         e2, e3 = qd2 - w[0], qd3 - w[1]
@@ -284,7 +295,7 @@ class NNFaultEstimator:
             elif n > 0:
                 d2 -= self._base_sum2[row] / n
                 d3 -= self._base_sum3[row] / n
-        lp = self._lp
+        lp = self._lp if periods == 1 else self._lp ** periods
         f2, f3 = self.residual_lp
         f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
         self.residual_lp = (f2, f3)

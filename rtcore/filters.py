@@ -80,12 +80,16 @@ class JointStateFilter:
         """The reference was swapped: do not read its jump as the robot's motion."""
         self._ref_prev = None
 
-    def update(self, z2: float, z3: float, ref=None):
+    def update(self, z2: float, z3: float, ref=None, periods: int = 1):
         """One predict + update; ``ref`` = (q2, q3, qd2, qd3, qdd2, qdd3) of the reference at
-        this sample (or None); returns ((q2, q3), (qd2, qd3), (qdd2, qdd3))."""
+        this sample (or None); returns ((q2, q3), (qd2, qd3), (qdd2, qdd3)).
+
+        ``periods``: sampling periods since the last update (more than 1 after a missed
+        deadline): the prediction spans them (F(n dt) = F(dt)^n of the constant-acceleration
+        model), and the steady-state gain of one period is kept."""
         if not self.initialised:
             self.reset((z2, z3))
-        dt = self.dt
+        dt = self.dt if periods == 1 else periods * self.dt
         half = 0.5 * dt * dt
         x2, x3 = self.x
         p2 = x2[0] + dt * x2[1] + half * x2[2]

@@ -39,6 +39,8 @@ class ControlLoop:
         self.hal = hal
         self.trajectory = trajectory
         self.period_s = 1.0 / cfg.timing.rate_hz
+        self._period_ns = cfg.timing.period_ns
+        self._late_sample_ns = 3 * self._period_ns // 2    # a sample this long after the last spans several
         if abs(trajectory.rate_hz - cfg.timing.rate_hz) > 1e-9:
             raise ValueError(f"trajectory sampled at {trajectory.rate_hz} Hz, loop runs at {cfg.timing.rate_hz} Hz")
         c = cfg.control
@@ -56,6 +58,8 @@ class ControlLoop:
         self.q = self.qd = self.qdd = _ZERO2
         self.ref = (0.0,) * 6
         self.ref_index = 0            # the trajectory table row of self.ref (Trajectory.lookup)
+        self.sample_periods = 1       # periods between the last two samples (1 unless late)
+        self._stamp_prev_ns: int | None = None
         self.cmd = None
         self.eta = _ZERO2
         self.beta_hat = _ZERO2
@@ -111,7 +115,14 @@ class ControlLoop:
         self.ref_index, r = self.trajectory.lookup(k - self.traj_k0)
         self.ref = r
         m = self.meas
-        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r)
+        # Sampling periods since the last sample, from the samples' own stamps: after a missed
+        # deadline the drives held the torque for more than one (the filters must span them);
+        # a backend whose time advances one period a sample (the CAN emulation) gives 1.
+        stamp, last = m.stamp_ns, self._stamp_prev_ns
+        self._stamp_prev_ns = stamp
+        n = 1 if last is None or stamp - last < self._late_sample_ns else round((stamp - last) / self._period_ns)
+        self.sample_periods = n
+        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n)
         if m.velocity_rad_s is not None:
             # An ideal velocity sensor: use it, and the encoder angle unfiltered.
             q, qd = m.position_rad, m.velocity_rad_s
@@ -131,7 +142,7 @@ class ControlLoop:
             x[4], x[5] = tau_act
         # Over the last period the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
-                       self.ref_index)
+                       self.ref_index, self.sample_periods)
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.

@@ -129,3 +129,26 @@ def test_config_checks_input_lengths():
     with pytest.raises(ConfigError, match="input_scale: needs 6 values"):
         parse(EstimatorConfig, {"inputs": "q_qd_tau", "input_offset": [0] * 6, "input_scale": [1] * 4},
               file="x.yaml", key="estimator")
+
+
+@pytest.mark.parametrize("periods", [2, 3, 7])
+def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
+    """After a missed deadline the drives held the torque: Eq. 24's filter over n periods with
+    b held is w <- a^n w + (1 - a^n) / p b, the one-period recurrence applied n times."""
+    p = 6.0
+    est = NNFaultEstimator(_cfg(filter_pole=p, dead_zone_rad_s=1e6, detection_filter_s=0.01), DT)
+    est.step((0.2, -0.1), (0.1, 0.2, 0.2, -0.1), (0.0, 0.0), 0.0)
+    w0, lp0 = list(est.w), est.residual_lp
+    qd_prev, am = (0.2, -0.1), (0.4, -0.3)
+    qd_now = (0.25, -0.12)
+    out = est.step(qd_now, (0.1, 0.2, 0.25, -0.12), am, periods * DT, periods=periods)
+    a, c = math.exp(-p * DT), (1 - math.exp(-p * DT)) / p
+    want = list(w0)
+    for _ in range(periods):                 # the one-period recurrence, b held
+        want = [a * want[j] + c * (p * qd_prev[j] + am[j]) for j in range(2)]
+    np.testing.assert_allclose(est.w, want, rtol=1e-12)
+    e = [qd_now[j] - want[j] for j in range(2)]
+    np.testing.assert_allclose(out.residual_rad_s, e, rtol=1e-12)
+    lp = math.exp(-DT / 0.01)                # the detection low-pass over n periods too
+    np.testing.assert_allclose(est.residual_lp, [lp ** periods * lp0[j] + (1 - lp ** periods) * e[j]
+                                                  for j in range(2)], rtol=1e-12)

@@ -6,11 +6,13 @@ trajectory is memoised per process, so the module plans each robot once.
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from rtcore.app import load_scenario, planned_trajectory, run_sim
 from rtcore.calibrate_cmd import healthy_variants
 from rtcore.cli import sim_report
+from rtcore.clock import FakeClock
 from sim_plant.faults import FaultKind, FaultSpec, Profile
 
 
@@ -78,3 +80,43 @@ def test_fuzzy_order_is_the_faster_and_the_wrong_one_still_recovers(cfg, scenari
     assert [a["hypothesis"] for a in forced_wrong["remedies_applied"]] == [wrong, right]
     for r in (auto, forced_wrong):
         assert all(p["ok"] for p in r.get("replanning", []))
+
+
+
+class LateWakeClock(FakeClock):
+    """Wake-ups late by more than a period every ``every`` releases, alternately by 1.3
+    periods (the cycle ends past its deadline) and by 2.6 (the next release is skipped too):
+    a wall-clock run's missed deadlines, deterministic."""
+
+    def __init__(self, period_ns: int, every: int):
+        super().__init__()
+        self.period_ns, self.every = period_ns, every
+
+    def sleep_until(self, deadline_ns):
+        k = deadline_ns // self.period_ns
+        if k and k % self.every == 0:
+            self.delay_next_wake((13 if (k // self.every) % 2 else 26) * self.period_ns // 10)
+        return super().sleep_until(deadline_ns)
+
+
+@pytest.mark.parametrize("scenario,every", [("paper-fault", 250), ("nominal", 173)])
+def test_missed_deadlines_neither_raise_a_false_alarm_nor_hide_the_fault(cfg, scenario, every):
+    """The drives sample at each release and hold the torque over a skipped one; the state
+    filter and Eq. 24 span the periods between two samples. Then a late controller sees its
+    late samples for what they are: the healthy robot raises no alarm, the paper's fault is
+    found as fast as in lockstep."""
+    sc = load_scenario(scenario)
+    traj, kp, kv = planned_trajectory(cfg, sc)
+    late = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=10.0,
+                   clock=LateWakeClock(cfg.timing.period_ns, every))
+    stats = late.loop.executive.stats
+    assert stats.deadline_misses >= 10000 // every - 1 and stats.skipped_periods >= stats.deadline_misses // 3
+    lay, rows = late.loop.layout, late.rows
+    t_s, stamp_ns = rows[:, lay.index["t_s"]], rows[:, lay.index["stamp_ns"]]
+    assert (np.diff(t_s) > 1.5e-3).any()                  # skipped releases
+    assert (stamp_ns == (t_s * 1e9).round()).all()        # each sample at its release
+    if not sc.faults:
+        assert late.loop.alarm_time_s is None
+    else:
+        lockstep = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=10.0)
+        assert sc.faults[0].time_s <= late.loop.alarm_time_s <= lockstep.loop.alarm_time_s + 0.01

@@ -40,7 +40,10 @@ def _plant(cfg, scenario="nominal"):
 
 
 @pytest.mark.parametrize("scenario", ["nominal", "paper-fault"])   # paper-fault: encoder noise
-def test_a_wall_clock_read_integrates_every_period_that_passed(cfg, scenario):
+def test_a_wall_clock_read_integrates_every_release_that_passed(cfg, scenario):
+    """Periods are counted in releases (the clock's release_ns, as the executive sleeps to
+    them): skipped ones are integrated under the held torque; a late wake-up, even later
+    than a period, moves nothing more and the sample is stamped with its release."""
     P = round(1e9 / cfg.timing.rate_hz)
     clock = FakeClock()
     hal = SimJointIO(_plant(cfg, scenario), LIMITS, clock=clock)
@@ -48,14 +51,19 @@ def test_a_wall_clock_read_integrates_every_period_that_passed(cfg, scenario):
     assert (twin.sensors.noise_counts_rms > 0) == (scenario == "paper-fault")
     twin.sample()                            # the first read's
     hal.start()
+    clock.sleep_until(0)
     m = hal.read()
     assert m.stamp_ns == 0
-    for tau, gap, between in (((20.0, -5.0), 1, True), ((-30.0, 8.0), 3, True),
-                              ((5.0, 1.0), 1, False), ((12.0, 0.0), 4, False)):
+    release = 0
+    for tau, gap, between, late in (((20.0, -5.0), 1, True, 0), ((-30.0, 8.0), 3, True, 0),
+                                    ((5.0, 1.0), 1, False, P // 3), ((12.0, 0.0), 4, False, 0),
+                                    ((-7.0, 2.0), 1, True, 5 * P // 2)):
         hal.write(Command(tau))
         if between:
             hal.between_cycles()
-        clock.advance(gap * P)
+        release += gap * P
+        clock.delay_next_wake(late)
+        assert clock.sleep_until(release) == release + late
         m = hal.read()
         for _ in range(gap):
             twin.step(tau)
@@ -66,7 +74,7 @@ def test_a_wall_clock_read_integrates_every_period_that_passed(cfg, scenario):
         assert m.true_position_rad == (twin.q[0], twin.q[1])
         assert m.true_velocity_rad_s == (twin.qd[0], twin.qd[1])
         assert m.torque_actual_nm == tau
-    assert twin.t_s == pytest.approx(9 * P * 1e-9)
+    assert twin.t_s == pytest.approx(10 * P * 1e-9)
 
 
 def test_a_read_without_a_write_does_not_move_the_arm(cfg):
