@@ -542,6 +542,13 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "tasks": {n: dict(figures(s.time_us), budget_us=s.budget_us, overruns=s.overruns,
                           skipped=s.skipped) for n, s in stats.tasks.items()},
         "suggested_budgets": suggest_budgets(stats, t.period_ns / 1000.0),
+        # The cycle's work depends on the estimator's state (an alarm reconfigures the
+        # controller and the network learns at its fault rate): a run is compared only with
+        # runs in which the same happened.
+        "detection": {"alarm_time_s": run.loop.alarm_time_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
+                      "scenario_faults": len(scenario.faults),
+                      "false_alarm": run.loop.alarm_time_s is not None and (
+                          not scenario.faults or run.loop.alarm_time_s < min(f.time_s for f in scenario.faults))},
         "lockstep_reference": back_to_back,
         "compute_wall_to_lockstep": back_to_back["wall_to_lockstep"] if back_to_back else None,
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),

@@ -282,6 +282,10 @@ def print_summary(r: dict) -> None:
               f"everything else {load['other_cpu_pct']:.0f} %), steal {load['cpu_steal_pct']:.1f} %, "
               f"loadavg {load['loadavg'][0]:.2f}")
     print(f"  recording: {r['recording']['recorder']}")
+    det = r["detection"]
+    if det["alarm_time_s"] is not None:
+        what = "a FALSE alarm: the robot had no fault then" if det["false_alarm"] else "the scenario's fault"
+        print(f"  fault alarm at {det['alarm_time_s']:.3f} s ({what}); the cycle's work differs from then on")
     print(f"  deadline misses {r['deadline_misses']} ({r['deadline_miss_pct']:.3f} %), "
           f"skipped periods {r['skipped_periods']}, longest miss streak {r['longest_miss_streak']}, "
           f"task overruns {r['overruns']}, late sleeps {r['late_sleeps']} (spin {r['spin_us']:g} us)")

@@ -139,6 +139,8 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
         assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
     assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
     assert isinstance(r["deadline_misses"], int)
+    assert r["detection"] == {"alarm_time_s": None, "reconfigured_at_s": None, "scenario_faults": 0,
+                              "false_alarm": False}          # nominal, 0.4 s
     assert 0 <= r["wake_later_than_period"] <= r["deadline_misses"] + r["cycles"]
     assert 0 <= r["baseline"]["wake_later_than_period"] <= r["baseline"]["wake_latency_us"]["count"]
     assert {i["name"] for i in r["realtime"]} >= {"sched_fifo", "affinity", "mlockall", "timer_slack",
@@ -486,3 +488,15 @@ def test_bench_prints_budgets_on_request(capsys):
     out = capsys.readouterr().out
     assert "budgets measured in this run (p99.9 x 1.25, rounded up to 10 us)" in out
     assert "\ntiming:\n  tasks:\n    read:" in out and "every: 10, optional: true" in out
+
+
+def test_summary_says_when_the_estimator_alarmed(capsys):
+    from rtcore.bench_cmd import print_summary
+
+    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none", "--no-lockstep")
+    assert rc == 0
+    print_summary(r)
+    assert "fault alarm" not in capsys.readouterr().out
+    r["detection"].update(alarm_time_s=0.125, false_alarm=True)
+    print_summary(r)
+    assert "fault alarm at 0.125 s (a FALSE alarm: the robot had no fault then)" in capsys.readouterr().out
