@@ -76,14 +76,16 @@ timing:
     gc_freeze: true              # gc.freeze() the start-up heap
     gc_disable: true             # no garbage collection inside the loop
     move_children: true          # child processes (MCAP writer, replanner) off the control CPU
-  tasks:                         # per-task budgets, us (measured every cycle)
-    read:     {budget_us: 150}
-    estimate: {budget_us: 50}
-    detect:   {budget_us: 80}    # the NN fault estimator, Eqs. 22-25
-    supervise: {budget_us: 100, every: 10, optional: true}   # fuzzy supervisor at 100 Hz
-    control:  {budget_us: 50}
-    write:    {budget_us: 100}
-    record:   {budget_us: 50}
+  tasks:                         # per-task budgets, us (measured every cycle; an overrun is counted, warned)
+    # From `rtcore bench --duration 60 --suggest-budgets` (p99.9 x 1.25, up to 10 us) on the
+    # README's machine, 2026-12-16 20:07 UTC, the slower of two runs; all of them: 840 us.
+    read:     {budget_us: 70}
+    estimate: {budget_us: 60}
+    detect:   {budget_us: 200}   # the NN fault estimator, Eqs. 22-25
+    supervise: {budget_us: 250, every: 10, optional: true}   # fuzzy supervisor at 100 Hz
+    control:  {budget_us: 110}
+    write:    {budget_us: 50}
+    record:   {budget_us: 100}
 
 bus:                             # the CAN bus of `rtcore run` (drivers/can/backend.py); README "CAN bus and daemons"
   node_ids: [2, 3]               # CANopen node ids of the joint 2 and joint 3 drives
