@@ -13,6 +13,7 @@ more or fewer columns still replays as long as the measurement columns are there
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -65,6 +66,11 @@ class ReplayJointIO(JointIO):
         self._qd = optional_pairs("qd2_est_rad_s", "qd3_est_rad_s") if velocity_sensor else [None] * len(rows)
         self._q_true = optional_pairs("q2_true_rad", "q3_true_rad")
         self._qd_true = optional_pairs("qd2_true_rad_s", "qd3_true_rad_s")
+        # Periods each row's sample spans (a log from before the column: 1, as it was run),
+        # summed so that a read that skips rows spans theirs too.
+        spans = [int(v) for v in col("sample_periods")] if "sample_periods" in index else [1] * len(rows)
+        self._periods_to = list(itertools.accumulate(spans))
+        self._last_row: int | None = None
         self.cycles = len(rows)
         self.k = 0
         # Under a wall clock the executive may skip periods; ``cycle_of()`` (the executive's
@@ -75,12 +81,15 @@ class ReplayJointIO(JointIO):
 
     def _start(self) -> None:
         self.k = 0
+        self._last_row = None
 
     def _measurement(self, i: int, status: DriveStatus, detail: str = "") -> Measurement:
+        last, self._last_row = self._last_row, i
+        periods = self._periods_to[i] - self._periods_to[last] if last is not None and i > last else 1
         return Measurement(seq=self._seq[i], stamp_ns=self._stamp[i], counts=self._counts[i],
                            position_rad=self._q[i], torque_actual_nm=self._tau[i], status=status,
                            velocity_rad_s=self._qd[i], true_position_rad=self._q_true[i],
-                           true_velocity_rad_s=self._qd_true[i], detail=detail)
+                           true_velocity_rad_s=self._qd_true[i], detail=detail, sample_periods=periods)
 
     def _read(self) -> Measurement:
         k = self.k if self.cycle_of is None else max(self.cycle_of(), self.k)

@@ -9,7 +9,8 @@ releases since the last read, and the drives sample at the release (the clock's
 ``release_ns``), as drives sample on a SYNC that the bus master's timer sends on time
 whatever the controller's wake-up latency. A missed deadline's skipped periods are time
 the arm moved on under the last torque, as a real arm does, not a pause of the world; a
-late wake-up alone moves nothing, and the sample's stamp is always its release.
+late wake-up alone moves nothing, and the sample's stamp is always its release. The sample
+says how many periods it spans (``Measurement.sample_periods``).
 
 The physics of a period runs in ``between_cycles``, which the executive calls in the
 slack after each cycle: the arm moves under the torque just written and the drives
@@ -99,6 +100,7 @@ class SimJointIO(JointIO):
             velocity_rad_s=s.qd_rad_s if plant.sensors.ideal else None,
             true_position_rad=s.q_rad,
             true_velocity_rad_s=s.qd_rad_s,
+            sample_periods=periods,
         )
 
     def _write(self, command: Command) -> None:

@@ -39,8 +39,6 @@ class ControlLoop:
         self.hal = hal
         self.trajectory = trajectory
         self.period_s = 1.0 / cfg.timing.rate_hz
-        self._period_ns = cfg.timing.period_ns
-        self._late_sample_ns = 3 * self._period_ns // 2    # a sample this long after the last spans several
         if abs(trajectory.rate_hz - cfg.timing.rate_hz) > 1e-9:
             raise ValueError(f"trajectory sampled at {trajectory.rate_hz} Hz, loop runs at {cfg.timing.rate_hz} Hz")
         c = cfg.control
@@ -58,8 +56,6 @@ class ControlLoop:
         self.q = self.qd = self.qdd = _ZERO2
         self.ref = (0.0,) * 6
         self.ref_index = 0            # the trajectory table row of self.ref (Trajectory.lookup)
-        self.sample_periods = 1       # periods between the last two samples (1 unless late)
-        self._stamp_prev_ns: int | None = None
         self.cmd = None
         self.eta = _ZERO2
         self.beta_hat = _ZERO2
@@ -115,14 +111,9 @@ class ControlLoop:
         self.ref_index, r = self.trajectory.lookup(k - self.traj_k0)
         self.ref = r
         m = self.meas
-        # Sampling periods since the last sample, from the samples' own stamps: after a missed
-        # deadline the drives held the torque for more than one (the filters must span them);
-        # a backend whose time advances one period a sample (the CAN emulation) gives 1.
-        stamp, last = m.stamp_ns, self._stamp_prev_ns
-        self._stamp_prev_ns = stamp
-        n = 1 if last is None or stamp - last < self._late_sample_ns else round((stamp - last) / self._period_ns)
-        self.sample_periods = n
-        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n)
+        # After skipped releases the drives held the torque for several periods: the filters
+        # span as many as the sample says (Measurement.sample_periods).
+        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, m.sample_periods)
         if m.velocity_rad_s is not None:
             # An ideal velocity sensor: use it, and the encoder angle unfiltered.
             q, qd = m.position_rad, m.velocity_rad_s
@@ -142,7 +133,7 @@ class ControlLoop:
             x[4], x[5] = tau_act
         # Over the last period the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
-                       self.ref_index, self.sample_periods)
+                       self.ref_index, m.sample_periods)
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
@@ -250,7 +241,7 @@ class ControlLoop:
         # struct: every one of these is a pair by its type (records.py, controller.py).
         cl = cmd.clamped
         self.sink.put((
-            ex.stats.cycles, k * self.period_s, m.stamp_ns, ex.wake_latency_ns / 1000.0,
+            ex.stats.cycles, k * self.period_s, m.stamp_ns, m.sample_periods, ex.wake_latency_ns / 1000.0,
             *m.counts, *m.position_rad, *self.qd, *self.qdd, *r,
             *cmd.tau_cmd_nm, *cmd.tau_nm, *m.torque_actual_nm, *cmd.tau_cm_nm,
             cl[0] | (cl[1] << 1),

@@ -43,6 +43,10 @@ class Measurement:
     ``velocity_rad_s`` is None unless the backend has a velocity sensor (the ideal
     simulated sensor); the controller then estimates it from ``position_rad``.
     ``true_*`` are the plant's true values, known only in simulation (else None).
+    ``sample_periods``: control periods between the previous sample and this one, as the
+    drives count time: more than 1 when releases were skipped and the drives held the
+    torque meanwhile (the loop's filters span them). The CAN emulation's drives step one
+    period per SYNC, so a CAN sample is always 1.
     """
 
     seq: int
@@ -55,6 +59,7 @@ class Measurement:
     true_position_rad: tuple[float, float] | None = None
     true_velocity_rad_s: tuple[float, float] | None = None
     detail: str = ""
+    sample_periods: int = 1
 
 
 @dataclass(slots=True)   # built every cycle, as Measurement
@@ -79,7 +84,7 @@ def _pair(name: str, unit: str) -> tuple[str, str]:
 
 
 BASE_COLUMNS: tuple[str, ...] = (
-    "seq", "t_s", "stamp_ns", "wake_latency_us",
+    "seq", "t_s", "stamp_ns", "sample_periods", "wake_latency_us",
     "counts2", "counts3",
     *_pair("q", "meas_rad"), *_pair("qd", "est_rad_s"), *_pair("qdd", "est_rad_s2"),
     *_pair("q", "ref_rad"), *_pair("qd", "ref_rad_s"), *_pair("qdd", "ref_rad_s2"),

@@ -115,6 +115,8 @@ def test_missed_deadlines_neither_raise_a_false_alarm_nor_hide_the_fault(cfg, sc
     t_s, stamp_ns = rows[:, lay.index["t_s"]], rows[:, lay.index["stamp_ns"]]
     assert (np.diff(t_s) > 1.5e-3).any()                  # skipped releases
     assert (stamp_ns == (t_s * 1e9).round()).all()        # each sample at its release
+    spans = rows[1:, lay.index["sample_periods"]]
+    assert np.array_equal(spans, (np.diff(t_s) * 1000).round()) and spans.max() == 2
     if not sc.faults:
         assert late.loop.alarm_time_s is None
     else:

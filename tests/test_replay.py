@@ -121,3 +121,32 @@ def test_replay_errors_are_one_line(tmp_path, capsys):
     assert rtcore_main(["replay", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "no such file" in err[0] and "not an MCAP file" in err[1]
+
+
+
+def test_the_replay_serves_the_recorded_spans_of_skipped_releases(tmp_path, cfg):
+    """Recorded on a clock that misses deadlines: each sample spans the periods since the last
+    (the sample_periods column), and the replay backend serves them with those spans; a log
+    from before the column serves every sample as one period, as it ran. (The lockstep replay
+    of such a log runs its rows as consecutive cycles, so its time-driven logic, the
+    estimator's learning and arming times, drifts by the skipped periods: not identical.)"""
+    import numpy as np
+
+    from tests.test_fault_scenarios import LateWakeClock
+
+    sc = dict(FAULT_SCENARIO, name="late_short")
+    path = tmp_path / "late.mcap"
+    run = run_sim(cfg, parse(Scenario, sc), log_path=path, clock=LateWakeClock(cfg.timing.period_ns, 137))
+    lay = run.loop.layout
+    periods = lay.col(run.rows, "sample_periods")
+    assert periods.max() == 2 and (periods > 1).sum() >= 10
+    steps = np.diff(lay.col(run.rows, "t_s")) * cfg.timing.rate_hz
+    assert np.array_equal(steps.round(), periods[1:])          # the spans are the skipped releases
+    data = read_log(path)
+    for cols, want in ((data.layout.columns, periods.tolist()),
+                       ([c for c in data.layout.columns if c != "sample_periods"], [1] * len(periods))):
+        rows = data.rows[:, [data.layout.index[c] for c in cols]]
+        hal = create_backend("replay", rows=rows, columns=cols, torque_limit_nm=(90.0, 90.0))
+        with hal:
+            got = [hal.read().sample_periods for _ in range(len(rows))]
+        assert got == [1] + want[1:]

@@ -74,6 +74,7 @@ def test_a_wall_clock_read_integrates_every_release_that_passed(cfg, scenario):
         assert m.true_position_rad == (twin.q[0], twin.q[1])
         assert m.true_velocity_rad_s == (twin.qd[0], twin.qd[1])
         assert m.torque_actual_nm == tau
+        assert m.sample_periods == gap
     assert twin.t_s == pytest.approx(10 * P * 1e-9)
 
 
