@@ -77,7 +77,7 @@ timing:
     gc_disable: true             # no garbage collection inside the loop
     move_children: true          # child processes (MCAP writer, replanner) off the control CPU
   tasks:                         # per-task budgets, us (measured every cycle; an overrun is counted, warned)
-    # From `rtcore bench --duration 60 --suggest-budgets` (p99.9 x 1.25, up to 10 us) on the
+    # From `rtcore bench --duration 60 --suggest-budgets` (p99.9 x 1.25, rounded up to 10 us) on the
     # README's machine, 2026-12-16 20:07 UTC, the slower of two runs; all of them: 840 us.
     read:     {budget_us: 70}
     estimate: {budget_us: 60}

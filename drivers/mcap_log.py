@@ -84,7 +84,7 @@ LOG_CHANNEL_DOCS = f"""\
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # Column names that hold integers (counts, masks, enums); every other column is a float.
-_INT_COLUMNS = {"seq", "stamp_ns", "mode", "decision"}
+_INT_COLUMNS = {"seq", "stamp_ns", "sample_periods", "mode", "decision"}
 
 
 def is_integer_column(name: str) -> bool:
@@ -527,7 +527,9 @@ _UNIT_WORDS = {"rad": "rad", "rad_s": "rad/s", "rad_s2": "rad/s^2", "nm": "N m",
                "ns": "ns"}
 _DESCRIPTIONS = {
     "seq": "cycle sequence number (gap = dropped records)", "t_s": "loop time k * period",
-    "stamp_ns": "measurement time stamp", "wake_latency_us": "wake-up latency of the cycle",
+    "stamp_ns": "measurement time stamp",
+    "sample_periods": "control periods since the previous sample (more than 1 after skipped releases)",
+    "wake_latency_us": "wake-up latency of the cycle",
     "counts2": "joint 2 encoder counts", "counts3": "joint 3 encoder counts",
     "clamp_mask": "bit j-2: joint j torque clamped (Eq. 7)", "alarm_mask": "bit j-2: joint j residual over threshold",
     "mode": "supervisor mode (0 nominal, 1 reconfigured, 2 replanning, 3 safe stop)",

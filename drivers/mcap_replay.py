@@ -68,7 +68,11 @@ class ReplayJointIO(JointIO):
         self._qd_true = optional_pairs("qd2_true_rad_s", "qd3_true_rad_s")
         # Periods each row's sample spans (a log from before the column: 1, as it was run),
         # summed so that a read that skips rows spans theirs too.
-        spans = [int(v) for v in col("sample_periods")] if "sample_periods" in index else [1] * len(rows)
+        spans = col("sample_periods") if "sample_periods" in index else [1] * len(rows)
+        bad = next((i for i, v in enumerate(spans) if not (v >= 1 and v == int(v))), None)
+        if bad is not None:
+            raise HalError(f"replay: row {bad} has sample_periods {spans[bad]!r} (a whole number >= 1 expected)")
+        spans = [int(v) for v in spans]
         self._periods_to = list(itertools.accumulate(spans))
         self._last_row: int | None = None
         self.cycles = len(rows)

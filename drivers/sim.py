@@ -52,6 +52,7 @@ class SimJointIO(JointIO):
     def _start(self) -> None:
         self._pending = None
         self._sample = None
+        self._last_read_ns = None
         self._enabled = True
 
     def between_cycles(self) -> None:
@@ -67,10 +68,8 @@ class SimJointIO(JointIO):
     def _read(self) -> Measurement:
         plant = self.plant
         periods = 1
-        if self.clock is not None:
-            now = self.clock.release_ns
-            if now is None:                     # a read before any release: time 0's
-                now = 0
+        now = self.clock.release_ns if self.clock is not None else None
+        if now is not None:                     # None: no release yet, nothing to count from
             if self._last_read_ns is not None:
                 periods = max(1, round((now - self._last_read_ns) / self._period_ns))
             self._last_read_ns = now

@@ -184,6 +184,9 @@ def run(args) -> int:
             print(f"  realtime {item}", file=sys.stderr)
 
     if args.compare_recording:
+        if args.suggest_budgets:
+            return _fail("--suggest-budgets measures one run: not with --compare-recording, whose "
+                         "record task switches between two modes")
         return _compare(args, cfg, scenario, recording, log_path, temporary)
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
@@ -211,7 +214,7 @@ def run(args) -> int:
     else:
         print_summary(report)
         if args.suggest_budgets:
-            print_budgets(report["suggested_budgets"], cfg.timing.tasks)
+            print_budgets(report, cfg.timing)
     return EXIT_OK if report["stop_reason"] == "completed" else EXIT_FAILED
 
 
@@ -256,14 +259,26 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     return EXIT_OK if out["stop_reason"] == "completed" else EXIT_FAILED
 
 
-def print_budgets(suggested: dict, configured: dict) -> None:
+def print_budgets(report: dict, timing) -> None:
+    """The suggested ``timing.tasks`` block, with what makes this run a poor measure of them."""
     from rtcore.bench import budgets_yaml
 
+    suggested = report["suggested_budgets"]
     fits = "fits in" if suggested["fits_period"] else "does NOT fit in"
     print(f"budgets measured in this run ({suggested['rule']}): all tasks at their budgets "
-          f"take {suggested['sum_us']:g} us, which {fits} the {suggested['period_us']:g}-us period")
+          f"take {suggested['sum_us']:g} us, which {fits} the {suggested['period_us']:g}-us period "
+          f"(optional tasks are skipped past timing.cycle_budget_us, {timing.cycle_budget_us:g} us)")
+    if report["detection"]["alarm_time_s"] is not None:
+        print(f"  note: the estimator alarmed at {report['detection']['alarm_time_s']:.3f} s; from then "
+              "on the cycle did a fault's work (detect's budget is that of a faulty robot)")
+    if not report["recording"]["on"]:
+        print("  note: recording was off; the record task's budget is too low for a recorded run")
+    skipped = {n: t["skipped"] for n, t in report["tasks"].items() if t["skipped"]}
+    if skipped:
+        print("  note: skipped in overrunning cycles, so measured in the others only: "
+              + ", ".join(f"{n} ({k} times)" for n, k in skipped.items()))
     print("timing:")
-    print(budgets_yaml(suggested, configured))
+    print(budgets_yaml(suggested, timing.tasks))
 
 
 def _row(name: str, f: dict) -> str:

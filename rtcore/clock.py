@@ -96,8 +96,7 @@ class FakeClock(SimClock):
 
     def sleep_until(self, deadline_ns: int) -> int:
         self.sleeps += 1
-        self.release_ns = deadline_ns
-        self._now = max(self._now, deadline_ns)
+        super().sleep_until(deadline_ns)
         self._now += self._late_ns
         self._late_ns = 0
         return self._now

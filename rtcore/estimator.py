@@ -18,7 +18,7 @@ analytically:
 
 then the projection G: theta is scaled back onto the ball ||theta|| <= R (the paper's 12).
 A dead zone |E| < dead_zone stops adaptation on noise (no drift). Detection: a fault is
-declared when |E_j| >= delta_j for ``debounce_cycles`` cycles in a row, once the
+declared when |E_j| >= delta_j for ``debounce_cycles`` samples in a row, once the
 estimator is armed (after ``arm_after_s`` of learning the healthy robot's model error:
 what it then detects is the change from healthy, DESIGN.md's design note).
 
@@ -61,7 +61,7 @@ class EstimatorConfig:
     arm_after_s: float = spec(3.0, min=0.0, doc="learn the healthy robot this long before detecting")
     threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
     threshold_file: str = spec("", doc="YAML written by `rtcore calibrate`, relative to the config")
-    debounce_cycles: int = spec(1, min=1, doc="cycles over threshold before an alarm")
+    debounce_cycles: int = spec(1, min=1, doc="samples over threshold in a row before an alarm")
 
     @property
     def n_inputs(self) -> int:
@@ -208,14 +208,15 @@ class NNFaultEstimator:
             Z[j, n1:] = dW2.ravel()
         return Z
 
-    def _adapt(self, e2: float, e3: float) -> None:
+    def _adapt(self, e2: float, e3: float, periods: int = 1) -> None:
         dz = self.cfg.dead_zone_rad_s
         if abs(e2) < dz and abs(e3) < dz:
             return
         state = self.state
         if state is LEARNING and self._base_n is not None and self.t_s >= self._baseline_from_s:
             state = ARMED     # the baseline is averaged with the network held still
-        g = self.dt * self._gain[state]
+        # Eq. 25 integrated over the sample's span (E held): n periods' worth of learning.
+        g = self.dt * self._gain[state] if periods == 1 else periods * self.dt * self._gain[state]
         if g == 0.0:
             return
         hv, tmp, back, ge = self._hv, self._tmp, self._back, self._ge
@@ -236,20 +237,20 @@ class NNFaultEstimator:
     # -- one cycle ----------------------------------------------------------------------
     def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float, row: int = -1,
              periods: int = 1) -> EstimatorOutput:
-        """Advance the filter over the last period to sample k, then adapt.
+        """Advance the filter from the last sample to sample k (``periods`` periods), then adapt.
 
         qd_rad_s                 q'_k, the controller's velocity estimate, (2,)
         raw_inputs               network inputs at sample k (q, q' [, tau]), un-normalised
-        accel_model_prev_rad_s2  M^-1(q_{k-1}) (tau - n(q_{k-1}, q'_{k-1})) with tau the torque
-                                 actually applied over the last period: the nominal model's
+        accel_model_prev_rad_s2  M^-1(q_prev) (tau - n(q_prev, q'_prev)) at the last sample, with
+                                 tau the torque actually applied since: the nominal model's
                                  acceleration, (2,); ignored on the first call
         row                      the reference's table row (Trajectory.lookup), for the
                                  per-row residual baseline; -1: none
         periods                  sampling periods since the last step: more than 1 after a
                                  missed deadline, when the drives held the torque that long.
                                  Eq. 24's filter and the detection low-pass then span them
-                                 (b held: a^n and (1 - a^n) / p), so the late sample is not
-                                 read as a fault
+                                 (b held: a^n and (1 - a^n) / p) and Eq. 25 learns n periods'
+                                 worth, so the late sample is not read as a fault
         """
         self.t_s = t_s
         qd2, qd3 = qd_rad_s
@@ -270,7 +271,7 @@ class NNFaultEstimator:
             w[1] = a * w[1] + c * (p * qp3 + am3 + bp3)
         e2, e3 = qd2 - w[0], qd3 - w[1]
         bh2, bh3 = self._forward(raw_inputs)
-        self._adapt(e2, e3)
+        self._adapt(e2, e3, periods)
         self.beta_hat = (bh2, bh3)
         self.residual = (e2, e3)
         self._qd_prev = (qd2, qd3)

@@ -80,13 +80,15 @@ class JointStateFilter:
         """The reference was swapped: do not read its jump as the robot's motion."""
         self._ref_prev = None
 
-    def update(self, z2: float, z3: float, ref=None, periods: int = 1):
+    def update(self, z2: float, z3: float, ref=None, periods: int = 1, ref_then=None):
         """One predict + update; ``ref`` = (q2, q3, qd2, qd3, qdd2, qdd3) of the reference at
         this sample (or None); returns ((q2, q3), (qd2, qd3), (qdd2, qdd3)).
 
         ``periods``: sampling periods since the last update (more than 1 after a missed
         deadline): the prediction spans them (F(n dt) = F(dt)^n of the constant-acceleration
-        model), and the steady-state gain of one period is kept."""
+        model), and the steady-state gain of one period is kept. ``ref_then``: the reference
+        ``periods`` before this sample, when it is not the last update's (the reference moved on
+        by more rows than the sample spans); None: the last update's."""
         if not self.initialised:
             self.reset((z2, z3))
         dt = self.dt if periods == 1 else periods * self.dt
@@ -99,6 +101,8 @@ class JointStateFilter:
         v3 = x3[1] + dt * x3[2]
         a3 = x3[2]
         rp = self._ref_prev
+        if ref_then is not None and rp is not None:     # (no reference input after a swap)
+            rp = ref_then
         if ref is not None and rp is not None:
             # x_pred += r_k - F r_{k-1}, per joint (columns: q2 q3 qd2 qd3 qdd2 qdd3).
             p2 += ref[0] - (rp[0] + dt * rp[2] + half * rp[4])

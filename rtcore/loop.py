@@ -56,6 +56,7 @@ class ControlLoop:
         self.q = self.qd = self.qdd = _ZERO2
         self.ref = (0.0,) * 6
         self.ref_index = 0            # the trajectory table row of self.ref (Trajectory.lookup)
+        self._k_prev = -1             # the cycle of the last sample (-1: none yet)
         self.cmd = None
         self.eta = _ZERO2
         self.beta_hat = _ZERO2
@@ -112,8 +113,15 @@ class ControlLoop:
         self.ref = r
         m = self.meas
         # After skipped releases the drives held the torque for several periods: the filters
-        # span as many as the sample says (Measurement.sample_periods).
-        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, m.sample_periods)
+        # span as many as the sample says (Measurement.sample_periods). Drives that step one
+        # period per SYNC span fewer than the releases the loop moved on: the reference's
+        # change over the sample is then that of its last n rows, not of all since the last.
+        n = m.sample_periods
+        then = None
+        if k - self._k_prev != n and self._k_prev >= 0:
+            then = self.trajectory.lookup(k - n - self.traj_k0)[1]
+        self._k_prev = k
+        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n, then)
         if m.velocity_rad_s is not None:
             # An ideal velocity sensor: use it, and the encoder angle unfiltered.
             q, qd = m.position_rad, m.velocity_rad_s
@@ -131,7 +139,7 @@ class ControlLoop:
         x[0], x[1], x[2], x[3] = self.q[0], self.q[1], self.qd[0], self.qd[1]
         if len(x) == 6:
             x[4], x[5] = tau_act
-        # Over the last period the drives applied tau_act from the state the controller saw then.
+        # Since the last sample the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
                        self.ref_index, m.sample_periods)
         self.residual = out.residual_rad_s

@@ -180,8 +180,7 @@ class Trajectory:
     def lookup(self, k: int) -> tuple[int, tuple[float, ...]]:
         """(i, row) at cycle k: the table row i in force (the work cycle wrapped; past the end
         of a single traversal, len(rows) - 1) and (q2, q3, qd2, qd3, qdd2, qdd3) there (past
-        that end, the rest row: the last angles, zero velocity and acceleration). One call of
-        the loop per cycle: the reference and the estimator's baseline row come from it."""
+        that end, the rest row: the last angles, zero velocity and acceleration)."""
         n = self._n
         if k < n:
             i = k

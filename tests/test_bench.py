@@ -488,6 +488,9 @@ def test_bench_prints_budgets_on_request(capsys):
     out = capsys.readouterr().out
     assert "budgets measured in this run (p99.9 x 1.25, rounded up to 10 us)" in out
     assert "\ntiming:\n  tasks:\n    read:" in out and "every: 10, optional: true" in out
+    assert "note: recording was off" in out
+    assert cli.main(["bench", "--duration", "0.2", "--compare-recording", "--suggest-budgets"]) == 2
+    assert "not with --compare-recording" in capsys.readouterr().err
 
 
 def test_summary_says_when_the_estimator_alarmed(capsys):
@@ -500,3 +503,6 @@ def test_summary_says_when_the_estimator_alarmed(capsys):
     r["detection"].update(alarm_time_s=0.125, false_alarm=True)
     print_summary(r)
     assert "fault alarm at 0.125 s (a FALSE alarm: the robot had no fault then)" in capsys.readouterr().out
+    r["detection"].update(alarm_time_s=4.03, false_alarm=False, scenario_faults=1)
+    print_summary(r)
+    assert "fault alarm at 4.030 s (the scenario's fault)" in capsys.readouterr().out

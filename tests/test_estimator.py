@@ -80,7 +80,9 @@ def test_gradient_matches_finite_differences():
         np.testing.assert_allclose(Z[:, i], (up - dn) / (2 * h), rtol=1e-5, atol=1e-8)
 
 
-def test_adaptation_step_is_gamma_z_transpose_e():
+@pytest.mark.parametrize("periods", [1, 4])
+def test_adaptation_step_is_gamma_z_transpose_e(periods):
+    """Eq. 25, theta += Gamma dt Z^T E; over a sample spanning n periods (E held) n dt."""
     est = NNFaultEstimator(_cfg(learning_rate=3.0), DT)
     rng = np.random.default_rng(2)
     est.theta[:] = rng.normal(0, 0.1, est.theta.size)
@@ -88,8 +90,9 @@ def test_adaptation_step_is_gamma_z_transpose_e():
     Z = est.gradient(x)
     before = est.theta.copy()
     est._forward(np.asarray(x))
-    est._adapt(0.02, -0.01)
-    np.testing.assert_allclose(est.theta - before, DT * 3.0 * Z.T @ np.array([0.02, -0.01]), rtol=1e-9)
+    est._adapt(0.02, -0.01, periods)
+    np.testing.assert_allclose(est.theta - before, periods * DT * 3.0 * Z.T @ np.array([0.02, -0.01]),
+                               rtol=1e-9)
 
 
 def test_projection_keeps_theta_in_the_ball():
@@ -138,17 +141,21 @@ def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
     p = 6.0
     est = NNFaultEstimator(_cfg(filter_pole=p, dead_zone_rad_s=1e6, detection_filter_s=0.01), DT)
     est.step((0.2, -0.1), (0.1, 0.2, 0.2, -0.1), (0.0, 0.0), 0.0)
-    w0, lp0 = list(est.w), est.residual_lp
+    # Non-zero where a zero would hide a wrong term: the low-pass's state and beta_hat in b.
+    est.residual_lp, est.beta_hat = (0.004, -0.003), (0.7, -0.4)
+    w0, lp0, bp = list(est.w), est.residual_lp, est.beta_hat
     qd_prev, am = (0.2, -0.1), (0.4, -0.3)
     qd_now = (0.25, -0.12)
     out = est.step(qd_now, (0.1, 0.2, 0.25, -0.12), am, periods * DT, periods=periods)
     a, c = math.exp(-p * DT), (1 - math.exp(-p * DT)) / p
     want = list(w0)
     for _ in range(periods):                 # the one-period recurrence, b held
-        want = [a * want[j] + c * (p * qd_prev[j] + am[j]) for j in range(2)]
+        want = [a * want[j] + c * (p * qd_prev[j] + am[j] + bp[j]) for j in range(2)]
     np.testing.assert_allclose(est.w, want, rtol=1e-12)
     e = [qd_now[j] - want[j] for j in range(2)]
     np.testing.assert_allclose(out.residual_rad_s, e, rtol=1e-12)
     lp = math.exp(-DT / 0.01)                # the detection low-pass over n periods too
     np.testing.assert_allclose(est.residual_lp, [lp ** periods * lp0[j] + (1 - lp ** periods) * e[j]
                                                   for j in range(2)], rtol=1e-12)
+
+

@@ -12,8 +12,8 @@ import pytest
 from rtcore.app import load_scenario, planned_trajectory, run_sim
 from rtcore.calibrate_cmd import healthy_variants
 from rtcore.cli import sim_report
-from rtcore.clock import FakeClock
 from sim_plant.faults import FaultKind, FaultSpec, Profile
+from tests.clocks import LateWakeClock
 
 
 @pytest.fixture(scope="module")
@@ -83,21 +83,6 @@ def test_fuzzy_order_is_the_faster_and_the_wrong_one_still_recovers(cfg, scenari
 
 
 
-class LateWakeClock(FakeClock):
-    """Wake-ups late by more than a period every ``every`` releases, alternately by 1.3
-    periods (the cycle ends past its deadline) and by 2.6 (the next release is skipped too):
-    a wall-clock run's missed deadlines, deterministic."""
-
-    def __init__(self, period_ns: int, every: int):
-        super().__init__()
-        self.period_ns, self.every = period_ns, every
-
-    def sleep_until(self, deadline_ns):
-        k = deadline_ns // self.period_ns
-        if k and k % self.every == 0:
-            self.delay_next_wake((13 if (k // self.every) % 2 else 26) * self.period_ns // 10)
-        return super().sleep_until(deadline_ns)
-
 
 @pytest.mark.parametrize("scenario,every", [("paper-fault", 250), ("nominal", 173)])
 def test_missed_deadlines_neither_raise_a_false_alarm_nor_hide_the_fault(cfg, scenario, every):
@@ -110,15 +95,38 @@ def test_missed_deadlines_neither_raise_a_false_alarm_nor_hide_the_fault(cfg, sc
     late = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=10.0,
                    clock=LateWakeClock(cfg.timing.period_ns, every))
     stats = late.loop.executive.stats
-    assert stats.deadline_misses >= 10000 // every - 1 and stats.skipped_periods >= stats.deadline_misses // 3
+    releases = round(10.0 * cfg.timing.rate_hz)
+    assert stats.deadline_misses >= releases // every - 1 and stats.skipped_periods >= stats.deadline_misses // 3
     lay, rows = late.loop.layout, late.rows
     t_s, stamp_ns = rows[:, lay.index["t_s"]], rows[:, lay.index["stamp_ns"]]
-    assert (np.diff(t_s) > 1.5e-3).any()                  # skipped releases
+    steps = np.diff(t_s) * cfg.timing.rate_hz
+    assert (steps > 1.5).any()                            # skipped releases
     assert (stamp_ns == (t_s * 1e9).round()).all()        # each sample at its release
     spans = rows[1:, lay.index["sample_periods"]]
-    assert np.array_equal(spans, (np.diff(t_s) * 1000).round()) and spans.max() == 2
+    assert np.array_equal(spans, steps.round()) and spans.max() == 2
     if not sc.faults:
         assert late.loop.alarm_time_s is None
     else:
         lockstep = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=10.0)
         assert sc.faults[0].time_s <= late.loop.alarm_time_s <= lockstep.loop.alarm_time_s + 0.01
+
+
+@pytest.mark.parametrize("scenario", ["paper-fault", "nominal"])
+def test_missed_deadlines_on_drives_that_step_per_sync(cfg, scenario):
+    """The CAN emulation's drives step one period per SYNC: a skipped release is a period the
+    arm did not move, each sample spans one period, and the reference's change over it is its
+    last row's. No false alarm (before that last point, paper-fault alarmed at 3.0 s, a second
+    before its fault). The fault is found within 0.1 s of it (28 ms in lockstep): the arm's
+    phase on the path lags the reference's rows by the periods it stood still, and the per-row
+    residual baseline of the estimator is indexed by the rows."""
+    sc = load_scenario(scenario)
+    traj, kp, kv = planned_trajectory(cfg, sc)
+    late = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=6.0, backend="can",
+                   clock=LateWakeClock(cfg.timing.period_ns, 250))
+    assert late.loop.executive.stats.skipped_periods >= 10
+    assert set(late.loop.layout.col(late.rows, "sample_periods")) == {1.0}
+    if not sc.faults:
+        assert late.loop.alarm_time_s is None
+    else:
+        still = late.loop.executive.stats.skipped_periods / cfg.timing.rate_hz
+        assert sc.faults[0].time_s <= late.loop.alarm_time_s <= sc.faults[0].time_s + still + 0.1

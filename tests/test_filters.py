@@ -65,3 +65,29 @@ def test_a_late_sample_is_predicted_over_every_period_since_the_last(periods):
         pred = Fn @ np.array(x_before[j]) + r_now - Fn @ r_prev
         want = pred + np.array(f.gains[j]) * (z[j] - pred[0])
         np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], want, rtol=1e-11, atol=1e-14)
+
+
+def test_the_reference_then_replaces_the_last_updates_when_given():
+    """Drives that step one period per SYNC: the sample spans 1 period while the reference moved
+    on 2 rows; the reference input is then r_k - F(dt) r_(k-1), not r_k - F(dt) r_(k-2)."""
+    f = JointStateFilter(DT, RAD_PER_COUNT, TUNING)
+    f.reset((0.1, -0.2), (0.5, -0.3))
+    r0 = (0.1, -0.2, 0.5, -0.3, 2.0, -1.0)
+    f.update(0.1, -0.2, r0)
+    x_before = [list(f.x[0]), list(f.x[1])]
+    r1 = (0.1005, -0.2003, 0.502, -0.301, 1.9, -0.9)    # the row skipped
+    r2 = (0.1010, -0.2006, 0.504, -0.302, 1.8, -0.8)
+    z = (0.1006, -0.2004)
+    got = f.update(z[0], z[1], r2, 1, r1)
+    F = _F(DT)
+    for j in range(2):
+        pred = F @ np.array(x_before[j]) + np.array(r2[j::2]) - F @ np.array(r1[j::2])
+        want = pred + np.array(f.gains[j]) * (z[j] - pred[0])
+        np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], want, rtol=1e-11, atol=1e-14)
+    f.forget_reference()                             # after a swap: no reference input at all
+    x_before = [list(f.x[0]), list(f.x[1])]
+    got = f.update(z[0], z[1], r2, 1, r1)
+    for j in range(2):
+        pred = F @ np.array(x_before[j])
+        want = pred + np.array(f.gains[j]) * (z[j] - pred[0])
+        np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], want, rtol=1e-11, atol=1e-14)

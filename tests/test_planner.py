@@ -287,7 +287,10 @@ def test_rows_are_the_table_whatever_the_order_they_are_asked_in_and_after_a_pic
             assert np.array_equal(r, expected(k)), k
             i, r2 = t.lookup(k)
             assert r2 is r and t.index(k) == i
-            assert i == (k if k < n else ls + 1 + (k - n) % (n - 1 - ls) if repeat else n - 1), k
+            if k < n or repeat:                       # the row in force is the table's row i
+                assert np.array_equal(table[i], expected(k)), k
+            else:                                      # past a single traversal: the last
+                assert i == n - 1, k
 
 
 def test_lookup_wraps_a_work_cycle_that_starts_after_a_prefix():

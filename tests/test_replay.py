@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 import yaml
 
-from drivers.base import create_backend
+from drivers.base import HalError, create_backend
 from drivers.mcap_log import read_log
 from rtcore.app import Scenario, run_sim
 from rtcore.cli import main as rtcore_main
@@ -124,29 +124,39 @@ def test_replay_errors_are_one_line(tmp_path, capsys):
 
 
 
-def test_the_replay_serves_the_recorded_spans_of_skipped_releases(tmp_path, cfg):
-    """Recorded on a clock that misses deadlines: each sample spans the periods since the last
-    (the sample_periods column), and the replay backend serves them with those spans; a log
-    from before the column serves every sample as one period, as it ran. (The lockstep replay
-    of such a log runs its rows as consecutive cycles, so its time-driven logic, the
-    estimator's learning and arming times, drifts by the skipped periods: not identical.)"""
+def test_the_replay_serves_the_recorded_spans_of_skipped_releases(cfg):
+    """Run on a clock that misses deadlines: each sample spans the periods since the last (the
+    sample_periods column), and the replay backend serves them with those spans, summed over
+    the rows a paced replay skips; a log from before the column serves every sample as one
+    period, as it ran. (The lockstep replay of such a log runs its rows as consecutive cycles,
+    so its time-driven logic, the estimator's learning and arming times, drifts by the skipped
+    periods: not identical.)"""
     import numpy as np
 
-    from tests.test_fault_scenarios import LateWakeClock
+    from tests.clocks import LateWakeClock
 
-    sc = dict(FAULT_SCENARIO, name="late_short")
-    path = tmp_path / "late.mcap"
-    run = run_sim(cfg, parse(Scenario, sc), log_path=path, clock=LateWakeClock(cfg.timing.period_ns, 137))
-    lay = run.loop.layout
-    periods = lay.col(run.rows, "sample_periods")
-    assert periods.max() == 2 and (periods > 1).sum() >= 10
-    steps = np.diff(lay.col(run.rows, "t_s")) * cfg.timing.rate_hz
+    sc = dict(FAULT_SCENARIO, name="late_short", duration_s=2.0)
+    run = run_sim(cfg, parse(Scenario, sc), clock=LateWakeClock(cfg.timing.period_ns, 137))
+    lay, rows = run.loop.layout, run.rows
+    periods = lay.col(rows, "sample_periods")
+    assert periods.max() == 2 and (periods > 1).sum() >= 5
+    steps = np.diff(lay.col(rows, "t_s")) * cfg.timing.rate_hz
     assert np.array_equal(steps.round(), periods[1:])          # the spans are the skipped releases
-    data = read_log(path)
-    for cols, want in ((data.layout.columns, periods.tolist()),
-                       ([c for c in data.layout.columns if c != "sample_periods"], [1] * len(periods))):
-        rows = data.rows[:, [data.layout.index[c] for c in cols]]
-        hal = create_backend("replay", rows=rows, columns=cols, torque_limit_nm=(90.0, 90.0))
+    old_cols = [c for c in lay.columns if c != "sample_periods"]
+    old_rows = rows[:, [lay.index[c] for c in old_cols]]
+    for cols, data, want in ((lay.columns, rows, periods.tolist()), (old_cols, old_rows, [1] * len(rows))):
+        hal = create_backend("replay", rows=data, columns=cols, torque_limit_nm=(90.0, 90.0))
         with hal:
             got = [hal.read().sample_periods for _ in range(len(rows))]
         assert got == [1] + want[1:]
+    # Paced, the executive's cycle may run ahead of the rows: a read that skips rows spans theirs.
+    hal = create_backend("replay", rows=rows, columns=lay.columns, torque_limit_nm=(90.0, 90.0))
+    cycle = iter([0, 1, 5, 6, 40])
+    hal.cycle_of = lambda: next(cycle)
+    with hal:
+        got = [hal.read().sample_periods for _ in range(5)]
+    assert got == [1, periods[1], periods[2:6].sum(), periods[6], periods[7:41].sum()]
+    broken = rows.copy()
+    broken[3, lay.index["sample_periods"]] = np.nan
+    with pytest.raises(HalError, match="row 3 has sample_periods nan"):
+        create_backend("replay", rows=broken, columns=lay.columns, torque_limit_nm=(90.0, 90.0))
