@@ -69,7 +69,7 @@ class ReplayJointIO(JointIO):
         # Periods each row's sample spans (a log from before the column: 1, as it was run),
         # summed so that a read that skips rows spans theirs too.
         spans = col("sample_periods") if "sample_periods" in index else [1] * len(rows)
-        bad = next((i for i, v in enumerate(spans) if not (v >= 1 and v == int(v))), None)
+        bad = next((i for i, v in enumerate(spans) if not (math.isfinite(v) and v >= 1 and v == int(v))), None)
         if bad is not None:
             raise HalError(f"replay: row {bad} has sample_periods {spans[bad]!r} (a whole number >= 1 expected)")
         spans = [int(v) for v in spans]

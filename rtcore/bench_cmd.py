@@ -173,6 +173,15 @@ def run(args) -> int:
             Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             return _fail(f"--plot {args.plot}: {exc.strerror}")
+    if args.compare_recording:          # before _recording(), which may make a temporary log
+        if args.no_log:
+            return _fail("--compare-recording needs recording (drop --no-log)")
+        if args.suggest_budgets:
+            return _fail("--suggest-budgets measures one run: not with --compare-recording, whose "
+                         "record task switches between two modes")
+        if 2 * args.segment_s > args.duration:
+            return _fail(f"--compare-recording: --duration {args.duration:g} s holds no block of two "
+                         f"--segment-s {args.segment_s:g} s segments")
     recording, log_path, temporary = _recording(args)
     what = {None: "off", "trace": "TraceBuffer (in memory: drivers/mcap_log.py is not installed)",
             "mcap": f"MCAP recorder -> {log_path}{' (temporary)' if temporary else ''}"}[recording]
@@ -184,9 +193,6 @@ def run(args) -> int:
             print(f"  realtime {item}", file=sys.stderr)
 
     if args.compare_recording:
-        if args.suggest_budgets:
-            return _fail("--suggest-budgets measures one run: not with --compare-recording, whose "
-                         "record task switches between two modes")
         return _compare(args, cfg, scenario, recording, log_path, temporary)
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
@@ -222,11 +228,6 @@ def _compare(args, cfg, scenario, recording, log_path, temporary) -> int:
     from drivers.base import HalError
     from rtcore.bench import compare_recording
 
-    if recording is None:
-        return _fail("--compare-recording needs recording (drop --no-log)")
-    if 2 * args.segment_s > args.duration:
-        return _fail(f"--compare-recording: --duration {args.duration:g} s holds no block of two "
-                     f"--segment-s {args.segment_s:g} s segments")
     print(f"rtcore bench: recording on / off every {args.segment_s:g} s for {args.duration:g} s, "
           f"recorder {recording}", file=sys.stderr)
     try:

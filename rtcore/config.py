@@ -118,9 +118,15 @@ class RtcoreConfig:
         elif self.supervisor.enabled:
             raise ConfigError(file, "fault_tree", "the supervisor needs a fault tree (or supervisor.enabled: false)")
         for name in ("read", "estimate", "detect", "supervise", "control", "write", "record"):
+            where = f"{key}.timing.tasks.{name}" if key else f"timing.tasks.{name}"
             if name not in self.timing.tasks:
-                raise ConfigError(file, f"{key}.timing.tasks.{name}" if key else f"timing.tasks.{name}",
-                                  "missing budget for this task")
+                raise ConfigError(file, where, "missing budget for this task")
+            tb = self.timing.tasks[name]
+            # A sample's span and the filters' state follow every read; a cycle without one
+            # of these would leave the torque, or the span, out of step.
+            if name in ("read", "estimate", "detect", "control", "write") and (tb.every != 1 or tb.optional):
+                raise ConfigError(file, where, "must run every cycle (every: 1, optional: false); "
+                                  "only supervise and record may be thinned or skipped")
 
     def resolve(self, relative: str) -> Path:
         """A path named in this config, relative to the config file's folder."""

@@ -26,8 +26,9 @@ from rtcore import jsonout
 from rtcore.clock import SimClock, WallClock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-COMPARED_COLUMNS = ("tau2_cmd_nm", "tau3_cmd_nm", "tau2_cm_nm", "tau3_cm_nm", "clamp_mask", "E2_rad_s",
-                    "E3_rad_s", "eta2_rad_s2", "eta3_rad_s2", "alarm_mask", "mode", "decision")
+COMPARED_COLUMNS = ("qd2_est_rad_s", "qd3_est_rad_s", "tau2_cmd_nm", "tau3_cmd_nm", "tau2_cm_nm",
+                    "tau3_cm_nm", "clamp_mask", "E2_rad_s", "E3_rad_s", "eta2_rad_s2", "eta3_rad_s2",
+                    "alarm_mask", "mode", "decision")
 
 
 def add_parser(sub) -> None:

@@ -157,5 +157,3 @@ def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
     lp = math.exp(-DT / 0.01)                # the detection low-pass over n periods too
     np.testing.assert_allclose(est.residual_lp, [lp ** periods * lp0[j] + (1 - lp ** periods) * e[j]
                                                   for j in range(2)], rtol=1e-12)
-
-

@@ -116,7 +116,8 @@ def test_missed_deadlines_on_drives_that_step_per_sync(cfg, scenario):
     """The CAN emulation's drives step one period per SYNC: a skipped release is a period the
     arm did not move, each sample spans one period, and the reference's change over it is its
     last row's. No false alarm (before that last point, paper-fault alarmed at 3.0 s, a second
-    before its fault). The fault is found within 0.1 s of it (28 ms in lockstep): the arm's
+    before its fault). The fault is found within 0.1 s of it, plus the time the arm stood still
+    (28 ms in lockstep): the arm's
     phase on the path lags the reference's rows by the periods it stood still, and the per-row
     residual baseline of the estimator is indexed by the rows."""
     sc = load_scenario(scenario)

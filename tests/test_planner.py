@@ -287,8 +287,11 @@ def test_rows_are_the_table_whatever_the_order_they_are_asked_in_and_after_a_pic
             assert np.array_equal(r, expected(k)), k
             i, r2 = t.lookup(k)
             assert r2 is r and t.index(k) == i
-            if k < n or repeat:                       # the row in force is the table's row i
-                assert np.array_equal(table[i], expected(k)), k
+            assert np.array_equal(table[i], expected(k)) or not repeat and k >= n, k
+            if k < n:
+                assert i == k
+            elif repeat:                              # inside the work cycle, past its first row
+                assert ls < i < n, k
             else:                                      # past a single traversal: the last
                 assert i == n - 1, k
 

@@ -1,6 +1,7 @@
 """Replay: recorded measurements through the same loop give the recorded commands back exactly."""
 
 import dataclasses
+import itertools
 
 import pytest
 import yaml
@@ -128,9 +129,7 @@ def test_the_replay_serves_the_recorded_spans_of_skipped_releases(cfg):
     """Run on a clock that misses deadlines: each sample spans the periods since the last (the
     sample_periods column), and the replay backend serves them with those spans, summed over
     the rows a paced replay skips; a log from before the column serves every sample as one
-    period, as it ran. (The lockstep replay of such a log runs its rows as consecutive cycles,
-    so its time-driven logic, the estimator's learning and arming times, drifts by the skipped
-    periods: not identical.)"""
+    period, as it ran."""
     import numpy as np
 
     from tests.clocks import LateWakeClock
@@ -149,14 +148,35 @@ def test_the_replay_serves_the_recorded_spans_of_skipped_releases(cfg):
         with hal:
             got = [hal.read().sample_periods for _ in range(len(rows))]
         assert got == [1] + want[1:]
-    # Paced, the executive's cycle may run ahead of the rows: a read that skips rows spans theirs.
+    # Paced, the executive's cycle may run ahead of the rows: a read that skips rows spans theirs,
+    # here across the first row that spans two periods.
+    first = int(np.flatnonzero(periods > 1)[0])
+    at = [0, first - 3, first + 2, first + 3, first + 140]
     hal = create_backend("replay", rows=rows, columns=lay.columns, torque_limit_nm=(90.0, 90.0))
-    cycle = iter([0, 1, 5, 6, 40])
+    cycle = iter(at)
     hal.cycle_of = lambda: next(cycle)
     with hal:
-        got = [hal.read().sample_periods for _ in range(5)]
-    assert got == [1, periods[1], periods[2:6].sum(), periods[6], periods[7:41].sum()]
+        got = [hal.read().sample_periods for _ in range(len(at))]
+    want = [1] + [int(periods[a + 1:b + 1].sum()) for a, b in itertools.pairwise(at)]
+    assert got == want and want[2] == 5 + 1          # five rows, one of them two periods
     broken = rows.copy()
     broken[3, lay.index["sample_periods"]] = np.nan
     with pytest.raises(HalError, match="row 3 has sample_periods nan"):
         create_backend("replay", rows=broken, columns=lay.columns, torque_limit_nm=(90.0, 90.0))
+
+
+def test_the_lockstep_replay_of_a_late_run_reproduces_its_state_estimate(tmp_path, cfg):
+    """The encoder filter depends on the recorded measurements, references and spans only: a
+    lockstep replay of a run with skipped releases gives its velocity estimate back exactly
+    (the estimator's time-driven logic drifts by the skipped periods: not compared here)."""
+    from tests.clocks import LateWakeClock
+
+    sc = dict(FAULT_SCENARIO, name="late_log", duration_s=2.0, faults=[])
+    path = tmp_path / "late.mcap"
+    run = run_sim(cfg, parse(Scenario, sc), log_path=path, clock=LateWakeClock(cfg.timing.period_ns, 137))
+    assert (run.loop.layout.col(run.rows, "sample_periods") > 1).sum() >= 5
+    assert len(read_log(path).rows) == len(run.rows) == 2000 - run.loop.executive.stats.skipped_periods
+    r = replay(path)
+    assert r["cycles"] == len(run.rows)
+    assert "qd2_est_rad_s" not in r["first_difference_by_column"]
+    assert "qd3_est_rad_s" not in r["first_difference_by_column"]
