@@ -47,6 +47,10 @@ CASES = [
      "missing budget"),
     ("nested wrong type", _mutate(["timing", "tasks", "read", "budget_us"], [1]),
      "timing.tasks.read.budget_us", "expected a number"),
+    ("thinned estimator", _mutate(["timing", "tasks", "detect", "every"], 2), "timing.tasks.detect",
+     "must run every cycle"),
+    ("optional write", _mutate(["timing", "tasks", "write", "optional"], True), "timing.tasks.write",
+     "must run every cycle"),
 ]
 
 
