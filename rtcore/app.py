@@ -46,6 +46,11 @@ class Scenario:
     reference: str = spec("nominal", doc="'nominal': the path at its period_s; 'planned': Cahill Step 4")
     source: str = ""
 
+    @property
+    def first_fault_s(self) -> float | None:
+        """When the first of the faults begins, s (None: a healthy robot)."""
+        return min((f.time_s for f in self.faults), default=None)
+
     def _validate(self, file, key):
         if self.reference not in ("nominal", "planned"):
             raise ConfigError(file, f"{key}.reference" if key else "reference",

@@ -496,6 +496,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
             base_proc.kill()
     reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
+    alarm_s, t_fault = run.loop.alarm_time_s, scenario.first_fault_s
     back_to_back = (lockstep_reference(lockstep_before, back_to_back_run(), stats, lockstep_s, rt.cpus,
                                        "TraceBuffer (in memory)" if recording is not None else "off")
                     if lockstep else None)
@@ -545,10 +546,9 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         # The cycle's work depends on the estimator's state (an alarm reconfigures the
         # controller and the network learns at its fault rate): a run is compared only with
         # runs in which the same happened.
-        "detection": {"alarm_time_s": run.loop.alarm_time_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
+        "detection": {"alarm_time_s": alarm_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
                       "scenario_faults": len(scenario.faults),
-                      "false_alarm": run.loop.alarm_time_s is not None and (
-                          not scenario.faults or run.loop.alarm_time_s < min(f.time_s for f in scenario.faults))},
+                      "false_alarm": alarm_s is not None and (t_fault is None or alarm_s < t_fault)},
         "lockstep_reference": back_to_back,
         "compute_wall_to_lockstep": back_to_back["wall_to_lockstep"] if back_to_back else None,
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),

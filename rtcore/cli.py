@@ -73,10 +73,10 @@ def sim_report(run) -> dict:
     }
     out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
     stats = run.loop.executive.stats
-    fault_times = [f.time_s for f in run.scenario.faults]
-    if fault_times:
+    t_fault = run.scenario.first_fault_s
+    if t_fault is not None:
         # Back inside for at least one work cycle before the run ends, or it does not count.
-        out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, min(fault_times),
+        out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, t_fault,
                                          1.0 / cfg.timing.rate_hz, hold_s=run.loop.trajectory.cycle_s))
     else:
         # No fault in the scenario: any alarm is a false one.
@@ -177,7 +177,7 @@ def _cmd_sim(args) -> int:
                             accommodation=args.no_accommodation, priority=args.priority,
                             backend=args.backend)
             with_acc, without = (other, run) if args.no_accommodation else (run, other)
-            t_f = min(f.time_s for f in scenario.faults)
+            t_f = scenario.first_fault_s
             fault_figure(with_acc.rows, without.rows, run.loop.layout, cfg.control.tolerance_rad, t_f,
                          args.plot, title=f"rtcore sim --scenario {scenario.name} (cf. the paper's Figs. 4-6)",
                          window_s=(max(0.0, t_f - 1.0), len(run.rows) / cfg.timing.rate_hz))

@@ -216,7 +216,7 @@ class NNFaultEstimator:
         if state is LEARNING and self._base_n is not None and self.t_s >= self._baseline_from_s:
             state = ARMED     # the baseline is averaged with the network held still
         # Eq. 25 integrated over the sample's span (E held): n periods' worth of learning.
-        g = self.dt * self._gain[state] if periods == 1 else periods * self.dt * self._gain[state]
+        g = periods * self.dt * self._gain[state]
         if g == 0.0:
             return
         hv, tmp, back, ge = self._hv, self._tmp, self._back, self._ge

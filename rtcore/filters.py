@@ -91,7 +91,7 @@ class JointStateFilter:
         by more rows than the sample spans); None: the last update's."""
         if not self.initialised:
             self.reset((z2, z3))
-        dt = self.dt if periods == 1 else periods * self.dt
+        dt = periods * self.dt
         half = 0.5 * dt * dt
         x2, x3 = self.x
         p2 = x2[0] + dt * x2[1] + half * x2[2]

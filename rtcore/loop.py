@@ -118,8 +118,8 @@ class ControlLoop:
         # change over the sample is then that of its last n rows, not of all since the last.
         n = m.sample_periods
         then = None
-        if self._k_prev >= 0 and k - self._k_prev > n and k - n - self.traj_k0 >= 0:
-            then = self.trajectory.lookup(k - n - self.traj_k0)[1]
+        if self._k_prev >= 0 and k - self._k_prev > n and (j := k - n - self.traj_k0) >= 0:
+            then = self.trajectory.lookup(j)[1]
         self._k_prev = k
         q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n, then)
         if m.velocity_rad_s is not None:

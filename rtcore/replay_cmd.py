@@ -117,8 +117,8 @@ def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
             return self._shape.samples if self._shape is not None else self._n
 
         def lookup(self, k: int):
-            row = self._table[min(k, self._n - 1)].tolist()
-            return (self._shape.index(k) if self._shape is not None else min(k, self._n - 1)), row
+            i = min(k, self._n - 1)
+            return (self._shape.index(k) if self._shape is not None else i), self._table[i].tolist()
 
     return RecordedReference()
 
