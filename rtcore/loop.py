@@ -176,8 +176,11 @@ class ControlLoop:
 
     def _apply(self, remedy, k: int) -> None:
         """Log the supervisor's new decisions and carry out its remedy, if any."""
+        events = self.supervisor.events
+        if remedy is None and len(events) == len(self.supervisor_events):
+            return          # nothing new: the usual case, at the supervisor's rate
         log_event = getattr(self.sink, "event", None)
-        for ev in self.supervisor.events[len(self.supervisor_events):]:
+        for ev in events[len(self.supervisor_events):]:
             self.decision = int(ev.decision)
             self.supervisor_events.append(ev)
             if log_event is not None:

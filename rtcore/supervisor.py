@@ -59,6 +59,10 @@ class Phase(enum.Enum):
     FAILED = "failed"
 
 
+# Read at the supervisor's rate: a member as a module constant (why: rtcore.estimator's LEARNING).
+_MONITORING = Phase.MONITORING
+
+
 class Decision(enum.IntEnum):
     """Codes of the record's ``decision`` column."""
 
@@ -75,6 +79,9 @@ class Signal(enum.Enum):
     TRACKING_ERROR = "tracking_error"
     SATURATION = "saturation"
     RESIDUAL = "residual"
+
+
+_SIGNAL_INDEX = {Signal.TRACKING_ERROR: 0, Signal.SATURATION: 1, Signal.RESIDUAL: 2}
 
 
 @dataclass(frozen=True)
@@ -145,6 +152,10 @@ class Supervisor:
                 if ev not in names:
                     raise ConfigError(None, f"supervisor.{section}.{ev}", f"no event {ev!r} in the fault tree")
         self._top = crisp_predicate(tree.expr)
+        # decide() runs at the supervisor's rate on every cycle's evidence: the event -> signal
+        # mapping resolved once (an enum-keyed dict costs a Python-level __hash__ per lookup).
+        self._no_evidence = dict.fromkeys(tree.names, False)   # an event with no evidence is not observed
+        self._event_signal = tuple((ev, _SIGNAL_INDEX[es.signal]) for ev, es in cfg.evidence.items())
         self._n_window = max(1, round(cfg.evidence_window_s / period_s))
         # Constant-memory evidence: ring buffers over the evidence window.
         n = self._n_window
@@ -181,21 +192,23 @@ class Supervisor:
 
     # -- at the supervisor's rate ------------------------------------------------------------
     def _flags(self) -> dict[str, bool]:
-        """Crisp truth of each event on the recent evidence."""
-        c = self.cfg
-        ratios = self._ratios()
-        truth = {Signal.TRACKING_ERROR: ratios[Signal.TRACKING_ERROR] >= c.tracking_trigger,
-                 Signal.SATURATION: ratios[Signal.SATURATION] >= 1.0,
-                 Signal.RESIDUAL: self._alarm}
-        flags = dict.fromkeys(self.tree.names, False)   # an event with no evidence is not observed
-        for ev, es in c.evidence.items():
-            flags[ev] = truth[es.signal]
+        """Crisp truth of each event on the recent evidence (signals in ``_SIGNAL_INDEX`` order)."""
+        truth = (max(self._track) >= self.cfg.tracking_trigger,
+                 self._saturation_ratio() >= 1.0,
+                 self._alarm)
+        flags = self._no_evidence.copy()
+        for ev, i in self._event_signal:
+            flags[ev] = truth[i]
         return flags
 
+    def _saturation_ratio(self) -> float:
+        """The fraction of the window's cycles with a saturated drive, over its trigger."""
+        n = self._n_window
+        return (n - self._sat.count(0)) / n / self.cfg.saturation_trigger
+
     def _ratios(self) -> dict[Signal, float]:
-        sat_fraction = (self._n_window - self._sat.count(0)) / self._n_window
         return {Signal.TRACKING_ERROR: max(self._track),
-                Signal.SATURATION: sat_fraction / self.cfg.saturation_trigger,
+                Signal.SATURATION: self._saturation_ratio(),
                 Signal.RESIDUAL: max(self._resid)}
 
     def _rank(self) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
@@ -244,7 +257,7 @@ class Supervisor:
         """Advance the decision logic; returns the new events and the remedy to apply now."""
         new: list[SupervisorEvent] = []
         remedy = None
-        if self.phase is Phase.MONITORING:
+        if self.phase is _MONITORING:
             flags = self._flags()
             if self._top(flags):
                 order, importance, ranking = self._rank()
@@ -319,9 +332,21 @@ def crisp_predicate(expr):
         inner = crisp_predicate(expr.operand)
         return lambda v: not inner(v)
     parts = tuple(crisp_predicate(e) for e in expr.operands)
+    # Loops, not all()/any() over a generator: no generator object per gate and call.
     if expr.kind is GateKind.AND:
-        return lambda v: all(p(v) for p in parts)
-    return lambda v: any(p(v) for p in parts)
+        def all_of(v):
+            for p in parts:
+                if not p(v):
+                    return False
+            return True
+        return all_of
+
+    def any_of(v):
+        for p in parts:
+            if p(v):
+                return True
+        return False
+    return any_of
 
 
 def evidence_update(prior: FuzzyProbability, ratio: float, full_at: float) -> FuzzyProbability:

@@ -174,3 +174,26 @@ def test_a_remedy_that_cannot_be_carried_out_switches_at_once():
     assert rem.hypothesis is Hypothesis.DYNAMICS and sup.phase is Phase.TRYING_SECOND
     assert sup.events[-2].decision is Decision.SWITCH and "static torque" in sup.events[-2].reason
     assert sup.remedy_failed(0.06, "again") is None and sup.phase is Phase.FAILED
+
+
+@pytest.mark.parametrize("text", [
+    "X3 | (X1 & X2)",                        # the paper's tree (Eq. 28)
+    "A & B & C | ~D",
+    "~(A | B) & (C | ~~D) | A & ~C",
+    "(A | B | C | D) & ~(A & B & C & D)",
+])
+def test_crisp_predicate_agrees_with_python_boolean_logic(text):
+    """The compiled top event against Python's own evaluation of the same expression
+    (~ & | map to not and or, with the same precedence), on every truth assignment."""
+    import itertools
+    import re
+
+    from rtcore.fuzzy import parse_expression
+    from rtcore.supervisor import crisp_predicate
+
+    names = sorted(set(re.findall(r"[A-Za-z_]\w*", text)))
+    python_text = text.replace("~", " not ").replace("&", " and ").replace("|", " or ")
+    predicate = crisp_predicate(parse_expression(text))
+    for values in itertools.product((False, True), repeat=len(names)):
+        truth = dict(zip(names, values))
+        assert predicate(truth) is eval(python_text, {}, truth), truth  # noqa: S307  test oracle
