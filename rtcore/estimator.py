@@ -248,9 +248,12 @@ class NNFaultEstimator:
                                  per-row residual baseline; -1: none
         periods                  sampling periods since the last step: more than 1 after a
                                  missed deadline, when the drives held the torque that long.
-                                 Eq. 24's filter and the detection low-pass then span them
-                                 (b held: a^n and (1 - a^n) / p) and Eq. 25 learns n periods'
-                                 worth, so the late sample is not read as a fault
+                                 Eq. 24's filter then spans them (b held: a^n and
+                                 (1 - a^n) / p) and Eq. 25 learns n periods' worth, so the late
+                                 sample is not read as a fault. The detection low-pass weighs
+                                 each sample alike, whatever its span: it averages the samples'
+                                 noise, and a span weighted as n periods would let one sample's
+                                 noise through (1 - lp^n, most of it after a long stall)
         """
         self.t_s = t_s
         qd2, qd3 = qd_rad_s
@@ -296,7 +299,7 @@ class NNFaultEstimator:
             elif n > 0:
                 d2 -= self._base_sum2[row] / n
                 d3 -= self._base_sum3[row] / n
-        lp = self._lp if periods == 1 else self._lp ** periods
+        lp = self._lp                       # per sample, not per period (docstring)
         f2, f3 = self.residual_lp
         f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
         self.residual_lp = (f2, f3)

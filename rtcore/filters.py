@@ -36,9 +36,10 @@ def kinematic_filter(dt_s: float, rad_per_count: float, tuning: KalmanTuning) ->
     return kf
 
 
-def steady_state_gain(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
-                      iterations: int = 20000) -> tuple[float, float, float]:
-    """The converged Kalman gain K (3,) of ``kinematic_filter``, by iterating its Riccati recursion."""
+def steady_state(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
+                 iterations: int = 20000) -> tuple[tuple[float, float, float], np.ndarray]:
+    """The converged Kalman gain K (3,) of ``kinematic_filter`` and its a-posteriori
+    covariance P (3, 3), by iterating its Riccati recursion."""
     kf = kinematic_filter(dt_s, rad_per_count, tuning)
     last = None
     for i in range(iterations):
@@ -48,7 +49,39 @@ def steady_state_gain(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
         if last is not None and np.allclose(k, last, rtol=1e-12, atol=0.0):
             break
         last = k
-    return float(k[0]), float(k[1]), float(k[2])
+    return (float(k[0]), float(k[1]), float(k[2])), kf.P.copy()
+
+
+def steady_state_gain(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
+                      iterations: int = 20000) -> tuple[float, float, float]:
+    """The converged Kalman gain K (3,) of ``kinematic_filter``."""
+    return steady_state(dt_s, rad_per_count, tuning, iterations)[0]
+
+
+# After a sample spanning several periods the filter tracks its covariance until its gain is
+# back within this (relative, per element) of the steady-state one.
+GAIN_SETTLED_RTOL = 1e-6
+
+
+def _covariance_step(P, t: float, jerk_psd: float, noise_var: float):
+    """One Kalman step of the covariance of the (q, q', q'') white-jerk model over a span t:
+    predict (F(t) P F(t)^T + Q(t), Q as filterpy's ``Q_continuous_white_noise``) and update with
+    H = [1 0 0] and variance ``noise_var``. P as its six upper-triangle elements
+    (p00, p01, p02, p11, p12, p22); returns (gain (3,), P after the update)."""
+    a, b, c, d, e, f = P
+    h = 0.5 * t * t
+    q1, q2, q3 = jerk_psd * t, jerk_psd * t * t, jerk_psd * t * t * t
+    r00, r01, r02 = a + t * b + h * c, b + t * d + h * e, c + t * e + h * f
+    r11, r12 = d + t * e, e + t * f
+    A = r00 + t * r01 + h * r02 + q3 * t * t / 20.0
+    B = r01 + t * r02 + q3 * t / 8.0
+    C = r02 + q3 / 6.0
+    D = r11 + t * r12 + q3 / 3.0
+    E = r12 + q2 / 2.0
+    F = f + q1
+    s = A + noise_var
+    k0, k1, k2 = A / s, B / s, C / s
+    return (k0, k1, k2), (A - k0 * A, B - k0 * B, C - k0 * C, D - k1 * B, E - k1 * C, F - k2 * C)
 
 
 class JointStateFilter:
@@ -66,15 +99,33 @@ class JointStateFilter:
 
     def __init__(self, dt_s: float, rad_per_count, tuning: KalmanTuning):
         self.dt = dt_s
-        self.gains = tuple(steady_state_gain(dt_s, r, tuning) for r in rad_per_count)
+        steady = [steady_state(dt_s, r, tuning) for r in rad_per_count]
+        self.gains = tuple(k for k, _ in steady)
+        self._p_steady = tuple(tuple(float(P[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+                               for _, P in steady)
+        self._noise_var = tuple((tuning.measurement_std_counts * r) ** 2 for r in rad_per_count)
+        self._jerk_psd = tuning.jerk_psd
         self.x = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
         self.initialised = False
         self._ref_prev = None
+        self.covariance = None        # per joint P (6 elements, _covariance_step) while not steady
 
     def reset(self, q_rad, qd_rad_s=(0.0, 0.0)) -> None:
         self.x = [[float(q_rad[0]), float(qd_rad_s[0]), 0.0], [float(q_rad[1]), float(qd_rad_s[1]), 0.0]]
         self.initialised = True
         self._ref_prev = None
+        self.covariance = None
+
+    def _transient_gains(self, t: float):
+        """The gains of a sample spanning t: the covariance is propagated from the steady state
+        (or from where the last span left it) until the gain is the steady one again."""
+        P = self.covariance or self._p_steady
+        out = [_covariance_step(P[j], t, self._jerk_psd, self._noise_var[j]) for j in range(2)]
+        gains = (out[0][0], out[1][0])
+        settled = all(abs(k - ks) <= GAIN_SETTLED_RTOL * abs(ks)
+                      for g, gs in zip(gains, self.gains) for k, ks in zip(g, gs))
+        self.covariance = None if settled else (out[0][1], out[1][1])
+        return gains
 
     def forget_reference(self) -> None:
         """The reference was swapped: do not read its jump as the robot's motion."""
@@ -86,7 +137,12 @@ class JointStateFilter:
 
         ``periods``: sampling periods since the last update (more than 1 after a missed
         deadline): the prediction spans them (F(n dt) = F(dt)^n of the constant-acceleration
-        model), and the steady-state gain of one period is kept. ``ref_then``: the reference
+        model, Q(n dt) of its white jerk), and the gain is that span's Kalman gain, its
+        covariance propagated from the steady state and on through the following samples until
+        the gain is the one-period steady-state gain again (``GAIN_SETTLED_RTOL``; a dozen
+        samples or so). The steady-state gain applied to a span's larger innovation would read
+        n periods' drift as one period's, and kick the acceleration and velocity estimates by
+        about n times too much. ``ref_then``: the reference
         ``periods`` before this sample, when it is not the last update's (the reference moved on
         by more rows than the sample spans); None: the last update's."""
         if not self.initialised:
@@ -112,7 +168,10 @@ class JointStateFilter:
             v3 += ref[3] - (rp[3] + dt * rp[5])
             a3 += ref[5] - rp[5]
         self._ref_prev = ref
-        (k0, k1, k2), (l0, l1, l2) = self.gains
+        if periods == 1 and self.covariance is None:
+            (k0, k1, k2), (l0, l1, l2) = self.gains
+        else:
+            (k0, k1, k2), (l0, l1, l2) = self._transient_gains(dt)
         y2, y3 = z2 - p2, z3 - p3
         q2, w2, b2 = p2 + k0 * y2, v2 + k1 * y2, a2 + k2 * y2
         q3, w3, b3 = p3 + l0 * y3, v3 + l1 * y3, a3 + l2 * y3

@@ -17,3 +17,17 @@ class LateWakeClock(FakeClock):
         if k and k % self.every == 0:
             self.delay_next_wake((13 if (k // self.every) % 2 else 26) * self.period_ns // 10)
         return super().sleep_until(deadline_ns)
+
+
+class StallClock(FakeClock):
+    """Wake-ups ``late_periods`` periods late (a fraction allowed) at the given releases: the
+    host stalls of a wall-clock run, one at a time, deterministic."""
+
+    def __init__(self, period_ns: int, releases, late_periods: float):
+        super().__init__()
+        self.period_ns, self.releases, self.late_ns = period_ns, set(releases), round(late_periods * period_ns)
+
+    def sleep_until(self, deadline_ns):
+        if deadline_ns // self.period_ns in self.releases:
+            self.delay_next_wake(self.late_ns)
+        return super().sleep_until(deadline_ns)

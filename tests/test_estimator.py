@@ -137,7 +137,8 @@ def test_config_checks_input_lengths():
 @pytest.mark.parametrize("periods", [2, 3, 7])
 def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
     """After a missed deadline the drives held the torque: Eq. 24's filter over n periods with
-    b held is w <- a^n w + (1 - a^n) / p b, the one-period recurrence applied n times."""
+    b held is w <- a^n w + (1 - a^n) / p b, the one-period recurrence applied n times; the
+    detection low-pass takes the late sample as one sample."""
     p = 6.0
     est = NNFaultEstimator(_cfg(filter_pole=p, dead_zone_rad_s=1e6, detection_filter_s=0.01), DT)
     est.step((0.2, -0.1), (0.1, 0.2, 0.2, -0.1), (0.0, 0.0), 0.0)
@@ -154,6 +155,6 @@ def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
     np.testing.assert_allclose(est.w, want, rtol=1e-12)
     e = [qd_now[j] - want[j] for j in range(2)]
     np.testing.assert_allclose(out.residual_rad_s, e, rtol=1e-12)
-    lp = math.exp(-DT / 0.01)                # the detection low-pass over n periods too
-    np.testing.assert_allclose(est.residual_lp, [lp ** periods * lp0[j] + (1 - lp ** periods) * e[j]
-                                                  for j in range(2)], rtol=1e-12)
+    lp = math.exp(-DT / 0.01)                # the detection low-pass: one sample's weight
+    np.testing.assert_allclose(est.residual_lp, [lp * lp0[j] + (1 - lp) * e[j] for j in range(2)],
+                               rtol=1e-12)

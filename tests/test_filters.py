@@ -17,15 +17,25 @@ def _F(dt):
     return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
 
 
+def _Q(dt):
+    return Q_continuous_white_noise(dim=3, dt=dt, spectral_density=TUNING.jerk_psd)
+
+
+_H = np.array([[1.0, 0.0, 0.0]])
+
+
+def _riccati(r):
+    """scipy's DARE solution of the filter's model: (steady gain K (3,), a-posteriori P (3, 3))."""
+    R = np.array([[(TUNING.measurement_std_counts * r) ** 2]])
+    P = solve_discrete_are(_F(DT).T, _H.T, _Q(DT), R)      # the a-priori covariance
+    K = P @ _H.T / (_H @ P @ _H.T + R)
+    return K[:, 0], P - K @ _H @ P
+
+
 def test_steady_state_gain_solves_the_discrete_riccati_equation():
     """An independent oracle: scipy's DARE solution for the same model gives the same K."""
     r = RAD_PER_COUNT[0]
-    F, H = _F(DT), np.array([[1.0, 0.0, 0.0]])
-    Q = Q_continuous_white_noise(dim=3, dt=DT, spectral_density=TUNING.jerk_psd)
-    R = np.array([[(TUNING.measurement_std_counts * r) ** 2]])
-    P = solve_discrete_are(F.T, H.T, Q, R)            # the a-priori covariance of the filter
-    K = P @ H.T / (H @ P @ H.T + R)
-    np.testing.assert_allclose(steady_state_gain(DT, r, TUNING), K[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(steady_state_gain(DT, r, TUNING), _riccati(r)[0], rtol=1e-6)
 
 
 def test_the_float_hot_path_is_filterpys_filter_at_steady_state():
@@ -49,7 +59,8 @@ def test_the_float_hot_path_is_filterpys_filter_at_steady_state():
 @pytest.mark.parametrize("periods", [2, 3, 5])
 def test_a_late_sample_is_predicted_over_every_period_since_the_last(periods):
     """After missed periods the prediction is F(dt)^n x + r_k - F(dt)^n r_(k-n) (numpy's matrix
-    power as the oracle), then the one-period steady-state gain."""
+    power as the oracle), then the Kalman gain of that span from the steady state: P = F(n dt)
+    P_ss F(n dt)^T + Q(n dt) with P_ss scipy's DARE solution."""
     f = JointStateFilter(DT, RAD_PER_COUNT, TUNING)
     f.reset((0.1, -0.2), (0.5, -0.3))
     ref0 = (0.1, -0.2, 0.5, -0.3, 2.0, -1.0)
@@ -63,8 +74,52 @@ def test_a_late_sample_is_predicted_over_every_period_since_the_last(periods):
         r_prev = np.array(ref0[j::2])               # (q, q', q'') of joint j
         r_now = np.array(ref1[j::2])
         pred = Fn @ np.array(x_before[j]) + r_now - Fn @ r_prev
-        want = pred + np.array(f.gains[j]) * (z[j] - pred[0])
-        np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], want, rtol=1e-11, atol=1e-14)
+        P = Fn @ _riccati(RAD_PER_COUNT[j])[1] @ Fn.T + _Q(periods * DT)
+        gain = P[:, 0] / (P[0, 0] + (TUNING.measurement_std_counts * RAD_PER_COUNT[j]) ** 2)
+        want = pred + gain * (z[j] - pred[0])
+        np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], want, rtol=1e-8, atol=1e-14)
+    assert f.covariance is not None                  # the gain has not settled yet
+
+
+@pytest.mark.parametrize("gap", [2, 7, 40])
+def test_through_a_long_span_the_filter_is_filterpys_time_varying_kalman_filter(gap):
+    """The oracle: filterpy's KalmanFilter carrying its covariance, started at scipy's steady
+    state, predicting over each sample's span with F(n dt), Q(n dt) and the reference input
+    r_k - F(n dt) r_(k-n) (as its control input, B = I), on quantised samples of a moving joint.
+    The float filter follows it through the gap, and its gain settles back on the steady one."""
+    f = JointStateFilter(DT, RAD_PER_COUNT, TUNING)
+    spans = [1] * 30 + [gap] + [1] * 120
+    t = np.cumsum([0] + spans) * DT
+    q = np.stack([0.3 * np.sin(2.0 * t), -0.2 + 0.4 * np.cos(1.5 * t)], axis=1)
+    qd = np.stack([0.6 * np.cos(2.0 * t), -0.6 * np.sin(1.5 * t)], axis=1)
+    qdd = np.stack([-1.2 * np.sin(2.0 * t), -0.9 * np.cos(1.5 * t)], axis=1)
+    ref = [tuple(np.ravel(np.stack([q[i], qd[i], qdd[i]]))) for i in range(len(t))]
+    rng = np.random.default_rng(7)
+    counts = np.round((q + rng.normal(0, 3e-4, q.shape)) / RAD_PER_COUNT)     # off the reference
+    z = counts * RAD_PER_COUNT
+    kfs = []
+    for j, r in enumerate(RAD_PER_COUNT):
+        kf = kinematic_filter(DT, r, TUNING)
+        kf.x, kf.P = np.array([[z[0, j]], [qd[0, j]], [0.0]]), _riccati(r)[1]
+        kfs.append(kf)
+    f.reset(z[0], qd[0])
+    settled_after = None
+    for i, n in enumerate(spans, start=1):
+        got = f.update(z[i, 0], z[i, 1], ref[i], n)
+        Fn = _F(n * DT)
+        for j, kf in enumerate(kfs):
+            kf.F, kf.Q = Fn, _Q(n * DT)
+            # No reference input at the first update (the filter has no previous row yet).
+            u = np.array(ref[i][j::2]) - Fn @ np.array(ref[i - 1][j::2]) if i > 1 else np.zeros(3)
+            kf.predict(u=u[:, None], B=np.eye(3))
+            kf.update(z[i, j])
+            # rtol: the steady gain itself agrees with the DARE solution to ~1e-6 (above)
+            np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], kf.x[:, 0], rtol=1e-5, atol=1e-6)
+        if i > 31 and settled_after is None and f.covariance is None:
+            settled_after = i - 31
+        if i == 31:
+            assert f.covariance is not None
+    assert settled_after is not None and settled_after < 100
 
 
 def test_the_reference_then_replaces_the_last_updates_when_given():
