@@ -104,6 +104,8 @@ class JointStateFilter:
         self._p_steady = tuple(tuple(float(P[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
                                for _, P in steady)
         self._noise_var = tuple((tuning.measurement_std_counts * r) ** 2 for r in rad_per_count)
+        self._gains_flat = (*self.gains[0], *self.gains[1])
+        self._settled_tol = tuple(GAIN_SETTLED_RTOL * abs(k) for k in self._gains_flat)
         self._jerk_psd = tuning.jerk_psd
         self.x = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
         self.initialised = False
@@ -119,13 +121,17 @@ class JointStateFilter:
     def _transient_gains(self, t: float):
         """The gains of a sample spanning t: the covariance is propagated from the steady state
         (or from where the last span left it) until the gain is the steady one again."""
-        P = self.covariance or self._p_steady
-        out = [_covariance_step(P[j], t, self._jerk_psd, self._noise_var[j]) for j in range(2)]
-        gains = (out[0][0], out[1][0])
-        settled = all(abs(k - ks) <= GAIN_SETTLED_RTOL * abs(ks)
-                      for g, gs in zip(gains, self.gains) for k, ks in zip(g, gs))
-        self.covariance = None if settled else (out[0][1], out[1][1])
-        return gains
+        P2, P3 = self.covariance or self._p_steady
+        psd, (r2, r3) = self._jerk_psd, self._noise_var
+        g2, P2 = _covariance_step(P2, t, psd, r2)
+        g3, P3 = _covariance_step(P3, t, psd, r3)
+        settled = True
+        for k, ks, tol in zip((*g2, *g3), self._gains_flat, self._settled_tol):
+            if abs(k - ks) > tol:
+                settled = False
+                break
+        self.covariance = None if settled else (P2, P3)
+        return g2, g3
 
     def forget_reference(self) -> None:
         """The reference was swapped: do not read its jump as the robot's motion."""
@@ -139,12 +145,12 @@ class JointStateFilter:
         deadline): the prediction spans them (F(n dt) = F(dt)^n of the constant-acceleration
         model, Q(n dt) of its white jerk), and the gain is that span's Kalman gain, its
         covariance propagated from the steady state and on through the following samples until
-        the gain is the one-period steady-state gain again (``GAIN_SETTLED_RTOL``; a dozen
-        samples or so). The steady-state gain applied to a span's larger innovation would read
-        n periods' drift as one period's, and kick the acceleration and velocity estimates by
-        about n times too much. ``ref_then``: the reference
-        ``periods`` before this sample, when it is not the last update's (the reference moved on
-        by more rows than the sample spans); None: the last update's."""
+        the gain is the one-period steady-state gain again (``GAIN_SETTLED_RTOL``: 36-50
+        samples after a span of 2-40 periods at the shipped tuning). The steady-state gain
+        applied to a span's larger innovation would read n periods' drift as one period's and
+        kick the acceleration and velocity estimates by several times too much. ``ref_then``:
+        the reference ``periods`` before this sample, when it is not the last update's (the
+        reference moved on by more rows than the sample spans); None: the last update's."""
         if not self.initialised:
             self.reset((z2, z3))
         dt = periods * self.dt
