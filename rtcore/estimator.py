@@ -49,7 +49,7 @@ class EstimatorConfig:
     learning_rate: float = spec(2.6, min=0.0, doc="Gamma of Eq. 25 (paper: 2.6) while learning the healthy robot")
     monitor_learning_rate: float | None = spec(None, min=0.0, doc="Gamma while armed and healthy (None: learning_rate)")
     fault_learning_rate: float | None = spec(None, min=0.0, doc="Gamma once a fault is declared (None: learning_rate)")
-    detection_filter_s: float = spec(0.0, min=0.0, doc="time constant of a low-pass of E for detection (0: none)")
+    detection_filter_s: float = spec(0.0, min=0.0, doc="time constant of a low-pass of E for detection, at the control period; a late sample counts as one (0: none)")
     phase_baseline: bool = spec(True, doc="subtract E's mean per work-cycle row, learned before arming")
     baseline_from_s: float = spec(1.0, min=0.0, doc="network held from here; E averaged per row until armed")
     projection_radius: float = spec(12.0, gt=0.0, doc="radius of the ball of the projection G (paper: 12)")
@@ -149,6 +149,7 @@ class NNFaultEstimator:
         self.residual = (0.0, 0.0)
         self.state = Detection.LEARNING if self.cfg.arm_after_s > 0 else Detection.ARMED
         self.alarm_time_s = None
+        self.armed_at_s = None if self.cfg.arm_after_s > 0 else 0.0
         self._streak = 0
         self.t_s = 0.0
         self.residual_lp = (0.0, 0.0)
@@ -284,6 +285,7 @@ class NNFaultEstimator:
         state = self.state
         if state is LEARNING and t_s >= self._arm_after_s and self._baseline_complete():
             self.state = state = ARMED
+            self.armed_at_s = t_s
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
         base_n = self._base_n

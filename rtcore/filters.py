@@ -3,7 +3,9 @@
 ``JointStateFilter``: the loop's estimate of (q, q', q'') per joint from quantised
 encoder positions: a constant-acceleration (white-jerk) Kalman filter whose
 steady-state gain is computed once with filterpy at start-up, so each cycle costs
-a few float operations. Measurement variance: quantisation, (rad per count)^2 / 12.
+a few float operations; after a sample spanning several periods (a missed deadline)
+it carries its covariance for the few dozen samples until the gain is steady again.
+Measurement variance: quantisation, (rad per count)^2 / 12.
 """
 
 from __future__ import annotations
@@ -49,6 +51,10 @@ def steady_state(dt_s: float, rad_per_count: float, tuning: KalmanTuning,
         if last is not None and np.allclose(k, last, rtol=1e-12, atol=0.0):
             break
         last = k
+    else:
+        # Unconverged gains would also keep JointStateFilter's transient from ever settling.
+        raise ValueError(f"the Kalman gain did not converge in {iterations} iterations "
+                         f"(dt {dt_s} s, jerk_psd {tuning.jerk_psd})")
     return (float(k[0]), float(k[1]), float(k[2])), kf.P.copy()
 
 
@@ -85,7 +91,8 @@ def _covariance_step(P, t: float, jerk_psd: float, noise_var: float):
 
 
 class JointStateFilter:
-    """Steady-state Kalman estimate of (q, q', q'') for joints 2 and 3, float hot path.
+    """Kalman estimate of (q, q', q'') for joints 2 and 3 at its steady-state gain (and a
+    late sample's own gain until it settles, ``update``), float hot path.
 
     The reference trajectory is a known input: the filter's acceleration state follows
     the reference's own change each period (x_pred = F x + r_k - F r_{k-1}), so the white

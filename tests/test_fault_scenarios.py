@@ -114,23 +114,24 @@ def test_missed_deadlines_neither_raise_a_false_alarm_nor_hide_the_fault(cfg, sc
 
 @pytest.mark.parametrize("late_periods", [7.4, 15.3])
 def test_long_stalls_raise_no_false_alarm_on_the_nominal_path(cfg, late_periods):
-    """Host stalls of 7-15 ms once the estimator is armed (11.5 s on nominal's 10-s work cycle;
-    a 7.4-ms one raised a false alarm in a 60-s bench on 12-16). The state filter's gain over
-    the span is that span's Kalman gain (the one-period gain kicked the velocity estimate by
-    ~0.04 rad/s), and the detection low-pass weighs the late sample as one sample."""
+    """Host stalls of 7-15 ms once the estimator is armed (11.5 s on nominal's 10-s work
+    cycle; a 60-s bench on 12-16 whose longest stall was 7.4 ms raised a false alarm). The state
+    filter's gain over the span is that span's Kalman gain (the one-period gain kicked the
+    velocity estimate by ~0.04 rad/s), and the detection low-pass weighs the late sample as one
+    sample."""
     sc = load_scenario("nominal")
     late = run_sim(cfg, sc, duration_s=19.0,
                    clock=StallClock(cfg.timing.period_ns, range(12_000, 19_000, 737), late_periods))
     assert late.loop.layout.col(late.rows, "sample_periods").max() >= int(late_periods)
-    # Armed at 11.5 s, before the first stall (none of the baseline's rows was skipped), and
-    # never alarmed.
-    assert late.loop.fault_estimator.state is Detection.ARMED
+    est = late.loop.fault_estimator
+    assert est.state is Detection.ARMED and est.armed_at_s < 12.0     # before the first stall
     assert late.loop.alarm_time_s is None
 
 
-@pytest.mark.xfail(strict=True, reason="known limit (README): on the time-optimal path a 7-ms stall "
-                   "at 3.5 s displaces the arm from the rows its per-row residual baseline was "
-                   "learned on, and |Edet_2| reaches delta 22 ms later")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known limit (README): on the time-optimal path a 7-ms stall at 3.5 s "
+                          "displaces the arm from the rows its per-row residual baseline was "
+                          "learned on, and |Edet_2| reaches delta 22 ms later")
 def test_a_long_stall_on_the_time_optimal_path_raises_no_false_alarm(cfg):
     sc = load_scenario("paper-fault")
     traj, kp, kv = planned_trajectory(cfg, sc)

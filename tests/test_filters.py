@@ -113,7 +113,7 @@ def test_through_a_long_span_the_filter_is_filterpys_time_varying_kalman_filter(
             u = np.array(ref[i][j::2]) - Fn @ np.array(ref[i - 1][j::2]) if i > 1 else np.zeros(3)
             kf.predict(u=u[:, None], B=np.eye(3))
             kf.update(z[i, j])
-            # rtol: the steady gain itself agrees with the DARE solution to ~1e-6 (above)
+            # rtol: after the gain settles (GAIN_SETTLED_RTOL) it is the steady one, not filterpy's
             np.testing.assert_allclose([got[0][j], got[1][j], got[2][j]], kf.x[:, 0], rtol=1e-5, atol=1e-6)
         if i > 31 and settled_after is None and f.covariance is None:
             settled_after = i - 31
