@@ -546,7 +546,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         # The cycle's work depends on the estimator's state (an alarm reconfigures the
         # controller and the network learns at its fault rate): a run is compared only with
         # runs in which the same happened.
-        "detection": {"alarm_time_s": alarm_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
+        "detection": {"armed_at_s": getattr(run.loop.fault_estimator, "armed_at_s", None),
+                      "alarm_time_s": alarm_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
                       "scenario_faults": len(scenario.faults),
                       "false_alarm": alarm_s is not None and (t_fault is None or alarm_s < t_fault)},
         "lockstep_reference": back_to_back,

@@ -299,6 +299,11 @@ def print_summary(r: dict) -> None:
               f"loadavg {load['loadavg'][0]:.2f}")
     print(f"  recording: {r['recording']['recorder']}")
     det = r["detection"]
+    if det["armed_at_s"] is None:
+        print("  fault estimator: learning the healthy robot the whole run (never armed, so no detection)")
+    else:
+        print(f"  fault estimator armed at {det['armed_at_s']:.3f} s (it arms once every row of the "
+              f"work cycle has a healthy baseline: a skipped row delays it by a traversal)")
     if det["alarm_time_s"] is not None:
         what = "a FALSE alarm: the robot had no fault then" if det["false_alarm"] else "the scenario's fault"
         print(f"  fault alarm at {det['alarm_time_s']:.3f} s ({what}); the cycle's work differs from then on")
