@@ -547,6 +547,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         # controller and the network learns at its fault rate): a run is compared only with
         # runs in which the same happened.
         "detection": {"armed_at_s": getattr(run.loop.fault_estimator, "armed_at_s", None),
+                      "rows_without_baseline": getattr(run.loop.fault_estimator, "rows_without_baseline", 0),
                       "alarm_time_s": alarm_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
                       "scenario_faults": len(scenario.faults),
                       "false_alarm": alarm_s is not None and (t_fault is None or alarm_s < t_fault)},

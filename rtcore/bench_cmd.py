@@ -302,8 +302,10 @@ def print_summary(r: dict) -> None:
     if det["armed_at_s"] is None:
         print("  fault estimator: learning the healthy robot the whole run (never armed, so no detection)")
     else:
-        print(f"  fault estimator armed at {det['armed_at_s']:.3f} s (it arms once every row of the "
-              f"work cycle has a healthy baseline: a skipped row delays it by a traversal)")
+        unjudged = det["rows_without_baseline"]
+        print(f"  fault estimator armed at {det['armed_at_s']:.3f} s"
+              + (f"; {unjudged} rows of the work cycle, skipped while it learned, have no healthy "
+                 f"baseline and are not judged" if unjudged else ""))
     if det["alarm_time_s"] is not None:
         what = "a FALSE alarm: the robot had no fault then" if det["false_alarm"] else "the scenario's fault"
         print(f"  fault alarm at {det['alarm_time_s']:.3f} s ({what}); the cycle's work differs from then on")

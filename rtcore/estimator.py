@@ -150,6 +150,7 @@ class NNFaultEstimator:
         self.state = Detection.LEARNING if self.cfg.arm_after_s > 0 else Detection.ARMED
         self.alarm_time_s = None
         self.armed_at_s = None if self.cfg.arm_after_s > 0 else 0.0
+        self.rows_without_baseline = 0      # repeating rows that had no healthy mean at arming
         self._streak = 0
         self.t_s = 0.0
         self.residual_lp = (0.0, 0.0)
@@ -157,12 +158,15 @@ class NNFaultEstimator:
         self._base_covered = 0
 
     def _baseline_complete(self) -> bool:
-        """Armed only once every row of the work cycle has a healthy mean (a cycle longer
-        than the learning time delays arming by a traversal): a row without one would be
-        judged on the raw residual against a delta calibrated on the baselined one."""
+        """Armed once every row of the work cycle has a healthy mean (a cycle longer than the
+        learning time delays arming by a traversal), or once a whole traversal has passed with
+        the baseline learning: rows that missed deadlines skipped then would otherwise wait for
+        traversals that skip others. A row still without one is not judged (``step``): on the
+        raw residual it would be held against a delta calibrated on the baselined one."""
         if self._base_n is None:
             return True
-        return self._base_covered >= len(self._base_n) - self._base_first
+        return (self._base_covered >= len(self._base_n) - self._base_first
+                or self.t_s >= self._base_traversed_s)
 
     def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
         """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
@@ -176,6 +180,10 @@ class NNFaultEstimator:
         self._base_n = [0] * rows
         self._base_covered = 0
         self._base_first = first_repeating_row
+        # The end of the first whole traversal of the repeating rows that the baseline sees
+        # (a period later: under a lockstep clock every row is covered first, as before).
+        self._base_traversed_s = (max(self._baseline_from_s, first_repeating_row * self.dt)
+                                  + (rows - first_repeating_row + 1) * self.dt)
 
     # -- the network --------------------------------------------------------------------
     def _forward(self, raw_inputs) -> tuple[float, float]:
@@ -286,8 +294,11 @@ class NNFaultEstimator:
         if state is LEARNING and t_s >= self._arm_after_s and self._baseline_complete():
             self.state = state = ARMED
             self.armed_at_s = t_s
+            if self._base_n is not None:
+                self.rows_without_baseline = len(self._base_n) - self._base_first - self._base_covered
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
+        judged = True
         base_n = self._base_n
         if base_n is not None and 0 <= row < len(base_n):
             n = base_n[row]
@@ -301,10 +312,13 @@ class NNFaultEstimator:
             elif n > 0:
                 d2 -= self._base_sum2[row] / n
                 d3 -= self._base_sum3[row] / n
-        lp = self._lp                       # per sample, not per period (docstring)
+            else:
+                judged = False              # no healthy mean here (_baseline_complete)
         f2, f3 = self.residual_lp
-        f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
-        self.residual_lp = (f2, f3)
+        if judged:
+            lp = self._lp                   # per sample, not per period (docstring)
+            f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
+            self.residual_lp = (f2, f3)
         d2, d3 = self._delta
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
         if state is ARMED:

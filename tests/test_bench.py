@@ -139,8 +139,9 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
         assert FIGURES <= set(t) and "budget_us" in t and "overruns" in t
     assert r["baseline"]["name"] == "python" and FIGURES <= set(r["baseline"]["wake_latency_us"])
     assert isinstance(r["deadline_misses"], int)
-    assert r["detection"] == {"armed_at_s": None, "alarm_time_s": None, "reconfigured_at_s": None,
-                              "scenario_faults": 0, "false_alarm": False}          # nominal, 0.4 s
+    assert r["detection"] == {"armed_at_s": None, "rows_without_baseline": 0, "alarm_time_s": None,
+                              "reconfigured_at_s": None, "scenario_faults": 0,
+                              "false_alarm": False}          # nominal, 0.4 s
     assert 0 <= r["wake_later_than_period"] <= r["deadline_misses"] + r["cycles"]
     assert 0 <= r["baseline"]["wake_later_than_period"] <= r["baseline"]["wake_latency_us"]["count"]
     assert {i["name"] for i in r["realtime"]} >= {"sched_fifo", "affinity", "mlockall", "timer_slack",
@@ -503,7 +504,11 @@ def test_summary_says_when_the_estimator_alarmed(capsys):
     assert "fault alarm" not in out and "never armed" in out
     r["detection"].update(armed_at_s=0.1)
     print_summary(r)
-    assert "fault estimator armed at 0.100 s" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "fault estimator armed at 0.100 s\n" in out
+    r["detection"].update(rows_without_baseline=7)
+    print_summary(r)
+    assert "armed at 0.100 s; 7 rows of the work cycle, skipped while it learned" in capsys.readouterr().out
     r["detection"].update(alarm_time_s=0.125, false_alarm=True)
     print_summary(r)
     assert "fault alarm at 0.125 s (a FALSE alarm: the robot had no fault then)" in capsys.readouterr().out

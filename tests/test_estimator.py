@@ -158,3 +158,50 @@ def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
     lp = math.exp(-DT / 0.01)                # the detection low-pass: one sample's weight
     np.testing.assert_allclose(est.residual_lp, [lp * lp0[j] + (1 - lp) * e[j] for j in range(2)],
                                rtol=1e-12)
+
+
+def _baseline_run(skipped_rows, *, rows=40, first=1, traversals=3):
+    """An estimator on a work cycle of ``rows`` rows (``first`` .. rows - 1 repeating), fed one
+    sample per period along it; the rows in ``skipped_rows`` are skipped in the first traversal,
+    as a missed deadline skips them. Returns the estimator and the (k, row) it was fed."""
+    est = NNFaultEstimator(_cfg(arm_after_s=0.005, baseline_from_s=0.002, detection_filter_s=0.01,
+                                dead_zone_rad_s=1e6, threshold_rad_s=(1e9, 1e9)), DT)
+    est.set_work_cycle(rows, first)
+    fed = []
+    k = 0
+    while k < first + traversals * (rows - first):
+        row = k if k < first else first + (k - first) % (rows - first)
+        if not (k < rows and row in skipped_rows):
+            est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), k * DT, row,
+                     periods=2 if fed and k - fed[-1][0] > 1 else 1)
+            fed.append((k, row))
+        k += 1
+    return est, fed
+
+
+def test_arming_waits_for_every_row_or_one_whole_traversal():
+    """Every row seen: armed then, as always. Rows skipped in the first traversal: armed at the
+    end of the first whole traversal since the baseline began (not a traversal later, when the
+    next missed deadlines would have skipped other rows), the skipped rows counted."""
+    est, _ = _baseline_run(set())
+    # The baseline starts at 2 ms (row 2); row 1 comes round again at k = 40: armed the sample after.
+    assert est.armed_at_s == pytest.approx(0.041) and est.rows_without_baseline == 0
+    est, _ = _baseline_run({12, 13, 30})
+    # One whole traversal of rows 1 .. 39 from 2 ms, and a period: 2 + 39 + 1 ms.
+    assert est.armed_at_s == pytest.approx(0.042) and est.rows_without_baseline == 3
+    assert est._base_n[12] == est._base_n[13] == est._base_n[30] == 0
+
+
+def test_a_row_without_a_healthy_mean_is_not_judged():
+    """Armed with rows 12 and 30 unbaselined: a sample on them leaves the detection statistic
+    where it was; a sample on a baselined row moves it."""
+    est, fed = _baseline_run({12, 30}, traversals=2)
+    assert est.state is Detection.ARMED
+    est.residual_lp = (0.003, -0.002)
+    k = fed[-1][0] + 1
+    for row, moves in ((12, False), (13, True), (30, False)):
+        before = est.residual_lp
+        est.w = [0.05, 0.3]                       # a residual E far from the row's mean
+        est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), k * DT, row)
+        assert (est.residual_lp != before) is moves, row
+        k += 1

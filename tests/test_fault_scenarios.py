@@ -128,6 +128,22 @@ def test_long_stalls_raise_no_false_alarm_on_the_nominal_path(cfg, late_periods)
     assert late.loop.alarm_time_s is None
 
 
+def test_rows_skipped_while_learning_do_not_delay_arming_by_a_traversal(cfg):
+    """Late wake-ups on 1 % of the releases skip rows of nominal's 10-s work cycle while the
+    baseline is learned: the estimator arms when the traversal ends (11.5 s) with those rows
+    unjudged, not a traversal later; and it raises no alarm."""
+    import random
+
+    rng = random.Random(1)
+    late_releases = [k for k in range(1, 14_000) if rng.random() < 0.01]
+    late = run_sim(cfg, load_scenario("nominal"), duration_s=14.0,
+                   clock=StallClock(cfg.timing.period_ns, late_releases, 2.6))
+    est = late.loop.fault_estimator
+    assert late.loop.executive.stats.skipped_periods > 100
+    assert est.armed_at_s == pytest.approx(11.501) and 0 < est.rows_without_baseline < 300
+    assert late.loop.alarm_time_s is None
+
+
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known limit (README): on the time-optimal path a 7-ms stall at 3.5 s "
                           "displaces the arm from the rows its per-row residual baseline was "
