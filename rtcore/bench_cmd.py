@@ -304,8 +304,9 @@ def print_summary(r: dict) -> None:
     else:
         unjudged = det["rows_without_baseline"]
         print(f"  fault estimator armed at {det['armed_at_s']:.3f} s"
-              + (f"; {unjudged} rows of the work cycle, skipped while it learned, have no healthy "
-                 f"baseline and are not judged" if unjudged else ""))
+              + (f"; {unjudged} rows of the work cycle, skipped while it learned, had no healthy "
+                 f"baseline then and are not judged (until a replan drops the baseline)"
+                 if unjudged else ""))
     if det["alarm_time_s"] is not None:
         what = "a FALSE alarm: the robot had no fault then" if det["false_alarm"] else "the scenario's fault"
         print(f"  fault alarm at {det['alarm_time_s']:.3f} s ({what}); the cycle's work differs from then on")

@@ -76,6 +76,12 @@ class EstimatorConfig:
                                   f"needs {self.n_inputs} values for inputs {self.inputs!r}")
 
 
+# Arming after one whole traversal with rows still lacking a healthy mean (missed deadlines
+# skipped them while it learned) is allowed while they are at most this share of the work
+# cycle: more would leave long stretches of the path unjudged, so arming waits for them.
+UNJUDGED_ROWS_MAX_FRACTION = 0.01
+
+
 class Detection(enum.IntEnum):
     LEARNING = 0     # not armed yet
     ARMED = 1
@@ -156,23 +162,31 @@ class NNFaultEstimator:
         self.residual_lp = (0.0, 0.0)
         self._base_sum2 = self._base_sum3 = self._base_n = None
         self._base_covered = 0
+        self._base_first = 0
+        self._base_traversed_s = math.inf
 
     def _baseline_complete(self) -> bool:
         """Armed once every row of the work cycle has a healthy mean (a cycle longer than the
         learning time delays arming by a traversal), or once a whole traversal has passed with
-        the baseline learning: rows that missed deadlines skipped then would otherwise wait for
-        traversals that skip others. A row still without one is not judged (``step``): on the
-        raw residual it would be held against a delta calibrated on the baselined one."""
+        the baseline learning and at most ``UNJUDGED_ROWS_MAX_FRACTION`` of the rows lack one:
+        rows that missed deadlines skipped then would otherwise wait for traversals that skip
+        others. A row still without one is not judged (``step``): on the raw residual it would
+        be held against a delta calibrated on the baselined one."""
         if self._base_n is None:
             return True
-        return (self._base_covered >= len(self._base_n) - self._base_first
-                or self.t_s >= self._base_traversed_s)
+        rows = len(self._base_n) - self._base_first
+        missing = rows - self._base_covered
+        return missing == 0 or (self.t_s >= self._base_traversed_s
+                                and missing <= UNJUDGED_ROWS_MAX_FRACTION * rows)
 
     def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
         """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
         (None: it does not repeat, or it was replaced): the per-row residual baseline is
-        learned over them, or dropped. Arming waits until each repeating row has one."""
-        if rows is None or not self.cfg.phase_baseline:
+        learned over them, or dropped. Arming waits until each repeating row has one, or a
+        whole traversal has passed (``_baseline_complete``). Called at start-up, before the
+        baseline's time (``baseline_from_s``) begins; an estimator already armed (arm_after_s
+        0) keeps no baseline: it would have none to judge by."""
+        if rows is None or not self.cfg.phase_baseline or self.state is not LEARNING:
             self._base_sum2 = self._base_sum3 = self._base_n = None
             return
         # Lists of floats: the step reads one row a cycle, and numpy scalar indexing costs more.
@@ -321,7 +335,7 @@ class NNFaultEstimator:
             self.residual_lp = (f2, f3)
         d2, d3 = self._delta
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
-        if state is ARMED:
+        if state is ARMED and judged:       # an unjudged sample moves neither statistic nor streak
             self._streak = self._streak + 1 if mask else 0
             if self._streak >= self._debounce:
                 self.state = state = ALARM

@@ -160,12 +160,14 @@ def test_a_step_over_several_periods_is_that_many_steps_with_b_held(periods):
                                rtol=1e-12)
 
 
-def _baseline_run(skipped_rows, *, rows=40, first=1, traversals=3):
+def _baseline_run(skipped_rows, *, rows=400, first=1, traversals=3, **cfg):
     """An estimator on a work cycle of ``rows`` rows (``first`` .. rows - 1 repeating), fed one
     sample per period along it; the rows in ``skipped_rows`` are skipped in the first traversal,
     as a missed deadline skips them. Returns the estimator and the (k, row) it was fed."""
-    est = NNFaultEstimator(_cfg(arm_after_s=0.005, baseline_from_s=0.002, detection_filter_s=0.01,
-                                dead_zone_rad_s=1e6, threshold_rad_s=(1e9, 1e9)), DT)
+    kw = dict(arm_after_s=0.005, baseline_from_s=0.002, detection_filter_s=0.01,
+              dead_zone_rad_s=1e6, threshold_rad_s=(1e9, 1e9))
+    kw.update(cfg)
+    est = NNFaultEstimator(_cfg(**kw), DT)
     est.set_work_cycle(rows, first)
     fed = []
     k = 0
@@ -173,35 +175,53 @@ def _baseline_run(skipped_rows, *, rows=40, first=1, traversals=3):
         row = k if k < first else first + (k - first) % (rows - first)
         if not (k < rows and row in skipped_rows):
             est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), k * DT, row,
-                     periods=2 if fed and k - fed[-1][0] > 1 else 1)
+                     periods=k - fed[-1][0] if fed else 1)
             fed.append((k, row))
         k += 1
     return est, fed
 
 
 def test_arming_waits_for_every_row_or_one_whole_traversal():
-    """Every row seen: armed then, as always. Rows skipped in the first traversal: armed at the
-    end of the first whole traversal since the baseline began (not a traversal later, when the
-    next missed deadlines would have skipped other rows), the skipped rows counted."""
+    """Every row seen: armed then, as always. A few rows (at most 1 %) skipped in the first
+    traversal: armed at the end of the first whole traversal since the baseline began (not a
+    traversal later, when the next missed deadlines would have skipped other rows), the
+    skipped rows counted. More skipped: it waits until no more than 1 % are missing."""
     est, _ = _baseline_run(set())
-    # The baseline starts at 2 ms (row 2); row 1 comes round again at k = 40: armed the sample after.
-    assert est.armed_at_s == pytest.approx(0.041) and est.rows_without_baseline == 0
+    # The baseline starts at 2 ms (row 2); row 1 comes round again at k = 400: armed the sample after.
+    assert est.armed_at_s == pytest.approx(0.401) and est.rows_without_baseline == 0
     est, _ = _baseline_run({12, 13, 30})
-    # One whole traversal of rows 1 .. 39 from 2 ms, and a period: 2 + 39 + 1 ms.
-    assert est.armed_at_s == pytest.approx(0.042) and est.rows_without_baseline == 3
+    # One whole traversal of rows 1 .. 399 from 2 ms, and a period: 2 + 399 + 1 ms.
+    assert est.armed_at_s == pytest.approx(0.402) and est.rows_without_baseline == 3
     assert est._base_n[12] == est._base_n[13] == est._base_n[30] == 0
+    est, _ = _baseline_run(set(range(100, 110)))          # 10 of 399 rows: over 1 %
+    # Rows 100 .. 106 come round at k = 499 .. 505; then 3 are missing (<= 3.99): armed at k = 506.
+    assert est.armed_at_s == pytest.approx(0.506) and est.rows_without_baseline == 3
 
 
 def test_a_row_without_a_healthy_mean_is_not_judged():
     """Armed with rows 12 and 30 unbaselined: a sample on them leaves the detection statistic
-    where it was; a sample on a baselined row moves it."""
-    est, fed = _baseline_run({12, 30}, traversals=2)
+    and the debounce streak where they were; a sample on a baselined row moves them."""
+    est, fed = _baseline_run({12, 30}, traversals=2, threshold_rad_s=(0.001, 0.001), debounce_cycles=5)
     assert est.state is Detection.ARMED
-    est.residual_lp = (0.003, -0.002)
+    est.residual_lp, est._streak = (0.003, -0.002), 1     # over the threshold, one in a row
     k = fed[-1][0] + 1
     for row, moves in ((12, False), (13, True), (30, False)):
-        before = est.residual_lp
+        before, streak = est.residual_lp, est._streak
         est.w = [0.05, 0.3]                       # a residual E far from the row's mean
         est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), k * DT, row)
         assert (est.residual_lp != before) is moves, row
+        assert est._streak == (streak + 1 if moves else streak), row
         k += 1
+    assert est.state is Detection.ARMED
+
+
+def test_an_estimator_armed_from_the_start_keeps_no_baseline():
+    """arm_after_s 0 (armed at once) with a work cycle: no baseline to learn before judging, so
+    none is kept, and every sample is judged on E."""
+    est = NNFaultEstimator(_cfg(arm_after_s=0.0, detection_filter_s=0.01), DT)
+    est.set_work_cycle(400, 1)
+    assert est._base_n is None
+    est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), 0.0, 5)
+    est.w = [0.05, 0.3]
+    est.step((0.1, 0.2), (0.1, 0.2, 0.1, 0.2), (0.0, 0.0), DT, 6)
+    assert est.residual_lp != (0.0, 0.0)

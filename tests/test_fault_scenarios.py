@@ -128,19 +128,28 @@ def test_long_stalls_raise_no_false_alarm_on_the_nominal_path(cfg, late_periods)
     assert late.loop.alarm_time_s is None
 
 
-def test_rows_skipped_while_learning_do_not_delay_arming_by_a_traversal(cfg):
-    """Late wake-ups on 1 % of the releases skip rows of nominal's 10-s work cycle while the
-    baseline is learned: the estimator arms when the traversal ends (11.5 s) with those rows
-    unjudged, not a traversal later; and it raises no alarm."""
+@pytest.mark.parametrize("late_fraction", [0.005, 0.01])
+def test_rows_skipped_while_learning_do_not_delay_arming_by_a_traversal(cfg, late_fraction):
+    """Late wake-ups on 0.5 or 1 % of the releases skip rows of nominal's 10-s work cycle while
+    the baseline is learned (about 0.6 and 1.2 % of its rows). The estimator arms when the
+    traversal ends (a period after 11.5 s), or, with more than 1 % of the rows missing, as soon
+    as the next traversal has brought them under 1 %; not a traversal later. The rows still
+    missing are not judged, and there is no alarm."""
     import random
 
+    from rtcore.estimator import UNJUDGED_ROWS_MAX_FRACTION
+
     rng = random.Random(1)
-    late_releases = [k for k in range(1, 14_000) if rng.random() < 0.01]
+    late_releases = [k for k in range(1, 14_000) if rng.random() < late_fraction]
     late = run_sim(cfg, load_scenario("nominal"), duration_s=14.0,
                    clock=StallClock(cfg.timing.period_ns, late_releases, 2.6))
     est = late.loop.fault_estimator
-    assert late.loop.executive.stats.skipped_periods > 100
-    assert est.armed_at_s == pytest.approx(11.501) and 0 < est.rows_without_baseline < 300
+    assert late.loop.executive.stats.skipped_periods > 50
+    assert 0 < est.rows_without_baseline <= UNJUDGED_ROWS_MAX_FRACTION * 10_000
+    if late_fraction < 0.01:
+        assert est.armed_at_s == pytest.approx(11.501)
+    else:
+        assert 11.501 < est.armed_at_s < 13.0
     assert late.loop.alarm_time_s is None
 
 
