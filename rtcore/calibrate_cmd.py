@@ -67,8 +67,14 @@ def max_residual(run) -> np.ndarray:
     """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
     armed part of a run, shape (2,)."""
     layout, rows = run.loop.layout, run.rows
-    t = layout.col(rows, "t_s")
-    armed = t >= run.cfg.estimator.arm_after_s
+    est = run.loop.fault_estimator
+    armed_at = est.armed_at_s if est is not None else None
+    if armed_at is None:
+        raise ValueError(f"the fault estimator never armed in the {layout.col(rows, 't_s')[-1]:.3f}-s "
+                         f"run (it arms after estimator.arm_after_s, once its per-row baseline covers "
+                         f"the work cycle): give a longer --duration")
+    # From the sample it armed at (arm_after_s, or later when the baseline had rows to cover).
+    armed = layout.col(rows, "t_s") >= armed_at
     return np.abs(layout.pair(rows, "Edet", "rad_s")[armed]).max(axis=0)
 
 
@@ -107,8 +113,12 @@ def run(args) -> int:
     def progress(i, n):
         print(f"\rcalibrate: healthy run {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
 
-    result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
-                       seed=args.seed, duration_s=args.duration, progress=progress)
+    try:
+        result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
+                           seed=args.seed, duration_s=args.duration, progress=progress)
+    except ValueError as exc:
+        print(f"rtcore calibrate: {scenario.name}: {exc}", file=sys.stderr)
+        return 2
     result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
     result["date"] = datetime.date.today().isoformat()
     if args.out:
