@@ -174,10 +174,13 @@ class NNFaultEstimator:
         be held against a delta calibrated on the baselined one."""
         if self._base_n is None:
             return True
-        rows = len(self._base_n) - self._base_first
-        missing = rows - self._base_covered
+        missing = self._rows_missing_baseline()
         return missing == 0 or (self.t_s >= self._base_traversed_s
-                                and missing <= UNJUDGED_ROWS_MAX_FRACTION * rows)
+                                and missing <= UNJUDGED_ROWS_MAX_FRACTION * (len(self._base_n) - self._base_first))
+
+    def _rows_missing_baseline(self) -> int:
+        """Repeating rows of the work cycle with no healthy mean yet."""
+        return len(self._base_n) - self._base_first - self._base_covered
 
     def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
         """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
@@ -309,7 +312,7 @@ class NNFaultEstimator:
             self.state = state = ARMED
             self.armed_at_s = t_s
             if self._base_n is not None:
-                self.rows_without_baseline = len(self._base_n) - self._base_first - self._base_covered
+                self.rows_without_baseline = self._rows_missing_baseline()
             self.residual_lp = (0.0, 0.0)   # the low-pass starts on the baselined statistic
         d2, d3 = e2, e3
         judged = True

@@ -27,12 +27,17 @@ class KalmanTuning:
     measurement_std_counts: float = spec(0.2887, gt=0.0, doc="1/sqrt(12): quantisation")
 
 
+def measurement_variance(rad_per_count: float, tuning: KalmanTuning) -> float:
+    """R of one joint's encoder angle, rad^2."""
+    return (tuning.measurement_std_counts * rad_per_count) ** 2
+
+
 def kinematic_filter(dt_s: float, rad_per_count: float, tuning: KalmanTuning) -> KalmanFilter:
     """A filterpy 3-state (q, q', q'') constant-acceleration filter for one joint."""
     kf = KalmanFilter(dim_x=3, dim_z=1)
     kf.F = np.array([[1.0, dt_s, 0.5 * dt_s * dt_s], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
     kf.H = np.array([[1.0, 0.0, 0.0]])
-    kf.R = np.array([[(tuning.measurement_std_counts * rad_per_count) ** 2]])
+    kf.R = np.array([[measurement_variance(rad_per_count, tuning)]])
     kf.Q = Q_continuous_white_noise(dim=3, dt=dt_s, spectral_density=tuning.jerk_psd)
     kf.P = np.diag([rad_per_count ** 2, 1.0, 100.0])
     return kf
@@ -110,7 +115,7 @@ class JointStateFilter:
         self.gains = tuple(k for k, _ in steady)
         self._p_steady = tuple(tuple(float(P[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
                                for _, P in steady)
-        self._noise_var = tuple((tuning.measurement_std_counts * r) ** 2 for r in rad_per_count)
+        self._noise_var = tuple(measurement_variance(r, tuning) for r in rad_per_count)
         self._gains_flat = (*self.gains[0], *self.gains[1])
         self._settled_tol = tuple(GAIN_SETTLED_RTOL * abs(k) for k in self._gains_flat)
         self._jerk_psd = tuning.jerk_psd
