@@ -32,7 +32,7 @@ estimator:                       # NN fault estimator, Sec. IV; README "Fault es
   threshold_rad_s: [0.02, 0.02]  # used only without a threshold_file
   debounce_cycles: 1
 
-supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/supervisor.py)
+supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/control/supervisor.py)
   enabled: true
   priority: auto                 # auto: the fault tree decides; or dynamics / saturation first
   window_s: 0.9                  # a remedy is judged this long after it was applied ...

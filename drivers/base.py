@@ -13,6 +13,7 @@ send NaN or an out-of-limit torque whatever the caller does.
 from __future__ import annotations
 
 import abc
+import importlib
 import math
 from collections.abc import Callable
 
@@ -84,27 +85,23 @@ class JointIO(abc.ABC):
         pass
 
 
-_REGISTRY: dict[str, Callable[..., JointIO]] = {}
-
-
-def register_backend(name: str):
-    def deco(factory):
-        _REGISTRY[name] = factory
-        return factory
-    return deco
+# Backend name -> "module:factory", imported when first asked for (as python-can's BACKENDS
+# table): a backend whose module cannot be imported fails by name, and only when it is used.
+BACKENDS: dict[str, str] = {
+    "sim": "rtcore.drivers.sim:SimJointIO",
+    "can": "rtcore.drivers.can.backend:create_can_backend",
+    "replay": "rtcore.drivers.mcap_replay:ReplayJointIO",
+}
 
 
 def create_backend(name: str, **kwargs) -> JointIO:
-    if name not in _REGISTRY:
-        # Backends register on import; import the known modules lazily.
-        import importlib
-        for mod in ("drivers.sim", "drivers.can.backend", "drivers.mcap_replay"):
-            try:
-                importlib.import_module(mod)
-            except ImportError:
-                pass
+    """The HAL backend ``name`` (a key of ``BACKENDS``) built with ``kwargs``."""
     try:
-        factory = _REGISTRY[name]
+        module, _, factory = BACKENDS[name].partition(":")
     except KeyError:
-        raise HalError(f"unknown HAL backend {name!r} (known: {', '.join(sorted(_REGISTRY))})") from None
-    return factory(**kwargs)
+        raise HalError(f"unknown HAL backend {name!r} (known: {', '.join(sorted(BACKENDS))})") from None
+    try:
+        make = getattr(importlib.import_module(module), factory)
+    except ImportError as exc:
+        raise HalError(f"HAL backend {name!r}: cannot import {module}: {exc}") from exc
+    return make(**kwargs)

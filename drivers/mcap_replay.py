@@ -1,6 +1,6 @@
 """Replay backend: recorded measurements fed back as if from the drives (hardware-in-the-loop style).
 
-``ReplayJointIO`` serves the per-cycle rows of an MCAP log (``drivers.mcap_log.read_log``)
+``ReplayJointIO`` serves the per-cycle rows of an MCAP log (``rtcore.log.read_log``)
 one ``read()`` per cycle (row k at cycle k): the encoder counts and angles, the drives' actual torque, the
 time stamps, the plant's true state where the log has it and, for a run with an ideal
 velocity sensor, the velocity it read. Commands written are kept for comparison with
@@ -17,8 +17,13 @@ import itertools
 import math
 
 import numpy as np
-
-from drivers.base import Command, DriveStatus, HalError, JointIO, Measurement, register_backend
+from rtcore.drivers.base import (
+    Command,
+    DriveStatus,
+    HalError,
+    JointIO,
+    Measurement,
+)
 
 MEASUREMENT_COLUMNS = ("seq", "stamp_ns", "counts2", "counts3", "q2_meas_rad", "q3_meas_rad",
                        "tau2_actual_nm", "tau3_actual_nm")
@@ -26,7 +31,6 @@ REFERENCE_COLUMNS = ("q2_ref_rad", "q3_ref_rad", "qd2_ref_rad_s", "qd3_ref_rad_s
                      "qdd3_ref_rad_s2")
 
 
-@register_backend("replay")
 class ReplayJointIO(JointIO):
     """Serves ``rows`` (shape (N, width), columns named by ``columns``) one per read.
 

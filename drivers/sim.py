@@ -27,12 +27,16 @@ before (TASK_ERROR "after cycle k: between_cycles raised ..."), not in cycle k's
 
 from __future__ import annotations
 
-from drivers.base import Command, JointIO, Measurement, register_backend
+from typing import TYPE_CHECKING
+
+from rtcore.drivers.base import Command, JointIO, Measurement
+
 from rtcore.records import DRIVE_DISABLED, DRIVE_ENABLED
-from sim_plant.plant import Plant
+
+if TYPE_CHECKING:    # the backend drives the simulated plant; the plant knows no backend
+    from rtcore.sim_plant.plant import Plant
 
 
-@register_backend("sim")
 class SimJointIO(JointIO):
     name = "sim"
 

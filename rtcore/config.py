@@ -1,5 +1,8 @@
 """The controller's configuration tree (config/rtcore.yaml), loaded and validated once.
 
+Every section's class is here, the algorithms' included (the estimator, filters, planner and
+supervisor take theirs as arguments), so loading a config imports none of the algorithms.
+
 The machinery (``parse``, ``spec``, ``ConfigError``, ``load_yaml``) lives in
 ``rtcore.schema``; it is re-exported here so callers have one import.
 """
@@ -7,13 +10,12 @@ The machinery (``parse``, ``spec``, ``ConfigError``, ``load_yaml``) lives in
 from __future__ import annotations
 
 import dataclasses
+import enum
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-# -- the controller's configuration tree (config/rtcore.yaml) ----------------------------------
-from rtcore.estimator import EstimatorConfig
-from rtcore.filters import KalmanTuning
-from rtcore.planner import PlannerConfig
+from rtcore.fuzzy.tree import FaultTree
 from rtcore.schema import (  # noqa: F401  (re-exported)
     CONFIG_DIR,
     ConfigError,
@@ -23,7 +25,6 @@ from rtcore.schema import (  # noqa: F401  (re-exported)
     spec,
     to_plain,
 )
-from rtcore.supervisor import SupervisorConfig, build_tree
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +36,7 @@ class TaskBudget:
 
 @dataclasses.dataclass(frozen=True)
 class RealtimeConfig:
-    """Process set-up for a wall-clock run (rtcore.realtime); each is applied only if asked for."""
+    """Process set-up for a wall-clock run (rtcore.runtime.realtime); each is applied only if asked for."""
 
     sched_fifo: bool = spec(False, doc="run the control thread SCHED_FIFO")
     priority: int = spec(80, min=1, max=99, doc="SCHED_FIFO priority")
@@ -101,6 +102,141 @@ class BusConfig:
             raise ConfigError(file, f"{key}.node_ids" if key else "bus.node_ids", "the two node ids must differ")
 
 
+# -- the algorithms' sections ----------------------------------------------------------------
+@dataclass(frozen=True)
+class KalmanTuning:
+    jerk_psd: float = spec(gt=0.0, doc="white-jerk power spectral density, (rad/s^3)^2 / Hz")
+    measurement_std_counts: float = spec(0.2887, gt=0.0, doc="1/sqrt(12): quantisation")
+
+
+# -- Cahill Step 1: low-pass of the encoder-derived acceleration disturbance (Sec. VI) ------------
+@dataclass(frozen=True)
+class DisturbanceFilterTuning:
+    """Kalman low-pass of q_d'' (Eq. 12) identified from finite differences of encoder data."""
+
+    process_psd: float = spec(
+        1.0e5, gt=0.0, doc="white noise on d^2(q_d'')/dt^2 of the filter's model, (rad/s^4)^2 / Hz")
+    measurement_std_counts: float = spec(
+        0.2887, gt=0.0, doc="encoder noise, counts rms (1/sqrt(12): quantisation)")
+    smoother: Literal["rts", "none"] = spec(
+        "rts", doc="rts: Rauch-Tung-Striebel smoothing (offline, zero lag); none: the causal filter")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    enabled: bool = spec(True, doc="run the fault estimator task")
+    inputs: Literal["q_qd", "q_qd_tau"] = spec("q_qd", doc="network inputs (Sec. VI: q and q')")
+    hidden: int = spec(35, min=1, max=1000, doc="hidden sigmoid units (paper: 35)")
+    filter_pole: float = spec(1.0, gt=0.0, doc="p of Eqs. 22-24, 1/s (paper: 1)")
+    learning_rate: float = spec(2.6, min=0.0, doc="Gamma of Eq. 25 (paper: 2.6) while learning the healthy robot")
+    monitor_learning_rate: float | None = spec(None, min=0.0, doc="Gamma while armed and healthy (None: learning_rate)")
+    fault_learning_rate: float | None = spec(None, min=0.0, doc="Gamma once a fault is declared (None: learning_rate)")
+    detection_filter_s: float = spec(0.0, min=0.0, doc="time constant of a low-pass of E for detection, at the control period; a late sample counts as one (0: none)")
+    phase_baseline: bool = spec(True, doc="subtract E's mean per work-cycle row, learned before arming")
+    baseline_from_s: float = spec(1.0, min=0.0, doc="network held from here; E averaged per row until armed")
+    projection_radius: float = spec(12.0, gt=0.0, doc="radius of the ball of the projection G (paper: 12)")
+    dead_zone_rad_s: float = spec(0.0, min=0.0, doc="no adaptation while every |E_j| is below this")
+    input_offset: tuple[float, ...] = spec((0.0, 0.0, 0.0, 0.0), doc="subtracted from the raw inputs")
+    input_scale: tuple[float, ...] = spec((0.5, 0.5, 3.0, 3.0), gt=0.0, doc="raw inputs are divided by this")
+    init_seed: int = spec(0, min=0, doc="seed of the hidden-layer initialisation")
+    init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
+    arm_after_s: float = spec(3.0, min=0.0, doc="learn the healthy robot this long before detecting")
+    threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
+    threshold_file: str = spec("", doc="YAML written by `rtcore calibrate`, relative to the config")
+    debounce_cycles: int = spec(1, min=1, doc="samples over threshold in a row before an alarm")
+
+    @property
+    def n_inputs(self) -> int:
+        return 4 if self.inputs == "q_qd" else 6
+
+    def _validate(self, file, key):
+        if self.phase_baseline and self.baseline_from_s >= self.arm_after_s:
+            raise ConfigError(file, f"{key}.baseline_from_s", "must be earlier than arm_after_s")
+        for name in ("input_offset", "input_scale"):
+            if len(getattr(self, name)) != self.n_inputs:
+                raise ConfigError(file, f"{key}.{name}",
+                                  f"needs {self.n_inputs} values for inputs {self.inputs!r}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The ``planner:`` section of config/rtcore.yaml."""
+
+    grid_intervals: int = spec(400, min=10, max=20000, doc="uniform s-grid intervals of a toppra solve")
+    grid_refine_levels: int = spec(
+        8, min=0, max=30, doc="extra grid points halving towards the path's ends and rest points")
+    viscous_tolerance_nm: float = spec(1e-3, gt=0.0, doc="stop the viscous iteration below this, N m")
+    max_viscous_iterations: int = spec(30, min=1, doc="toppra solves of the viscous iteration")
+    max_dense_iterations: int = spec(8, min=1, doc="re-solves after a control-cycle limit check fails")
+    trial_timing: Literal["optimal", "nominal"] = spec(
+        "optimal", doc="Step 1 trial: time-optimal with no reserve, or the path's nominal period_s")
+    trial_traversals: int = spec(3, min=1, doc="traversals of the path in the trial run")
+    tolerance_fraction: float = spec(
+        0.5, gt=0.0, max=1.0, doc="Eq. 18 uses this fraction of control.tolerance_rad (safety factor)")
+    accommodation_reserve_nm: tuple[float, float] = spec(
+        (0.0, 0.0), min=0.0, doc="torque held back beyond Eq. 19's margins, for fault accommodation (Eq. 27)")
+    margin_rounds: int = spec(
+        3, min=0, doc="runs of the Step 4 plan that may widen the margins to what was commanded")
+    verify_duration_s: float | None = spec(
+        None, gt=0.0, doc="Step 4 verification run length, s (None: the scenario's duration_s)")
+    disturbance_filter: DisturbanceFilterTuning = spec(  # noqa: RUF009  (frozen: shared default is safe)
+        DisturbanceFilterTuning(), doc="Kalman low-pass of the identified q_d'' (Step 1)")
+
+
+# -- outcomes ------------------------------------------------------------------------------------
+
+
+class Hypothesis(enum.Enum):
+    DYNAMICS = "dynamics"          # a change of the robot's dynamics: reconfigure (Eq. 27)
+    SATURATION = "saturation"      # actuator saturation: repeat the planning steps (Cahill)
+
+
+class Priority(enum.Enum):
+    AUTO = "auto"                  # the fuzzy fault tree decides
+    DYNAMICS = "dynamics"
+    SATURATION = "saturation"
+
+
+class Signal(enum.Enum):
+    TRACKING_ERROR = "tracking_error"
+    SATURATION = "saturation"
+    RESIDUAL = "residual"
+
+
+@dataclass(frozen=True)
+class EvidenceSpec:
+    signal: Signal
+    full_at: float = spec(3.0, gt=1.0, doc="evidence ratio at which the event is certain")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    hypotheses: dict[str, Hypothesis] = field(
+        default_factory=lambda: {"X3": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION},
+        metadata={"doc": "fault-tree event -> the hypothesis it stands for"})
+    evidence: dict[str, EvidenceSpec] = field(
+        default_factory=lambda: {"X1": EvidenceSpec(Signal.TRACKING_ERROR, 2.0),
+                                 "X2": EvidenceSpec(Signal.SATURATION, 3.0),
+                                 "X3": EvidenceSpec(Signal.RESIDUAL, 3.0)},
+        metadata={"doc": "fault-tree event -> the evidence that raises it"})
+    enabled: bool = spec(True, doc="off: every alarm is answered by reconfiguration (Sec. VI)")
+    priority: Priority = spec(Priority.AUTO, doc="auto: fuzzy fault tree; or a forced order")
+    window_s: float = spec(0.5, gt=0.0, doc="a remedy is judged this long after it was applied")
+    settle_s: float = spec(0.3, min=0.0, doc="worked = error inside tolerance for this long by then")
+    evidence_window_s: float = spec(0.05, gt=0.0, doc="evidence gathered over this span")
+    tracking_trigger: float = spec(1.0, gt=0.0, doc="X1 true when |e|/e_tol reaches this")
+    saturation_torque_nm: float = spec(0.5, gt=0.0, doc="|tau_sent - tau_actual| above this: saturated")
+    saturation_trigger: float = spec(0.2, gt=0.0, max=1.0, doc="X2 true when this fraction of recent cycles saturated")
+    available_torque_margin: float = spec(0.95, gt=0.0, max=1.0, doc="replan with this share of the torque seen delivered")
+    replan_latency_s: float = spec(0.05, min=0.0, doc="the new trajectory is swapped in no sooner (lockstep: exactly then)")
+
+    def _validate(self, file, key):
+        if self.settle_s > self.window_s:
+            raise ConfigError(file, f"{key}.settle_s", "must not exceed window_s")
+        if set(self.hypotheses.values()) != set(Hypothesis):
+            raise ConfigError(file, f"{key}.hypotheses", "must name events for both 'dynamics' and 'saturation'")
+
+
 @dataclasses.dataclass(frozen=True)
 class RtcoreConfig:
     control: ControlConfig
@@ -114,7 +250,7 @@ class RtcoreConfig:
 
     def _validate(self, file, key):
         if self.fault_tree is not None:
-            build_tree(self.fault_tree, file=file)
+            FaultTree.from_mapping(self.fault_tree, file=file, key="fault_tree")
         elif self.supervisor.enabled:
             raise ConfigError(file, "fault_tree", "the supervisor needs a fault tree (or supervisor.enabled: false)")
         for name in ("read", "estimate", "detect", "supervise", "control", "write", "record"):

@@ -29,7 +29,11 @@ from typing import Any
 
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+import rtcore.config_files
+
+# The shipped config/ folder, wherever the package is installed (an editable install maps it
+# to the checkout's config/).
+CONFIG_DIR = Path(rtcore.config_files.__file__).resolve().parent
 
 
 class ConfigError(Exception):

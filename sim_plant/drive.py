@@ -6,7 +6,7 @@ received frames into the frames a pair of CiA 402 cyclic-synchronous-torque driv
 send. It does no IO itself: frames come in through ``handle_message`` / ``handle`` with the
 receiver's time, go out through the ``send`` callable, and ``tick(now_s)`` runs the timers
 (heartbeats, SYNC watchdog). ``InProcessDrives`` pumps it synchronously from a python-can bus
-in the caller's thread (lockstep runs); ``sim_plant/daemon.py`` runs it as a process.
+in the caller's thread (lockstep runs); ``rtcore/cli/sim_plant_cmd.py`` runs it as a process.
 
 Behaviour (what the controller can rely on):
 
@@ -53,10 +53,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
-
-from drivers.can import cia402
-from drivers.can.cia402 import DriveState, Event
-from drivers.can.protocol import (
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can.cia402 import DriveState, Event
+from rtcore.drivers.can.protocol import (
     SYNC_COUNTER_MAX,
     SYNC_ID,
     TORQUE_NM_PER_BIT,
@@ -76,8 +75,9 @@ from drivers.can.protocol import (
     encode_heartbeat,
     encode_tpdo,
 )
+from rtcore.sim_plant.plant import Plant
+
 from rtcore.config import spec
-from sim_plant.plant import Plant
 
 # CiA 301 Table 21 "communication, generic" (0x8100): what a drive reports when it loses
 # its NMT OPERATIONAL state while enabled (CiA 402 0x6007 abort connection option 1).
@@ -453,3 +453,21 @@ class InProcessDrives:
 
     def close(self) -> None:
         self.bus.shutdown()
+
+
+def in_process_can_backend(*, cfg, plant: Plant, rad_per_count, torque_limit_nm=None, log=None,
+                           channel: str | None = None, drive_spec: DriveSpec | None = None):
+    """The controller's CAN backend and an emulation of its drives around ``plant``, on a
+    private python-can ``virtual`` channel, pumped in lockstep (``rtcore sim --backend can``,
+    benchmarks): every SYNC, TPDO and RPDO encoded as on a real bus."""
+    from rtcore.drivers.base import create_backend
+
+    channel = channel or f"rtcore-inprocess-{id(plant):x}"
+    ctrl_bus = can.Bus(interface="virtual", channel=channel)
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    drive_set = DriveSet(plant, cfg.bus.node_ids, drive_spec or DriveSpec(), send=lambda f: None)
+    pumped = InProcessDrives(drive_set, drive_bus, 1.0 / cfg.timing.rate_hz)
+    pumped.start()
+    return create_backend("can", cfg=cfg, rad_per_count=rad_per_count, torque_limit_nm=torque_limit_nm,
+                          bus=ctrl_bus, drives=pumped, owns_bus=True, log=log,
+                          description=f"virtual channel {channel!r} (in-process drives)")

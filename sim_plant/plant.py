@@ -18,11 +18,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from rtcore.sim_plant.faults import FaultKind, FaultSpec
+from rtcore.sim_plant.model import PumaArm, RobotParams
+from rtcore.sim_plant.sensors import Encoder, SensorSpec
 
 from rtcore.schema import spec
-from sim_plant.faults import FaultKind, FaultSpec
-from sim_plant.model import PumaArm, RobotParams
-from sim_plant.sensors import Encoder, SensorSpec
 
 
 @dataclass(frozen=True)

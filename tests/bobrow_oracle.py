@@ -1,4 +1,4 @@
-"""An independent time-optimal path timing, for testing rtcore.planner (no toppra, no planner code).
+"""An independent time-optimal path timing, for testing rtcore.planning (no toppra, no planner code).
 
 Bobrow-style integration in the s-s' plane on a fine uniform grid, with x = s'^2:
 

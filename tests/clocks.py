@@ -1,6 +1,6 @@
 """Scripted clocks for loop tests."""
 
-from rtcore.clock import FakeClock
+from rtcore.runtime.clock import FakeClock
 
 
 class ScriptedLateClock(FakeClock):

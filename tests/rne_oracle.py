@@ -1,6 +1,6 @@
 """An independent formulation for the tests: recursive Newton-Euler on the full 3-D
 standard-DH chain (Corke's rne_dh), joint 1 as a fixed, massless link. It shares no
-code with sim_plant.model's planar closed form."""
+code with rtcore.sim_plant.model's planar closed form."""
 
 import numpy as np
 

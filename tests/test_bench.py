@@ -14,8 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from rtcore import cli
-from rtcore.bench import BaselineProcess, choose_baseline, other_cpus, parse_cyclictest
+from rtcore.cli import main as cli
+from rtcore.cli.bench_baseline import BaselineProcess, choose_baseline, other_cpus, parse_cyclictest
 from rtcore.config import RealtimeConfig
 from tests import strict_json
 
@@ -105,7 +105,7 @@ def no_safe_stop_on_a_busy_machine(monkeypatch):
     with DEADLINE_MISSES (the policy itself is tested on the fake clock)."""
     import dataclasses
 
-    from rtcore import bench_cmd
+    from rtcore.cli import bench_cmd
     from rtcore.config import load_config
 
     def load(path=None):
@@ -188,22 +188,19 @@ def test_bad_arguments_exit_2(argv, capsys):
 
 
 def test_missing_can_backend_is_one_line_exit_2(capsys, monkeypatch):
-    from drivers.base import HalError
-    from rtcore import app
+    from rtcore.drivers import base
 
-    def unknown(name, **kw):
-        raise HalError(f"unknown HAL backend {name!r} (known: sim)")
-
-    monkeypatch.setattr(app, "create_backend", unknown)
+    # The CAN backend's module cannot be imported (python-can missing, say).
+    monkeypatch.setitem(base.BACKENDS, "can", "rtcore.drivers.can.no_such_backend:create_can_backend")
     rc = cli.main(["bench", "--duration", "0.1", "--backend", "can", "--no-log", "--baseline", "none"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
-    assert len(err) == 1 and "backend can" in err[0] and "drivers/can/backend.py" in err[0]
+    assert len(err) == 1 and "--backend can: HAL backend 'can': cannot import rtcore.drivers.can.no_such_backend" in err[0]
 
 
 def test_the_cycle_makes_no_reference_cycles():
     """gc.disable() in the loop is safe only if the cycle leaves no cyclic garbage behind."""
-    from rtcore.app import load_scenario, run_sim
+    from rtcore.cli.wiring import load_scenario, run_sim
     from rtcore.config import load_config
 
     found = []
@@ -224,7 +221,7 @@ def test_the_cycle_makes_no_reference_cycles():
 
 
 def test_cpu_reference_times_a_fixed_workload():
-    from rtcore.bench import _reference_workload, cpu_reference_us
+    from rtcore.cli.bench_baseline import _reference_workload, cpu_reference_us
 
     assert _reference_workload() == pytest.approx(1.0001 * sum(math.sin(i * 1e-3) for i in range(1000)))
     t = time.perf_counter()
@@ -234,8 +231,8 @@ def test_cpu_reference_times_a_fixed_workload():
 
 
 def test_count_over_a_bin_edge_is_exact():
-    from rtcore.bench import count_over
-    from rtcore.timing import Histogram
+    from rtcore.cli.bench import count_over
+    from rtcore.runtime.timing import Histogram
 
     h = Histogram()
     for us in (10.0, 999.0, 1000.5, 1200.0, 5e4, 2e5):
@@ -255,9 +252,9 @@ def test_spin_and_realtime_overrides(capsys):
 
 
 def test_recording_switch_is_abba_and_attributes_each_cycle():
-    from rtcore.bench import RecordingSwitch
-    from rtcore.clock import FakeClock
-    from rtcore.executive import Executive, OverrunPolicy, Task
+    from rtcore.cli.bench_compare import RecordingSwitch
+    from rtcore.runtime.clock import FakeClock
+    from rtcore.runtime.executive import Executive, OverrunPolicy, Task
 
     assert [RecordingSwitch.is_on(i) for i in range(8)] == [True, False, False, True] * 2
     clock = FakeClock()
@@ -277,8 +274,8 @@ def test_recording_switch_is_abba_and_attributes_each_cycle():
 
 
 def test_p99_change_interval_brackets_a_known_shift():
-    from rtcore.bench import p99_change_interval
-    from rtcore.timing import Histogram
+    from rtcore.cli.bench_compare import p99_change_interval
+    from rtcore.runtime.timing import Histogram
 
     rng = random.Random(1)
     on, off = [], []
@@ -297,7 +294,7 @@ def test_p99_change_interval_brackets_a_known_shift():
 
 
 def test_segment_p99_median_change_ignores_where_the_stalls_fell():
-    from rtcore.bench import segment_p99_median_change
+    from rtcore.cli.bench_compare import segment_p99_median_change
 
     rng = random.Random(3)
     off = [rng.uniform(0.5, 0.7) for _ in range(40)]
@@ -309,9 +306,9 @@ def test_segment_p99_median_change_ignores_where_the_stalls_fell():
 
 
 def test_an_early_stop_leaves_only_complete_blocks_compared():
-    from rtcore.bench import RecordingSwitch
-    from rtcore.clock import FakeClock
-    from rtcore.executive import Executive, OverrunPolicy, Task
+    from rtcore.cli.bench_compare import RecordingSwitch
+    from rtcore.runtime.clock import FakeClock
+    from rtcore.runtime.executive import Executive, OverrunPolicy, Task
 
     ex = Executive([Task("record", lambda k: None, budget_us=100.0)], 1_000_000, FakeClock(), OverrunPolicy(1000.0))
     sw = RecordingSwitch(ex, segment_cycles=10, segments=8)
@@ -327,9 +324,9 @@ def test_an_early_stop_leaves_only_complete_blocks_compared():
 
 
 def test_recording_switch_times_the_tasks_before_the_record_per_segment():
-    from rtcore.bench import RecordingSwitch
-    from rtcore.clock import FakeClock
-    from rtcore.executive import Executive, OverrunPolicy, Task
+    from rtcore.cli.bench_compare import RecordingSwitch
+    from rtcore.runtime.clock import FakeClock
+    from rtcore.runtime.executive import Executive, OverrunPolicy, Task
 
     tasks = [Task(n, lambda k: None, budget_us=100.0) for n in ("read", "control", "record")]
     ex = Executive(tasks, 1_000_000, FakeClock(), OverrunPolicy(1000.0))
@@ -367,7 +364,7 @@ def test_compare_recording_interleaves_within_one_run(capsys):
 
 
 def test_cycle_instructions_reads_callgrinds_total():
-    from tools.cycle_instructions import collected_instructions, main
+    from rtcore.tools.cycle_instructions import collected_instructions, main
 
     err = ("==614== Callgrind, a call-graph generating cache profiler\n"
            "==614== Events    : Ir\n"
@@ -384,23 +381,23 @@ def test_cycle_instructions_reads_callgrinds_total():
 def test_cycle_opcodes_counts_each_cycle_alike():
     # The lockstep cycle is deterministic: a task that takes the same path every cycle
     # (write) executes the same opcodes each time, so twice the cycles count twice as many.
-    from tools.cycle_opcodes import count_opcodes, main
+    from rtcore.tools.cycle_opcodes import count_opcodes, main
 
     four, eight = count_opcodes("nominal", 40, 4), count_opcodes("nominal", 40, 8)
     for c4, c8 in ((four.whole, eight.whole), (four.compute, eight.compute)):
-        assert c4["rtcore/loop.py:_write"] > 0
-        assert c8["rtcore/loop.py:_write"] == 2 * c4["rtcore/loop.py:_write"]
-    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four.whole)
+        assert c4["rtcore/control/loop.py:_write"] > 0
+        assert c8["rtcore/control/loop.py:_write"] == 2 * c4["rtcore/control/loop.py:_write"]
+    assert {"rtcore/control/loop.py:_read", "rtcore/control/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four.whole)
     # The plant moves between cycles (drivers/sim.py): in the whole cycle, not in its compute.
     assert four.compute["sim_plant/model.py:accel_f"] == 0 < four.whole["sim_plant/model.py:accel_f"]
-    assert {"rtcore/loop.py:_read", "rtcore/loop.py:_record"} <= set(four.compute)
+    assert {"rtcore/control/loop.py:_read", "rtcore/control/loop.py:_record"} <= set(four.compute)
     assert four.compute.total() < four.whole.total()
     with pytest.raises(SystemExit):
         main(["--cycles", "0"])
 
 
 def test_idle_cost_idles_before_every_piece_in_every_mode():
-    from tools import idle_cost
+    from rtcore.tools import idle_cost
 
     out = idle_cost.measure(gap_us=50.0, rounds=5)
     assert set(out) == {"nn_forward", "plant_accel_f", "model_dynamics_f", "numpy_dot_35x5",
@@ -420,7 +417,7 @@ def test_idle_cost_idles_before_every_piece_in_every_mode():
 
 
 def _stats_with(samples_us: dict, budgets_us: dict):
-    from rtcore.executive import ExecutiveStats, TaskStats
+    from rtcore.runtime.executive import ExecutiveStats, TaskStats
 
     stats = ExecutiveStats({n: TaskStats(n, budgets_us[n]) for n in budgets_us})
     for n, xs in samples_us.items():
@@ -430,7 +427,7 @@ def _stats_with(samples_us: dict, budgets_us: dict):
 
 
 def test_suggested_budgets_follow_the_measured_percentile():
-    from rtcore.bench import suggest_budgets
+    from rtcore.cli.bench import suggest_budgets
 
     rng = np.random.default_rng(7)
     samples = {"read": rng.lognormal(3.0, 0.4, 20_000), "detect": rng.lognormal(4.0, 0.6, 20_000),
@@ -461,7 +458,7 @@ def test_suggested_budgets_block_loads_as_the_config(tmp_path):
     every / optional are kept, a task without a suggestion keeps its budget."""
     import yaml
 
-    from rtcore.bench import budgets_yaml, suggest_budgets
+    from rtcore.cli.bench import budgets_yaml, suggest_budgets
     from rtcore.config import DEFAULT_CONFIG, load_config
 
     cfg = load_config()
@@ -495,7 +492,7 @@ def test_bench_prints_budgets_on_request(capsys):
 
 
 def test_summary_says_when_the_estimator_alarmed(capsys):
-    from rtcore.bench_cmd import print_summary
+    from rtcore.cli.bench_cmd import print_summary
 
     rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none", "--no-lockstep")
     assert rc == 0

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from rtcore import cli
+from rtcore.cli import main as cli
 
 
 def test_calibrate_takes_the_armed_part_of_each_healthy_run(capsys):

@@ -4,6 +4,9 @@ Lockstep throughout (SimClock, drives pumped in the caller's thread): every conv
 deterministic. Oracles: the in-process ``sim`` backend (bit-identical traces once it carries
 the wire's 0.01 N*m torque resolution), hand-written CiA 402 frame sequences, and frame counts
 known from what the test itself sent.
+
+One module because its tests share one set of scripted drives and fixtures (the lockstep
+bus, the wire-resolution sim backend); split, each part would build them again.
 """
 
 from __future__ import annotations
@@ -16,17 +19,21 @@ import uuid
 import can
 import numpy as np
 import pytest
+from rtcore.drivers import base
+from rtcore.drivers.base import Command, DriveStatus, HalError
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can import protocol as p
+from rtcore.drivers.can.backend import CanJointIO, create_can_backend
+from rtcore.drivers.can.cia402 import DriveState as S
+from rtcore.drivers.can.protocol import Command as Cw
+from rtcore.drivers.can.protocol import EmcyCode, MessageKind, NmtCommand
+from rtcore.drivers.sim import SimJointIO
+from rtcore.sim_plant.drive import DriveSet, DriveSpec, InProcessDrives, in_process_can_backend
+from rtcore.sim_plant.faults import FaultKind, FaultSpec
 
-from drivers import base
-from drivers.base import Command, DriveStatus, HalError
-from drivers.can import cia402
-from drivers.can import protocol as p
-from drivers.can.backend import CanJointIO, create_can_backend
-from drivers.can.cia402 import DriveState as S
-from drivers.can.protocol import Command as Cw
-from drivers.can.protocol import EmcyCode, MessageKind, NmtCommand
-from drivers.sim import SimJointIO
-from rtcore.app import (
+from rtcore.cli.main import main as rtcore_main
+from rtcore.cli.report import sim_report
+from rtcore.cli.wiring import (
     build_plant,
     load_scenario,
     nominal_model,
@@ -34,14 +41,10 @@ from rtcore.app import (
     rad_per_count,
     run_sim,
 )
-from rtcore.cli import main as rtcore_main
-from rtcore.cli import sim_report
-from rtcore.clock import SimClock
-from rtcore.executive import StopReason
-from rtcore.loop import ControlLoop
+from rtcore.control.loop import ControlLoop
 from rtcore.records import TraceBuffer
-from sim_plant.drive import DriveSet, DriveSpec, InProcessDrives
-from sim_plant.faults import FaultKind, FaultSpec
+from rtcore.runtime.clock import SimClock
+from rtcore.runtime.executive import StopReason
 from tests import strict_json
 
 TIMING_COLUMNS_SUFFIX = "_us"
@@ -84,7 +87,7 @@ class WireResolutionSim(SimJointIO):
 
 @pytest.fixture
 def wire_sim(monkeypatch):
-    monkeypatch.setitem(base._REGISTRY, "sim-wire", WireResolutionSim)
+    monkeypatch.setitem(base.BACKENDS, "sim-wire", "tests.test_can_backend:WireResolutionSim")
     return "sim-wire"
 
 
@@ -627,13 +630,13 @@ def test_stop_reads_back_until_the_disable_timeout_when_a_drive_stays_enabled(lc
 def test_factory_in_process_and_on_a_given_bus(lcfg):
     model = nominal_model(lcfg)
     plant = build_plant(lcfg, load_scenario("nominal"), model)
-    hal = create_can_backend(cfg=lcfg, plant=plant)
+    hal = in_process_can_backend(cfg=lcfg, plant=plant, rad_per_count=rad_per_count(lcfg, model))
     with hal:
         m = hal.read()
         assert m.status is DriveStatus.ENABLED and m.true_position_rad == tuple(plant.q)
     channel = f"test-{uuid.uuid4().hex}"
     bus = can.Bus(interface="virtual", channel=channel)
-    given = create_can_backend(cfg=lcfg, bus=bus)
+    given = create_can_backend(cfg=lcfg, bus=bus, rad_per_count=rad_per_count(lcfg, model))
     assert given.drives is None and given.owns_bus is False
     bus.shutdown()
 

@@ -3,7 +3,7 @@ daemons (``sim-plant``, ``rtcore run``).
 
 The DriveSet tests feed frames by hand with the receiver's time and check what comes back
 (no bus, no clock). The daemon tests run ``rtcore run`` (its real ``main``, wall clock,
-signals) against ``sim_plant.daemon.serve`` in a thread of the same process on python-can's
+signals) against ``sim_plant.sim_plant_cmd.serve`` in a thread of the same process on python-can's
 ``virtual`` bus, at 100 Hz with wide margins; they assert outcomes, never timing. The daemons
 as separate processes on real SocketCAN are tests/vm/test_can_daemons_vm.py.
 """
@@ -23,18 +23,18 @@ from pathlib import Path
 import can
 import pytest
 import yaml
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can import protocol as p
+from rtcore.drivers.can.cia402 import DriveState as S
+from rtcore.drivers.can.protocol import Command as Cw
+from rtcore.drivers.can.protocol import EmcyCode, MessageKind, NmtCommand, NmtState
+from rtcore.sim_plant.drive import COMMUNICATION_ABORTED, DriveSet, DriveSpec
+from rtcore.sim_plant.faults import FaultKind, FaultSpec
 
-from drivers.can import cia402
-from drivers.can import protocol as p
-from drivers.can.cia402 import DriveState as S
-from drivers.can.protocol import Command as Cw
-from drivers.can.protocol import EmcyCode, MessageKind, NmtCommand, NmtState
-from rtcore.app import build_plant, load_scenario, nominal_model
-from rtcore.cli import main as rtcore_main
+from rtcore.cli import sim_plant_cmd
+from rtcore.cli.main import main as rtcore_main
+from rtcore.cli.wiring import build_plant, load_scenario, nominal_model
 from rtcore.config import load_config
-from sim_plant import daemon
-from sim_plant.drive import COMMUNICATION_ABORTED, DriveSet, DriveSpec
-from sim_plant.faults import FaultKind, FaultSpec
 from tests import strict_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -320,16 +320,16 @@ def test_random_frames_never_crash_the_drives():
 
 def test_sim_plant_usage_errors(capsys):
     with pytest.raises(SystemExit) as exc:
-        daemon.main(["--nodes", "2"])
+        sim_plant_cmd.main(["--nodes", "2"])
     assert exc.value.code == 2
-    assert daemon.main(["--scenario", "no-such-scenario"]) == daemon.EXIT_USAGE
+    assert sim_plant_cmd.main(["--scenario", "no-such-scenario"]) == sim_plant_cmd.EXIT_USAGE
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("sim-plant: config error:") and "no scenario named" in err[-1]
-    assert daemon.main(["--fault-at-power-on", "5"]) == daemon.EXIT_USAGE
+    assert sim_plant_cmd.main(["--fault-at-power-on", "5"]) == sim_plant_cmd.EXIT_USAGE
 
 
 def test_rtcore_run_usage_errors(capsys):
-    from rtcore import run_cmd
+    from rtcore.cli import run_cmd
 
     assert rtcore_main(["run", "--rate", "0"]) == run_cmd.EXIT_USAGE
     assert rtcore_main(["run", "--duration", "-1"]) == run_cmd.EXIT_USAGE
@@ -351,7 +351,7 @@ def test_daemons_say_when_there_is_no_socketcan(capsys, monkeypatch):
     for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("HOME", "/nonexistent")
-    assert daemon.main([]) == daemon.EXIT_BUS
+    assert sim_plant_cmd.main([]) == sim_plant_cmd.EXIT_BUS
     assert rtcore_main(["run"]) == 3
     err = capsys.readouterr().err
     assert err.count("this kernel has no SocketCAN") == 2 and "Traceback" not in err
@@ -397,7 +397,7 @@ class PlantThread:
         self.thread.start()
 
     def _run(self):
-        self.code = daemon.serve(self.bus, self.drives, self.plant, self.flag, self.lines.append,
+        self.code = sim_plant_cmd.serve(self.bus, self.drives, self.plant, self.flag, self.lines.append,
                                  period_s=0.01, status_every_s=0.0)
 
     def stop(self):
@@ -489,13 +489,13 @@ def test_rtcore_run_start_up_fails_without_drives(tmp_path, channel, capsys):
 
 def test_sim_plant_warns_about_a_wrong_rate():
     lines = []
-    check = daemon.SyncRateCheck(1e-3, lines.append)
-    for k in range(daemon.SyncRateCheck.WINDOW + 1):
+    check = sim_plant_cmd.SyncRateCheck(1e-3, lines.append)
+    for k in range(sim_plant_cmd.SyncRateCheck.WINDOW + 1):
         check.sync(k * 4e-3)
     assert len(lines) == 1 and "SYNC every 4.00 ms" in lines[0]
-    good = daemon.SyncRateCheck(1e-3, lines.append)
+    good = sim_plant_cmd.SyncRateCheck(1e-3, lines.append)
     t = time.monotonic()
-    for k in range(3 * daemon.SyncRateCheck.WINDOW):
+    for k in range(3 * sim_plant_cmd.SyncRateCheck.WINDOW):
         good.sync(t + k * 1.05e-3)
     assert len(lines) == 1
 

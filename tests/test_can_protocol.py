@@ -1,5 +1,8 @@
 """CAN protocol layer: struct codec vs config/rtcore.dbc, classifier, CiA 402 state machine,
-bus configuration, and a scripted SYNC/TPDO/RPDO conversation on python-can's virtual bus."""
+bus configuration, and a scripted SYNC/TPDO/RPDO conversation on python-can's virtual bus.
+
+One module because every test here holds the same frame layout (one DBC, one codec) from a
+side of its own; split, the golden frames would be defined twice."""
 
 from __future__ import annotations
 
@@ -13,13 +16,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.can import bus as canbus
-from drivers.can import cia402
-from drivers.can import protocol as p
-from drivers.can.cia402 import DriveState as S
-from drivers.can.cia402 import Event
-from drivers.can.protocol import Command, MessageKind, NmtCommand, NmtState
+from rtcore.drivers.can import bus as canbus
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can import protocol as p
+from rtcore.drivers.can.cia402 import DriveState as S
+from rtcore.drivers.can.cia402 import Event
+from rtcore.drivers.can.protocol import Command, MessageKind, NmtCommand, NmtState
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "config" / "rtcore.dbc"
 DB = cantools.database.load_file(DBC_PATH, strict=True)

@@ -11,9 +11,9 @@ import time
 
 import pytest
 
-from rtcore.clock import FakeClock, SimClock, WallClock
 from rtcore.config import RealtimeConfig, load_config
-from rtcore.realtime import Grant, RealtimeSession
+from rtcore.runtime.clock import FakeClock, SimClock, WallClock
+from rtcore.runtime.realtime import Grant, RealtimeSession
 
 
 # -- lockstep and scripted clocks -------------------------------------------------------------
@@ -186,7 +186,7 @@ def test_another_python_thread_is_reported():
 def test_a_helper_thread_demotes_itself_off_the_control_cpu_and_fifo():
     import threading
 
-    from rtcore.realtime import demote_thread
+    from rtcore.runtime.realtime import demote_thread
 
     allowed = os.sched_getaffinity(0)
     seen = {}

@@ -4,16 +4,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
+from rtcore.sim_plant.model import PumaArm
+from rtcore.sim_plant.plant import Plant, PlantSpec
+from rtcore.sim_plant.sensors import SensorSpec
 
-from rtcore import app
-from rtcore.app import load_scenario, run_sim
-from rtcore.cli import sim_report
-from rtcore.loop import ControlLoop
-from rtcore.metrics import tracking_error
-from sim_plant.faults import FaultKind, FaultSpec, Profile
-from sim_plant.model import PumaArm
-from sim_plant.plant import Plant, PlantSpec
-from sim_plant.sensors import SensorSpec
+from rtcore.analysis.metrics import tracking_error
+from rtcore.cli import wiring
+from rtcore.cli.report import sim_report
+from rtcore.cli.wiring import load_scenario, run_sim
+from rtcore.control.loop import ControlLoop
 
 SIM_FIELDS = {"scenario", "rate_hz", "cycles", "duration_s", "tolerance_rad", "max_abs_error_rad",
               "rms_error_rad", "max_abs_torque_nm", "clamped_cycles", "timing"}
@@ -28,8 +28,8 @@ def test_ideal_plant_tracks_at_discretisation_level(cfg):
 
 
 def test_without_coulomb_the_error_is_the_zoh_alone(cfg, monkeypatch):
-    orig = app.nominal_model
-    monkeypatch.setattr(app, "nominal_model", lambda c: PumaArm(orig(c).params.scaled(coulomb_scale=(0, 0))))
+    orig = wiring.nominal_model
+    monkeypatch.setattr(wiring, "nominal_model", lambda c: PumaArm(orig(c).params.scaled(coulomb_scale=(0, 0))))
     run = run_sim(cfg, load_scenario("ideal"), duration_s=6.0)
     e = np.abs(tracking_error(run.rows, run.loop.layout)).max(axis=0)
     assert np.all(e < 5e-6), e

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rtcore.app import load_scenario
-from rtcore.cli import main
+from rtcore.cli.main import main
+from rtcore.cli.wiring import load_scenario
 from rtcore.config import DEFAULT_CONFIG, ConfigError, load_config
 
 BASE = yaml.safe_load(DEFAULT_CONFIG.read_text())
@@ -102,3 +102,27 @@ def test_shipped_configs_load():
     load_config()
     for name in [p.stem for p in (Path(DEFAULT_CONFIG).parent / "scenarios").glob("*.yaml")]:
         load_scenario(name)
+
+
+def test_commands_are_imported_on_demand_and_their_help_is_the_tables():
+    import importlib
+
+    from rtcore.cli import main as cli
+
+    for name, (module, summary) in cli.COMMANDS.items():
+        parser = cli.build_parser([name])
+        action = next(a for a in parser._subparsers._group_actions)
+        choices = {c.dest: c.help for c in action._choices_actions}
+        assert choices[name] == summary, name          # the module's own help line matches the table
+        assert importlib.import_module(module).add_parser
+
+
+def test_a_command_whose_module_fails_to_import_is_one_line_naming_it(monkeypatch, capsys):
+    from rtcore.cli import main as cli
+
+    monkeypatch.setitem(cli.COMMANDS, "sim", ("rtcore.cli.no_such_cmd", "x"))
+    assert cli.main(["sim"]) == cli.EXIT_FAILED
+    err = capsys.readouterr().err.strip()
+    assert err == ("rtcore: command 'sim' is unavailable: cannot import rtcore.cli.no_such_cmd: "
+                   "No module named 'rtcore.cli.no_such_cmd'")
+    assert cli.main(["fault-tree", "config/fault_tree.yaml", "--json"]) == cli.EXIT_OK   # the others still work

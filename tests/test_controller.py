@@ -1,9 +1,9 @@
 """ComputedTorqueController against Eq. 5 and Eq. 27 evaluated on the Robotics Toolbox's M and n."""
 
 import numpy as np
+from rtcore.sim_plant.model import PumaArm
 
-from rtcore.controller import ComputedTorqueController
-from sim_plant.model import PumaArm
+from rtcore.control.controller import ComputedTorqueController
 
 KP, KV = (150.0, 700.0), (25.0, 55.0)
 

@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from rtcore.estimator import Detection, EstimatorConfig, NNFaultEstimator
+from rtcore.config import EstimatorConfig
+from rtcore.control.estimator import Detection, NNFaultEstimator
 
 DT = 1e-3
 

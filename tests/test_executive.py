@@ -10,8 +10,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from rtcore.clock import FakeClock, SimClock
-from rtcore.executive import Executive, OverrunPolicy, StopReason, Task
+from rtcore.runtime.clock import FakeClock, SimClock
+from rtcore.runtime.executive import Executive, OverrunPolicy, StopReason, Task
 
 P = 1_000_000          # ns
 US = 1_000             # ns
@@ -454,7 +454,7 @@ def test_statistics_are_complete_when_a_run_ends_mid_batch_by_error_or_interrupt
 
 
 def test_a_fold_step_runs_only_where_twice_its_last_time_remains_before_the_release(monkeypatch):
-    from rtcore import timing
+    from rtcore.runtime import timing
 
     clock = FakeClock()
     steps = []
@@ -486,7 +486,7 @@ def test_a_fold_step_runs_only_where_twice_its_last_time_remains_before_the_rele
 
 
 def _histogram_of(us_values):
-    from rtcore.timing import Histogram
+    from rtcore.runtime.timing import Histogram
 
     h = Histogram()
     for v in us_values:
@@ -495,7 +495,7 @@ def _histogram_of(us_values):
 
 
 def test_a_batch_the_slack_never_reached_is_folded_when_the_next_fills_and_timed(monkeypatch):
-    from rtcore import timing
+    from rtcore.runtime import timing
 
     clock = FakeClock()
     fold_step = timing.SampleBatch.fold_step

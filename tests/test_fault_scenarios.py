@@ -8,12 +8,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
 
-from rtcore.app import load_scenario, planned_trajectory, run_sim
-from rtcore.calibrate_cmd import healthy_variants
-from rtcore.cli import sim_report
-from rtcore.estimator import Detection
-from sim_plant.faults import FaultKind, FaultSpec, Profile
+from rtcore.cli.calibrate_cmd import healthy_variants
+from rtcore.cli.report import sim_report
+from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+from rtcore.control.estimator import Detection
 from tests.clocks import LateWakeClock, StallClock
 
 
@@ -137,7 +137,7 @@ def test_rows_skipped_while_learning_do_not_delay_arming_by_a_traversal(cfg, lat
     missing are not judged, and there is no alarm."""
     import random
 
-    from rtcore.estimator import UNJUDGED_ROWS_MAX_FRACTION
+    from rtcore.control.estimator import UNJUDGED_ROWS_MAX_FRACTION
 
     rng = random.Random(1)
     late_releases = [k for k in range(1, 14_000) if rng.random() < late_fraction]

@@ -6,7 +6,8 @@ import pytest
 from filterpy.common import Q_continuous_white_noise
 from scipy.linalg import solve_discrete_are
 
-from rtcore.filters import JointStateFilter, KalmanTuning, kinematic_filter, steady_state_gain
+from rtcore.config import KalmanTuning
+from rtcore.control.state_filter import JointStateFilter, kinematic_filter, steady_state_gain
 
 DT = 1e-3
 RAD_PER_COUNT = (2 * np.pi / 40000, 2 * np.pi / 30000)

@@ -12,33 +12,35 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtcore import fault_tree_cmd
+from rtcore.cli import fault_tree_cmd
+from rtcore.cli.fault_tree_cmd import load_tree
 from rtcore.config import ConfigError
-from rtcore.fault_tree_cmd import load_tree
-from rtcore.fuzzy import (
+from rtcore.fuzzy.numbers import (
     ZERO,
-    BasicEvent,
-    ExpressionError,
-    FaultTree,
     FuzzyProbability,
-    Polarity,
-    alpha_cuts,
-    corner_trapezoid,
-    exact_membership,
     fuzzy_and,
     fuzzy_max,
     fuzzy_min,
     fuzzy_not,
     fuzzy_or,
-    importance,
     le,
+    product_membership,
+    v_index,
+)
+from rtcore.fuzzy.tree import (
+    BasicEvent,
+    ExpressionError,
+    FaultTree,
+    Polarity,
+    alpha_cuts,
+    corner_trapezoid,
+    exact_membership,
+    importance,
     parse_expression,
     polarity,
     probability,
-    product_membership,
     rank,
     to_text,
-    v_index,
 )
 from tests import strict_json
 

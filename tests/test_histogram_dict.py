@@ -5,7 +5,7 @@ import random
 
 import pytest
 
-from rtcore.timing import Histogram
+from rtcore.runtime.timing import Histogram
 
 
 def test_round_trip_keeps_every_statistic():
@@ -25,7 +25,7 @@ def test_a_bin_outside_the_layout_is_refused():
 
 
 def test_add_ns_bins_as_add_does():
-    from rtcore import timing as T
+    from rtcore.runtime import timing as T
 
     # The lookup tables are the scalar formula, entry by entry.
     assert T._FINE == [T._bin_of_us(ns * 1e-3) for ns in range(T._FINE_NS)]
@@ -80,7 +80,7 @@ def test_sample_batch_folds_every_row_into_its_series(capacity, rows):
     """A scripted loop: rows where some series have no sample, fold steps at odd times."""
     import numpy as np
 
-    from rtcore.timing import SampleBatch
+    from rtcore.runtime.timing import SampleBatch
 
     rng = np.random.default_rng(capacity + rows)
     series = 4

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rtcore import jsonout
-from rtcore.timing import Histogram
+from rtcore.runtime.timing import Histogram
 from tests import strict_json
 
 
@@ -45,7 +45,7 @@ def test_something_that_is_not_json_is_an_error_not_a_string():
 
 def test_an_empty_histogram_summary_is_null_not_nan():
     # What `rtcore bench --json --backend can` prints for between_cycles_us, which stays empty there.
-    from rtcore.bench import figures
+    from rtcore.cli.bench import figures
 
     s = figures(Histogram())
     assert s["count"] == 0 and math.isnan(s["median"])

@@ -13,7 +13,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from drivers.mcap_log import (
+from rtcore.cli.main import main as rtcore_main
+from rtcore.cli.wiring import load_scenario, run_sim
+from rtcore.log.reader import read_log
+from rtcore.log.recorder import McapRecorder, RecorderError
+from rtcore.log.schemas import (
     META_CONFIG,
     META_LAYOUT,
     META_RUN,
@@ -24,13 +28,8 @@ from drivers.mcap_log import (
     TOPIC_EVENTS,
     TOPIC_JOINT_STATES,
     TOPIC_TIMING,
-    LogConfig,
-    McapRecorder,
-    RecorderError,
-    read_log,
 )
-from rtcore.app import load_scenario, run_sim
-from rtcore.cli import main as rtcore_main
+from rtcore.log.writer import LogConfig
 from rtcore.records import RecordLayout
 from tests import strict_json
 
@@ -159,7 +158,7 @@ def test_the_row_encoder_gives_json_dumps_bytes():
     # Oracle: json.dumps of the row as a dict (NaN and +-inf as None, integer columns as int).
     import math
 
-    from drivers.mcap_log import cycle_json_encoder, is_integer_column
+    from rtcore.log.schemas import cycle_json_encoder, is_integer_column
 
     cols = RecordLayout(("read", "detect", "record")).columns + ("odd%name", 'quote"d')
     ints = [is_integer_column(c) for c in cols]
@@ -232,7 +231,7 @@ def test_lossless_recorder_keeps_every_row_through_a_small_ring(tmp_path):
 
 
 def test_unwritable_log_path_is_one_line_exit_2(tmp_path, capsys, cfg):
-    from rtcore.app import nominal_trajectory
+    from rtcore.cli.wiring import nominal_trajectory
 
     bad = tmp_path / "file"
     bad.write_text("x")

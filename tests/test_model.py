@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.model import Payload, PumaArm
 
-from sim_plant.model import Payload, PumaArm
 from tests.rne_oracle import rne
 
 TOL_NM = 1e-9

@@ -1,4 +1,4 @@
-"""Time-optimal planning and Cahill's tolerance scheme (rtcore.planner, rtcore plan).
+"""Time-optimal planning and Cahill's tolerance scheme (rtcore.planning, rtcore plan).
 
 Oracles: tests/bobrow_oracle.py (an independent fine-grid Bobrow integration with exact
 viscous friction, and a bisection on the uniform time-scaling), the closed-form step
@@ -11,23 +11,22 @@ import math
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.model import PumaArm
 
-from rtcore.app import load_scenario, nominal_model, plan_scenario
-from rtcore.cli import main
-from rtcore.metrics import tracking_error
-from rtcore.planner import (
+from rtcore.analysis.metrics import tracking_error
+from rtcore.cli.main import main
+from rtcore.cli.wiring import load_scenario, nominal_model, plan_scenario
+from rtcore.planning.tolerance import predict_tracking_error, tolerance_gains
+from rtcore.planning.topp import (
     PlanFailure,
     PlanningError,
     TorqueLimits,
     dense_check,
     feedforward_torque,
     plan_time_optimal,
-    predict_tracking_error,
     solve_time_optimal,
-    tolerance_gains,
 )
-from rtcore.trajectory import BumpPath, Trajectory, WaypointPath
-from sim_plant.model import PumaArm
+from rtcore.planning.trajectory import BumpPath, Trajectory, WaypointPath
 from tests import strict_json
 from tests.bobrow_oracle import bobrow_time, uniform_scaling_time
 
@@ -298,7 +297,7 @@ def test_rows_are_the_table_whatever_the_order_they_are_asked_in_and_after_a_pic
 
 def test_lookup_wraps_a_work_cycle_that_starts_after_a_prefix():
     """A prefix of 4 rows, then a work cycle of rows 3..9 repeated (row 9 is row 3's twin)."""
-    from rtcore.trajectory import Trajectory
+    from rtcore.planning.trajectory import Trajectory
 
     q = np.column_stack([np.arange(10.0), -np.arange(10.0)])
     q[9] = q[3]

@@ -4,8 +4,8 @@ swap never waits for the planner."""
 import time
 from types import SimpleNamespace
 
-from rtcore.replan import ProcessReplanner, ThreadedReplanner
-from rtcore.trajectory import BumpPath, Trajectory
+from rtcore.planning.replan import ProcessReplanner, ThreadedReplanner
+from rtcore.planning.trajectory import BumpPath, Trajectory
 
 PATH = BumpPath((0.0, 0.0), (0.3, 0.3))
 

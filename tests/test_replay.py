@@ -5,14 +5,14 @@ import itertools
 
 import pytest
 import yaml
+from rtcore.drivers.base import HalError, create_backend
 
-from drivers.base import HalError, create_backend
-from drivers.mcap_log import read_log
-from rtcore.app import Scenario, run_sim
-from rtcore.cli import main as rtcore_main
+from rtcore.cli.main import main as rtcore_main
+from rtcore.cli.replay_cmd import replay
+from rtcore.cli.wiring import Scenario, run_sim
 from rtcore.config import CONFIG_DIR, parse
+from rtcore.log.reader import read_log
 from rtcore.records import DriveStatus
-from rtcore.replay_cmd import replay
 from tests import strict_json
 
 FAULT_SCENARIO = {

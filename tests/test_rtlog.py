@@ -11,11 +11,15 @@ import pytest
 from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
+from rtcore.tools.rtlog import info as rtlog_info
+from rtcore.tools.rtlog.cli import main as rtlog_main
+from rtcore.tools.rtlog.doctor import doctor
+from rtcore.tools.rtlog.info import log_info
 
-from drivers.mcap_log import read_log
-from rtcore.app import load_scenario, run_sim
+from rtcore.cli.wiring import load_scenario, run_sim
+from rtcore.log import reader as log_reader
+from rtcore.log.reader import read_log
 from tests import strict_json
-from tools import rtlog
 
 
 @pytest.fixture(scope="module")
@@ -55,18 +59,18 @@ def _messages(path):
 
 def test_intact_log_is_healthy(log, capsys):
     _, path = log
-    assert rtlog.main(["doctor", str(path)]) == 0
+    assert rtlog_main(["doctor", str(path)]) == 0
     assert "OK" in capsys.readouterr().out
 
 
 def test_json_outputs_are_strict_json(log, tmp_path, capsys):
     _, path = log
-    assert rtlog.main(["doctor", str(path), "--json"]) == 0
+    assert rtlog_main(["doctor", str(path), "--json"]) == 0
     assert strict_json.loads(capsys.readouterr().out)["ok"] is True
-    assert rtlog.main(["info", str(path), "--json"]) == 0
+    assert rtlog_main(["info", str(path), "--json"]) == 0
     strict_json.loads(capsys.readouterr().out)
     out = tmp_path / "copy.mcap"
-    assert rtlog.main(["recover", str(path), str(out), "--json"]) == 0
+    assert rtlog_main(["recover", str(path), str(out), "--json"]) == 0
     r = strict_json.loads(capsys.readouterr().out)
     assert r["truncated_at"] is None and r["output"] == str(out)
 
@@ -92,25 +96,25 @@ def test_truncated_logs_are_recovered_chunk_for_chunk(log, tmp_path):
         with open(bad, "rb") as fh, pytest.raises(Exception):  # noqa: B017  any error: the reader fails
             list(make_reader(fh).iter_messages())
         # ...doctor names the damage...
-        report = rtlog.doctor(bad)
+        report = doctor(bad)
         assert not report["ok"], what
         assert any(p.startswith(f"truncated at byte {cut}") for p in report["problems"]), (what, report)
         assert any("summary" in p or "magic" in p for p in report["problems"]), (what, report)
         # ...and recover keeps every complete chunk, plus complete messages of the cut one.
         out = tmp_path / f"rec{cut}.mcap"
-        assert rtlog.main(["recover", str(bad), str(out)]) == 0, what
+        assert rtlog_main(["recover", str(bad), str(out)]) == 0, what
         got = _messages(out)
         complete = [k for s, e, msgs in chunks if e <= cut for k in msgs]
         cut_chunk = next((msgs for s, e, msgs in chunks if s < cut < e), [])
         assert got[: len(complete)] == complete, what
         extra = got[len(complete):]
         assert extra == cut_chunk[: len(extra)], what
-        assert rtlog.doctor(out)["ok"], (what, rtlog.doctor(out))
+        assert doctor(out)["ok"], (what, doctor(out))
         if cut >= chunks[-1][1]:
             assert len(got) == summary.statistics.message_count, what
     # A recovered file still replays its cycles and says what the run did.
     rec = tmp_path / f"rec{mid5}.mcap"
-    info = rtlog.log_info(rec)
+    info = log_info(rec)
     assert info["indexed"] and info["records"] == info["cycles"] > 0
     assert info["records"] == len(read_log(rec).rows)
 
@@ -123,7 +127,7 @@ def test_doctor_names_a_corrupted_chunk(log, tmp_path):
     data[(s + e) // 2] ^= 0xFF
     bad = tmp_path / "flip.mcap"
     bad.write_bytes(bytes(data))
-    report = rtlog.doctor(bad)
+    report = doctor(bad)
     assert not report["ok"]
     assert any(p.startswith(f"chunk at byte {s}:") for p in report["problems"]), report["problems"]
 
@@ -134,19 +138,19 @@ def test_info_reads_the_index_not_the_messages(log, monkeypatch, capsys):
     def no_scan(*a, **k):
         raise AssertionError("info decoded the messages although the file is indexed")
 
-    monkeypatch.setattr(rtlog, "scan", no_scan)
-    monkeypatch.setattr(rtlog, "read_log", no_scan)
-    info = rtlog.log_info(path)
+    monkeypatch.setattr(rtlog_info, "scan", no_scan)
+    monkeypatch.setattr(log_reader, "read_log", no_scan)
+    info = log_info(path)
     assert info["indexed"] and info["cycles"] == info["records"] == len(run.rows) == 3000
     assert info["sequence_gaps"] == 0 and info["missing_records"] == 0
     assert info["duration_s"] == pytest.approx(3.0)
     assert info["rate_hz"] == pytest.approx(1000.0)
     assert set(info["timing"]["tasks"]) == set(run.loop.layout.task_names)
     assert info["stop"]["reason"] == "completed"
-    assert rtlog.main(["info", str(path)]) == 0
+    assert rtlog_main(["info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "/rtcore/cycle" in out and "3000" in out
-    assert rtlog.main(["jitter", str(path), "--json"]) == 0
+    assert rtlog_main(["jitter", str(path), "--json"]) == 0
     j = strict_json.loads(capsys.readouterr().out)
     assert j["source"] == "summary"
     assert set(j["series"]) == {"wake_latency", *run.loop.layout.task_names}
@@ -158,7 +162,7 @@ def test_info_on_a_cut_off_file_scans_it(log, tmp_path):
     data = path.read_bytes()
     bad = tmp_path / "cut.mcap"
     bad.write_bytes(data[: len(data) // 2])
-    info = rtlog.log_info(bad)
+    info = log_info(bad)
     assert not info["indexed"] and info["truncated_at"] is not None
     assert 0 < info["records"] < 3000 and info["sequence_gaps"] == 0
 
@@ -166,7 +170,7 @@ def test_info_on_a_cut_off_file_scans_it(log, tmp_path):
 def test_export_csv_gives_the_rows_back(log, tmp_path):
     run, path = log
     out = tmp_path / "run.csv"
-    assert rtlog.main(["export", str(path), "--out", str(out)]) == 0
+    assert rtlog_main(["export", str(path), "--out", str(out)]) == 0
     with open(out) as fh:
         rows = list(csv.reader(fh))
     header, body = rows[0], rows[1:]
@@ -174,7 +178,7 @@ def test_export_csv_gives_the_rows_back(log, tmp_path):
     got = np.array([[float(v) if v != "" else np.nan for v in r[1:]] for r in body])
     np.testing.assert_array_equal(got, run.rows)
     js = tmp_path / "js.csv"
-    assert rtlog.main(["export", str(path), "--channel", "/joint_states", "--out", str(js)]) == 0
+    assert rtlog_main(["export", str(path), "--channel", "/joint_states", "--out", str(js)]) == 0
     with open(js) as fh:
         jrows = list(csv.DictReader(fh))
     assert len(jrows) == 3000
@@ -189,7 +193,7 @@ def test_export_parquet_without_pyarrow_says_how_to_install(log, tmp_path, capsy
     except ImportError:
         pass
     _, path = log
-    assert rtlog.main(["export", str(path), "--format", "parquet", "--out", str(tmp_path / "x.parquet")]) == 2
+    assert rtlog_main(["export", str(path), "--format", "parquet", "--out", str(tmp_path / "x.parquet")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install pyarrow" in err[0]
 
@@ -197,14 +201,14 @@ def test_export_parquet_without_pyarrow_says_how_to_install(log, tmp_path, capsy
 def test_plot_and_jitter_figures(log, tmp_path):
     _, path = log
     png = tmp_path / "t.png"
-    assert rtlog.main(["plot", str(path), "--out", str(png)]) == 0
+    assert rtlog_main(["plot", str(path), "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000
     sig = tmp_path / "s.png"
-    assert rtlog.main(["plot", str(path), "--out", str(sig), "--signals", "E2_rad_s,eta2_rad_s2,alarm_mask"]) == 0
+    assert rtlog_main(["plot", str(path), "--out", str(sig), "--signals", "E2_rad_s,eta2_rad_s2,alarm_mask"]) == 0
     assert sig.stat().st_size > 5_000
-    assert rtlog.main(["plot", str(path), "--out", str(sig), "--signals", "nope"]) == 2
+    assert rtlog_main(["plot", str(path), "--out", str(sig), "--signals", "nope"]) == 2
     jp = tmp_path / "j.png"
-    assert rtlog.main(["jitter", str(path), "--out", str(jp)]) == 0
+    assert rtlog_main(["jitter", str(path), "--out", str(jp)]) == 0
     assert jp.stat().st_size > 5_000
 
 
@@ -217,19 +221,19 @@ def test_missing_empty_and_foreign_files_are_one_line_errors(tmp_path, capsys, c
     extra = ["--out", str(tmp_path / "x.png")] if cmd == "plot" else []
     for f, msg in ((tmp_path / "missing.mcap", "no such file"), (empty, "empty file"),
                    (foreign, "not an MCAP file")):
-        assert rtlog.main([cmd, str(f), *extra]) == 2
+        assert rtlog_main([cmd, str(f), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], (cmd, err)
 
 
 def test_recover_refuses_to_overwrite_its_source(log, capsys):
     _, path = log
-    assert rtlog.main(["recover", str(path), str(path)]) == 2
+    assert rtlog_main(["recover", str(path), str(path)]) == 2
 
 
 @pytest.mark.slow
 def test_ten_minute_log_info_from_the_index(tmp_path):
-    from tools.mcap_bench import make_log
+    from rtcore.tools.mcap_bench import make_log
 
     r = make_log(tmp_path / "long.mcap", 600.0, progress=False)
     assert r["records"] == r["cycles"] == 600_000 and r["missing_records"] == 0 and r["dropped_rows"] == 0

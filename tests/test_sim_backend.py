@@ -3,11 +3,11 @@ under a wall clock a read integrates the periods that really passed."""
 
 import numpy as np
 import pytest
+from rtcore.drivers.base import Command
+from rtcore.drivers.sim import SimJointIO
 
-from drivers.base import Command
-from drivers.sim import SimJointIO
-from rtcore.app import build_plant, load_scenario, nominal_model, run_sim
-from rtcore.clock import FakeClock
+from rtcore.cli.wiring import build_plant, load_scenario, nominal_model, run_sim
+from rtcore.runtime.clock import FakeClock
 
 LIMITS = (90.0, 90.0)
 
@@ -86,3 +86,14 @@ def test_a_read_without_a_write_does_not_move_the_arm(cfg):
     again = hal.read()
     assert again.stamp_ns == first.stamp_ns == 0
     assert again.true_position_rad == first.true_position_rad
+
+
+def test_backends_are_imported_by_name_and_a_failing_import_names_the_backend(monkeypatch):
+    from rtcore.drivers import base
+
+    with pytest.raises(base.HalError, match=r"unknown HAL backend 'nope' \(known: can, replay, sim\)"):
+        base.create_backend("nope")
+    monkeypatch.setitem(base.BACKENDS, "broken", "rtcore.drivers.no_such_module:Factory")
+    with pytest.raises(base.HalError, match=r"HAL backend 'broken': cannot import rtcore.drivers.no_such_module: "
+                                            r"No module named 'rtcore.drivers.no_such_module'"):
+        base.create_backend("broken")

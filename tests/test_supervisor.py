@@ -2,19 +2,10 @@
 
 import pytest
 
-from rtcore.fuzzy import FaultTree, FuzzyProbability
-from rtcore.supervisor import (
-    Decision,
-    EvidenceSpec,
-    Hypothesis,
-    Phase,
-    Priority,
-    Signal,
-    Supervisor,
-    SupervisorConfig,
-    build_tree,
-    evidence_update,
-)
+from rtcore.config import EvidenceSpec, Hypothesis, Priority, Signal, SupervisorConfig
+from rtcore.control.supervisor import Decision, Phase, Supervisor, build_tree, evidence_update
+from rtcore.fuzzy.numbers import FuzzyProbability
+from rtcore.fuzzy.tree import FaultTree
 
 DT = 1e-3
 PAPER_TREE = {
@@ -188,8 +179,8 @@ def test_crisp_predicate_agrees_with_python_boolean_logic(text):
     import itertools
     import re
 
-    from rtcore.fuzzy import parse_expression
-    from rtcore.supervisor import crisp_predicate
+    from rtcore.control.supervisor import crisp_predicate
+    from rtcore.fuzzy.tree import parse_expression
 
     names = sorted(set(re.findall(r"[A-Za-z_]\w*", text)))
     python_text = text.replace("~", " not ").replace("&", " and ").replace("|", " or ")

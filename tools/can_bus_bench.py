@@ -1,6 +1,6 @@
 """Benchmark: the controller's per-cycle bus cost (HAL read + write) on python-can's virtual bus.
 
-    .venv/bin/python -m tools.can_bus_bench [--cycles N] [--json]
+    .venv/bin/python -m rtcore.tools.can_bus_bench [--cycles N] [--json]
 
 Times ``read()`` + ``write()`` of one control cycle, per cycle (perf_counter_ns, rtcore's
 Histogram), in three set-ups, lockstep, in one thread, collector off as in ``rtcore run``:
@@ -12,7 +12,7 @@ can-echo  the ``can`` backend against a minimal drive peer that answers every SY
 can-mem   the ``can`` backend on an in-memory bus that answers the same way without
           python-can's virtual interface (no copies, no queues, no peer): the controller's own
           share (frame building and handling, codec, state checks).
-can-sim   the ``can`` backend against the drive emulation (sim_plant.drive) around the plant:
+can-sim   the ``can`` backend against the drive emulation (rtcore.sim_plant.drive) around the plant:
           what ``rtcore sim --backend can`` pays per cycle.
 sim       the in-process ``sim`` backend: the plant's physics alone, for comparison.
 
@@ -30,16 +30,17 @@ import time
 import uuid
 
 import can
+from rtcore.drivers.base import Command, create_backend
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can import protocol as p
+from rtcore.drivers.can.backend import CanJointIO
+from rtcore.drivers.can.cia402 import DriveState as S
+from rtcore.sim_plant.drive import in_process_can_backend
 
-from drivers.base import Command, create_backend
-from drivers.can import cia402
-from drivers.can import protocol as p
-from drivers.can.backend import CanJointIO
-from drivers.can.cia402 import DriveState as S
 from rtcore import jsonout
-from rtcore.app import build_plant, load_scenario, nominal_model, rad_per_count
+from rtcore.cli.wiring import build_plant, load_scenario, nominal_model, rad_per_count
 from rtcore.config import load_config
-from rtcore.timing import Histogram
+from rtcore.runtime.timing import Histogram
 
 
 class EchoDrives:
@@ -114,7 +115,7 @@ def _hal(kind: str, cfg):
     if kind == "sim":
         return create_backend("sim", plant=plant, torque_limit_nm=limits)
     if kind == "can-sim":
-        return create_backend("can", plant=plant, torque_limit_nm=limits, cfg=cfg)
+        return in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), torque_limit_nm=limits)
     if kind == "can-mem":
         return CanJointIO(EchoBus(cfg.bus.node_ids), cfg.bus, rate_hz=cfg.timing.rate_hz,
                           torque_limit_nm=limits, rad_per_count=rad_per_count(cfg, model))
@@ -145,7 +146,7 @@ def measure(kind: str, cfg, cycles: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.can_bus_bench", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m rtcore.tools.can_bus_bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=20_000, help="cycles per set-up (default 20000)")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)

@@ -1,8 +1,8 @@
 """Machine-independent cost of the controller cycle: CPU instructions per cycle (callgrind).
 
-    .venv/bin/python -m tools.cycle_instructions [--scenario NAME] [--cycles A B] [--json]
+    .venv/bin/python -m rtcore.tools.cycle_instructions [--scenario NAME] [--cycles A B] [--json]
 
-Runs the full lockstep cycle (``rtcore.app.run_sim``: plant, estimator, supervisor, recording
+Runs the full lockstep cycle (``rtcore.cli.wiring.run_sim``: plant, estimator, supervisor, recording
 to the in-memory TraceBuffer) twice under ``valgrind --tool=callgrind``, for A and for B
 cycles, and reports (I_B - I_A) / (B - A): the instructions one cycle costs, start-up and
 imports cancelled out. Callgrind counts instructions, not seconds, so the figure is the same
@@ -36,7 +36,7 @@ _COLLECTED = re.compile(r"^==\d+== Collected : (\d+)\s*$", re.MULTILINE)
 # falls in one run and not the other by chance (one full one is millions of instructions).
 _RUN = (
     "import gc, sys\n"
-    "from rtcore.app import load_scenario, run_sim\n"
+    "from rtcore.cli.wiring import load_scenario, run_sim\n"
     "from rtcore.config import load_config\n"
     "cfg = load_config()\n"
     "n = int(sys.argv[2])\n"
@@ -78,7 +78,7 @@ def measure(scenario: str, cycles_a: int, cycles_b: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.cycle_instructions", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m rtcore.tools.cycle_instructions", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="nominal", help="shipped scenario (default: nominal)")
     p.add_argument("--cycles", type=int, nargs=2, default=(4000, 6000), metavar=("A", "B"),

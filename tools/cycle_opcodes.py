@@ -1,12 +1,12 @@
 """Where the interpreter's work in a cycle goes: CPython opcodes per cycle, by function.
 
-    .venv/bin/python -m tools.cycle_opcodes [--scenario nominal] [--from-cycle 4000]
+    .venv/bin/python -m rtcore.tools.cycle_opcodes [--scenario nominal] [--from-cycle 4000]
                                             [--cycles 200] [--top 30] [--json]
 
-Runs the lockstep cycle (``rtcore.app.run_sim``) under ``sys.settrace`` with
+Runs the lockstep cycle (``rtcore.cli.wiring.run_sim``) under ``sys.settrace`` with
 ``frame.f_trace_opcodes`` and counts, for cycles ``--from-cycle`` .. + ``--cycles``, every
 opcode executed, by the function it ran in. It is the interpreted part of
-``tools.cycle_instructions``'s figure (C functions - numpy, math, struct - count as the one
+``rtcore.tools.cycle_instructions``'s figure (C functions - numpy, math, struct - count as the one
 CALL that reached them) and, like it, the same on any machine. Tracing slows the run ~50x;
 under tracing every task overruns its budget, so the executive's warning path counts in
 ``_warn_allowed``, and every duration is beyond the histograms' table, so the fold of a
@@ -44,7 +44,7 @@ class OpcodeCounts:
 
 
 def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> OpcodeCounts:
-    from rtcore.app import load_scenario, run_sim
+    from rtcore.cli.wiring import load_scenario, run_sim
     from rtcore.config import load_config
 
     cfg = load_config()
@@ -91,7 +91,7 @@ def count_opcodes(scenario: str, from_cycle: int, cycles: int) -> OpcodeCounts:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.cycle_opcodes", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m rtcore.tools.cycle_opcodes", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="nominal")
     p.add_argument("--from-cycle", type=int, default=4000, help="first counted cycle (default 4000: armed)")
     p.add_argument("--cycles", type=int, default=200, help="cycles counted (default 200)")

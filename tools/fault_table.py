@@ -1,6 +1,6 @@
 """Tabulate fault detection and accommodation for the README (issues 4 and 5).
 
-    python -m tools.fault_table [--config FILE] [--json]
+    python -m rtcore.tools.fault_table [--config FILE] [--json]
 
 Runs, in lockstep simulation through the same wiring as ``rtcore sim``:
 
@@ -18,11 +18,12 @@ import argparse
 import dataclasses
 import sys
 
+from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
+
 from rtcore import jsonout
-from rtcore.app import load_scenario, planned_trajectory, run_sim
-from rtcore.cli import sim_report
+from rtcore.cli.report import sim_report
+from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
 from rtcore.config import load_config
-from sim_plant.faults import FaultKind, FaultSpec, Profile
 
 
 def _run(cfg, sc, **kw) -> dict:

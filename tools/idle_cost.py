@@ -1,6 +1,6 @@
 """What an idle stretch between calls costs: pieces of the cycle timed back to back and after a gap.
 
-    .venv/bin/python -m tools.idle_cost [--gap-us 800] [--rounds 1500] [--no-realtime] [--json]
+    .venv/bin/python -m rtcore.tools.idle_cost [--gap-us 800] [--rounds 1500] [--no-realtime] [--json]
 
 Builds the nominal loop (a lockstep ``run_sim`` of 4.2 s, so the estimator is armed) and
 times pieces of its cycle: the NN estimator's forward pass (numpy), the plant's forward
@@ -53,7 +53,7 @@ def _idle(mode: str, gap_ns: int) -> None:
 
 def pieces():
     """name -> zero-argument callable, from a nominal loop after 4.2 s (armed estimator)."""
-    from rtcore.app import load_scenario, run_sim
+    from rtcore.cli.wiring import load_scenario, run_sim
     from rtcore.config import load_config
 
     run = run_sim(load_config(), load_scenario("nominal"), duration_s=4.2)
@@ -62,11 +62,11 @@ def pieces():
     x = [loop.q[0], loop.q[1], loop.qd[0], loop.qd[1]]
     q2, q3, v2, v3 = x
     # One numpy call alone (the size of the NN's first layer), and the executive's histogram
-    # fold (rtcore.timing.SampleBatch) of a full batch of this run's own cycles: the rows as
+    # fold (rtcore.runtime.timing.SampleBatch) of a full batch of this run's own cycles: the rows as
     # the executive stores them, the supervisor absent from 9 rows in 10 as in the loop.
     import numpy as np
 
-    from rtcore.timing import Histogram, SampleBatch
+    from rtcore.runtime.timing import Histogram, SampleBatch
 
     w, v, out = est.W1.copy(), est._x.copy(), np.empty(est.W1.shape[0])
     names = list(loop.executive.stats.tasks)
@@ -128,7 +128,7 @@ def measure(gap_us: float, rounds: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.idle_cost", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m rtcore.tools.idle_cost", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--gap-us", type=float, default=800.0, help="idle time before each round, us (default 800)")
     p.add_argument("--rounds", type=int, default=1500, help="rounds per mode (default 1500)")
@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     if args.gap_us < 0 or args.rounds < 1:
         p.error("--gap-us must be >= 0 and --rounds >= 1")
     from rtcore.config import load_config
-    from rtcore.realtime import RealtimeSession
+    from rtcore.runtime.realtime import RealtimeSession
 
     session = contextlib.nullcontext() if args.no_realtime else RealtimeSession(load_config().timing.realtime)
     with session:

@@ -1,7 +1,7 @@
 """SHA-256 of the lockstep records of shipped scenarios, timing columns left out.
 
 A refactor that must not change behaviour keeps these digests: run it before and after
-(``python -m tools.lockstep_digest``) and compare. Timing columns (``wake_latency_us``,
+(``python -m rtcore.tools.lockstep_digest``) and compare. Timing columns (``wake_latency_us``,
 ``compute_us``, every ``<task>_us``, the overrun and skipped masks) depend on the host and
 are not hashed; every other column of every cycle is, as its float64 bytes.
 """

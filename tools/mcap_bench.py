@@ -1,6 +1,6 @@
 """Benchmark of the MCAP recorder: a long synthetic log at the control rate.
 
-    python -m tools.mcap_bench --duration 3600 --out /tmp/hour.mcap
+    python -m rtcore.tools.mcap_bench --duration 3600 --out /tmp/hour.mcap
 
 Rows come from a real lockstep run (10 s of the nominal scenario, so the values and
 their compressibility are a real run's), repeated with fresh seq / t_s / stamp_ns, and
@@ -20,10 +20,11 @@ from rtcore import jsonout
 
 
 def make_log(out, duration_s: float, *, lossless: bool = True, progress=True) -> dict:
-    from drivers.mcap_log import McapRecorder, run_metadata
-    from rtcore.app import load_scenario, run_sim
+    from rtcore.cli.wiring import load_scenario, run_sim
     from rtcore.config import load_config
-    from rtcore.timing import Histogram
+    from rtcore.log.metadata import run_metadata
+    from rtcore.log.recorder import McapRecorder
+    from rtcore.runtime.timing import Histogram
 
     cfg = load_config()
     scenario = load_scenario("nominal")
@@ -58,7 +59,7 @@ def make_log(out, duration_s: float, *, lossless: bool = True, progress=True) ->
         print("\r" + " " * 50 + "\r", end="", file=sys.stderr)
     size = os.path.getsize(out)
     t1 = time.perf_counter()
-    from tools.rtlog import log_info
+    from rtcore.tools.rtlog.info import log_info
 
     info = log_info(out)
     info_s = time.perf_counter() - t1
@@ -71,7 +72,7 @@ def make_log(out, duration_s: float, *, lossless: bool = True, progress=True) ->
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.mcap_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m rtcore.tools.mcap_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds (3600: one hour)")
     p.add_argument("--out", default="/tmp/rtcore-bench.mcap", metavar="FILE.mcap")
     p.add_argument("--lossy", action="store_true", help="drop when the ring is full instead of waiting")

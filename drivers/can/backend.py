@@ -47,13 +47,18 @@ import time
 from collections.abc import Callable
 
 import can
-
-from drivers.base import Command, DriveStatus, HalError, JointIO, Measurement, register_backend
-from drivers.can import cia402
-from drivers.can.bus import open_bus, resolve_bus_config
-from drivers.can.cia402 import DriveState
-from drivers.can.protocol import Command as Cw
-from drivers.can.protocol import (
+from rtcore.drivers.base import (
+    Command,
+    DriveStatus,
+    HalError,
+    JointIO,
+    Measurement,
+)
+from rtcore.drivers.can import cia402
+from rtcore.drivers.can.bus import open_bus, resolve_bus_config
+from rtcore.drivers.can.cia402 import DriveState
+from rtcore.drivers.can.protocol import Command as Cw
+from rtcore.drivers.can.protocol import (
     EmcyCode,
     FrameError,
     MessageKind,
@@ -87,7 +92,7 @@ def emcy_text(node: int, code: int, register: int) -> str:
 class CanJointIO(JointIO):
     """The two joint drives over CAN. ``bus`` is an open python-can bus; ``drives`` (optional)
     an in-process drive emulator with ``pump()``, ``idle(dt)``, ``now_s``, ``truth()`` and
-    ``close()`` (``sim_plant.drive.InProcessDrives``) for lockstep runs."""
+    ``close()`` (``rtcore.sim_plant.drive.InProcessDrives``) for lockstep runs."""
 
     name = "can"
 
@@ -109,7 +114,7 @@ class CanJointIO(JointIO):
         self.description = description or getattr(bus, "channel_info", "CAN bus")
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         # Anything with put_frame(stamp_ns, can_id, data, *, rx, extended, error, remote)
-        # (drivers.mcap_log's recorder): every frame sent and received, as it happens.
+        # (rtcore.log's recorder): every frame sent and received, as it happens.
         self.frame_sink = None
         self.running = False
         self.sync_counter = 0
@@ -539,39 +544,21 @@ class CanJointIO(JointIO):
                          for n, s in self.final_states.items())
 
 
-@register_backend("can")
-def create_can_backend(*, cfg, torque_limit_nm=None, plant=None, bus=None, drives=None,
-                       rad_per_count=None, log=None, channel=None, drive_spec=None, **_ignored):
+def create_can_backend(*, cfg, rad_per_count, torque_limit_nm=None, bus=None, drives=None, owns_bus=None,
+                       log=None, description: str = "", **_ignored) -> CanJointIO:
     """The ``can`` backend for ``create_backend``.
 
-    With ``plant`` (``rtcore sim --backend can``, benchmarks): the controller and an
-    in-process emulation of the drives around that plant on a private python-can ``virtual``
-    channel, pumped in lockstep. Without: the bus of ``cfg.bus`` opened by python-can's
-    conventions (``drivers.can.bus.open_bus``), for real drives or ``sim-plant``;
-    ``BusUnavailableError`` if it cannot be opened.
+    With ``bus``: that open python-can bus (``drives``: an in-process emulation pumped in
+    lockstep, ``rtcore.sim_plant.drive.in_process_can_backend``). Without: the bus of
+    ``cfg.bus`` opened by python-can's conventions (``rtcore.drivers.can.bus.open_bus``), for
+    real drives or ``sim-plant``; ``BusUnavailableError`` if it cannot be opened.
     """
-    from rtcore.app import nominal_model
-    from rtcore.app import rad_per_count as rad_per_count_of
-
     b = cfg.bus
     limits = torque_limit_nm if torque_limit_nm is not None else cfg.control.torque_limit_nm
-    if rad_per_count is None:
-        rad_per_count = rad_per_count_of(cfg, nominal_model(cfg))
     common = {"rate_hz": cfg.timing.rate_hz, "torque_limit_nm": limits,
               "rad_per_count": rad_per_count, "log": log}
     if bus is not None:
-        return CanJointIO(bus, b, drives=drives, owns_bus=False, **common)
-    if plant is not None:
-        from sim_plant.drive import DriveSet, DriveSpec, InProcessDrives
-
-        channel = channel or f"rtcore-inprocess-{id(plant):x}"
-        ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        drive_bus = can.Bus(interface="virtual", channel=channel)
-        drive_set = DriveSet(plant, b.node_ids, drive_spec or DriveSpec(), send=lambda f: None)
-        pumped = InProcessDrives(drive_set, drive_bus, 1.0 / cfg.timing.rate_hz)
-        pumped.start()
-        return CanJointIO(ctrl_bus, b, drives=pumped, owns_bus=True,
-                          description=f"virtual channel {channel!r} (in-process drives)", **common)
+        return CanJointIO(bus, b, drives=drives, owns_bus=bool(owns_bus), description=description, **common)
     resolved = resolve_bus_config(b.interface, b.channel, b.bitrate)
     opened = open_bus(b.interface, b.channel, b.bitrate)
     where = f"{resolved.get('interface')} channel {resolved.get('channel')!r}"

@@ -131,7 +131,7 @@ def to_message(frame: tuple[int, bytes]) -> can.Message:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m drivers.can.bus [interface [channel]]``: show what the bus resolves to and
+    """``python -m rtcore.drivers.can.bus [interface [channel]]``: show what the bus resolves to and
     try to open it. Exit status 0 if it opens, 2 (with the reason on stderr) if not."""
     args = list(sys.argv[1:] if argv is None else argv)
     interface = args[0] if args else None

@@ -16,7 +16,7 @@ from __future__ import annotations
 from enum import Enum, IntEnum
 from typing import NamedTuple
 
-from drivers.can.protocol import Command, command_from_controlword
+from rtcore.drivers.can.protocol import Command, command_from_controlword
 
 
 class DriveState(IntEnum):

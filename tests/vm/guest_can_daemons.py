@@ -176,8 +176,8 @@ def start_case(name: str, fork: bool, rtcore_args=(), plant_args=()):
     plant_argv = ["--config", str(cfg), "--sync-timeout", "0.5", "--status-interval", "2", *plant_args]
     run_argv = ["run", "--config", str(cfg), "--json", "--status-interval", "1", *rtcore_args]
     if fork:
-        from rtcore.cli import main as rtcore_main
-        from sim_plant.daemon import main as plant_main
+        from rtcore.cli.main import main as rtcore_main
+        from rtcore.cli.sim_plant_cmd import main as plant_main
 
         plant = Proc("sim-plant", d / "plant.out", d / "plant.err", fn=lambda: plant_main(plant_argv))
         if not wait_for(d / "plant.err", "drive nodes", 60, plant):
@@ -336,8 +336,8 @@ def main() -> int:
     report = {"in_vm": os.environ.get("RTCORE_IN_VM"), "rate_hz": RATE_HZ,
               "stale_tpdo_cycles": STALE_TPDO_CYCLES, "cases": {}}
     t = time.monotonic()
-    import rtcore.cli  # noqa: F401  (once here: the forked cases start without re-importing)
-    import sim_plant.daemon  # noqa: F401
+    import rtcore.cli.main  # noqa: F401  (once here: the forked cases start without re-importing)
+    import rtcore.cli.sim_plant_cmd  # noqa: F401
 
     report["import_s"] = time.monotonic() - t
     say(f"imports took {report['import_s']:.1f} s")

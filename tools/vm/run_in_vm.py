@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
 """Run a command inside a throw-away qemu VM that has real SocketCAN (vcan0).
 
+One module because it is a stand-alone script: run with any python3, before the project
+is installed and without its dependencies, it cannot import helpers of its own.
+
 Why
 ---
 The development and CI machines of rtcore run a kernel without SocketCAN

@@ -1,0 +1,3 @@
+from rtcore.cli.main import main
+
+raise SystemExit(main())

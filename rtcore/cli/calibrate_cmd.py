@@ -1,0 +1,137 @@
+"""``rtcore calibrate``: choose the detection threshold delta from healthy runs (Sec. IV).
+
+The paper: "the threshold value can be determined on the basis of the example
+simulation of the robotic system". The procedure, repeatable from the command:
+
+1. take the scenario without its faults;
+2. run it N times, each with another encoder-noise seed and another healthy model
+   error drawn uniformly within +-``--model-error`` (link masses, viscous and Coulomb
+   friction, per joint; relative to the scenario's own robot, which already differs from
+   the model), from a seeded generator; each such robot is commissioned as
+   the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot);
+3. record max |detection statistic_j| per joint once the estimator is armed;
+4. delta_j = margin * max over the runs.
+
+The result goes to a YAML file that the controller config names in
+``estimator.threshold_file``, with its provenance (command, runs, maxima).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from rtcore import jsonout
+from rtcore.config import load_config
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate", help="choose the fault-detection threshold from healthy runs",
+        description=__doc__.split("\n\n", 1)[1], formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.add_argument("--scenario", default="paper-fault", metavar="NAME|FILE",
+                   help="scenario whose healthy version is run (default: paper-fault)")
+    p.add_argument("--runs", type=int, default=20, help="healthy runs (default: 20)")
+    p.add_argument("--model-error", type=float, default=0.05, metavar="FRAC",
+                   help="healthy model error drawn within +-FRAC (default: 0.05)")
+    p.add_argument("--margin", type=float, default=1.5, help="delta = margin * max |E| (default: 1.5)")
+    p.add_argument("--seed", type=int, default=1000, help="first seed of the runs (default: 1000)")
+    p.add_argument("--duration", type=float, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--out", metavar="FILE", help="write the thresholds YAML here (default: print only)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def healthy_variants(scenario, runs: int, model_error: float, seed: int):
+    """The scenario without faults, ``runs`` times with seeded noise and model error."""
+    rng = np.random.default_rng(seed)
+    for i in range(runs):
+        u = rng.uniform(-model_error, model_error, 6)
+        plant = dataclasses.replace(
+            scenario.plant,
+            mass_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.mass_scale, u[:2])),
+            viscous_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.viscous_scale, u[2:4])),
+            coulomb_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.coulomb_scale, u[4:6])),
+        )
+        yield dataclasses.replace(scenario, faults=(), plant=plant, seed=seed + i,
+                                  name=f"{scenario.name}-healthy-{i}")
+
+
+def max_residual(run) -> np.ndarray:
+    """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
+    armed part of a run, shape (2,)."""
+    layout, rows = run.loop.layout, run.rows
+    est = run.loop.fault_estimator
+    armed_at = est.armed_at_s if est is not None else None
+    if armed_at is None:
+        raise ValueError(f"the fault estimator never armed in the {layout.col(rows, 't_s')[-1]:.3f}-s "
+                         f"run (it arms after estimator.arm_after_s, once its per-row baseline covers "
+                         f"the work cycle): give a longer --duration")
+    # From the sample it armed at (arm_after_s, or later when the baseline had rows to cover).
+    armed = layout.col(rows, "t_s") >= armed_at
+    return np.abs(layout.pair(rows, "Edet", "rad_s")[armed]).max(axis=0)
+
+
+def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000, duration_s=None,
+              progress=None) -> dict:
+    from rtcore.cli.wiring import planned_trajectory, run_sim
+
+    if duration_s is None:
+        duration_s = scenario.duration_s      # the whole run: the healthy robots have no fault
+    maxima = []
+    for i, sc in enumerate(healthy_variants(scenario, runs, model_error, seed)):
+        # A threshold this large never trips, so every run sees the healthy residual only.
+        est = dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9))
+        trajectory, kp, kv = planned_trajectory(cfg, sc)
+        run = run_sim(dataclasses.replace(cfg, estimator=est), sc, trajectory=trajectory,
+                      duration_s=duration_s, kp=kp, kv=kv)
+        maxima.append(max_residual(run).tolist())
+        if progress:
+            progress(i + 1, runs)
+    worst = np.max(np.array(maxima), axis=0)
+    return {
+        "threshold_rad_s": (margin * worst).tolist(),
+        "max_abs_residual_rad_s": worst.tolist(),
+        "per_run_max_abs_residual_rad_s": maxima,
+        "runs": runs, "model_error": model_error, "margin": margin, "seed": seed,
+        "duration_s": duration_s, "scenario": scenario.name,
+    }
+
+
+def run(args) -> int:
+    from rtcore.cli.wiring import load_scenario
+
+    cfg = load_config(args.config, require_thresholds=False)
+    scenario = load_scenario(args.scenario)
+
+    def progress(i, n):
+        print(f"\rcalibrate: healthy run {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
+
+    try:
+        result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
+                           seed=args.seed, duration_s=args.duration, progress=progress)
+    except ValueError as exc:
+        print(f"rtcore calibrate: {scenario.name}: {exc}", file=sys.stderr)
+        return 2
+    result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
+    result["date"] = datetime.date.today().isoformat()
+    if args.out:
+        doc = {"threshold_rad_s": result["threshold_rad_s"],
+               "provenance": {k: v for k, v in result.items() if k != "threshold_rad_s"}}
+        Path(args.out).write_text("# Written by `rtcore calibrate`; do not edit by hand.\n"
+                                  + yaml.safe_dump(doc, sort_keys=False))
+        result["out"] = args.out
+    if args.json:
+        print(jsonout.dumps(result, indent=2))
+    else:
+        d, m = result["threshold_rad_s"], result["max_abs_residual_rad_s"]
+        print(f"healthy max |E| over {args.runs} runs: ({m[0]:.4g}, {m[1]:.4g}) rad/s")
+        print(f"threshold delta = {args.margin:g} x max = ({d[0]:.4g}, {d[1]:.4g}) rad/s"
+              + (f"  -> {args.out}" if args.out else ""))
+    return 0

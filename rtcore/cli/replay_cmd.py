@@ -1,0 +1,333 @@
+"""``rtcore replay LOG``: feed a log's recorded measurements through the same loop and compare.
+
+The loop is built as ``rtcore.wiring.run_sim`` builds it, with the ``replay`` HAL backend
+(drivers/mcap_replay.py) in place of the plant and the log's recorded reference
+(q_r, q_r', q_r'') as the trajectory. With the recording's own config (the default: the
+resolved config, robot model and gains stored in the log) the controller is a
+deterministic function of these inputs, so the torques it computes equal the recorded
+ones exactly. With ``--config FILE`` it shows how another controller would have acted on
+the same measurements. Replay is open loop: the measurements do not respond to the new
+commands, so a what-if answers "what would it have commanded", not "where would the arm
+have gone".
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtcore import jsonout
+from rtcore.runtime.clock import SimClock, WallClock
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+COMPARED_COLUMNS = ("qd2_est_rad_s", "qd3_est_rad_s", "tau2_cmd_nm", "tau3_cmd_nm", "tau2_cm_nm",
+                    "tau3_cm_nm", "clamp_mask", "E2_rad_s", "E3_rad_s", "eta2_rad_s2", "eta3_rad_s2",
+                    "alarm_mask", "mode", "decision")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "replay", help="replay a log's measurements through the controller and compare commands",
+        description="Feed the measurements recorded in an MCAP log (encoder counts and angles, actual "
+                    "torque, stamps) and its recorded reference through the same executive and loop, "
+                    "and compare the torques computed with the recorded ones. Without --config the "
+                    "log's own config, robot model and gains are used: the result must be identical. "
+                    "With --config it shows what another controller would have commanded (open loop).")
+    p.add_argument("log", metavar="LOG", help="an MCAP log written by `rtcore sim --log` (or a daemon)")
+    p.add_argument("--config", metavar="FILE", help="what-if: another controller config (default: the log's)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, metavar="X",
+                      help="pace on the wall clock at X times the recorded rate (1 = real time)")
+    pace.add_argument("--as-fast-as-possible", action="store_true",
+                      help="lockstep SimClock, no sleeping (the default)")
+    p.add_argument("--tolerance", type=float, default=0.0, metavar="NM",
+                   help="torque difference counted as a divergence (default 0: exact)")
+    p.add_argument("--log", dest="out_log", metavar="OUT.mcap", help="also record the replayed run")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _recorded_config(data, tmp: Path):
+    """The log's own config, robot model included, through the normal loader (validated)."""
+    import yaml
+
+    from rtcore.config import ConfigError, load_config
+    from rtcore.log.schemas import META_CONFIG
+
+    meta = data.metadata.get(META_CONFIG)
+    if not meta or not meta.get("yaml"):
+        raise ConfigError(data.path, META_CONFIG, "the log holds no config: replay it with --config FILE")
+    plain = yaml.safe_load(meta["yaml"])
+    # The recorded config is the resolved one: the thresholds file was already read into it.
+    if isinstance(plain.get("estimator"), dict) and "threshold_file" in plain["estimator"]:
+        plain["estimator"]["threshold_file"] = ""
+    if meta.get("robot_yaml"):
+        (tmp / "robot.yaml").write_text(meta["robot_yaml"])
+        plain.setdefault("control", {})["robot"] = str(tmp / "robot.yaml")
+    elif meta.get("robot_file"):
+        plain.setdefault("control", {})["robot"] = meta["robot_file"]
+    path = tmp / "rtcore.yaml"
+    path.write_text(yaml.safe_dump(plain, sort_keys=False))
+    cfg = load_config(path)
+    source = meta.get("source")
+    # Any other file the config names is found where the recorded config was.
+    return dataclasses.replace(cfg, source=source) if source and Path(source).exists() else cfg
+
+
+def _recorded_scenario(data):
+    """The log's scenario (the supervisor's replanner is built from its path), or a stand-in."""
+    import yaml
+
+    from rtcore.cli.wiring import Scenario
+    from rtcore.config import parse
+    from rtcore.log.schemas import META_SCENARIO
+
+    text = data.metadata.get(META_SCENARIO, {}).get("yaml")
+    plain = yaml.safe_load(text) if text else {"name": "replay", "duration_s": 1.0}
+    return parse(Scenario, plain, file=f"{data.path} ({META_SCENARIO})")
+
+
+def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
+    """The recorded reference as the loop's trajectory: ``row(k)`` is recorded row k; the work
+    cycle's shape (samples, repeat, loop_start), which the estimator's per-row baseline
+    indexes, is the recorded trajectory's."""
+    from rtcore.planning.trajectory import Trajectory
+
+    class RecordedReference(Trajectory):
+        def __init__(self):
+            super().__init__(rate_hz, ref[:, 0:2], ref[:, 2:4], ref[:, 4:6], repeat=False,
+                             metadata={"recorded_reference": True})
+            self._shape = None
+            if shape and shape.get("samples", 0) >= 2:
+                n = int(shape["samples"])
+                z = np.zeros((n, 2))
+                self._shape = Trajectory(rate_hz, z, z, z, repeat=bool(shape.get("repeat")),
+                                         loop_start=int(shape.get("loop_start", 0)))
+                self.repeat = self._shape.repeat
+                self.loop_start = self._shape.loop_start
+
+        @property
+        def samples(self) -> int:
+            return self._shape.samples if self._shape is not None else self._n
+
+        def lookup(self, k: int):
+            i = min(k, self._n - 1)
+            return (self._shape.index(k) if self._shape is not None else i), self._table[i].tolist()
+
+    return RecordedReference()
+
+
+def _recorded_tail(ref: np.ndarray, rate_hz: float, latency_cycles: int):
+    """A replanner's plan function that returns the recorded reference from the swap cycle on."""
+    from rtcore.planning.trajectory import Trajectory
+
+    def plan(req):
+        k = min(req.cycle + latency_cycles, len(ref) - 2)
+        tail = ref[k:]
+        return Trajectory(rate_hz, tail[:, 0:2], tail[:, 2:4], tail[:, 4:6], repeat=False,
+                          metadata={"recorded_from_cycle": k})
+
+    return plan
+
+
+def _first_diff(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
+    """Index of the first row where a and b differ by more than tol (NaN equals NaN)."""
+    both_nan = np.isnan(a) & np.isnan(b)
+    bad = (np.abs(a - b) > tol) | (np.isnan(a) != np.isnan(b))
+    bad &= ~both_nan
+    idx = np.flatnonzero(bad.any(axis=1) if bad.ndim == 2 else bad)
+    return int(idx[0]) if len(idx) else None
+
+
+def _run_figures(rows, layout, cfg) -> dict:
+    from rtcore.analysis import metrics
+
+    m = metrics.summary(rows, layout, cfg.control.tolerance_rad)
+    alarm = layout.col(rows, "alarm_mask")
+    mode = layout.col(rows, "mode")
+    t = layout.col(rows, "t_s")
+    first_alarm = np.flatnonzero(np.nan_to_num(alarm) != 0)
+    first_mode = np.flatnonzero(np.nan_to_num(mode) != 0)
+    return {"max_abs_torque_nm": m["max_abs_torque_nm"], "clamped_cycles": m["clamped_cycles"],
+            "first_alarm_t_s": float(t[first_alarm[0]]) if len(first_alarm) else None,
+            "first_mode_change_t_s": float(t[first_mode[0]]) if len(first_mode) else None}
+
+
+def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: float = 0.0, out_log=None,
+           progress=None) -> dict:
+    """Replay ``log_path`` and return the comparison report (see ``rtcore replay --help``)."""
+    from rtcore.cli import wiring
+    from rtcore.config import load_config
+    from rtcore.log.reader import read_log
+    from rtcore.log.schemas import META_RUN
+
+    data = read_log(log_path, progress=progress)
+    with contextlib.ExitStack() as stack:
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rtcore-replay-")))
+        if config is None:
+            cfg = _recorded_config(data, tmp)
+            kp, kv = data.meta_json(META_RUN, "kp"), data.meta_json(META_RUN, "kv")
+        else:
+            cfg = load_config(config)
+            kp = kv = None
+        model = wiring.nominal_model(cfg)
+        return _replay(data, cfg, model, kp, kv, log_path=log_path, config=config, speed=speed,
+                       tolerance_nm=tolerance_nm, out_log=out_log)
+
+
+def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, out_log) -> dict:
+    from rtcore.cli import wiring
+    from rtcore.control.loop import ControlLoop
+    from rtcore.drivers.base import create_backend
+    from rtcore.drivers.mcap_replay import reference_rows
+    from rtcore.log.schemas import META_RUN
+    from rtcore.records import TraceBuffer
+
+    rec_rows, rec_layout = data.rows, data.layout
+    n = len(rec_rows)
+    run_meta = data.metadata.get(META_RUN, {})
+    accommodation = data.meta_json(META_RUN, "accommodation", True)
+    velocity_sensor = bool(data.meta_json(META_RUN, "velocity_sensor", False))
+    rate = float(run_meta.get("rate_hz", cfg.timing.rate_hz))
+    if abs(rate - cfg.timing.rate_hz) > 1e-9:
+        raise ValueError(f"the log was recorded at {rate:g} Hz, the config runs at {cfg.timing.rate_hz:g} Hz")
+    if n < 2:
+        raise ValueError(f"{log_path}: the log has {n} cycle(s); replay needs at least 2")
+    ref = reference_rows(rec_rows, rec_layout.columns)
+    traj = _recorded_reference(ref, rate, data.meta_json(META_RUN, "trajectory"))
+    hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
+                         torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
+    clock = WallClock.from_timing(cfg.timing) if speed else SimClock()
+    supervisor, replanner = wiring.build_supervision(cfg, _recorded_scenario(data), model, clock,
+                                                  data.meta_json(META_RUN, "supervisor_priority"))
+    if replanner is not None:
+        # The reference is an input: a replan swaps in the recorded reference from the swap on.
+        replanner.plan = _recorded_tail(ref, rate, replanner.latency_cycles)
+    loop = ControlLoop(cfg, model, hal, traj, wiring.rad_per_count(cfg, model), kp=kp, kv=kv,
+                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
+    trace = TraceBuffer(loop.layout, n + 1)
+    loop.sink = trace
+    executive = loop.make_executive(clock)
+    if speed:
+        # Paced: releases every period / speed of wall time; the loop's own time stays k * period.
+        executive.period_ns = max(1, round(cfg.timing.period_ns / speed))
+        hal.cycle_of = lambda: executive.cycle
+    recorder = result = None
+    if out_log:
+        from rtcore.log.recorder import start_run_log
+
+        recorder = start_run_log(out_log, cfg, None, loop, backend="replay",
+                                 extra={"replay_of": str(log_path), "velocity_sensor": velocity_sensor})
+    t0 = time.perf_counter()
+    try:
+        with hal:
+            result = executive.run()
+    finally:
+        if recorder is not None:
+            recorder.close_run(loop, result)
+    wall = time.perf_counter() - t0
+    lay = loop.layout
+    rows = trace.view()
+    # Row i of the replay ran at cycle k = t_s * rate: compare it with recorded row k.
+    at = np.rint(lay.col(rows, "t_s") * rate).astype(np.int64)
+    rows, at = rows[at < n], at[at < n]
+    m = len(rows)
+    rec = rec_rows[at]
+    tau_new = lay.pair(rows, "tau", "nm")
+    tau_old = rec_layout.pair(rec, "tau", "nm")
+    diff = np.abs(tau_new - tau_old)
+    first = _first_diff(tau_new, tau_old, tolerance_nm)
+    seq = rec_layout.col(rec, "seq")
+    differing = {}
+    for c in COMPARED_COLUMNS:
+        if c in lay.index and c in rec_layout.index:
+            i = _first_diff(lay.col(rows, c), rec_layout.col(rec, c), 0.0)
+            if i is not None:
+                differing[c] = int(seq[i])
+    stats = executive.stats
+    report = {
+        "log": str(log_path),
+        "config": str(config) if config else "recorded",
+        "what_if": config is not None,
+        "cycles": m,
+        "recorded_cycles": n,
+        "max_abs_torque_diff_nm": float(np.nanmax(diff)) if m else 0.0,
+        "max_abs_torque_diff_per_joint_nm": np.nanmax(diff, axis=0).tolist() if m else [0.0, 0.0],
+        "rms_torque_diff_nm": np.sqrt(np.nanmean(diff ** 2, axis=0)).tolist() if m else [0.0, 0.0],
+        "tolerance_nm": tolerance_nm,
+        "first_divergence_cycle": int(seq[first]) if first is not None else None,
+        "first_divergence_t_s": float(rec_layout.col(rec, "t_s")[first]) if first is not None else None,
+        "identical": first is None and not differing,
+        "first_difference_by_column": differing,
+        "recorded": _run_figures(rec_rows, rec_layout, cfg),
+        "replayed": _run_figures(rows, lay, cfg),
+        "sequence_gaps": int(np.count_nonzero(np.diff(rec_layout.col(rec_rows, "seq")) != 1)),
+        "stop_reason": result.reason.value,
+        "stop_detail": result.detail,
+        "gains": {"kp": list(loop.controller.kp), "kv": list(loop.controller.kv)},
+        "timing": {
+            "clock": f"wall x{speed:g}" if speed else "sim (as fast as possible)",
+            "wall_s": wall, "realtime_factor": (m / rate) / wall if wall > 0 else None,
+            "deadline_misses": stats.deadline_misses, "skipped_periods": stats.skipped_periods,
+            "tasks": {k: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
+                          "max_us": s.time_us.hi, "overruns": s.overruns} for k, s in stats.tasks.items()},
+        },
+    }
+    if out_log:
+        report["out_log"] = str(out_log)
+    return report
+
+
+def _progress(done: int, total: int, _last=[0.0]) -> None:  # noqa: B006  (a rate limiter's state)
+    now = time.monotonic()
+    if total and now - _last[0] > 0.5:
+        _last[0] = now
+        print(f"\rreading log: {100.0 * done / total:5.1f} %", end="", file=sys.stderr, flush=True)
+
+
+def run(args) -> int:
+    from rtcore.drivers.base import HalError
+    from rtcore.log.reader import LogError
+    from rtcore.log.recorder import RecorderError
+
+    if args.speed is not None and not args.speed > 0:
+        print("rtcore replay: --speed must be > 0", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        report = replay(args.log, config=args.config, speed=args.speed, tolerance_nm=args.tolerance,
+                        out_log=args.out_log, progress=_progress if sys.stderr.isatty() else None)
+    except (LogError, HalError, RecorderError, ValueError) as exc:
+        print(f"rtcore replay: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if sys.stderr.isatty():
+        print("\r" + " " * 30 + "\r", end="", file=sys.stderr)
+    if args.json:
+        print(jsonout.dumps(report, indent=2))
+    else:
+        r = report
+        kind = f"what-if config {r['config']}" if r["what_if"] else "the recording's own config"
+        print(f"replay of {r['log']} with {kind}: {r['cycles']} of {r['recorded_cycles']} cycles, "
+              f"stop: {r['stop_reason']}, {r['timing']['wall_s']:.2f} s ({r['timing']['clock']})")
+        print(f"  max |dtau| {r['max_abs_torque_diff_nm']:.6g} N m (per joint "
+              f"{', '.join(f'{x:.4g}' for x in r['max_abs_torque_diff_per_joint_nm'])})")
+        if r["first_divergence_cycle"] is None:
+            print("  commands identical to the recorded ones" if not r["first_difference_by_column"]
+                  else "  torques identical; other columns differ")
+        else:
+            print(f"  first divergence at cycle {r['first_divergence_cycle']} (t = {r['first_divergence_t_s']:.3f} s)")
+        for c, k in r["first_difference_by_column"].items():
+            print(f"    {c:<14} first differs at cycle {k}")
+        for side in ("recorded", "replayed"):
+            f = r[side]
+            print(f"  {side:<9} max |tau| {', '.join(f'{x:.4g}' for x in f['max_abs_torque_nm'])} N m, "
+                  f"clamped {f['clamped_cycles']}, first alarm {f['first_alarm_t_s']}, "
+                  f"first mode change {f['first_mode_change_t_s']}")
+    if not report["what_if"] and not report["identical"]:
+        return EXIT_FAILED
+    return EXIT_OK

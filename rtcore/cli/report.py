@@ -1,0 +1,104 @@
+"""What a run of the controller reports: the summary of ``rtcore sim`` / ``demo`` (``--json``) and
+its one-screen text form."""
+
+from __future__ import annotations
+
+from rtcore import jsonout
+
+
+def print_json(obj) -> None:
+    print(jsonout.dumps(obj, indent=2))
+
+
+def fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
+    return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
+
+
+def sim_report(run) -> dict:
+    from rtcore.analysis import metrics
+
+    cfg, rows, layout = run.cfg, run.rows, run.loop.layout
+    out = {
+        "scenario": run.scenario.name,
+        "rate_hz": cfg.timing.rate_hz,
+        "cycles": len(rows),
+        "duration_s": len(rows) / cfg.timing.rate_hz,
+        "stop_reason": run.result.reason.value,
+        "stop_detail": run.result.detail,
+        "tolerance_rad": list(cfg.control.tolerance_rad),
+        "kp": list(run.loop.controller.kp),
+        "kv": list(run.loop.controller.kv),
+    }
+    out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
+    stats = run.loop.executive.stats
+    t_fault = run.scenario.first_fault_s
+    if t_fault is not None:
+        # Back inside for at least one work cycle before the run ends, or it does not count.
+        out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, t_fault,
+                                         1.0 / cfg.timing.rate_hz, hold_s=run.loop.trajectory.cycle_s))
+    else:
+        # No fault in the scenario: any alarm is a false one.
+        out["alarm_time_s"] = run.loop.alarm_time_s
+        out["false_alarms"] = int(run.loop.alarm_time_s is not None)
+    out["accommodation"] = run.loop.accommodation
+    sup = run.loop.supervisor
+    if run.loop.replanned_at_s is not None:
+        # What the cycle that swapped the new trajectory in cost (the estimate task swaps it).
+        k = round(run.loop.replanned_at_s * cfg.timing.rate_hz)
+        if 0 <= k < len(rows):
+            out["swap_cycle_task_us"] = {n: float(rows[k, layout.index[f"{n}_us"]])
+                                         for n in run.loop.TASK_ORDER}
+    if sup is not None:
+        out["priority"] = sup.priority.value
+        out["hypothesis_order"] = [h.value for h in sup.order] if sup.order else None
+        out["remedies_applied"] = [{"hypothesis": h.value, "t_s": t} for t, h in sup.applied]
+        out["supervisor_phase"] = sup.phase.value
+        out["supervisor_events"] = [
+            {"t_s": e.t_s, "decision": e.decision.name.lower(),
+             "hypothesis": e.hypothesis.value if e.hypothesis else None, "reason": e.reason,
+             **({"importance": e.importance, "ranking": e.ranking} if e.importance else {})}
+            for e in sup.events]
+    if run.loop.replanner is not None and run.loop.replanner.results:
+        out["replanning"] = [{"planning_time_s": r.planning_time_s, "ok": r.trajectory is not None,
+                              "error": r.error} for r in run.loop.replanner.results]
+    out["replanned_at_s"] = run.loop.replanned_at_s
+    out["timing"] = {
+        n: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
+            "max_us": s.time_us.hi, "budget_us": s.budget_us, "overruns": s.overruns}
+        for n, s in stats.tasks.items()
+    }
+    out["cycle_compute_us"] = stats.cycle_compute_us.summary().as_dict()
+    out["between_cycles_us"] = stats.between_cycles_us.summary().as_dict()   # the sim backend's plant
+    out["wall_time_s"] = run.wall_s
+    out["realtime_factor"] = out["duration_s"] / run.wall_s if run.wall_s > 0 else None
+    return out
+
+
+def print_sim_summary(r: dict) -> None:
+    tol = r["tolerance_rad"]
+    print(f"scenario {r['scenario']}: {r['cycles']} cycles at {r['rate_hz']:g} Hz "
+          f"({r['duration_s']:.3f} s simulated in {r['wall_time_s']:.2f} s, "
+          f"{r['realtime_factor']:.1f}x real time), stop: {r['stop_reason']}")
+    print(f"  max |e|  {fmt_pair(r['max_abs_error_rad'], 1e3)} mrad   tolerance {fmt_pair(tol, 1e3)} mrad"
+          f"   -> {'inside' if r['within_tolerance'] else 'OUTSIDE'}")
+    print(f"  rms e    {fmt_pair(r['rms_error_rad'], 1e3)} mrad")
+    print(f"  max |tau| {fmt_pair(r['max_abs_torque_nm'])} N m, clamped cycles {r['clamped_cycles']}")
+    if "fault_time_s" in r:
+        det = (f"detected at {r['detection_time_s']:.3f} s (delay {1e3 * r['detection_delay_s']:.1f} ms)"
+               if r["detected"] else "NOT detected")
+        acc = r["accommodation_delay_s"]
+        acc_s = "never back inside" if acc is None else f"{acc:.3f} s"
+        phases = r["error_by_phase_rad"]
+        print(f"  fault at {r['fault_time_s']:.3f} s: {det}, false alarms {r['false_alarms']}, "
+              f"accommodation {'on' if r['accommodation'] else 'off'}, accommodation delay {acc_s}")
+        for name, v in phases.items():
+            if v is not None:
+                print(f"    max |e| {name:<19}{fmt_pair(v, 1e3)} mrad")
+    for e in r.get("supervisor_events", []):
+        print(f"  supervisor {e['t_s']:8.3f} s  {e['decision']:<22} {e['reason']}")
+    print("  task      median    p99     max  budget  overruns  [us]")
+    for n, s in r["timing"].items():
+        print(f"  {n:<9}{s['median_us']:7.1f}{s['p99_us']:7.1f}{s['max_us']:8.1f}{s['budget_us']:8.0f}"
+              f"{s['overruns']:10d}")
+
+

@@ -1,0 +1,108 @@
+"""``rtcore sim``: a scenario in lockstep simulation, with its report."""
+
+from __future__ import annotations
+
+import sys
+
+from rtcore.cli.report import print_json, print_sim_summary, sim_report
+from rtcore.config import load_config
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "sim", help="run a scenario in lockstep simulation",
+        description="Run a scenario in lockstep (SimClock: no sleeping, as fast as the CPU allows) "
+                    "with the controller on the in-process plant, and report tracking and timing.")
+    p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
+    p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
+                   help="shipped scenario name (config/scenarios/NAME.yaml) or a YAML file (default: nominal)")
+    p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration, s")
+    p.add_argument("--trajectory", metavar="TRAJ",
+                   help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
+    p.add_argument("--plot", metavar="PNG",
+                   help="write desired vs actual angles, error and torque; for a scenario with a fault, "
+                        "the paper's Figs. 4-6 (angles and NN outputs, with and without reconfiguration)")
+    p.add_argument("--priority", choices=("auto", "dynamics", "saturation"),
+                   help="which remedy the supervisor tries first: auto (the fuzzy fault tree, "
+                        "the config's default), or a forced order")
+    p.add_argument("--wall-clock", action="store_true",
+                   help="pace the loop at its real rate (WallClock) instead of lockstep: replanning then "
+                        "runs in a forked process and is swapped in when ready, as on the robot")
+    p.add_argument("--no-accommodation", action="store_true",
+                   help="detect faults but never reconfigure (to see what the fault does)")
+    p.add_argument("--log", metavar="FILE.mcap",
+                   help="record every cycle to this MCAP log (see `rtlog`, `rtcore replay`)")
+    p.add_argument("--backend", choices=("sim", "can"), default="sim",
+                   help="sim: the plant called in-process (default); can: the same plant behind "
+                        "emulated CiA 402 drives on python-can's virtual bus, every SYNC, TPDO and "
+                        "RPDO encoded (torque on the wire in 0.01 N m steps)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+    from rtcore.planning.trajectory import Trajectory
+
+    cfg = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    if args.trajectory:
+        traj = Trajectory.load(args.trajectory)
+        kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
+    else:
+        traj, kp, kv = planned_trajectory(cfg, scenario)
+    clock = None
+    if args.wall_clock:
+        from rtcore.runtime.clock import WallClock
+
+        clock = WallClock.from_timing(cfg.timing)
+    run = run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
+                      kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
+                      backend=args.backend, clock=clock)
+    if run is None:
+        return EXIT_USAGE
+    report = sim_report(run)
+    if args.log:
+        report["log"] = args.log
+    if args.plot:
+        from rtcore.analysis.plots import fault_figure, tracking_figure
+
+        if scenario.faults:
+            # The paper's Figs. 4-6 need the run with and the run without reconfiguration.
+            other = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv,
+                            accommodation=args.no_accommodation, priority=args.priority,
+                            backend=args.backend)
+            with_acc, without = (other, run) if args.no_accommodation else (run, other)
+            t_f = scenario.first_fault_s
+            fault_figure(with_acc.rows, without.rows, run.loop.layout, cfg.control.tolerance_rad, t_f,
+                         args.plot, title=f"rtcore sim --scenario {scenario.name} (cf. the paper's Figs. 4-6)",
+                         window_s=(max(0.0, t_f - 1.0), len(run.rows) / cfg.timing.rate_hz))
+        else:
+            tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, args.plot,
+                            title=f"rtcore sim --scenario {scenario.name}",
+                            torque_limit_nm=cfg.control.torque_limit_nm)
+        report["plot"] = args.plot
+    if args.json:
+        print_json(report)
+    else:
+        print_sim_summary(report)
+        if args.plot:
+            print(f"  plot: {args.plot}")
+        if args.log:
+            print(f"  log:  {args.log}")
+    return EXIT_OK if run.result.reason.value in ("completed", "requested") else EXIT_FAILED
+
+
+def run_logged(run_sim, log_path, *a, **kw):
+    """run_sim(..., log_path=log_path); a log that cannot be written: one line, None."""
+    from rtcore.log.recorder import RecorderError
+
+    try:
+        return run_sim(*a, log_path=log_path, **kw)
+    except RecorderError as exc:
+        print(f"rtcore: log error: {exc}", file=sys.stderr)
+        return None
+
+

@@ -1,0 +1,236 @@
+"""``sim-plant``: the simulated PUMA joints 2-3 as CiA 402 drive nodes on a CAN bus.
+
+Runs ``rtcore.sim_plant.drive.DriveSet`` on a python-can bus for one scenario: the arm of the
+scenario (its model error, sensors and faults) behind one drive node per joint. The physics
+steps one control period per SYNC received, so the plant follows the controller's SYNCs
+whatever this process's own timing; it must therefore run at the controller's rate
+(``--rate`` or the same config), which it checks and warns about.
+
+The bus is chosen by python-can's conventions (``--interface`` / ``--channel`` /
+``--bitrate``, else ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE``, else can.conf),
+default ``socketcan`` on ``vcan0``. Event lines (NMT and CiA 402 state changes, faults) and a
+periodic status line go to stderr.
+
+Exit status: 0 stopped by SIGINT or SIGTERM; 1 the plant failed (diverged); 2 bad arguments
+or config; 3 the bus cannot be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import gc
+import signal
+import sys
+import time
+
+import can
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUS = 0, 1, 2, 3
+
+
+def _node_list(text: str) -> tuple[int, ...]:
+    try:
+        nodes = tuple(int(x, 0) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two node ids like 2,3, got {text!r}") from None
+    if len(nodes) != 2:
+        raise argparse.ArgumentTypeError(f"expected two node ids (joints 2 and 3), got {text!r}")
+    return nodes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sim-plant",
+        description="Simulated PUMA 560 joints 2-3 as two CiA 402 cyclic-synchronous-torque drive "
+                    "nodes on a CAN bus: the physics steps one control period per SYNC, the "
+                    "drives answer with TPDO1, heartbeat, fault with EMCY. Run `rtcore run` on "
+                    "the same bus to control it. Exit status: 0 stopped by SIGINT/SIGTERM, "
+                    "1 plant failure, 2 usage or config error, 3 bus unavailable.")
+    p.add_argument("--config", metavar="FILE", help="rtcore config: rate, encoders, robot, bus node ids "
+                   "(default: config/rtcore.yaml)")
+    p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
+                   help="the arm and its faults: a shipped scenario name or a YAML file (default: nominal)")
+    p.add_argument("--rate", type=float, metavar="HZ",
+                   help="control rate the controller sends SYNC at (default: the config's timing.rate_hz)")
+    p.add_argument("--interface", help="python-can interface (default: python-can config, else socketcan)")
+    p.add_argument("--channel", help="python-can channel (default: python-can config, else vcan0)")
+    p.add_argument("--bitrate", type=int, help="bit/s (default: python-can config)")
+    p.add_argument("--nodes", type=_node_list, metavar="N2,N3",
+                   help="node ids of the joint 2 and joint 3 drives (default: the config's bus.node_ids)")
+    p.add_argument("--heartbeat", type=float, metavar="S", help="heartbeat period, s (default 0.1)")
+    p.add_argument("--sync-timeout", type=float, metavar="S",
+                   help="fault (EMCY 0x8700) when no SYNC comes for this long, s (default 0.05)")
+    p.add_argument("--max-missed-syncs", type=int, metavar="N",
+                   help="fault when the SYNC counter skips more than N (default 2)")
+    p.add_argument("--fault-at-power-on", type=int, action="append", default=[], metavar="NODE",
+                   help="power NODE up in FAULT (as after an earlier error); repeatable")
+    p.add_argument("--status-interval", type=float, default=5.0, metavar="S",
+                   help="seconds between status lines on stderr (0: none; default 5)")
+    return p
+
+
+class _Log:
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.t0 = time.monotonic()
+
+    def __call__(self, text: str) -> None:
+        print(f"{self.prefix} [{time.monotonic() - self.t0:8.3f}] {text}", file=sys.stderr, flush=True)
+
+
+class SyncRateCheck:
+    """Warns once when the SYNC interval disagrees with the plant's period (wrong --rate)."""
+
+    WINDOW = 200
+
+    def __init__(self, period_s: float, log):
+        self.period_s = period_s
+        self.log = log
+        self.t_first: float | None = None
+        self.count = 0
+        self.warned = False
+
+    def sync(self, now_s: float) -> None:
+        if self.warned:
+            return
+        if self.t_first is None:
+            self.t_first, self.count = now_s, 0
+            return
+        self.count += 1
+        if self.count < self.WINDOW:
+            return
+        mean = (now_s - self.t_first) / self.count
+        self.t_first = None
+        if abs(mean / self.period_s - 1.0) > 0.25:
+            self.warned = True
+            self.log(f"warning: SYNC every {1e3 * mean:.2f} ms but the plant steps "
+                     f"{1e3 * self.period_s:.2f} ms per SYNC: the simulated arm runs "
+                     f"{self.period_s / mean:.2f}x real time (give sim-plant the controller's --rate)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    log = _Log("sim-plant:")
+
+    from rtcore.cli.wiring import build_plant, load_scenario, nominal_model
+    from rtcore.config import ConfigError, load_config
+    from rtcore.drivers.can.bus import BusUnavailableError, open_bus, resolve_bus_config
+    from rtcore.sim_plant.drive import DriveSet, DriveSpec
+
+    try:
+        cfg = load_config(args.config)
+        if args.rate is not None:
+            cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, rate_hz=args.rate))
+        scenario = load_scenario(args.scenario)
+        nodes = args.nodes or cfg.bus.node_ids
+        overrides = {k: v for k, v in (("heartbeat_period_s", args.heartbeat),
+                                       ("sync_timeout_s", args.sync_timeout),
+                                       ("max_missed_syncs", args.max_missed_syncs)) if v is not None}
+        for key, value in overrides.items():
+            if value < 0 or (key != "max_missed_syncs" and value <= 0):
+                raise ConfigError(None, key, f"must be positive, got {value}")
+        spec = dataclasses.replace(DriveSpec(), **overrides)
+        for n in args.fault_at_power_on:
+            if n not in nodes:
+                raise ConfigError(None, "--fault-at-power-on", f"node {n} is not one of {nodes}")
+        plant = build_plant(cfg, scenario, nominal_model(cfg))
+    except ConfigError as exc:
+        print(f"sim-plant: config error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as exc:
+        print(f"sim-plant: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    b = cfg.bus
+    interface = args.interface or b.interface
+    channel = args.channel or b.channel
+    bitrate = args.bitrate or b.bitrate
+    try:
+        resolved = resolve_bus_config(interface, channel, bitrate)
+        bus = open_bus(interface, channel, bitrate)
+    except BusUnavailableError as exc:
+        print(f"sim-plant: error: {exc}", file=sys.stderr)
+        return EXIT_BUS
+
+    def send(frame):
+        arbitration_id, data = frame
+        bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+
+    drives = DriveSet(plant, nodes, spec, send=send, log=log)
+    for n in args.fault_at_power_on:
+        drives.inject_fault(n, why="at power-on")
+    period = 1.0 / cfg.timing.rate_hz
+    stop: list[str] = []
+
+    def on_signal(signum, frame):
+        stop.append(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    log(f"scenario {scenario.name}: arm at ({plant.q[0]:.4f}, {plant.q[1]:.4f}) rad, "
+        f"{cfg.timing.rate_hz:g} Hz ({1e3 * period:g} ms per SYNC), {len(scenario.faults)} plant fault(s)")
+    log(f"bus {resolved.get('interface')} channel {resolved.get('channel')!r}; drive nodes "
+        f"{nodes[0]} (joint 2), {nodes[1]} (joint 3); heartbeat {spec.heartbeat_period_s:g} s, "
+        f"SYNC timeout {spec.sync_timeout_s:g} s")
+
+    code = serve(bus, drives, plant, stop, log, period_s=period, status_every_s=args.status_interval)
+    how = f"on {stop[0]}" if stop else "after a plant failure"
+    c = drives.counters
+    log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps, "
+        f"{c['emcy_sent']} EMCY sent; {drives.describe()}; exit {code}")
+    return code
+
+
+def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
+          status_every_s: float = 5.0) -> int:
+    """Power the drives on and serve the bus until ``stop`` is non-empty; closes the bus.
+
+    Returns EXIT_OK, or EXIT_FAILED if the plant diverged.
+    """
+    from rtcore.drivers.can.protocol import SYNC_ID
+
+    rate_check = SyncRateCheck(period_s, log)
+    gc.collect()
+    gc.freeze()  # the start-up heap: later collections do not walk it (shorter pauses per SYNC)
+    now = time.monotonic()
+    drives.start(now)
+    next_status = now + status_every_s if status_every_s > 0 else float("inf")
+    rx_error_logged = 0.0
+    code = EXIT_OK
+    try:
+        while not stop:
+            now = time.monotonic()
+            timeout = min(drives.next_timer_s(), next_status) - now
+            try:
+                msg = bus.recv(min(max(timeout, 0.0), 0.2))
+            except can.CanError as exc:
+                drives.counters["rx_errors"] = drives.counters.get("rx_errors", 0) + 1
+                if now - rx_error_logged > 1.0:
+                    rx_error_logged = now
+                    log(f"receive failed: {exc}")
+                time.sleep(0.01)
+                msg = None
+            now = time.monotonic()
+            if msg is not None:
+                if msg.arbitration_id == SYNC_ID and not msg.is_extended_id:
+                    rate_check.sync(now)
+                drives.handle_message(msg, now)
+            drives.tick(now)
+            if now >= next_status:
+                next_status += status_every_s
+                c = drives.counters
+                log(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps; "
+                    f"{drives.describe()}; rx {c['rx']} (unknown {c['unknown']}, bad length "
+                    f"{c['bad_length']}, malformed {c['malformed']}, error frames {c['bus_errors']}), "
+                    f"tx {c['tx']} (errors {c['tx_errors']})")
+    except FloatingPointError as exc:
+        log(f"plant failed: {exc}")
+        code = EXIT_FAILED
+    finally:
+        bus.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,281 @@
+"""Wiring: scenarios, plant and backends assembled around the controller.
+
+This module and ``rtcore.cli`` are the only parts of rtcore that import
+``drivers`` and ``sim_plant`` (the design's dependency rule: the controller
+itself knows neither).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, parse, spec
+from rtcore.control.loop import ControlLoop
+from rtcore.drivers.base import create_backend
+from rtcore.planning.trajectory import PathSpec, Trajectory
+from rtcore.records import TraceBuffer
+from rtcore.runtime.clock import Clock, SimClock
+from rtcore.runtime.executive import RunResult
+from rtcore.sim_plant.faults import FaultSpec
+from rtcore.sim_plant.model import PumaArm
+from rtcore.sim_plant.plant import Plant, PlantSpec
+from rtcore.sim_plant.sensors import SensorSpec
+
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A task and a world: the path, how the real robot differs from the model, faults."""
+
+    name: str
+    duration_s: float = spec(gt=0.0)
+    description: str = ""
+    seed: int = spec(0, min=0)
+    path: PathSpec = PathSpec()
+    plant: PlantSpec = PlantSpec()
+    sensors: SensorSpec = SensorSpec()
+    faults: tuple[FaultSpec, ...] = ()
+    reference: str = spec("nominal", doc="'nominal': the path at its period_s; 'planned': Cahill Step 4")
+    source: str = ""
+
+    @property
+    def first_fault_s(self) -> float | None:
+        """When the first of the faults begins, s (None: a healthy robot)."""
+        return min((f.time_s for f in self.faults), default=None)
+
+    def _validate(self, file, key):
+        if self.reference not in ("nominal", "planned"):
+            raise ConfigError(file, f"{key}.reference" if key else "reference",
+                              f"{self.reference!r} is not one of 'nominal', 'planned'")
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def load_scenario(name_or_file: str | None) -> Scenario:
+    """A shipped scenario by name (config/scenarios/NAME.yaml) or a YAML file path."""
+    name_or_file = name_or_file or "nominal"
+    p = Path(name_or_file)
+    if p.suffix not in (".yaml", ".yml"):
+        p = SCENARIO_DIR / f"{name_or_file}.yaml"
+        if not p.exists():
+            raise ConfigError(p, "", f"no scenario named {name_or_file!r} (shipped: {', '.join(scenario_names())})")
+    data = load_yaml(p)
+    if "source" in data:
+        raise ConfigError(p, "source", "reserved key")
+    return dataclasses.replace(parse(Scenario, data, file=p), source=str(p))
+
+
+def nominal_model(cfg: RtcoreConfig) -> PumaArm:
+    return PumaArm.from_yaml(cfg.resolve(cfg.control.robot))
+
+
+def rad_per_count(cfg: RtcoreConfig, model: PumaArm) -> tuple[float, float]:
+    cpr = cfg.control.encoder_counts_per_motor_rev
+    return tuple(2.0 * math.pi / (cpr * abs(lk.gear_ratio)) for lk in model.params.links)
+
+
+def build_plant(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, q0=None) -> Plant:
+    return Plant(model.params, scenario.plant, scenario.sensors, scenario.faults,
+                 1.0 / cfg.timing.rate_hz, q0 if q0 is not None else scenario.path.start_rad,
+                 counts_per_motor_rev=cfg.control.encoder_counts_per_motor_rev, seed=scenario.seed)
+
+
+def nominal_trajectory(cfg: RtcoreConfig, scenario: Scenario) -> Trajectory:
+    p = scenario.path
+    return Trajectory.nominal(p.build(), cfg.timing.rate_hz, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
+
+
+def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):
+    """(trajectory, kp, kv) the scenario runs on: its nominal timing with the configured gains,
+    or the planner's Step 4 trajectory with the Step 2 gains (``reference: planned``)."""
+    if scenario.reference == "nominal":
+        return nominal_trajectory(cfg, scenario), None, None
+    plan = plan_scenario(cfg, scenario)
+    return plan.trajectory, plan.kp, plan.kv
+
+
+def plan_scenario(cfg: RtcoreConfig, scenario: Scenario, *, verify: bool = False, use_cache: bool = True,
+                  progress=None):
+    """Cahill's Steps 1-4 (rtcore.planning) for ``scenario``, wired to this world: the nominal
+    model, the scenario's plant as the robot that runs the trial (and, with ``verify``, the
+    Step 4 verification), its true model to measure the Kalman low-pass against. The plan is
+    made for the healthy robot: the scenario's faults are left out of every planning run, as
+    are the fault estimator's accommodation and the supervisor (Eq. 5 alone, as Sec. III
+    assumes). Memoised per process; returns a ``PlanResult`` (``.trajectory``, ``.kp``, ``.kv``)."""
+    from rtcore.planning.tolerance import plan_for_scenario
+
+    healthy = dataclasses.replace(scenario, faults=(), reference="nominal")
+    plain = dataclasses.replace(cfg, supervisor=dataclasses.replace(cfg.supervisor, enabled=False))
+    model = nominal_model(cfg)
+
+    def run_trial(trajectory, kp, kv, duration_s):
+        return run_sim(plain, healthy, trajectory=trajectory, kp=kp, kv=kv, duration_s=duration_s,
+                       accommodation=False)
+
+    return plan_for_scenario(cfg, healthy, model=model, run_trial=run_trial,
+                             rad_per_count=rad_per_count(cfg, model),
+                             true_model=build_plant(cfg, healthy, model).arm, verify=verify,
+                             use_cache=use_cache, progress=progress)
+
+
+def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
+    """The supervisor's SATURATION remedy: Cahill's planning steps repeated with the torque
+    the drives really deliver, from where the robot is on the path now.
+
+    The robot's path parameter is found by projecting its angles onto the path near the
+    reference's s; the rest of this traversal is re-timed from there (at the robot's own
+    path velocity, or the fastest the new limits can still bring to rest), then the whole
+    path repeats as the work cycle under the new limits. The compensation-torque reserve
+    of the plan in force (Eq. 19) and the accommodation reserve are kept.
+    """
+    from rtcore.planning.topp import PlanFailure, PlanningError, TorqueLimits, plan_time_optimal
+
+    path = scenario.path.build()
+    rate = cfg.timing.rate_hz
+    grid = np.linspace(0.0, 1.0, 4001)
+    f_grid = path.eval(grid)
+    fd_grid = path.d(grid)
+    tol = np.asarray(cfg.control.tolerance_rad)
+
+    def plan(req) -> Trajectory:
+        s_ref = req.s_ref if req.s_ref is not None else 0.0
+        qd = np.asarray(req.qd_rad_s)
+        # Near the reference, and moving the way the path goes there (a turning point is
+        # at equal angles on both sides).
+        window = (grid >= s_ref - 0.25) & (grid <= s_ref + 0.02)
+        if float(qd @ qd) > 1e-4:
+            window &= (fd_grid @ qd) >= 0.0
+        d = np.abs((f_grid[window] - np.asarray(req.q_rad)) / tol).max(axis=1)
+        s0 = float(grid[window][int(np.argmin(d))])
+        s0 = min(s0, 1.0 - 1e-3)
+        fd = path.d(s0)[0]
+        sd0 = max(float(fd @ np.asarray(req.qd_rad_s) / (fd @ fd)), 0.0) if fd @ fd > 1e-12 else 0.0
+        hi = req.torque_limit_nm
+        limits = TorqueLimits.symmetric(hi)
+        margin = req.metadata.get("tau_cm_margin_nm")
+        if margin:
+            limits = limits.reserve(margin["low"], margin["high"])
+        acc = cfg.planner.accommodation_reserve_nm
+        limits = limits.tightened(acc, acc)
+        meta = dict(req.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi))
+        cycle = plan_time_optimal(path, model, limits, rate, repeat=True, metadata=meta)
+        for _ in range(8):
+            try:
+                prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=sd0)
+                break
+            except PlanningError as exc:
+                if exc.reason is not PlanFailure.START_VELOCITY:
+                    raise
+                sd0 *= 0.7           # faster than the new limits can stop on the path: slow the start
+        else:
+            prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=0.0)
+        return Trajectory.then_repeat(prefix, cycle)
+
+    return plan
+
+
+def build_supervision(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, clock, priority=None):
+    """The fuzzy supervisor and its replanner for a run (None, None when disabled)."""
+    if not cfg.supervisor.enabled:
+        return None, None
+    from rtcore.config import Priority
+    from rtcore.control.supervisor import Supervisor, build_tree
+    from rtcore.planning.replan import ProcessReplanner, ThreadedReplanner
+
+    period = 1.0 / cfg.timing.rate_hz
+    sup = Supervisor(cfg.supervisor, build_tree(cfg.fault_tree, file=cfg.source), period,
+                     cfg.control.torque_limit_nm, priority=Priority(priority) if priority else None)
+    plan = replan_function(cfg, scenario, model)
+    latency = round(cfg.supervisor.replan_latency_s / period)
+    if clock.is_lockstep:
+        replanner = ThreadedReplanner(plan, lockstep=True, latency_cycles=latency, period_s=period)
+    else:
+        replanner = ProcessReplanner(plan, latency_cycles=latency, period_s=period)
+    return sup, replanner
+
+
+@dataclass
+class SimRun:
+    """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
+
+    cfg: RtcoreConfig
+    scenario: Scenario
+    loop: ControlLoop
+    trace: TraceBuffer
+    result: RunResult
+    wall_s: float
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self.trace.view()
+
+
+def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
+            duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
+            accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
+            around_run=contextlib.nullcontext, log_path=None, priority: str | None = None,
+            on_loop=None) -> SimRun:
+    """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
+
+    ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
+    just around ``executive.run``, after the HAL started: rtcore bench's real-time set-up)
+    serve wall-clock runs; ``make_sink(layout, cycles)`` builds the record sink (None: no
+    recording; the run's ``trace`` is then None). ``log_path``: also record every cycle to
+    this MCAP file (rtcore.log; lossless under a lockstep clock). ``priority``
+    overrides the supervisor's hypothesis order (auto | dynamics | saturation).
+    ``on_loop(loop)`` is called once the loop and its executive are built, before the run.
+    """
+    model = nominal_model(cfg)
+    traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
+    q0 = (traj.q[0, 0], traj.q[0, 1])
+    plant = build_plant(cfg, scenario, model, q0=q0)
+    limits = cfg.control.torque_limit_nm
+    clock = clock if clock is not None else SimClock()
+    if backend == "sim":
+        hal = create_backend("sim", plant=plant, torque_limit_nm=limits, clock=clock)
+    elif backend == "can":
+        from rtcore.sim_plant.drive import in_process_can_backend
+
+        hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model),
+                                     torque_limit_nm=limits)
+    else:
+        hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
+    duration = duration_s if duration_s is not None else scenario.duration_s
+    cycles = round(duration * cfg.timing.rate_hz)
+    supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
+    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
+                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
+    trace = make_sink(loop.layout, cycles) if make_sink is not None else None
+    loop.sink = trace
+    executive = loop.make_executive(clock)
+    if on_loop is not None:
+        on_loop(loop)
+    recorder = result = None
+    if log_path is not None:
+        from rtcore.log.recorder import start_run_log
+
+        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend)
+        if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
+            hal.frame_sink = recorder
+    t0 = time.perf_counter()
+    if replanner is not None:
+        replanner.start()
+    try:
+        with hal, around_run():
+            result = executive.run(max_cycles=cycles)
+    finally:
+        if replanner is not None:
+            replanner.close()
+        if recorder is not None:
+            recorder.close_run(loop, result)
+    return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)

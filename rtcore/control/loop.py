@@ -1,0 +1,290 @@
+"""The controller's cycle as executive tasks:
+read -> estimate -> detect -> supervise -> control -> write -> record.
+
+ros2_control's read / update / write, with the update split into the estimate
+and control tasks so each has its own budget. ``ControlLoop`` owns the state that
+passes between tasks; the maths lives in the filter, controller and estimator
+objects it is given. It depends on no backend: ``hal`` is anything with
+``read() -> Measurement`` and ``write(Command)``, ``sink`` anything with ``put(row)``.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+
+from rtcore.config import RtcoreConfig
+from rtcore.control.controller import ComputedTorqueController
+from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
+from rtcore.control.state_filter import JointStateFilter
+from rtcore.planning.trajectory import Trajectory
+from rtcore.records import DRIVE_ENABLED, Command, DriveStatus, Measurement, Mode, RecordLayout
+from rtcore.runtime.executive import Executive, OverrunPolicy, Task
+
+_NAN2 = (math.nan, math.nan)
+_ZERO2 = (0.0, 0.0)
+_LAST_NS = operator.attrgetter("last_ns")
+_NS_TO_US = (1e-3).__mul__
+
+
+class ControlLoop:
+    """One controller instance on one HAL. Build, then ``make_executive(clock).run()``."""
+
+    TASK_ORDER = ("read", "estimate", "detect", "supervise", "control", "write", "record")
+
+    def __init__(self, cfg: RtcoreConfig, model, hal, trajectory: Trajectory, rad_per_count,
+                 *, sink=None, kp=None, kv=None, accommodation: bool = True,
+                 supervisor=None, replanner=None):
+        self.cfg = cfg
+        self.hal = hal
+        self.trajectory = trajectory
+        self.period_s = 1.0 / cfg.timing.rate_hz
+        if abs(trajectory.rate_hz - cfg.timing.rate_hz) > 1e-9:
+            raise ValueError(f"trajectory sampled at {trajectory.rate_hz} Hz, loop runs at {cfg.timing.rate_hz} Hz")
+        c = cfg.control
+        self.controller = ComputedTorqueController(model, kp or c.kp, kv or c.kv, c.torque_limit_nm)
+        self.state_filter = JointStateFilter(self.period_s, rad_per_count, c.state_filter)
+        self.layout = RecordLayout(self.TASK_ORDER)
+        self.sink = sink
+        # k -> whether cycle k is recorded (None: every cycle): rtcore bench switches the
+        # recording on and off with it to compare the two within one run.
+        self.record_gate = None
+        self.executive: Executive | None = None
+        self.mode = Mode.NOMINAL
+        self.decision = 0
+        self.meas: Measurement | None = None
+        self.q = self.qd = self.qdd = _ZERO2
+        self.ref = (0.0,) * 6
+        self.ref_index = 0            # the trajectory table row of self.ref (Trajectory.lookup)
+        self._k_prev = -1             # the cycle of the last sample (-1: none yet)
+        self.cmd = None
+        self.eta = _ZERO2
+        self.beta_hat = _ZERO2
+        self.residual = _NAN2
+        self.residual_detect = _NAN2
+        self.alarm_mask = 0
+        self.status_faults = 0
+        self.accommodation = accommodation
+        self.fault_estimator = (NNFaultEstimator(cfg.estimator, self.period_s)
+                                if cfg.estimator.enabled else None)
+        self.detection = Detection.LEARNING
+        self.alarm_time_s: float | None = None
+        self.reconfigured_at_s: float | None = None
+        # The supervisor chooses the remedy (Sec. V); without one, every alarm is answered
+        # by reconfiguration, as in the paper's Sec. VI simulation.
+        self.supervisor = supervisor
+        self.replanner = replanner
+        self.reconfigured = False
+        self.replanned = False
+        self.replan_pending = False
+        self.replanned_at_s: float | None = None
+        self.traj_k0 = 0
+        self.tolerance = cfg.control.tolerance_rad
+        self.threshold = cfg.estimator.threshold_rad_s
+        self._tau_sent_prev = _ZERO2
+        self._clamped_prev = (False, False)
+        self.supervisor_events = []
+        self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
+        if self.fault_estimator is not None:
+            self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None,
+                                                trajectory.loop_start + 1)
+
+    # -- tasks --------------------------------------------------------------------------
+    def _read(self, k: int) -> None:
+        m = self.hal.read()
+        self.meas = m
+        if m.status is not DRIVE_ENABLED:
+            self.status_faults += 1
+            if m.status is DriveStatus.ENDED:
+                self.executive.request_stop(m.detail or "input ended")
+            else:
+                self.executive.request_safe_stop(f"drive status {m.status.value}: {m.detail}".rstrip(": "))
+
+    def _estimate(self, k: int) -> None:
+        if self.replan_pending:
+            result = self.replanner.poll(k)
+            if result is not None:
+                self.replan_pending = False
+                if result.trajectory is None:
+                    self._replan_failed(k, result.error)
+                else:
+                    self._swap_in(k, result.trajectory)
+        self.ref_index, r = self.trajectory.lookup(k - self.traj_k0)
+        self.ref = r
+        m = self.meas
+        # After skipped releases the drives held the torque for several periods: the filters
+        # span as many as the sample says (Measurement.sample_periods). Drives that step one
+        # period per SYNC span fewer than the releases the loop moved on: the reference's
+        # change over the sample is then that of its last n rows, not of all since the last.
+        n = m.sample_periods
+        then = None
+        if self._k_prev >= 0 and k - self._k_prev > n and (j := k - n - self.traj_k0) >= 0:
+            then = self.trajectory.lookup(j)[1]
+        self._k_prev = k
+        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n, then)
+        if m.velocity_rad_s is not None:
+            # An ideal velocity sensor: use it, and the encoder angle unfiltered.
+            q, qd = m.position_rad, m.velocity_rad_s
+        else:
+            q = m.position_rad
+        self.q, self.qd, self.qdd = q, qd, qdd
+
+    def _detect(self, k: int) -> None:
+        est = self.fault_estimator
+        if est is None:
+            return
+        m = self.meas
+        tau_act = m.torque_actual_nm
+        x = self._raw_inputs
+        x[0], x[1], x[2], x[3] = self.q[0], self.q[1], self.qd[0], self.qd[1]
+        if len(x) == 6:
+            x[4], x[5] = tau_act
+        # Since the last sample the drives applied tau_act from the state the controller saw then.
+        out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
+                       self.ref_index, m.sample_periods)
+        self.residual = out.residual_rad_s
+        self.residual_detect = est.residual_lp
+        # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
+        state = out.state
+        over = out.over_threshold_mask if state is not LEARNING else 0
+        self.alarm_mask = over | ((state is ALARM) << 2)
+        self.detection = state
+        if state is ALARM:
+            if self.alarm_time_s is None:
+                self.alarm_time_s = out.alarm_time_s
+            if self.accommodation and self.supervisor is None and not self.reconfigured:
+                self._reconfigure(k)
+        # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.
+        self.beta_hat = out.beta_hat_rad_s2
+        self.eta = out.beta_hat_rad_s2 if self.reconfigured else _ZERO2
+
+    def _reconfigure(self, k: int) -> None:
+        self.reconfigured = True
+        self.reconfigured_at_s = k * self.period_s
+        self._update_mode()
+
+    def _update_mode(self) -> None:
+        if self.mode is not Mode.SAFE_STOP:
+            self.mode = Mode(int(self.reconfigured) | (int(self.replanned) << 1))
+
+    def _supervise(self, k: int) -> None:
+        sup = self.supervisor
+        if sup is None or not self.accommodation:
+            return
+        _, remedy = sup.decide(k * self.period_s)
+        self._apply(remedy, k)
+
+    def _apply(self, remedy, k: int) -> None:
+        """Log the supervisor's new decisions and carry out its remedy, if any."""
+        events = self.supervisor.events
+        if remedy is None and len(events) == len(self.supervisor_events):
+            return          # nothing new: the usual case, at the supervisor's rate
+        log_event = getattr(self.sink, "event", None)
+        for ev in events[len(self.supervisor_events):]:
+            self.decision = int(ev.decision)
+            self.supervisor_events.append(ev)
+            if log_event is not None:
+                log_event("supervisor", t_s=ev.t_s, decision=ev.decision.name,
+                          hypothesis=ev.hypothesis.value if ev.hypothesis else None,
+                          reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
+        if remedy is None:
+            return
+        if remedy.hypothesis.value == "dynamics":
+            self._reconfigure(k)
+        elif self.replanner is not None:
+            self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self)
+            self.replan_pending = True
+
+    def _swap_in(self, k: int, swap: Trajectory) -> None:
+        """Swapped in between cycles. The plan starts where the robot was when it was asked
+        for; the robot moved on meanwhile, so join it at the row nearest to its state now
+        (within the re-timed rest of this traversal)."""
+        rest = swap.loop_start + 1 if swap.repeat else swap.samples
+        waited = k - self.replanner.requested_at
+        j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
+        self.trajectory, self.traj_k0 = swap, k - j
+        self.replanned = True
+        self.replanned_at_s = k * self.period_s
+        self.state_filter.forget_reference()
+        if self.fault_estimator is not None:
+            self.fault_estimator.set_work_cycle(None)
+        self._update_mode()
+
+    def _replan_failed(self, k: int, error: str) -> None:
+        """The planner found no trajectory: the supervisor moves on to its other remedy now."""
+        self._apply(self.supervisor.remedy_failed(k * self.period_s, f"replanning failed: {error}"), k)
+
+    def _control(self, k: int) -> None:
+        r = self.ref
+        if self.supervisor is not None:
+            q, m = self.q, self.meas
+            tol = self.tolerance
+            track = max(abs(r[0] - q[0]) / tol[0], abs(r[1] - q[1]) / tol[1])
+            # The drives did not deliver what was sent over the last period, or the clamp cut it.
+            sent, act, cl = self._tau_sent_prev, m.torque_actual_nm, self._clamped_prev
+            sat_tol = self.supervisor.cfg.saturation_torque_nm
+            sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
+                   | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
+            e = self.residual_detect
+            d = self.threshold
+            resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
+            self.supervisor.observe(k * self.period_s, track, sat, resid,
+                                    self.detection is ALARM, act)
+        cmd = self.controller.update(self.q, self.qd, r, self.eta)
+        self.cmd = cmd
+        self._tau_sent_prev = cmd.tau_nm
+        self._clamped_prev = cmd.clamped
+        if not cmd.finite:
+            self.executive.request_safe_stop(f"non-finite torque {cmd.tau_cmd_nm} at cycle {k}")
+
+    def _write(self, k: int) -> None:
+        self.hal.write(Command(self.cmd.tau_nm))
+
+    def _record(self, k: int) -> None:
+        if self.sink is None or (self.record_gate is not None and not self.record_gate(k)):
+            return
+        ex, m, cmd, r = self.executive, self.meas, self.cmd, self.ref
+        tp = m.true_position_rad or _NAN2
+        tv = m.true_velocity_rad_s or _NAN2
+        task_us = [*map(_NS_TO_US, map(_LAST_NS, self._task_stats))]   # no comprehension frame
+        # BASE_COLUMNS' order; each pair (and the reference row's six) unpacked whole: one
+        # opcode a pair instead of four a value. Only a wrong total length fails the row's
+        # struct: every one of these is a pair by its type (records.py, controller.py).
+        cl = cmd.clamped
+        self.sink.put((
+            ex.stats.cycles, k * self.period_s, m.stamp_ns, m.sample_periods, ex.wake_latency_ns / 1000.0,
+            *m.counts, *m.position_rad, *self.qd, *self.qdd, *r,
+            *cmd.tau_cmd_nm, *cmd.tau_nm, *m.torque_actual_nm, *cmd.tau_cm_nm,
+            cl[0] | (cl[1] << 1),
+            *self.residual, *self.residual_detect, *self.beta_hat, self.alarm_mask,
+            int(self.mode), self.decision, *tp, *tv,
+            ex.cycle_overrun_mask, ex.cycle_skipped_mask,
+            sum(task_us[:-1]),
+            *task_us,
+        ))
+
+    # -- assembly -----------------------------------------------------------------------
+    def tasks(self) -> list[Task]:
+        fns = {"read": self._read, "estimate": self._estimate, "detect": self._detect,
+               "supervise": self._supervise, "control": self._control,
+               "write": self._write, "record": self._record}
+        budgets = self.cfg.timing.tasks
+        return [Task(n, fns[n], budgets[n].budget_us, budgets[n].every, budgets[n].optional)
+                for n in self.TASK_ORDER]
+
+    def safe_stop(self, reason: str) -> None:
+        """Zero torque, drives disabled: the arm rests on its brakes (documented safe stop)."""
+        self.mode = Mode.SAFE_STOP
+        try:
+            self.hal.write(Command(_ZERO2, enable=False))
+        except Exception:  # noqa: BLE001, S110  the bus may be why we stop; nothing more to do
+            pass
+
+    def make_executive(self, clock, on_warning=None) -> Executive:
+        t = self.cfg.timing
+        policy = OverrunPolicy(t.cycle_budget_us, t.max_consecutive_misses, t.warn_interval_s)
+        self.executive = Executive(self.tasks(), t.period_ns, clock, policy,
+                                   on_safe_stop=self.safe_stop, on_warning=on_warning,
+                                   between_cycles=getattr(self.hal, "between_cycles", None))
+        self._task_stats = [self.executive.stats.tasks[n] for n in self.TASK_ORDER]
+        return self.executive

@@ -1,0 +1,320 @@
+"""Fuzzy supervisor: which accommodation to try first, and whether it worked (Sec. V, VI).
+
+Every cycle the loop hands the supervisor the evidence a real controller has:
+
+    tracking   max_j |q_r,j - q_j| / e_j                 (X1: path-tracking error)
+    saturation the drives did not deliver the torque sent (or the clamp engaged)  (X2)
+    residual   max_j |E_j| / delta_j, and the estimator's alarm                   (X3)
+
+At its own rate (an optional executive task) it evaluates the fault tree's top event
+crisply on that evidence: A = X3 | (X1 & X2) in the paper's tree is literally the
+accommodation signal. When A fires, each event's prior fuzzy probability (from the
+config; the paper's "statistical and probabilistic information about real equipment")
+is updated by the evidence of the last ``evidence_window_s`` (``evidence_update``):
+
+    ratio >= 1 (seen):     P' = P + s (1 - P) on every corner,  s = min((ratio - 1) / (full_at - 1), 1)
+    ratio <  1 (not seen): P' = ratio * P on every corner        (no evidence at all: 0)
+
+and the importance V(P_Ai, P_A) of Eqs. 37-39 ranks the events: the hypothesis whose
+events rank first is tried first (``priority: auto``), unless the operator forces an
+order. A remedy is judged ``window_s`` after it was applied: it worked if the tracking
+error has been inside the tolerance for the last ``settle_s`` (about one traversal of the
+work cycle, so that a pause at rest does not pass for a cure); else the other remedy is
+applied too (the first is kept: a slower trajectory is always valid, and eta is ~0 when
+the dynamics did not change).
+
+Remedies: DYNAMICS -> reconfiguration, Eq. 27 (the loop applies eta); SATURATION ->
+replanning with the torque really available (the loop asks its replanner, which plans
+off the control thread, and swaps the trajectory in between cycles).
+
+Pure logic: no IO, no threads; decisions come back as ``SupervisorEvent`` records.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Any
+
+from rtcore.config import Hypothesis, Priority, Signal, SupervisorConfig
+from rtcore.fuzzy.numbers import FuzzyProbability
+from rtcore.fuzzy.tree import EventRef, FaultTree, GateKind, Not
+from rtcore.schema import ConfigError
+
+
+class Phase(enum.Enum):
+    MONITORING = "monitoring"
+    TRYING_FIRST = "trying_first"
+    TRYING_SECOND = "trying_second"
+    ACCOMMODATED = "accommodated"
+    FAILED = "failed"
+
+
+# Read at the supervisor's rate: a member as a module constant (why: rtcore.control.estimator's LEARNING).
+_MONITORING = Phase.MONITORING
+
+
+class Decision(enum.IntEnum):
+    """Codes of the record's ``decision`` column."""
+
+    NONE = 0
+    TRIGGER = 1
+    APPLY_RECONFIGURATION = 2
+    APPLY_REPLANNING = 3
+    SWITCH = 4
+    ACCOMMODATED = 5
+    FAILED = 6
+
+
+_SIGNAL_INDEX = {Signal.TRACKING_ERROR: 0, Signal.SATURATION: 1, Signal.RESIDUAL: 2}
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorEvent:
+    t_s: float
+    decision: Decision
+    hypothesis: Hypothesis | None
+    reason: str
+    importance: dict | None = None
+    ranking: list | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Remedy:
+    """What the loop must do now."""
+
+    hypothesis: Hypothesis
+    available_torque_nm: tuple[float, float] | None = None   # SATURATION: plan within this
+
+
+class Supervisor:
+    """See the module docstring. ``observe`` every cycle, ``decide`` at the supervisor's rate."""
+
+    def __init__(self, cfg: SupervisorConfig, tree: FaultTree, period_s: float, torque_limit_nm,
+                 priority: Priority | None = None):
+        self.cfg = cfg
+        self.tree = tree
+        self.period_s = period_s
+        self.torque_limit_nm = tuple(float(x) for x in torque_limit_nm)
+        self.priority = priority or cfg.priority
+        names = set(tree.names)
+        for section in ("hypotheses", "evidence"):
+            for ev in getattr(cfg, section):
+                if ev not in names:
+                    raise ConfigError(None, f"supervisor.{section}.{ev}", f"no event {ev!r} in the fault tree")
+        self._top = crisp_predicate(tree.expr)
+        # decide() runs at the supervisor's rate on every cycle's evidence: the event -> signal
+        # mapping resolved once (an enum-keyed dict costs a Python-level __hash__ per lookup).
+        self._no_evidence = dict.fromkeys(tree.names, False)   # an event with no evidence is not observed
+        self._event_signal = tuple((ev, _SIGNAL_INDEX[es.signal]) for ev, es in cfg.evidence.items())
+        self._n_window = max(1, round(cfg.evidence_window_s / period_s))
+        # Constant-memory evidence: ring buffers over the evidence window.
+        n = self._n_window
+        self._track = [0.0] * n
+        self._resid = [0.0] * n
+        self._sat = [0] * n
+        self._delivered = [[0.0, 0.0] for _ in range(n)]
+        self._i = 0
+        self._alarm = False
+        self._inside_since: float | None = 0.0
+        self.phase = Phase.MONITORING
+        self.order: tuple[Hypothesis, Hypothesis] | None = None
+        self.applied: list[tuple[float, Hypothesis]] = []
+        self.events: list[SupervisorEvent] = []
+        self._applied_at = 0.0
+
+    # -- every cycle ---------------------------------------------------------------------
+    def observe(self, t_s: float, tracking_ratio: float, saturated_mask: int, residual_ratio: float,
+                alarm: bool, tau_actual_nm) -> None:
+        """One cycle's evidence; ``saturated_mask`` bit j: joint j's drive did not deliver."""
+        i = self._i
+        self._track[i] = tracking_ratio
+        self._resid[i] = residual_ratio
+        self._sat[i] = saturated_mask
+        d = self._delivered[i]
+        d[0], d[1] = abs(tau_actual_nm[0]), abs(tau_actual_nm[1])
+        self._i = (i + 1) % self._n_window
+        self._alarm = self._alarm or alarm
+        if tracking_ratio < 1.0:
+            if self._inside_since is None:
+                self._inside_since = t_s
+        else:
+            self._inside_since = None
+
+    # -- at the supervisor's rate ------------------------------------------------------------
+    def _flags(self) -> dict[str, bool]:
+        """Crisp truth of each event on the recent evidence (signals in ``_SIGNAL_INDEX`` order)."""
+        truth = (max(self._track) >= self.cfg.tracking_trigger,
+                 self._saturation_ratio() >= 1.0,
+                 self._alarm)
+        flags = self._no_evidence.copy()
+        for ev, i in self._event_signal:
+            flags[ev] = truth[i]
+        return flags
+
+    def _saturation_ratio(self) -> float:
+        """The fraction of the window's cycles with a saturated drive, over its trigger."""
+        n = self._n_window
+        return (n - self._sat.count(0)) / n / self.cfg.saturation_trigger
+
+    def _ratios(self) -> dict[Signal, float]:
+        return {Signal.TRACKING_ERROR: max(self._track),
+                Signal.SATURATION: self._saturation_ratio(),
+                Signal.RESIDUAL: max(self._resid)}
+
+    def _rank(self) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
+        ratios = self._ratios()
+        raised = {}
+        for ev, es in self.cfg.evidence.items():
+            raised[ev] = evidence_update(self.tree.probabilities[ev], ratios[es.signal], es.full_at)
+        tree = self.tree.with_events(raised)
+        importance = tree.importance()
+        ranking = tree.ranking()
+        order: list[Hypothesis] = []
+        for group in ranking:
+            for ev in group:
+                h = self.cfg.hypotheses.get(ev)
+                if h is not None and h not in order:
+                    order.append(h)
+        # A tie between the two hypotheses' events keeps the paper's default: dynamics first.
+        for group in ranking:
+            hs = {self.cfg.hypotheses.get(ev) for ev in group} - {None}
+            if hs == set(Hypothesis) and order[0] is Hypothesis.SATURATION:
+                order = [Hypothesis.DYNAMICS, Hypothesis.SATURATION]
+            if hs:
+                break
+        return (order[0], order[1]), importance, ranking
+
+    def _available_torque(self) -> tuple[float, float]:
+        """Per joint: the limit, or for a joint seen saturated the torque it did deliver then."""
+        out = []
+        for j in range(2):
+            lim = self.torque_limit_nm[j]
+            seen = [d[j] for d, m in zip(self._delivered, self._sat) if m >> j & 1]
+            out.append(min(lim, self.cfg.available_torque_margin * max(seen)) if seen else lim)
+        return out[0], out[1]
+
+    def _remedy(self, h: Hypothesis) -> Remedy:
+        if h is Hypothesis.SATURATION:
+            return Remedy(h, self._available_torque())
+        return Remedy(h)
+
+    def _emit(self, t, decision, hypothesis, reason, **kw) -> SupervisorEvent:
+        ev = SupervisorEvent(t, decision, hypothesis, reason, **kw)
+        self.events.append(ev)
+        return ev
+
+    def decide(self, t_s: float) -> tuple[list[SupervisorEvent], Remedy | None]:
+        """Advance the decision logic; returns the new events and the remedy to apply now."""
+        new: list[SupervisorEvent] = []
+        remedy = None
+        if self.phase is _MONITORING:
+            flags = self._flags()
+            if self._top(flags):
+                order, importance, ranking = self._rank()
+                if self.priority is Priority.DYNAMICS:
+                    order = (Hypothesis.DYNAMICS, Hypothesis.SATURATION)
+                elif self.priority is Priority.SATURATION:
+                    order = (Hypothesis.SATURATION, Hypothesis.DYNAMICS)
+                self.order = order
+                true_events = [e for e, v in flags.items() if v]
+                ratio_txt = ", ".join(f"{s.value} {r:.2f}" for s, r in self._ratios().items())
+                new.append(self._emit(
+                    t_s, Decision.TRIGGER, order[0],
+                    f"top event true on {', '.join(true_events)} ({ratio_txt}); "
+                    f"priority {self.priority.value}: {order[0].value} first",
+                    importance=importance, ranking=ranking))
+                remedy = self._apply(t_s, order[0], new, first=True)
+        elif self.phase in (Phase.TRYING_FIRST, Phase.TRYING_SECOND) and \
+                t_s - self._applied_at >= self.cfg.window_s:
+            inside = self._inside_since is not None and t_s - self._inside_since >= self.cfg.settle_s
+            if inside:
+                self.phase = Phase.ACCOMMODATED
+                h = self.applied[-1][1]
+                new.append(self._emit(t_s, Decision.ACCOMMODATED, h,
+                                      f"error inside tolerance for {self.cfg.settle_s:g} s after {h.value}"))
+            else:
+                if self.phase is Phase.TRYING_FIRST:
+                    h = self.order[1]
+                    new.append(self._emit(t_s, Decision.SWITCH, h,
+                                          f"{self.order[0].value} did not bring the error inside the tolerance "
+                                          f"within {self.cfg.window_s:g} s: trying {h.value}"))
+                    remedy = self._apply(t_s, h, new, first=False)
+                else:
+                    self.phase = Phase.FAILED
+                    new.append(self._emit(t_s, Decision.FAILED, None,
+                                          "neither remedy brought the error inside the tolerance"))
+        return new, remedy
+
+    def remedy_failed(self, t_s: float, reason: str) -> Remedy | None:
+        """The remedy in force could not be carried out (no trajectory within the limits):
+        switch to the other one now, or report failure if it was the second."""
+        new: list[SupervisorEvent] = []
+        if self.phase is Phase.TRYING_FIRST:
+            h = self.order[1]
+            new.append(self._emit(t_s, Decision.SWITCH, h, f"{reason}: trying {h.value}"))
+            return self._apply(t_s, h, new, first=False)
+        if self.phase is Phase.TRYING_SECOND:
+            self.phase = Phase.FAILED
+            self._emit(t_s, Decision.FAILED, None, reason)
+        return None
+
+    def _apply(self, t_s, h: Hypothesis, new: list, first: bool) -> Remedy:
+        self.phase = Phase.TRYING_FIRST if first else Phase.TRYING_SECOND
+        self._applied_at = t_s
+        self.applied.append((t_s, h))
+        r = self._remedy(h)
+        if h is Hypothesis.DYNAMICS:
+            new.append(self._emit(t_s, Decision.APPLY_RECONFIGURATION, h, "control law reconfigured (Eq. 27)"))
+        else:
+            lim = ", ".join(f"{x:.1f}" for x in r.available_torque_nm)
+            new.append(self._emit(t_s, Decision.APPLY_REPLANNING, h,
+                                  f"replanning within the torque delivered: ({lim}) N m"))
+        return r
+
+
+def crisp_predicate(expr):
+    """The fault tree's top expression as a function of a mapping event -> bool (the
+    accommodation signal evaluated on crisp evidence; compiled once, cheap per call)."""
+    if isinstance(expr, EventRef):
+        name = expr.name
+        return lambda v: v[name]
+    if isinstance(expr, Not):
+        inner = crisp_predicate(expr.operand)
+        return lambda v: not inner(v)
+    parts = tuple(crisp_predicate(e) for e in expr.operands)
+    # Loops, not all()/any() over a generator: no generator object per gate and call.
+    if expr.kind is GateKind.AND:
+        def all_of(v):
+            for p in parts:
+                if not p(v):
+                    return False
+            return True
+        return all_of
+
+    def any_of(v):
+        for p in parts:
+            if p(v):
+                return True
+        return False
+    return any_of
+
+
+def evidence_update(prior: FuzzyProbability, ratio: float, full_at: float) -> FuzzyProbability:
+    """An event's fuzzy probability given its evidence ratio (1 = at its trigger level).
+
+    Evidence above the trigger raises every corner towards 1 (certain at ``full_at``);
+    evidence below it scales the corners down towards 0, so an event that is plainly not
+    happening cannot outrank one that is on the strength of its prior alone. Monotone in
+    ``ratio`` and keeps the corners ordered in [0, 1]."""
+    if ratio >= 1.0:
+        s = min((ratio - 1.0) / (full_at - 1.0), 1.0)
+        return FuzzyProbability(*(c + s * (1.0 - c) for c in prior.corners))
+    r = max(ratio, 0.0)
+    return FuzzyProbability(*(r * c for c in prior.corners))
+
+
+def build_tree(data: Any, file=None) -> FaultTree:
+    """The controller config's ``fault_tree`` section as a FaultTree (errors name the key)."""
+    return FaultTree.from_mapping(data, file=file, key="fault_tree")
+

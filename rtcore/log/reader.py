@@ -1,0 +1,299 @@
+"""Reading a log record by record (``scan``, ``read_log``): a file cut off by a crash still
+gives back every complete chunk (the indexed reader needs the summary at the file's end).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rtcore.log.schemas import (
+    MCAP_MAGIC,
+    META_LAYOUT,
+    META_RUN,
+    META_SUMMARY,
+    TOPIC_CYCLE,
+    TOPIC_EVENTS,
+)
+from rtcore.records import RecordLayout
+
+
+# -- reading ----------------------------------------------------------------------------------
+class LogError(Exception):
+    """A log cannot be read (missing, empty, not MCAP, no rtcore records); str() names the file."""
+
+
+@dataclass
+class RawRecord:
+    offset: int
+    opcode: int
+    length: int
+    body: bytes | None          # None: the record is cut off (truncated file)
+
+
+def iter_raw_records(path) -> Iterator[RawRecord]:
+    """Every top-level MCAP record in file order, framing only (opcode, length, body).
+
+    Stops at the end of the file or at a record cut off by it (yielded with ``body=None``).
+    Raises LogError for a missing, empty or non-MCAP file."""
+    path = Path(path)
+    try:
+        fh = open(path, "rb")
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read: {exc.strerror}") from None
+    with fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size == 0:
+            raise LogError(f"{path}: empty file")
+        magic = fh.read(8)
+        if magic != MCAP_MAGIC[: len(magic)] or len(magic) < 8:
+            if magic == MCAP_MAGIC[: len(magic)]:
+                yield RawRecord(0, -1, 8, None)
+                return
+            raise LogError(f"{path}: not an MCAP file (bad magic bytes)")
+        off = 8
+        while off < size:
+            head = fh.read(9)
+            if len(head) < 9:
+                yield RawRecord(off, head[0] if head else -1, -1, None)
+                return
+            opcode, length = struct.unpack("<BQ", head)
+            if off + 9 + length > size:
+                yield RawRecord(off, opcode, length, None)
+                return
+            body = fh.read(length)
+            yield RawRecord(off, opcode, length, body)
+            off += 9 + length
+            if opcode == 0x02:      # footer: the closing magic follows
+                return
+
+
+def parse_record(rec: RawRecord):
+    """An mcap.records object from a complete raw record (mcap's own parsers), or None."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import (
+        Attachment,
+        AttachmentIndex,
+        Channel,
+        Chunk,
+        ChunkIndex,
+        DataEnd,
+        Footer,
+        Header,
+        Message,
+        MessageIndex,
+        Metadata,
+        MetadataIndex,
+        Schema,
+        Statistics,
+        SummaryOffset,
+    )
+
+    table = {0x01: Header, 0x02: Footer, 0x03: Schema, 0x04: Channel, 0x05: Message, 0x06: Chunk,
+             0x07: MessageIndex, 0x08: ChunkIndex, 0x09: Attachment, 0x0A: AttachmentIndex,
+             0x0B: Statistics, 0x0C: Metadata, 0x0D: MetadataIndex, 0x0E: SummaryOffset, 0x0F: DataEnd}
+    cls = table.get(rec.opcode)
+    if cls is None or rec.body is None:
+        return None
+    stream = ReadDataStream(io.BytesIO(rec.body))
+    return cls.read(stream, rec.length) if cls is Message else cls.read(stream)
+
+
+def chunk_records(chunk, *, partial: bool = False):
+    """(records, complete) inside a chunk: Schema, Channel and Message objects.
+
+    ``partial``: the chunk's data is cut off; decode what the zstd stream gives and keep
+    every complete record. A complete chunk's CRC is checked (ValueError on mismatch)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message, Schema
+
+    if chunk.compression == "zstd":
+        import zstandard
+
+        if partial:
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(chunk.data)
+        else:
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if not partial and chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    out = []
+    off, n = 0, len(data)
+    while off + 9 <= n:
+        opcode, length = struct.unpack_from("<BQ", data, off)
+        if off + 9 + length > n:
+            return out, False
+        body = data[off + 9: off + 9 + length]
+        s = ReadDataStream(io.BytesIO(body))
+        if opcode == 0x05:
+            out.append(Message.read(s, length))
+        elif opcode == 0x03:
+            out.append(Schema.read(s))
+        elif opcode == 0x04:
+            out.append(Channel.read(s))
+        off += 9 + length
+    return out, off == n
+
+
+def partial_chunk(rec: RawRecord, path):
+    """The Chunk header and the data present of a chunk record cut off at the end of ``path``."""
+    from mcap.records import Chunk
+
+    with open(path, "rb") as fh:
+        fh.seek(rec.offset + 9)
+        body = fh.read()
+    # Chunk: start u64, end u64, uncompressed size u64, crc u32, compression str, records u64 + bytes
+    if len(body) < 28:
+        return None
+    start, end, usize, crc = struct.unpack_from("<QQQI", body, 0)
+    (clen,) = struct.unpack_from("<I", body, 28)
+    o = 32 + clen
+    if len(body) < o + 8:
+        return None
+    compression = body[32:o].decode(errors="replace")
+    return Chunk(compression=compression, data=body[o + 8:], message_end_time=end, message_start_time=start,
+                 uncompressed_crc=crc, uncompressed_size=usize)
+
+
+@dataclass
+class ScanResult:
+    """Everything a tolerant read of a log gives back."""
+
+    schemas: dict = field(default_factory=dict)       # id -> Schema
+    channels: dict = field(default_factory=dict)      # id -> Channel
+    metadata: dict = field(default_factory=dict)      # name -> {key: value}
+    attachments: list = field(default_factory=list)
+    header = None
+    complete_chunks: int = 0
+    truncated_at: int | None = None
+
+
+def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=None) -> ScanResult:
+    """Read ``path`` front to back (works on a cut-off file): schemas, channels, metadata,
+    attachments; every message of ``topics`` (None: all) goes to ``on_message(channel, message, schema)``.
+    ``partial``: also salvage complete messages of a chunk cut off by the end of the file."""
+    from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
+
+    res = ScanResult()
+    size = Path(path).stat().st_size if Path(path).exists() else 0
+    want = None if topics is None else set(topics)
+
+    def handle(obj):
+        if isinstance(obj, Schema):
+            res.schemas[obj.id] = obj
+        elif isinstance(obj, Channel):
+            res.channels[obj.id] = obj
+        elif isinstance(obj, Message) and on_message is not None:
+            ch = res.channels.get(obj.channel_id)
+            if ch is not None and (want is None or ch.topic in want):
+                on_message(ch, obj, res.schemas.get(ch.schema_id))
+
+    for rec in iter_raw_records(path):
+        if progress is not None:
+            progress(rec.offset, size)
+        if rec.body is None:
+            res.truncated_at = rec.offset
+            if partial and rec.opcode == 0x06:
+                ch = partial_chunk(rec, path)
+                if ch is not None:
+                    try:
+                        salvaged = chunk_records(ch, partial=True)[0]
+                    except (ValueError, EOFError, struct.error):
+                        salvaged = []          # the cut-off chunk gives nothing back
+                    for obj in salvaged:
+                        handle(obj)
+            break
+        obj = parse_record(rec)
+        if isinstance(obj, Chunk):
+            for o in chunk_records(obj)[0]:
+                handle(o)
+            res.complete_chunks += 1
+        elif isinstance(obj, Metadata):
+            res.metadata[obj.name] = dict(obj.metadata)
+        elif isinstance(obj, Attachment):
+            res.attachments.append(obj)
+        elif isinstance(obj, Header):
+            res.header = obj
+        else:
+            handle(obj)
+    return res
+
+
+class LoggedLayout(RecordLayout):
+    """The record layout as a log recorded it (its columns may differ from today's)."""
+
+    def __init__(self, columns, task_names):
+        self.task_names = tuple(task_names)
+        self.columns = tuple(columns)
+        self.index = {c: i for i, c in enumerate(self.columns)}
+
+
+@dataclass
+class LogData:
+    """A log's cycles as rows (the recorded layout), its metadata and events."""
+
+    path: Path
+    rows: np.ndarray
+    layout: LoggedLayout
+    metadata: dict
+    events: list
+    scan: ScanResult
+
+    def meta_json(self, record: str, key: str, default=None):
+        v = self.metadata.get(record, {}).get(key)
+        return json.loads(v) if v is not None else default
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.metadata.get(META_RUN, {}).get("rate_hz", 1000.0))
+
+    @property
+    def summary(self) -> dict | None:
+        s = self.metadata.get(META_SUMMARY, {}).get("json")
+        return json.loads(s) if s else None
+
+
+def read_log(path, *, progress=None) -> LogData:
+    """All ``/rtcore/cycle`` rows of a log (tolerant of a cut-off file), plus metadata and events."""
+    path = Path(path)
+    chunks: list[list] = []
+    events: list[dict] = []
+    state = {"cols": None}
+
+    def on_message(ch, msg, _schema):
+        if ch.topic == TOPIC_CYCLE:
+            d = json.loads(msg.data)
+            if state["cols"] is None:
+                state["cols"] = list(d)
+            chunks.append([math.nan if d.get(c) is None else d[c] for c in state["cols"]])
+        elif ch.topic == TOPIC_EVENTS:
+            events.append(json.loads(msg.data))
+
+    res = scan(path, topics=(TOPIC_CYCLE, TOPIC_EVENTS), on_message=on_message, progress=progress)
+    layout_meta = res.metadata.get(META_LAYOUT)
+    if layout_meta is None and state["cols"] is None:
+        raise LogError(f"{path}: no rtcore records (no {META_LAYOUT} metadata and no {TOPIC_CYCLE} messages)")
+    cols = json.loads(layout_meta["columns"]) if layout_meta else state["cols"]
+    tasks = json.loads(layout_meta["task_names"]) if layout_meta else \
+        [c[:-3] for c in cols if c.endswith("_us") and c not in ("wake_latency_us", "compute_us")]
+    if state["cols"] is not None and state["cols"] != cols:
+        order = [state["cols"].index(c) if c in state["cols"] else None for c in cols]
+        chunks = [[r[i] if i is not None else math.nan for i in order] for r in chunks]
+    rows = np.array(chunks, dtype=np.float64).reshape(len(chunks), len(cols))
+    return LogData(path, rows, LoggedLayout(cols, tasks), res.metadata, events, res)
+
+

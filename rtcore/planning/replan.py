@@ -1,0 +1,179 @@
+"""Replanning off the control thread (Sec. V: a saturation fault is accommodated by
+repeating the planning steps), swapped in between cycles.
+
+``request`` hands a small ``ReplanRequest`` to a worker and returns at once; the loop
+calls ``poll(k)`` each cycle and swaps the trajectory in the cycle it gets one.
+
+Two workers, one contract:
+
+- ``ThreadedReplanner`` (lockstep clocks): a thread. Nothing is real time and the
+  result must not depend on how fast the machine is, so the swap happens exactly
+  ``latency_cycles`` after the request (``poll`` waits for the worker then).
+- ``ProcessReplanner`` (wall clock): a process forked before the loop starts, idle on a
+  pipe. Planning is Python-heavy (toppra, the viscous iteration) and a busy thread
+  would take the GIL from the control thread for up to the 5 ms switch interval; a
+  process takes nothing from it. ``poll`` never waits: the swap happens in the first
+  cycle after the plan has arrived (and not before ``latency_cycles``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from rtcore.planning.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class ReplanRequest:
+    """Everything a plan needs, small enough to cross a pipe."""
+
+    cycle: int
+    t_s: float
+    q_rad: tuple[float, float]
+    qd_rad_s: tuple[float, float]
+    torque_limit_nm: tuple[float, float]      # what the drives can really deliver
+    s_ref: float | None                       # path parameter of the reference at the request
+    metadata: dict                            # the trajectory in force's (gains, margins)
+
+
+def make_request(k: int, period_s: float, q, qd, torque_limit_nm, loop) -> ReplanRequest:
+    traj = loop.trajectory
+    row = traj.index(k - loop.traj_k0)
+    s_ref = float(traj.s[row]) if traj.s is not None else None
+    return ReplanRequest(k, k * period_s, (float(q[0]), float(q[1])), (float(qd[0]), float(qd[1])),
+                         (float(torque_limit_nm[0]), float(torque_limit_nm[1])), s_ref, dict(traj.metadata))
+
+
+@dataclass(frozen=True)
+class ReplanResult:
+    trajectory: Trajectory | None
+    planning_time_s: float
+    error: str = ""
+
+
+class ThreadedReplanner:
+    def __init__(self, plan: Callable[[ReplanRequest], Trajectory], *, lockstep: bool,
+                 latency_cycles: int, period_s: float):
+        self.plan = plan
+        self.lockstep = lockstep
+        self.latency_cycles = latency_cycles
+        self.period_s = period_s
+        self._thread: threading.Thread | None = None
+        self._result: ReplanResult | None = None
+        self._request: ReplanRequest | None = None
+        self.results: list[ReplanResult] = []
+
+    def request(self, k: int, q, qd, torque_limit_nm, loop) -> None:
+        if self._thread is not None:
+            return                                # one plan at a time; the first one stands
+        req = make_request(k, self.period_s, q, qd, torque_limit_nm, loop)
+        self._request = req
+        self._result = None
+        self._thread = threading.Thread(target=self._work, args=(req,), name="rtcore-replan", daemon=True)
+        self._thread.start()
+
+    def _work(self, req: ReplanRequest) -> None:
+        t0 = time.perf_counter()
+        try:
+            traj = self.plan(req)
+            self._result = ReplanResult(traj, time.perf_counter() - t0)
+        except Exception as exc:  # noqa: BLE001  reported through poll(); the loop keeps its trajectory
+            self._result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
+
+    def start(self) -> ThreadedReplanner:
+        return self
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    @property
+    def requested_at(self) -> int:
+        """Cycle of the last request."""
+        return self._request.cycle if self._request is not None else 0
+
+    def poll(self, k: int) -> ReplanResult | None:
+        """The plan's result once it may be swapped in (``trajectory`` None: it failed)."""
+        if self._thread is None or k < self._request.cycle + self.latency_cycles:
+            return None
+        if self.lockstep:
+            self._thread.join()
+        elif self._thread.is_alive():
+            return None
+        result = self._result
+        self._thread = None
+        self.results.append(result)
+        return result
+
+
+def _serve(plan, conn, parent_end) -> None:
+    """The replanning process: one request in, one result out, until the pipe closes."""
+    # The fork inherited the parent's end too: close it, or the parent closing its own
+    # copy would never reach this process as end-of-file.
+    parent_end.close()
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            return
+        t0 = time.perf_counter()
+        try:
+            result = ReplanResult(plan(req), time.perf_counter() - t0)
+        except Exception as exc:  # noqa: BLE001  travels back; the loop keeps its trajectory
+            result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
+        conn.send(result)
+
+
+class ProcessReplanner:
+    """See the module docstring. ``start()`` before the loop (it forks), ``close()`` after."""
+
+    def __init__(self, plan: Callable[[ReplanRequest], Trajectory], *, latency_cycles: int, period_s: float):
+        self.plan = plan
+        self.latency_cycles = latency_cycles
+        self.period_s = period_s
+        self.results: list[ReplanResult] = []
+        self._request: ReplanRequest | None = None
+        self._busy = False
+        self._proc = self._conn = None
+
+    def start(self) -> ProcessReplanner:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")      # the child inherits the plan closure, no pickling of it
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(self.plan, child, self._conn), name="rtcore-replan",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        return self
+
+    def close(self) -> None:
+        if self._proc is not None:
+            self._conn.close()
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._proc = None
+
+    @property
+    def requested_at(self) -> int:
+        return self._request.cycle if self._request is not None else 0
+
+    def request(self, k: int, q, qd, torque_limit_nm, loop) -> None:
+        if self._busy or self._proc is None:
+            return
+        self._request = make_request(k, self.period_s, q, qd, torque_limit_nm, loop)
+        self._conn.send(self._request)
+        self._busy = True
+
+    def poll(self, k: int) -> ReplanResult | None:
+        """The plan's result once it has arrived (``trajectory`` None: it failed); never waits."""
+        if not self._busy or k < self._request.cycle + self.latency_cycles or not self._conn.poll():
+            return None
+        result = self._conn.recv()
+        self._busy = False
+        self.results.append(result)
+        return result

@@ -1,0 +1,1 @@
+"""The `rtlog` command: inspect, plot, export, check and recover rtcore MCAP logs."""

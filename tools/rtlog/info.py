@@ -1,0 +1,223 @@
+"""``rtlog info``: what a log holds, from its summary records (constant time), or from a
+streaming scan on a file without them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtcore.log.reader import (
+    iter_raw_records,
+    scan,
+)
+from rtcore.log.schemas import (
+    META_CONFIG,
+    META_LAYOUT,
+    META_RUN,
+    META_SCENARIO,
+    META_SOFTWARE,
+    META_SUMMARY,
+    TOPIC_CYCLE,
+)
+from rtcore.log.summary import RunSummary
+
+
+# -- info -------------------------------------------------------------------------------------
+def _indexed_summary(path: Path):
+    """(mcap Summary, {metadata name: dict}, header) from the summary section, or None if the file
+    has none (cut off) or it cannot be read."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            header = reader.get_header()
+            summary = reader.get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            return summary, metadata, header
+    except (McapError, ValueError, EOFError, OSError, KeyError, IndexError, Exception):  # noqa: BLE001
+        return None
+
+
+def _config_plain(metadata: dict) -> dict:
+    import yaml
+
+    text = metadata.get(META_CONFIG, {}).get("yaml")
+    try:
+        return yaml.safe_load(text) if text else {}
+    except yaml.YAMLError:
+        return {}
+
+
+def log_info(path, *, progress=None) -> dict:
+    """What ``rtlog info`` reports, as data."""
+    path = Path(path)
+    next(iter(iter_raw_records(path)), None)   # missing / empty / not MCAP -> LogError
+    t0 = time.perf_counter()
+    size = path.stat().st_size
+    got = _indexed_summary(path)
+    out: dict = {"file": str(path), "size_bytes": size}
+    if got is not None:
+        summary, metadata, header = got
+        st = summary.statistics
+        counts = st.channel_message_counts
+        out.update(indexed=True, library=header.library, profile=header.profile,
+                   messages=st.message_count, chunks=st.chunk_count,
+                   attachments=[a.name for a in summary.attachment_indexes],
+                   start_ns=st.message_start_time, end_ns=st.message_end_time)
+        channels = summary.channels
+        schemas = summary.schemas
+        run = json.loads(metadata[META_SUMMARY]["json"]) if META_SUMMARY in metadata else None
+    else:
+        counts: dict = {}
+        metadata_rows = []
+        state = {"summary": None, "start": None, "end": None}
+
+        def on_message(ch, msg, _schema):
+            counts[ch.id] = counts.get(ch.id, 0) + 1
+            state["start"] = msg.log_time if state["start"] is None else min(state["start"], msg.log_time)
+            state["end"] = msg.log_time if state["end"] is None else max(state["end"], msg.log_time)
+            if ch.topic == TOPIC_CYCLE:
+                metadata_rows.append(msg.data)
+
+        res = scan(path, on_message=on_message, progress=progress)
+        metadata = res.metadata
+        channels, schemas = res.channels, res.schemas
+        run = _summary_from_rows(metadata_rows, metadata)
+        out.update(indexed=False, library=res.header.library if res.header else "",
+                   profile=res.header.profile if res.header else "",
+                   messages=sum(counts.values()), chunks=res.complete_chunks,
+                   attachments=[a.name for a in res.attachments], start_ns=state["start"], end_ns=state["end"],
+                   truncated_at=res.truncated_at,
+                   note="no summary section (the writer did not finish): scanned the whole file; "
+                        "`rtlog recover` rebuilds an indexed file")
+    out["channels"] = [
+        {"topic": c.topic, "messages": int(counts.get(cid, 0)), "message_encoding": c.message_encoding,
+         "schema": schemas[c.schema_id].name if c.schema_id in schemas else "",
+         "schema_encoding": schemas[c.schema_id].encoding if c.schema_id in schemas else ""}
+        for cid, c in sorted(channels.items())]
+    out["software"] = metadata.get(META_SOFTWARE, {})
+    out["scenario"] = metadata.get(META_SCENARIO, {}).get("name")
+    out["config_source"] = metadata.get(META_CONFIG, {}).get("source")
+    rm = metadata.get(META_RUN, {})
+    out["run"] = {k: rm.get(k) for k in ("rate_hz", "backend", "lossless", "started_utc", "kp", "kv") if k in rm}
+    n_cycle = next((ch["messages"] for ch in out["channels"] if ch["topic"] == TOPIC_CYCLE), 0)
+    if out.get("start_ns") is not None and out.get("end_ns") is not None:
+        period = 1.0 / float(rm.get("rate_hz", 1000.0))
+        out["duration_s"] = (out["end_ns"] - out["start_ns"]) * 1e-9 + period if n_cycle else 0.0
+        out["rate_hz"] = (n_cycle - 1) / ((out["end_ns"] - out["start_ns"]) * 1e-9) \
+            if n_cycle > 1 and out["end_ns"] > out["start_ns"] else None
+    out["cycles"] = n_cycle
+    if run is not None:
+        out["records"] = run.get("records")
+        out["sequence_gaps"] = len(run.get("seq_gaps", []))
+        out["missing_records"] = run.get("missing_records")
+        out["first_gaps"] = run.get("seq_gaps", [])[:10]
+        out["dropped"] = {k: run.get(k) for k in ("dropped_rows", "dropped_events", "dropped_frames") if k in run}
+        out["faults"] = run.get("faults", [])
+        out["alarm_onsets"] = sum(1 for a in run.get("alarms", []) if a.get("mask"))
+        out["first_alarm"] = next((a for a in run.get("alarms", []) if a.get("mask")), None)
+        out["mode_changes"] = run.get("modes", [])[:20]
+        out["decisions"] = len(run.get("decisions", []))
+        out["events"] = run.get("events", {})
+        out["safe_stops"] = run.get("safe_stops", [])
+        stop = run.get("stop") or {}
+        out["stop"] = {k: stop.get(k) for k in ("reason", "detail", "cycles") if k in stop}
+        out["clamped_cycles"] = run.get("clamped_cycles")
+        out["overrun_cycles"] = run.get("overrun_cycles")
+        tm = run.get("timing", {})
+        out["timing"] = {"wake_latency_us": _strip_hist(tm.get("wake_latency_us", {})),
+                         "tasks": {t: _strip_hist(v) for t, v in tm.get("tasks", {}).items()}}
+        out["writer"] = run.get("writer")
+    out["info_s"] = time.perf_counter() - t0
+    return out
+
+
+def _strip_hist(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k != "histogram"}
+
+
+def _summary_from_rows(cycle_messages, metadata) -> dict | None:
+    """rtcore.summary recomputed from decoded /rtcore/cycle messages (when the writer never wrote it)."""
+    lm = metadata.get(META_LAYOUT)
+    if lm is None or not cycle_messages:
+        return None
+    cols = json.loads(lm["columns"])
+    tasks = json.loads(lm["task_names"])
+    rate = float(metadata.get(META_RUN, {}).get("rate_hz", 1000.0))
+    faults = []
+    sc = metadata.get(META_SCENARIO, {}).get("yaml")
+    if sc:
+        import yaml
+
+        faults = (yaml.safe_load(sc) or {}).get("faults", []) or []
+    rs = RunSummary(cols, tasks, faults, 1.0 / rate,
+                    lockstep=metadata.get(META_RUN, {}).get("lossless") == "true")
+    for i in range(0, len(cycle_messages), 8192):
+        rows = np.array([[math.nan if (v := d.get(c)) is None else v for c in cols]
+                         for d in map(json.loads, cycle_messages[i:i + 8192])], dtype=np.float64)
+        rs.add_rows(rows)
+    return rs.result(recomputed=True)
+
+
+def _fmt(v, spec=".4g") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def print_info(r: dict) -> None:
+    print(f"{r['file']}: {r['size_bytes'] / 1e6:.2f} MB, {r['messages']} messages in {r['chunks']} chunks, "
+          f"{'indexed' if r['indexed'] else 'NOT indexed'}")
+    if not r["indexed"]:
+        print(f"  note: {r['note']}" + (f" (cut off at byte {r['truncated_at']})" if r.get("truncated_at") else ""))
+    sw = r.get("software", {})
+    print(f"  software: rtcore {sw.get('rtcore', '?')} ({sw.get('git_describe') or 'no git'}), "
+          f"writer {r.get('library', '')}")
+    if r.get("scenario") or r.get("config_source"):
+        print(f"  scenario: {r.get('scenario')}   config: {r.get('config_source')}")
+    print(f"  duration {_fmt(r.get('duration_s'), '.3f')} s, {r['cycles']} cycles, rate {_fmt(r.get('rate_hz'), '.1f')} Hz")
+    print("  channel                messages  encoding  schema")
+    for c in r["channels"]:
+        print(f"  {c['topic']:<22}{c['messages']:>9}  {c['message_encoding']:<8}  {c['schema']} ({c['schema_encoding']})")
+    if "records" not in r:
+        print("  (no rtcore records: no per-run summary)")
+        return
+    gaps = r["sequence_gaps"]
+    print(f"  sequence: {gaps} gap(s), {r['missing_records']} missing record(s); dropped {r.get('dropped') or {}}")
+    for g in r.get("first_gaps", [])[:5]:
+        print(f"    after seq {g[0]}: {g[1]} missing")
+    for f in r.get("faults", []):
+        print(f"  fault {f['kind']} at t = {f['time_s']:g} s: detected {_fmt(f['detected_t_s'], '.3f')} s "
+              f"(delay {_fmt(f['detection_delay_s'], '.3f')} s), first remedy "
+              f"{_fmt(f['remedy_t_s'], '.3f')} s (delay {_fmt(f['remedy_delay_s'], '.3f')} s)")
+    fa = r.get("first_alarm")
+    print(f"  alarms: {r['alarm_onsets']} onset(s)" + (f", first at t = {fa['t_s']:.3f} s (mask {fa['mask']})"
+                                                       if fa else ""))
+    for m in r.get("mode_changes", [])[:5]:
+        print(f"  mode {m['from']} -> {m['mode']} at t = {m['t_s']:.3f} s (cycle {m['cycle']})")
+    for s in r.get("safe_stops", []):
+        print(f"  SAFE STOP: {s.get('reason')} {s.get('detail', '')}")
+    st = r.get("stop", {})
+    print(f"  stop: {st.get('reason', '?')} {st.get('detail') or ''}".rstrip())
+    print(f"  clamped cycles {r['clamped_cycles']}, overrun cycles {r['overrun_cycles']}")
+    print("  timing [us]        median      p99      max  overruns")
+    wl = r["timing"]["wake_latency_us"]
+    print(f"  {'wake latency':<16}{_fmt(wl.get('median'), '9.1f')}{_fmt(wl.get('p99'), '9.1f')}"
+          f"{_fmt(wl.get('max'), '9.1f')}")
+    for t, s in r["timing"]["tasks"].items():
+        print(f"  {t:<16}{_fmt(s.get('median'), '9.1f')}{_fmt(s.get('p99'), '9.1f')}{_fmt(s.get('max'), '9.1f')}"
+              f"{s.get('overruns', 0):10d}")
+    w = r.get("writer") or {}
+    if w.get("cpu_us_per_cycle") is not None:
+        print(f"  writer: {w['cpu_us_per_cycle']:.1f} us CPU per cycle ({w['cpu_s']:.2f} s)")
+
+
+
+
