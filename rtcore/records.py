@@ -91,8 +91,9 @@ BASE_COLUMNS: tuple[str, ...] = (
     *_pair("tau", "cmd_nm"), *_pair("tau", "nm"), *_pair("tau", "actual_nm"), *_pair("tau", "cm_nm"),
     "clamp_mask",
     # E: residual of Eqs. 22-24; Edet: the detection statistic (E less its per-row healthy
-    # mean, low-passed) compared with delta; eta: the network output.
-    *_pair("E", "rad_s"), *_pair("Edet", "rad_s"), *_pair("eta", "rad_s2"), "alarm_mask", "mode", "decision",
+    # mean, low-passed) compared with delta; beta_hat: the network output (Eq. 20), which Eq. 27
+    # applies as eta once the control law is reconfigured (mode bit 0).
+    *_pair("E", "rad_s"), *_pair("Edet", "rad_s"), *_pair("beta_hat", "rad_s2"), "alarm_mask", "mode", "decision",
     *_pair("q", "true_rad"), *_pair("qd", "true_rad_s"),
     "overrun_mask", "skipped_mask", "compute_us",
 )
@@ -117,6 +118,43 @@ class RecordLayout:
         """Columns ``<name>2_<unit>``, ``<name>3_<unit>`` as an (N, 2) array."""
         a, b = _pair(name, unit)
         return rows[:, [self.index[a], self.index[b]]]
+
+
+def compile_row(layout: RecordLayout, sources, args: tuple[str, ...], names: dict | None = None):
+    """A function ``row(*args) -> tuple`` that builds one record row in ``layout``'s column order.
+
+    ``sources``: ``(column or tuple of columns, expression)`` pairs, the expression written in
+    terms of ``args`` and ``names`` (constants it may use; a tuple of columns takes a starred
+    expression, ``"*m.counts"``, that yields them in that order). Checked once, here: every column of the layout is filled
+    exactly once, and each tuple of columns stands together in the layout. The row is then
+    one tuple display, as fast as one written out by hand, but kept in step with the layout
+    by name instead of by position.
+    """
+    by_first: dict[str, tuple[tuple[str, ...], str]] = {}
+    filled: list[str] = []
+    for cols, expr in sources:
+        cols = (cols,) if isinstance(cols, str) else tuple(cols)
+        unknown = [c for c in cols if c not in layout.index]
+        if unknown:
+            raise ValueError(f"record source {expr!r} fills unknown columns {unknown}")
+        start = layout.index[cols[0]]
+        if list(layout.columns[start:start + len(cols)]) != list(cols):
+            raise ValueError(f"record source {expr!r}: columns {list(cols)} are not adjacent in the layout")
+        if (len(cols) > 1) != expr.startswith("*"):
+            raise ValueError(f"record source {expr!r}: a tuple of columns takes a starred expression, one column a plain one")
+        by_first[cols[0]] = (cols, expr)
+        filled.extend(cols)
+    twice = sorted({c for c in filled if filled.count(c) > 1})
+    missing = [c for c in layout.columns if c not in filled]
+    if twice or missing:
+        raise ValueError(f"record sources: columns filled twice {twice}, never filled {missing}")
+    exprs, i = [], 0
+    while i < layout.width:
+        cols, expr = by_first[layout.columns[i]]
+        exprs.append(expr)
+        i += len(cols)
+    code = f"lambda {', '.join(args)}: ({', '.join(exprs)},)"
+    return eval(compile(code, "<record row>", "eval"), dict(names or {}))  # noqa: S307  (our table, checked)
 
 
 def row_writer(width: int):

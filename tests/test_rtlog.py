@@ -204,7 +204,7 @@ def test_plot_and_jitter_figures(log, tmp_path):
     assert rtlog_main(["plot", str(path), "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000
     sig = tmp_path / "s.png"
-    assert rtlog_main(["plot", str(path), "--out", str(sig), "--signals", "E2_rad_s,eta2_rad_s2,alarm_mask"]) == 0
+    assert rtlog_main(["plot", str(path), "--out", str(sig), "--signals", "E2_rad_s,beta_hat2_rad_s2,alarm_mask"]) == 0
     assert sig.stat().st_size > 5_000
     assert rtlog_main(["plot", str(path), "--out", str(sig), "--signals", "nope"]) == 2
     jp = tmp_path / "j.png"

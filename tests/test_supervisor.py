@@ -188,3 +188,29 @@ def test_crisp_predicate_agrees_with_python_boolean_logic(text):
     for values in itertools.product((False, True), repeat=len(names)):
         truth = dict(zip(names, values))
         assert predicate(truth) is eval(python_text, {}, truth), truth  # noqa: S307  test oracle
+
+
+def test_the_supervisor_decides_on_the_evidence_of_its_own_cycle(cfg):
+    # The loop gathers the cycle's evidence (in detect) before the supervise task decides.
+    from rtcore.cli.wiring import load_scenario, run_sim
+
+    seen = []
+
+    def hook(loop):
+        sup = loop.supervisor
+        observe, decide = sup.observe, sup.decide
+        last = {}
+
+        def observing(t_s, *a):
+            last["t"] = t_s
+            return observe(t_s, *a)
+
+        def deciding(t_s):
+            seen.append((t_s, last.get("t")))
+            return decide(t_s)
+
+        sup.observe, sup.decide = observing, deciding
+
+    run_sim(cfg, load_scenario("nominal"), duration_s=0.2, on_loop=hook)
+    assert len(seen) >= 15
+    assert all(observed == t for t, observed in seen)

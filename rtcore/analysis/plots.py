@@ -87,9 +87,9 @@ def fault_figure(with_acc, without_acc, layout: RecordLayout, tolerance_rad, fau
             ax.set_title(f"{name}: {label}", fontsize=10)
             ax.legend(loc="upper right", fontsize=7)
         ax = axes[1, j]
-        ax.plot(tn, layout.pair(rn, "eta", "rad_s2")[:, j], lw=0.8, label="without accommodation")
-        ax.plot(tw, layout.pair(rw, "eta", "rad_s2")[:, j], lw=0.8, label="with reconfiguration")
-        ax.set_ylabel("NN output eta [rad/s^2]")
+        ax.plot(tn, layout.pair(rn, "beta_hat", "rad_s2")[:, j], lw=0.8, label="without accommodation")
+        ax.plot(tw, layout.pair(rw, "beta_hat", "rad_s2")[:, j], lw=0.8, label="with reconfiguration")
+        ax.set_ylabel("NN output beta_hat [rad/s^2]")
         ax.set_title(f"{name}: neural network output", fontsize=10)
         ax.legend(loc="upper left", fontsize=7)
         ax = axes[3, j]

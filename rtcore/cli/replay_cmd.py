@@ -27,7 +27,7 @@ from rtcore.runtime.clock import SimClock, WallClock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 COMPARED_COLUMNS = ("qd2_est_rad_s", "qd3_est_rad_s", "tau2_cmd_nm", "tau3_cmd_nm", "tau2_cm_nm",
-                    "tau3_cm_nm", "clamp_mask", "E2_rad_s", "E3_rad_s", "eta2_rad_s2", "eta3_rad_s2",
+                    "tau3_cm_nm", "clamp_mask", "E2_rad_s", "E3_rad_s", "beta_hat2_rad_s2", "beta_hat3_rad_s2",
                     "alarm_mask", "mode", "decision")
 
 

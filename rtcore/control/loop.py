@@ -1,11 +1,15 @@
 """The controller's cycle as executive tasks:
 read -> estimate -> detect -> supervise -> control -> write -> record.
 
-ros2_control's read / update / write, with the update split into the estimate
-and control tasks so each has its own budget. ``ControlLoop`` owns the state that
-passes between tasks; the maths lives in the filter, controller and estimator
-objects it is given. It depends on no backend: ``hal`` is anything with
-``read() -> Measurement`` and ``write(Command)``, ``sink`` anything with ``put(row)``.
+ros2_control's read / update / write, with the update split into tasks so each has its own
+budget: ``estimate`` the state filter (q, q', q'') against the reference, ``detect`` the NN
+fault estimator (Eqs. 22-25) and then the supervisor's evidence of this cycle, ``supervise``
+the fuzzy supervisor's decision on that evidence (at its own rate), ``control`` the
+computed-torque law (Eqs. 5, 13, 14, 27). ``ControlLoop`` owns the state that passes between
+tasks; the maths lives in the filter, controller and estimator objects it is given. It
+depends on no backend: ``hal`` is anything with ``read() -> Measurement`` and
+``write(Command)``, ``sink`` anything with ``put(row)``; the row is built by column name
+(``_RECORD_SOURCES``, checked against the layout when the loop is built).
 """
 
 from __future__ import annotations
@@ -18,13 +22,58 @@ from rtcore.control.controller import ComputedTorqueController
 from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
 from rtcore.control.state_filter import JointStateFilter
 from rtcore.planning.trajectory import Trajectory
-from rtcore.records import DRIVE_ENABLED, Command, DriveStatus, Measurement, Mode, RecordLayout
+from rtcore.records import (
+    DRIVE_ENABLED,
+    Command,
+    DriveStatus,
+    Measurement,
+    Mode,
+    RecordLayout,
+    compile_row,
+)
 from rtcore.runtime.executive import Executive, OverrunPolicy, Task
 
 _NAN2 = (math.nan, math.nan)
 _ZERO2 = (0.0, 0.0)
 _LAST_NS = operator.attrgetter("last_ns")
 _NS_TO_US = (1e-3).__mul__
+
+# The record row, column by column: what fills each column of rtcore.records.BASE_COLUMNS
+# and the task times, in terms of the record task's arguments (s the loop, k the cycle, ex
+# its executive, m the measurement, cmd the controller's output, task_us each task's time
+# this cycle). rtcore.records.compile_row checks the table against the layout once, at
+# start-up. Each pair is unpacked whole, one opcode a pair instead of four a value.
+_RECORD_ARGS = ("s", "k", "ex", "m", "cmd", "task_us")
+_RECORD_SOURCES = (
+    ("seq", "ex.stats.cycles"),
+    ("t_s", "k * s.period_s"),
+    ("stamp_ns", "m.stamp_ns"),
+    ("sample_periods", "m.sample_periods"),
+    ("wake_latency_us", "ex.wake_latency_ns / 1000.0"),
+    (("counts2", "counts3"), "*m.counts"),
+    (("q2_meas_rad", "q3_meas_rad"), "*m.position_rad"),
+    (("qd2_est_rad_s", "qd3_est_rad_s"), "*s.qd"),
+    (("qdd2_est_rad_s2", "qdd3_est_rad_s2"), "*s.qdd"),
+    # The reference row: q, q', q'' of joints 2 and 3 (rtcore.planning.trajectory).
+    (("q2_ref_rad", "q3_ref_rad", "qd2_ref_rad_s", "qd3_ref_rad_s", "qdd2_ref_rad_s2", "qdd3_ref_rad_s2"),
+     "*s.ref"),
+    (("tau2_cmd_nm", "tau3_cmd_nm"), "*cmd.tau_cmd_nm"),
+    (("tau2_nm", "tau3_nm"), "*cmd.tau_nm"),
+    (("tau2_actual_nm", "tau3_actual_nm"), "*m.torque_actual_nm"),
+    (("tau2_cm_nm", "tau3_cm_nm"), "*cmd.tau_cm_nm"),
+    ("clamp_mask", "cmd.clamped[0] | (cmd.clamped[1] << 1)"),
+    (("E2_rad_s", "E3_rad_s"), "*s.residual"),
+    (("Edet2_rad_s", "Edet3_rad_s"), "*s.residual_detect"),
+    (("beta_hat2_rad_s2", "beta_hat3_rad_s2"), "*s.beta_hat"),
+    ("alarm_mask", "s.alarm_mask"),
+    ("mode", "int(s.mode)"),
+    ("decision", "s.decision"),
+    (("q2_true_rad", "q3_true_rad"), "*(m.true_position_rad or _NAN2)"),
+    (("qd2_true_rad_s", "qd3_true_rad_s"), "*(m.true_velocity_rad_s or _NAN2)"),
+    ("overrun_mask", "ex.cycle_overrun_mask"),
+    ("skipped_mask", "ex.cycle_skipped_mask"),
+    ("compute_us", "sum(task_us[:-1])"),
+)
 
 
 class ControlLoop:
@@ -45,6 +94,8 @@ class ControlLoop:
         self.controller = ComputedTorqueController(model, kp or c.kp, kv or c.kv, c.torque_limit_nm)
         self.state_filter = JointStateFilter(self.period_s, rad_per_count, c.state_filter)
         self.layout = RecordLayout(self.TASK_ORDER)
+        self._row = compile_row(self.layout, (*_RECORD_SOURCES, (tuple(f"{n}_us" for n in self.TASK_ORDER), "*task_us")),
+                                _RECORD_ARGS, {"_NAN2": _NAN2})
         self.sink = sink
         # k -> whether cycle k is recorded (None: every cycle): rtcore bench switches the
         # recording on and off with it to compare the two within one run.
@@ -130,9 +181,13 @@ class ControlLoop:
         self.q, self.qd, self.qdd = q, qd, qdd
 
     def _detect(self, k: int) -> None:
+        if self.fault_estimator is not None:
+            self._estimate_fault(k)
+        if self.supervisor is not None:
+            self._gather_evidence(k)
+
+    def _estimate_fault(self, k: int) -> None:
         est = self.fault_estimator
-        if est is None:
-            return
         m = self.meas
         tau_act = m.torque_actual_nm
         x = self._raw_inputs
@@ -214,23 +269,24 @@ class ControlLoop:
         """The planner found no trajectory: the supervisor moves on to its other remedy now."""
         self._apply(self.supervisor.remedy_failed(k * self.period_s, f"replanning failed: {error}"), k)
 
+    def _gather_evidence(self, k: int) -> None:
+        """This cycle's evidence for the supervisor (Sec. V's events X1-X3), every cycle and
+        before it decides: tracking error over the tolerance, drives that did not deliver what
+        was sent over the last period, the detection statistic over delta, the alarm."""
+        r, q, m = self.ref, self.q, self.meas
+        tol = self.tolerance
+        track = max(abs(r[0] - q[0]) / tol[0], abs(r[1] - q[1]) / tol[1])
+        sent, act, cl = self._tau_sent_prev, m.torque_actual_nm, self._clamped_prev
+        sat_tol = self.supervisor.cfg.saturation_torque_nm
+        sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
+               | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
+        e = self.residual_detect
+        d = self.threshold
+        resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
+        self.supervisor.observe(k * self.period_s, track, sat, resid, self.detection is ALARM, act)
+
     def _control(self, k: int) -> None:
-        r = self.ref
-        if self.supervisor is not None:
-            q, m = self.q, self.meas
-            tol = self.tolerance
-            track = max(abs(r[0] - q[0]) / tol[0], abs(r[1] - q[1]) / tol[1])
-            # The drives did not deliver what was sent over the last period, or the clamp cut it.
-            sent, act, cl = self._tau_sent_prev, m.torque_actual_nm, self._clamped_prev
-            sat_tol = self.supervisor.cfg.saturation_torque_nm
-            sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
-                   | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
-            e = self.residual_detect
-            d = self.threshold
-            resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
-            self.supervisor.observe(k * self.period_s, track, sat, resid,
-                                    self.detection is ALARM, act)
-        cmd = self.controller.update(self.q, self.qd, r, self.eta)
+        cmd = self.controller.update(self.q, self.qd, self.ref, self.eta)
         self.cmd = cmd
         self._tau_sent_prev = cmd.tau_nm
         self._clamped_prev = cmd.clamped
@@ -243,25 +299,8 @@ class ControlLoop:
     def _record(self, k: int) -> None:
         if self.sink is None or (self.record_gate is not None and not self.record_gate(k)):
             return
-        ex, m, cmd, r = self.executive, self.meas, self.cmd, self.ref
-        tp = m.true_position_rad or _NAN2
-        tv = m.true_velocity_rad_s or _NAN2
         task_us = [*map(_NS_TO_US, map(_LAST_NS, self._task_stats))]   # no comprehension frame
-        # BASE_COLUMNS' order; each pair (and the reference row's six) unpacked whole: one
-        # opcode a pair instead of four a value. Only a wrong total length fails the row's
-        # struct: every one of these is a pair by its type (records.py, controller.py).
-        cl = cmd.clamped
-        self.sink.put((
-            ex.stats.cycles, k * self.period_s, m.stamp_ns, m.sample_periods, ex.wake_latency_ns / 1000.0,
-            *m.counts, *m.position_rad, *self.qd, *self.qdd, *r,
-            *cmd.tau_cmd_nm, *cmd.tau_nm, *m.torque_actual_nm, *cmd.tau_cm_nm,
-            cl[0] | (cl[1] << 1),
-            *self.residual, *self.residual_detect, *self.beta_hat, self.alarm_mask,
-            int(self.mode), self.decision, *tp, *tv,
-            ex.cycle_overrun_mask, ex.cycle_skipped_mask,
-            sum(task_us[:-1]),
-            *task_us,
-        ))
+        self.sink.put(self._row(self, k, self.executive, self.meas, self.cmd, task_us))
 
     # -- assembly -----------------------------------------------------------------------
     def tasks(self) -> list[Task]:

@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("log", metavar="LOG")
     s.add_argument("--out", required=True, metavar="PNG")
     s.add_argument("--signals", metavar="COL,...",
-                   help="plot these record columns instead (e.g. eta2_rad_s2,eta3_rad_s2,E2_rad_s,alarm_mask)")
+                   help="plot these record columns instead (e.g. beta_hat2_rad_s2,beta_hat3_rad_s2,E2_rad_s,alarm_mask)")
     s.set_defaults(func=_cmd_plot)
     s = sub.add_parser("export", help="one channel as CSV or parquet",
                        description="Write one channel as a table: /rtcore/cycle one column per record column; "
