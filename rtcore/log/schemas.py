@@ -62,15 +62,32 @@ def cycle_json_encoder(columns, int_columns):
 _UNIT_WORDS = {"rad": "rad", "rad_s": "rad/s", "rad_s2": "rad/s^2", "nm": "N m", "us": "us", "s": "s",
                "ns": "ns"}
 _DESCRIPTIONS = {
-    "seq": "cycle sequence number (gap = dropped records)", "t_s": "loop time k * period",
-    "stamp_ns": "measurement time stamp",
+    "seq": "cycles run before this one (a gap: cycles not recorded, e.g. dropped when the ring was full)",
+    "t_s": "loop time k * period",
+    "stamp_ns": "the sample's time on the plant's clock (the release it was taken at)",
     "sample_periods": "control periods since the previous sample (more than 1 after skipped releases)",
     "wake_latency_us": "wake-up latency of the cycle",
     "counts2": "joint 2 encoder counts", "counts3": "joint 3 encoder counts",
-    "clamp_mask": "bit j-2: joint j torque clamped (Eq. 7)", "alarm_mask": "bit j-2: joint j residual over threshold",
-    "mode": "supervisor mode (0 nominal, 1 reconfigured, 2 replanning, 3 safe stop)",
-    "decision": "supervisor decision code", "overrun_mask": "bit i: task i over budget",
-    "skipped_mask": "bit i: task i skipped", "compute_us": "read+estimate+control+write time",
+    "clamp_mask": "bit j-2: joint j torque clamped (Eq. 7)",
+    "E2_rad_s": "joint 2 residual E of Eqs. 22-24 [rad/s]",
+    "E3_rad_s": "joint 3 residual E of Eqs. 22-24 [rad/s]",
+    "Edet2_rad_s": "joint 2 detection statistic Edet (E less its per-row healthy mean where one was "
+                   "learned, low-passed), compared with delta [rad/s]",
+    "Edet3_rad_s": "joint 3 detection statistic Edet (E less its per-row healthy mean where one was "
+                   "learned, low-passed), compared with delta [rad/s]",
+    "beta_hat2_rad_s2": "joint 2 network output beta_hat (Eq. 20), recorded every cycle; Eq. 27 applies "
+                        "it as eta once reconfigured (mode bit 0) [rad/s^2]",
+    "beta_hat3_rad_s2": "joint 3 network output beta_hat (Eq. 20), recorded every cycle; Eq. 27 applies "
+                        "it as eta once reconfigured (mode bit 0) [rad/s^2]",
+    "alarm_mask": "bits 0-1: joint 2, 3 detection statistic |Edet_j| >= delta_j (always 0 until the "
+                  "estimator is armed); bit 2: fault declared (the alarm, latched)",
+    "mode": "supervisor mode: 0 nominal, 1 reconfigured (Eq. 27 in force), 2 replanned (a replanned "
+            "trajectory in use), 3 both, 8 safe stop",
+    "decision": "the supervisor's last decision: 0 none, 1 trigger, 2 apply reconfiguration, "
+                "3 apply replanning, 4 switch, 5 accommodated, 6 failed",
+    "overrun_mask": "bit i: task i over budget", "skipped_mask": "bit i: task i skipped",
+    "compute_us": "sum of this cycle's task times before record (read, estimate, detect, supervise, "
+                  "control, write; 0 for a task that did not run this cycle)",
 }
 
 
