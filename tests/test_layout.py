@@ -199,3 +199,19 @@ def test_the_wheel_installs_only_rtcore_and_its_commands_run_from_it(tmp_path):
     where = subprocess.run([sys.executable, "-c", probe], cwd=elsewhere, env=env,
                            capture_output=True, text=True, check=True).stdout.split()
     assert all(w.startswith(str(site)) for w in where), where
+
+
+@pytest.mark.parametrize("modules, heavy", [
+    # Loading a config imports no algorithm: none of the maths libraries behind them.
+    (("rtcore.config", "rtcore.cli.main"), ("filterpy", "scipy", "toppra", "matplotlib", "mcap", "can")),
+    # A command imports what it needs: the fault-tree evaluation needs no planner nor bus.
+    (("rtcore.cli.fault_tree_cmd",), ("filterpy", "toppra", "mcap", "can")),
+])
+def test_modules_import_only_what_they_need(modules, heavy):
+    import subprocess
+    import sys
+
+    code = (f"import sys, {', '.join(modules)}; "
+            f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert loaded == []
