@@ -11,11 +11,11 @@ control:
     jerk_psd: 1000.0             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
     measurement_std_counts: 0.2887
 
-estimator:                       # NN fault estimator, Sec. IV; README "Fault estimator" explains the choices
+estimator:                       # NN fault estimator, Sec. IV; docs/estimator.md explains the choices
   enabled: true
   inputs: q_qd                   # Sec. VI: the network's inputs are q and q' (4), outputs one per joint
   hidden: 35                     # paper: 35 sigmoid hidden units
-  filter_pole: 30.0              # p, 1/s (paper: 1; see README)
+  filter_pole: 30.0              # p, 1/s (paper: 1; docs/estimator.md says why)
   learning_rate: 2.6             # Gamma while learning the healthy robot (paper: 2.6)
   monitor_learning_rate: 0.0     # Gamma while armed: the network holds the healthy model still
   fault_learning_rate: 50.0      # Gamma once a fault is declared: learn it fast for Eq. 27
@@ -65,7 +65,7 @@ timing:
   warn_interval_s: 1.0
   spin_us: 150                   # WallClock: sleep to this long before each release, then spin
   sleep_slice_us: 100            # ... sleeping at most 100 us at a time: a VM's vCPU idle longer than the
-                                 # host's halt polling is descheduled and wakes late, caches cold (README)
+                                 # host's halt polling is descheduled and wakes late, caches cold (docs/realtime.md)
   realtime:                      # wall-clock runs (rtcore bench, the daemon); each reported at start
     sched_fifo: true             # SCHED_FIFO for the control thread, where permitted
     priority: 80
@@ -78,7 +78,7 @@ timing:
     move_children: true          # child processes (MCAP writer, replanner) off the control CPU
   tasks:                         # per-task budgets, us (measured every cycle; an overrun is counted, warned)
     # From `rtcore bench --duration 60 --suggest-budgets` (p99.9 x 1.25, rounded up to 10 us) on the
-    # README's machine, 2026-12-16 20:07 UTC, the slower of two runs; all of them: 840 us.
+    # docs/results.md's machine, 2026-12-16 20:07 UTC, the slower of two runs; all of them: 840 us.
     read:     {budget_us: 70}
     estimate: {budget_us: 60}
     detect:   {budget_us: 200}   # the NN fault estimator, Eqs. 22-25
@@ -87,7 +87,7 @@ timing:
     write:    {budget_us: 50}
     record:   {budget_us: 100}
 
-bus:                             # the CAN bus of `rtcore run` (drivers/can/backend.py); README "CAN bus and daemons"
+bus:                             # the CAN bus of `rtcore run` (drivers/can/backend.py); docs/can.md
   node_ids: [2, 3]               # CANopen node ids of the joint 2 and joint 3 drives
   interface: null                # null: python-can's config (CAN_INTERFACE, can.conf), else socketcan
   channel: null                  # null: python-can's config (CAN_CHANNEL, can.conf), else vcan0
@@ -101,7 +101,7 @@ bus:                             # the CAN bus of `rtcore run` (drivers/can/back
   stop_hold_cycles: 200          # SIGINT/SIGTERM: hold position (gravity compensated) 200 cycles, then disable
   max_speed_rad_s: 10.0          # a TPDO implying a faster joint is a malformed frame
 
-planner:                         # Cahill's Steps 1-4 (rtcore plan; README "Time-optimal planning")
+planner:                         # Cahill's Steps 1-4 (rtcore plan; docs/planning.md)
   grid_intervals: 400            # uniform s-grid of each toppra solve (plus refinement at the ends)
   grid_refine_levels: 8          # grid points halving towards the path's ends and rest points
   viscous_tolerance_nm: 1.0e-3   # Newton iteration on the viscous term stops below this
@@ -109,11 +109,11 @@ planner:                         # Cahill's Steps 1-4 (rtcore plan; README "Time
   max_dense_iterations: 8        # re-solves with tightened limits if a control cycle exceeds one
   trial_timing: optimal          # Step 1 trial: time-optimal at the full limits, hand-set gains
   trial_traversals: 3            # trial (and margin-round) runs: this many traversals of the path
-  tolerance_fraction: 0.5        # Eq. 18 with half the tolerance: the safety factor (README says why)
+  tolerance_fraction: 0.5        # Eq. 18 with half the tolerance: the safety factor (docs/planning.md says why)
   margin_rounds: 3               # Step 4 runs that may widen the margins to what was commanded
   accommodation_reserve_nm: [8.0, 3.0]   # held back for Eq. 27 once a fault changes the dynamics
   verify_duration_s: null        # null: the scenario's duration_s
   disturbance_filter:            # Kalman low-pass of the encoder-derived q_d'' (filterpy)
-    process_psd: 1.0e+5          # (rad/s^4)^2/Hz; README: the sweep this was chosen from
+    process_psd: 1.0e+5          # (rad/s^4)^2/Hz; docs/planning.md: how this was chosen
     measurement_std_counts: 0.2887   # encoder quantisation, 1/sqrt(12) count
     smoother: rts                # rts: offline zero-lag smoothing; none: the causal filter

@@ -1,7 +1,7 @@
 """The typed-config machinery: YAML in, frozen dataclasses out, validated once.
 
-Section modules (filters, estimator, planner, ...) import from here, not from
-``rtcore.config``, which imports them to build the controller's config tree.
+``rtcore.config`` defines every section of the controller's config tree with it; the
+scenario's sections (paths, plant, sensors, faults) use it too.
 
 
 Every section is a frozen dataclass. ``parse(cls, mapping, file=...)`` walks the

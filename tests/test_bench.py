@@ -1,7 +1,7 @@
 """rtcore bench: the cyclictest parser, the baselines, the report's shape and the CLI's errors.
 
 The benchmark runs here for fractions of a second, to check the wiring and the report;
-no test asserts a latency or a compute time (the README reports those, measured).
+no test asserts a latency or a compute time (docs/results.md reports those, measured).
 """
 
 import contextlib

@@ -154,7 +154,7 @@ def test_rows_skipped_while_learning_do_not_delay_arming_by_a_traversal(cfg, lat
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known limit (README): on the time-optimal path a 7-ms stall at 3.5 s "
+                   reason="known limit (docs/realtime.md, stalls): on the time-optimal path a 7-ms stall at 3.5 s "
                           "displaces the arm from the rows its per-row residual baseline was "
                           "learned on, and |Edet_2| reaches delta 22 ms later")
 def test_a_long_stall_on_the_time_optimal_path_raises_no_false_alarm(cfg):

@@ -7,7 +7,7 @@ to the in-memory TraceBuffer) twice under ``valgrind --tool=callgrind``, for A a
 cycles, and reports (I_B - I_A) / (B - A): the instructions one cycle costs, start-up and
 imports cancelled out. Callgrind counts instructions, not seconds, so the figure is the same
 whatever else the machine is doing; on a shared virtual machine whose CPython speed varies
-two- to three-fold by the hour (README, "Real time") it is what compares one version of the
+two- to three-fold by the hour (docs/realtime.md) it is what compares one version of the
 code with another. Both runs go in parallel (one per CPU) and take several minutes: valgrind
 runs Python about 50 times slower. Defaults: nominal, 4000 and 6000 cycles, i.e. the armed
 estimator (no adaptation) as in ``rtcore bench``; give --cycles 500 2500 for the learning phase.

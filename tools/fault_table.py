@@ -1,4 +1,4 @@
-"""Tabulate fault detection and accommodation for the README (issues 4 and 5).
+"""Tabulate fault detection and accommodation (the table of docs/results.md).
 
     python -m rtcore.tools.fault_table [--config FILE] [--json]
 

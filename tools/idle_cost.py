@@ -20,7 +20,7 @@ of them alike:
 With the timing.realtime set-up of config/rtcore.yaml (SCHED_FIFO, the loop's CPU,
 /dev/cpu_dma_latency at 0, the collector off) unless --no-realtime. Prints the median and
 p90 per piece and mode, and each median over back_to_back's: on a KVM guest the numpy
-forward pass cost ~3x after an 800-us sleep and ~2x after an 800-us spin (README, "Real time").
+forward pass cost ~3x after an 800-us sleep and ~2x after an 800-us spin (docs/realtime.md).
 """
 
 from __future__ import annotations

@@ -129,7 +129,7 @@ def lockstep_reference(before: ExecutiveStats, after: ExecutiveStats, wall: Exec
                        duration_s: float, cpus, recorder: str) -> dict:
     """The bench's ``lockstep_reference``: the same cycles back to back just before and just
     after the wall-clock run (each ``duration_s``), pooled; the wall-clock median compute over
-    their median is what the idle time between cycles costs (README, "Real time"). The
+    their median is what the idle time between cycles costs (docs/realtime.md). The
     medians before and after show how far the machine's speed drifted meanwhile, as
     ``cpu_reference_us`` does."""
     pooled = pool_histograms([before.cycle_compute_us, after.cycle_compute_us])

@@ -252,7 +252,7 @@ def _reference_workload() -> float:
 def cpu_reference_us(repeats: int = 200) -> float:
     """Median time of ``_reference_workload``, us. On a shared virtual machine the same
     code runs up to twice as slow from one hour to the next; a cycle-compute figure is
-    comparable across runs only beside this one (README, "Real time")."""
+    comparable across runs only beside this one (docs/realtime.md)."""
     import time
 
     times = []

@@ -1,6 +1,6 @@
 """``rtcore replay LOG``: feed a log's recorded measurements through the same loop and compare.
 
-The loop is built as ``rtcore.wiring.run_sim`` builds it, with the ``replay`` HAL backend
+The loop is built as ``rtcore.cli.wiring.run_sim`` builds it, with the ``replay`` HAL backend
 (drivers/mcap_replay.py) in place of the plant and the log's recorded reference
 (q_r, q_r', q_r'') as the trajectory. With the recording's own config (the default: the
 resolved config, robot model and gains stored in the log) the controller is a

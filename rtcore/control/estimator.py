@@ -59,8 +59,8 @@ LEARNING, ARMED, ALARM = Detection.LEARNING, Detection.ARMED, Detection.ALARM
 @dataclass(slots=True)
 class EstimatorOutput:
     residual_rad_s: tuple[float, float]      # E
-    beta_hat_rad_s2: tuple[float, float]     # network output beta_hat = eta
-    over_threshold_mask: int                 # bit j: |E_j| >= delta_j this cycle
+    beta_hat_rad_s2: tuple[float, float]     # network output beta_hat (Eq. 27 applies it as eta once reconfigured)
+    over_threshold_mask: int                 # bit j: |Edet_j| >= delta_j this cycle (the low-passed statistic)
     state: Detection
     alarm_time_s: float | None
 

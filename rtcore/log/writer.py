@@ -49,7 +49,8 @@ from rtcore.schema import spec
 # -- the writer process ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LogConfig:
-    """The ``log:`` section: how the recorder buffers and writes (config/rtcore.yaml)."""
+    """How the recorder buffers and writes: ring sizes, chunk size, polling (the recorder's
+    own settings, not a section of config/rtcore.yaml)."""
 
     ring_rows: int = spec(16384, min=64, doc="per-cycle rows buffered between loop and writer")
     ring_events: int = spec(256, min=16, doc="events buffered (JSON, <= event_bytes each)")

@@ -149,7 +149,7 @@ class WallClock(Clock):
         now = mono()
         if target > now:
             # Sliced: a virtual CPU idle for longer than the host's halt polling (KVM: 200 us)
-            # is descheduled and comes back with cold caches (README, "Real time").
+            # is descheduled and comes back with cold caches (docs/realtime.md).
             if self.slice_ns:
                 while target - now > self.slice_ns:
                     time.sleep(self.slice_ns * 1e-9)
