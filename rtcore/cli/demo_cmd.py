@@ -5,11 +5,10 @@ from __future__ import annotations
 import sys
 
 from rtcore import jsonout
+from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from rtcore.cli.report import fmt_pair, print_sim_summary, sim_report
 from rtcore.cli.sim_cmd import run_logged
 from rtcore.config import load_config
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
 def add_parser(sub) -> None:

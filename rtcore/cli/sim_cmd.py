@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import sys
 
+from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from rtcore.cli.report import print_json, print_sim_summary, sim_report
 from rtcore.config import load_config
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
 def add_parser(sub) -> None:
