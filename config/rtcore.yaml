@@ -7,6 +7,8 @@ control:
   tolerance_rad: [0.005, 0.0025] # prescribed tracking tolerance e, joints 2 and 3 (Sec. VI)
   kp: [191.4, 942.2]             # hand-set gains until the planner sets them (paper's result)
   kv: [27.7, 61.4]
+  stop_decel_rad_s2: [15.0, 15.0]   # a controlled stop (SIGINT): to rest no faster than this; at the
+                                    # time-optimal path's fastest point 15 needs no clamping (tests/test_hold.py)
   state_filter:
     jerk_psd: 1000.0             # white-jerk PSD of the encoder Kalman filter, (rad/s^3)^2/Hz
     measurement_std_counts: 0.2887

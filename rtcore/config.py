@@ -78,6 +78,8 @@ class ControlConfig:
     tolerance_rad: tuple[float, float] = spec((0.005, 0.0025), gt=0.0, doc="prescribed |e|, Sec. VI")
     kp: tuple[float, float] = spec((191.4, 942.2), gt=0.0, doc="hand-set gains, 1/s^2")
     kv: tuple[float, float] = spec((27.7, 61.4), gt=0.0, doc="hand-set gains, 1/s")
+    stop_decel_rad_s2: tuple[float, float] = spec(
+        (15.0, 15.0), gt=0.0, doc="a controlled stop brings each joint to rest no faster than this")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -429,10 +429,12 @@ def test_rtcore_run_tracks_then_holds_and_disables(tmp_path, channel, capsys):
     out = capsys.readouterr()
     report = strict_json.loads(out.out)
     assert code == 0 and report["exit_status"] == 0, out.err
-    assert report["stop_reason"] == "requested" and report["hold_cycles"] == 30
-    assert report["cycles"] == 150 + 30
+    # The controlled stop: to rest (at this slow point of the path, a few cycles), then 30 held.
+    assert report["stop_reason"] == "requested" and 1 <= report["stop_cycles"] <= 20
+    assert report["hold_cycles"] == report["stop_cycles"] + 30
+    assert report["cycles"] == 150 + report["hold_cycles"]
     assert report["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
-    assert report["metrics"]["cycles_outside_tolerance"] >= 0  # the trace was kept
+    assert report["cycles_outside_tolerance"] >= 0 and "supervisor_events" in report  # rtcore sim's summary
     assert plant.code == 0
     assert all(d.nmt is NmtState.PRE_OPERATIONAL for d in plant.drives.nodes)
     err = out.err
@@ -462,7 +464,8 @@ def test_rtcore_run_stops_on_sigterm(tmp_path, channel, capsys):
                                            lambda plant: os.kill(os.getpid(), signal.SIGTERM),
                                            "--hold-cycles", "10")
     assert code == 0, err
-    assert report["stop_detail"] == "hold done on SIGTERM" and report["hold_cycles"] == 10
+    assert report["stop_detail"] == "hold done (on SIGTERM)"
+    assert report["hold_cycles"] == report["stop_cycles"] + 10
     assert "stopping on SIGTERM" in err
 
 
@@ -535,6 +538,6 @@ def test_rtcore_run_log_records_every_cycle_and_the_bus(tmp_path, channel, capsy
     with open(log_path, "rb") as fh:
         for _, channel_, _ in make_reader(fh).iter_messages():
             counts[channel_.topic] = counts.get(channel_.topic, 0) + 1
-    assert counts["/rtcore/cycle"] == report["cycles"] == 50 + 10
+    assert counts["/rtcore/cycle"] == report["cycles"] == 50 + report["hold_cycles"]
     # Every cycle: SYNC and two RPDOs out, two TPDOs in, at the least.
     assert counts["/rtcore/can"] >= 5 * report["cycles"]

@@ -187,7 +187,7 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     from rtcore.drivers.base import create_backend
     from rtcore.drivers.mcap_replay import reference_rows
     from rtcore.log.schemas import META_RUN
-    from rtcore.records import TraceBuffer
+    from rtcore.records import RecordLayout, TraceBuffer
 
     rec_rows, rec_layout = data.rows, data.layout
     n = len(rec_rows)
@@ -204,33 +204,22 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
                          torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
     clock = WallClock.from_timing(cfg.timing) if speed else SimClock()
-    supervisor, replanner = wiring.build_supervision(cfg, _recorded_scenario(data), model, clock,
-                                                  data.meta_json(META_RUN, "supervisor_priority"))
-    if replanner is not None:
+    trace = TraceBuffer(RecordLayout(ControlLoop.TASK_ORDER), n + 1)
+    ctl = wiring.build_controller(
+        cfg, _recorded_scenario(data), hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,
+        accommodation=accommodation, priority=data.meta_json(META_RUN, "supervisor_priority"), sink=trace,
+        log_path=out_log, backend="replay",
+        log_extra={"replay_of": str(log_path), "velocity_sensor": velocity_sensor} if out_log else None)
+    loop, executive = ctl.loop, ctl.executive
+    if ctl.replanner is not None:
         # The reference is an input: a replan swaps in the recorded reference from the swap on.
-        replanner.plan = _recorded_tail(ref, rate, replanner.latency_cycles)
-    loop = ControlLoop(cfg, model, hal, traj, wiring.rad_per_count(cfg, model), kp=kp, kv=kv,
-                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
-    trace = TraceBuffer(loop.layout, n + 1)
-    loop.sink = trace
-    executive = loop.make_executive(clock)
+        ctl.replanner.plan = _recorded_tail(ref, rate, ctl.replanner.latency_cycles)
     if speed:
         # Paced: releases every period / speed of wall time; the loop's own time stays k * period.
         executive.period_ns = max(1, round(cfg.timing.period_ns / speed))
         hal.cycle_of = lambda: executive.cycle
-    recorder = result = None
-    if out_log:
-        from rtcore.log.recorder import start_run_log
-
-        recorder = start_run_log(out_log, cfg, None, loop, backend="replay",
-                                 extra={"replay_of": str(log_path), "velocity_sensor": velocity_sensor})
     t0 = time.perf_counter()
-    try:
-        with hal:
-            result = executive.run()
-    finally:
-        if recorder is not None:
-            recorder.close_run(loop, result)
+    result = ctl.run()
     wall = time.perf_counter() - t0
     lay = loop.layout
     rows = trace.view()

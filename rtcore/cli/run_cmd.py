@@ -1,9 +1,12 @@
 """``rtcore run``: the controller as a daemon on a CAN bus.
 
-The executive on the ``WallClock`` with the ``can`` HAL backend (drivers/can/backend.py),
-talking CiA 402 cyclic synchronous torque to the joint drives (real ones, or ``sim-plant``
-on the same bus). Like ``rtcore sim`` this is wiring (it may import ``drivers``); the
-controller itself knows no bus.
+The whole controller (``rtcore.cli.wiring.build_controller``: the loop, the NN estimator,
+the fuzzy supervisor and its replanning in a forked worker) on the ``WallClock`` with the
+``can`` HAL backend (drivers/can/backend.py), talking CiA 402 cyclic synchronous torque to
+the joint drives: real ones, ``sim-plant`` on the same bus, or (``--sim-plant``) the
+scenario's simulated drives in this process on a python-can ``virtual`` channel, pumped by
+the controller after each SYNC. Like ``rtcore sim`` this is wiring; the controller itself
+knows no bus.
 
 Life of a run:
 
@@ -14,9 +17,10 @@ Life of a run:
 2. Running: one cycle per period, a status line every ``--status-interval`` seconds.
 3. End:
    * SIGINT / SIGTERM (or ``--duration`` elapsed): a controlled stop (IEC 60204-1 stop
-     category 1). At the next cycle boundary the reference becomes "hold the measured
-     position, zero velocity" and the computed-torque law, gravity included, brings the arm to
-     rest for ``bus.stop_hold_cycles`` cycles (``--hold-cycles``); then zero torque and
+     category 1), a mode of the loop (``ControlLoop.request_hold``): from the next cycle the
+     reference brings the arm from its estimated state to rest (``control.stop_decel_rad_s2``)
+     and the computed-torque law, gravity included, holds it there for
+     ``bus.stop_hold_cycles`` cycles (``--hold-cycles``); then zero torque and
      DISABLE_OPERATION (the drives apply their brakes), SHUTDOWN, NMT pre-operational. A second
      signal cuts the hold short. Exit 0.
    * A fault (drive EMCY or FAULT statusword, TPDOs missing beyond ``bus.stale_tpdo_cycles``,
@@ -37,8 +41,6 @@ import dataclasses
 import signal
 import sys
 import time
-
-import numpy as np
 
 from rtcore import jsonout
 from rtcore.config import load_config
@@ -84,7 +86,14 @@ def add_parser(sub) -> None:
                    help="seconds between status lines (0: none; default 1)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle and every CAN frame to this MCAP log (writer in its own process)")
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at the end")
+    p.add_argument("--sim-plant", action="store_true",
+                   help="run the scenario's simulated drives (its faults included) in this process on a "
+                        "private python-can virtual channel, pumped after each SYNC: the daemon without "
+                        "SocketCAN (python-can's virtual interface joins buses within one process only, "
+                        "so a sim-plant in another process cannot be reached that way)")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON summary on stdout at the end: with --duration, the fields of "
+                        "`rtcore sim --json` (detection, supervisor, errors by phase, timing) and the bus's")
     p.set_defaults(func=run)
 
 
@@ -113,17 +122,19 @@ class StopControl:
 
 
 class RunMonitor:
-    """The loop's record sink for the daemon: status lines, the controlled stop, a trace.
+    """The daemon's record sink: status lines, the stop requests, the trace.
 
     ``put(row)`` runs in the record task at the end of each cycle (a few comparisons; a
-    formatted line every ``status_cycles``). A stop request turns the reference into a hold of
-    the measured position from the next cycle on, and ends the run ``hold_cycles`` later.
+    formatted line every ``status_cycles``). A signal or the end of ``--duration`` asks the
+    loop for its controlled stop (``ControlLoop.request_hold``), which the loop enters at the
+    next cycle; a second signal cuts the hold short. ``loop`` is set once it is built.
     """
 
-    def __init__(self, loop, hal, stop: StopControl, log, *, status_cycles: int, hold_cycles: int,
+    def __init__(self, layout, hal, stop: StopControl, log, *, status_cycles: int, hold_cycles: int,
                  stop_after_cycles: int | None = None, trace=None):
-        self.loop, self.hal, self.stop, self.log = loop, hal, stop, log
-        idx = loop.layout.index
+        self.loop = None
+        self.hal, self.stop, self.log = hal, stop, log
+        idx = layout.index
         self._i = (idx["q2_ref_rad"], idx["q3_ref_rad"], idx["q2_meas_rad"], idx["q3_meas_rad"])
         self.status_cycles = status_cycles
         self.hold_cycles = hold_cycles
@@ -131,56 +142,70 @@ class RunMonitor:
         self.trace = trace
         self.max_e = [0.0, 0.0]
         self.cycles = 0
-        self.hold_from: int | None = None
-        self.held = 0
         self.stop_cause = ""
+
+    @property
+    def held(self) -> int:
+        """Cycles of the controlled stop so far (deceleration and hold)."""
+        loop = self.loop
+        return 0 if loop is None or loop.hold_from_k is None else loop.executive.cycle - loop.hold_from_k + 1
 
     def put(self, row) -> None:
         i2, i3, m2, m3 = self._i
-        self.max_e[0] = max(self.max_e[0], abs(row[i2] - row[m2]))  # during the hold: from
-        self.max_e[1] = max(self.max_e[1], abs(row[i3] - row[m3]))  # the held position
-        if self.hold_from is None and self.trace is not None:
+        self.max_e[0] = max(self.max_e[0], abs(row[i2] - row[m2]))  # during the stop: from
+        self.max_e[1] = max(self.max_e[1], abs(row[i3] - row[m3]))  # the stop's reference
+        loop = self.loop
+        if not loop.holding and self.trace is not None:
             self.trace.put(row)
         self.cycles += 1
         if self.status_cycles and self.cycles % self.status_cycles == 0:
             self._status()
-        if self.hold_from is None:
+        if not self.stop_cause:
             if self.stop.signals:
                 self.begin_hold(f"on {self.stop.signals[0]}")
             elif self.cycles == self.stop_after_cycles:
                 self.begin_hold("after --duration")
-        elif self.hold_from is not None:
-            self.held += 1
-            if self.held >= self.hold_cycles or len(self.stop.signals) > 1:
-                self.loop.executive.request_stop(f"hold done {self.stop_cause}")
+        elif len(self.stop.signals) > 1:
+            loop.executive.request_stop(f"stop cut short on {self.stop.signals[1]} ({self.stop_cause})")
 
     def begin_hold(self, cause: str) -> None:
-        """From the next cycle: reference = the measured position at rest (gravity held)."""
-        from rtcore.planning.trajectory import Trajectory
-
         loop = self.loop
-        q = np.array([loop.q, loop.q], float)
-        loop.trajectory = Trajectory(loop.cfg.timing.rate_hz, q, np.zeros((2, 2)), np.zeros((2, 2)))
-        loop.traj_k0 = loop.executive.cycle + 1
-        loop.replan_pending = False  # a replan in flight would swap the hold away
-        self.hold_from = loop.executive.cycle + 1
         self.stop_cause = cause
-        self.log(f"stopping {cause}: holding ({loop.q[0]:.4f}, {loop.q[1]:.4f}) rad for "
+        loop.request_hold(cause, self.hold_cycles)
+        self.log(f"stopping {cause}: to rest from ({loop.q[0]:.4f}, {loop.q[1]:.4f}) rad, hold "
                  f"{self.hold_cycles} cycles, then disabling the drives")
-        if self.hold_cycles == 0:
-            loop.executive.request_stop(f"stop {cause}")
 
     def _status(self) -> None:
         ex, c = self.loop.executive, self.hal.counters
         s = ex.stats
         over = sum(t.overruns for t in s.tasks.values())
+        det = self.loop.detection.name.lower()
         self.log(
             f"cycle {ex.cycle}: max |e| ({1e3 * self.max_e[0]:.3f}, {1e3 * self.max_e[1]:.3f}) mrad"
-            f"{' (hold)' if self.hold_from is not None else ''}, deadline misses {s.deadline_misses}, "
-            f"overruns {over}; bus rx {c['rx']} tx {c['tx']}, missed TPDO {c['missed_tpdo']}, late "
-            f"{c['late_tpdo']}, unknown {c['unknown']}, bad length {c['bad_length']}, error frames "
-            f"{c['bus_errors']}, send errors {c['tx_errors']}")
+            f"{' (stopping)' if self.loop.holding else ''}, estimator {det}, mode {self.loop.mode.name.lower()}, "
+            f"deadline misses {s.deadline_misses}, overruns {over}; bus rx {c['rx']} tx {c['tx']}, "
+            f"missed TPDO {c['missed_tpdo']}, late {c['late_tpdo']}, unknown {c['unknown']}, bad length "
+            f"{c['bad_length']}, error frames {c['bus_errors']}, send errors {c['tx_errors']}")
         self.max_e = [0.0, 0.0]
+
+
+class TimedDrives:
+    """In-process drives (``--sim-plant``) with the time their ``pump()`` takes in each period
+    recorded: the simulated drives run on the control thread, and this is their share."""
+
+    def __init__(self, drives):
+        from rtcore.runtime.timing import Histogram
+
+        self._drives = drives
+        self.pump_us = Histogram()
+
+    def pump(self) -> None:
+        t0 = time.perf_counter_ns()
+        self._drives.pump()
+        self.pump_us.add((time.perf_counter_ns() - t0) / 1000.0)
+
+    def __getattr__(self, name):
+        return getattr(self._drives, name)
 
 
 def _realtime_session(cfg, log):
@@ -193,12 +218,19 @@ def _realtime_session(cfg, log):
 
 
 def run(args) -> int:
-    from rtcore.cli.wiring import load_scenario, nominal_model, planned_trajectory, rad_per_count
+    from rtcore.cli.wiring import (
+        build_controller,
+        build_plant,
+        load_scenario,
+        nominal_model,
+        planned_trajectory,
+        rad_per_count,
+    )
     from rtcore.control.loop import ControlLoop
     from rtcore.drivers.base import HalError, create_backend
     from rtcore.drivers.can.bus import BusUnavailableError
     from rtcore.planning.trajectory import Trajectory
-    from rtcore.records import TraceBuffer
+    from rtcore.records import RecordLayout, TraceBuffer
     from rtcore.runtime.clock import WallClock
 
     log = Log()
@@ -216,6 +248,10 @@ def run(args) -> int:
     if cfg.bus.stop_hold_cycles < 0 or (args.duration is not None and args.duration <= 0):
         print("rtcore run: --hold-cycles must be >= 0 and --duration > 0", file=sys.stderr)
         return EXIT_USAGE
+    if args.sim_plant and (args.interface or args.channel or args.bitrate):
+        print("rtcore run: --sim-plant runs its drives on a private virtual channel; it takes no "
+              "--interface, --channel or --bitrate", file=sys.stderr)
+        return EXIT_USAGE
     scenario = load_scenario(args.scenario)
     rate = cfg.timing.rate_hz
     kp = kv = None
@@ -230,8 +266,19 @@ def run(args) -> int:
         traj, kp, kv = planned_trajectory(cfg, scenario)
     model = nominal_model(cfg)
     log(f"config {cfg.source}; path of scenario {scenario.name} ({scenario.reference}), {rate:g} Hz")
+    drives = None
     try:
-        hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=log)
+        if args.sim_plant:
+            from rtcore.sim_plant.drive import in_process_can_backend
+
+            plant = build_plant(cfg, scenario, model, q0=(traj.q[0, 0], traj.q[0, 1]))
+            hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), log=log)
+            hal.drives = drives = TimedDrives(hal.drives)
+            faults = ", ".join(f"{f.kind.value} at {f.time_s:g} s" for f in scenario.faults) or "none"
+            log(f"simulated drives of scenario {scenario.name} in this process (faults: {faults}); "
+                f"python-can's virtual interface joins buses within one process only")
+        else:
+            hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=log)
     except BusUnavailableError as exc:
         log(f"error: {exc}; exit {EXIT_STARTUP}")
         return EXIT_STARTUP
@@ -242,25 +289,28 @@ def run(args) -> int:
     # SYNC every period (their watchdog is tens of ms; building the loop takes longer).
     stop = StopControl()
     cycles = round(args.duration * rate) if args.duration else None
-    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv)
-    trace = TraceBuffer(loop.layout, cycles) if cycles else None
+    layout = RecordLayout(ControlLoop.TASK_ORDER)
+    trace = TraceBuffer(layout, cycles) if cycles else None
     status_cycles = max(round(args.status_interval * rate), 1) if args.status_interval > 0 else 0
-    monitor = RunMonitor(loop, hal, stop, log, status_cycles=status_cycles,
+    monitor = RunMonitor(layout, hal, stop, log, status_cycles=status_cycles,
                          hold_cycles=cfg.bus.stop_hold_cycles, stop_after_cycles=cycles, trace=trace)
-    loop.sink = monitor
-    executive = loop.make_executive(WallClock.from_timing(cfg.timing), on_warning=log)
-    stop.executive = executive
-    recorder = None
-    if args.log:
-        from rtcore.log.recorder import RecorderError, start_run_log
+    from rtcore.log.recorder import RecorderError
 
-        try:
-            recorder = start_run_log(args.log, cfg, scenario, loop, backend="can")
-        except RecorderError as exc:
-            log(f"error: {exc}; exit {EXIT_USAGE}")
-            return EXIT_USAGE
-        hal.frame_sink = recorder      # raw frames on /rtcore/can
-        log(f"recording to {args.log}")
+    try:
+        ctl = build_controller(cfg, scenario, hal, WallClock.from_timing(cfg.timing), trajectory=traj,
+                               model=model, kp=kp, kv=kv, sink=monitor, log_path=args.log, backend="can",
+                               on_warning=log)
+    except RecorderError as exc:
+        log(f"error: {exc}; exit {EXIT_USAGE}")
+        return EXIT_USAGE
+    loop, executive = ctl.loop, ctl.executive
+    monitor.loop = loop
+    stop.executive = executive
+    sup = loop.supervisor
+    log(f"controller: estimator {'on' if loop.fault_estimator else 'off'}, supervisor "
+        f"{f'on (priority {sup.priority.value})' if sup else 'off'}, replanning "
+        f"{type(ctl.replanner).__name__ if ctl.replanner else 'off'}"
+        + (f"; recording to {args.log}" if args.log else ""))
 
     def on_signal(signum, frame):
         name = signal.Signals(signum).name
@@ -271,6 +321,8 @@ def run(args) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = _realtime_session(cfg, log)
     report: dict = {"scenario": scenario.name, "rate_hz": rate}
+    result = None
+    t_run = time.perf_counter()
     try:
         with session:
             for item in getattr(session, "items", None) or ():
@@ -293,18 +345,30 @@ def run(args) -> int:
                     f"{tol[1]:g}); drives disabled; exit {EXIT_STARTUP}")
                 return EXIT_STARTUP
             log(f"arm at the path start; running{f' for {args.duration:g} s' if cycles else ''}: "
-                f"SIGINT/SIGTERM stops (hold {cfg.bus.stop_hold_cycles} cycles, then disable)")
-            result = executive.run()
+                f"SIGINT/SIGTERM stops (to rest, hold {cfg.bus.stop_hold_cycles} cycles, then disable)")
+            t_run = time.perf_counter()
+            result = ctl.run(start_hal=False)
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
-            if recorder is not None:
-                recorder.close_run(loop, result)
-                recorder = None
-                report["log"] = args.log
     finally:
-        if recorder is not None:
-            recorder.close_run(loop, None)
+        if result is None and ctl.recorder is not None:
+            ctl.recorder.close_run(loop, None)
+        if result is None and ctl.replanner is not None:
+            ctl.replanner.close()
         for s, h in previous.items():
             signal.signal(s, h)
+    if args.log:
+        report["log"] = args.log
+    if trace is not None and trace.count:
+        from rtcore.cli.report import sim_report
+        from rtcore.cli.wiring import SimRun
+
+        sim = sim_report(SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t_run))
+        report = {**sim, **report}
+    if drives is not None:
+        h = drives.pump_us
+        period_us = 1e6 / rate
+        report["sim_plant_us"] = {"median": h.percentile(50), "p99": h.percentile(99), "max": h.hi,
+                                  "share_of_period_median": h.percentile(50) / period_us}
     if args.json:
         report["exit_status"] = code
         print(jsonout.dumps(report, indent=2))
@@ -312,7 +376,6 @@ def run(args) -> int:
 
 
 def _finish(cfg, hal, loop, monitor, result, log, report, trace) -> int:
-    from rtcore.analysis.metrics import summary
     from rtcore.runtime.executive import StopReason
 
     normal = result.reason in (StopReason.COMPLETED, StopReason.REQUESTED)
@@ -333,10 +396,10 @@ def _finish(cfg, hal, loop, monitor, result, log, report, trace) -> int:
     report.update({
         "stop_reason": result.reason.value, "stop_detail": result.detail, "cycles": result.cycles,
         "last_cycle": result.last_cycle, "hold_cycles": monitor.held,
+        # Of those, the cycles that brought the arm to rest (ControlLoop.request_hold).
+        "stop_cycles": loop.trajectory.samples - 1 if loop.holding else 0,
         "startup_cycles": hal.startup_cycles, "bus": dict(hal.counters),
         "drives_final": {str(n): (s.name if s is not None else None) for n, s in hal.final_states.items()},
-        "timing": stats.as_dict(),
+        "executive": stats.as_dict(),
     })
-    if trace is not None and trace.count:
-        report["metrics"] = summary(trace.view(), loop.layout, cfg.control.tolerance_rad)
     return code

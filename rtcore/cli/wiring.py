@@ -20,9 +20,9 @@ from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, pars
 from rtcore.control.loop import ControlLoop
 from rtcore.drivers.base import create_backend
 from rtcore.planning.trajectory import PathSpec, Trajectory
-from rtcore.records import TraceBuffer
+from rtcore.records import RecordLayout, TraceBuffer
 from rtcore.runtime.clock import Clock, SimClock
-from rtcore.runtime.executive import RunResult
+from rtcore.runtime.executive import Executive, RunResult
 from rtcore.sim_plant.faults import FaultSpec
 from rtcore.sim_plant.model import PumaArm
 from rtcore.sim_plant.plant import Plant, PlantSpec
@@ -205,6 +205,64 @@ def build_supervision(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, clo
 
 
 @dataclass
+class Controller:
+    """One controller assembled around a HAL (``build_controller``): the loop with its filters,
+    estimator, supervisor and replanner, its executive on the run's clock, and the recorder
+    when the run is logged. ``run`` starts the replanner's worker, runs the executive with
+    the HAL started, and closes the worker and the log."""
+
+    loop: ControlLoop
+    executive: Executive
+    replanner: object | None = None
+    recorder: object | None = None
+
+    def run(self, max_cycles: int | None = None, around_run=contextlib.nullcontext,
+            start_hal: bool = True) -> RunResult:
+        """The run; ``start_hal=False`` when the caller started the HAL itself (the daemon's
+        start-up is its own phase, with its own errors)."""
+        result = None
+        if self.replanner is not None:
+            self.replanner.start()
+        try:
+            with (self.loop.hal if start_hal else contextlib.nullcontext()), around_run():
+                result = self.executive.run(max_cycles=max_cycles)
+        finally:
+            if self.replanner is not None:
+                self.replanner.close()
+            if self.recorder is not None:
+                self.recorder.close_run(self.loop, result)
+        return result
+
+
+def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *,
+                     trajectory: Trajectory, model: PumaArm | None = None, kp=None, kv=None,
+                     accommodation: bool = True, priority: str | None = None, sink=None,
+                     log_path=None, backend: str = "", log_extra: dict | None = None,
+                     on_warning=None) -> Controller:
+    """The whole controller for a run, the one way every entry point builds it (``rtcore sim``,
+    ``replay``, ``run``, ``bench``): they differ only in ``hal``, ``clock`` and ``sink``.
+
+    ``scenario`` gives the supervisor's replanning its path; ``priority`` overrides the
+    supervisor's hypothesis order. ``log_path``: record every cycle, and a CAN backend's frames,
+    to this MCAP file (lossless under a lockstep clock); ``log_extra`` goes into its run
+    metadata. ``on_warning``: the executive's overrun warnings (the daemon logs them)."""
+    model = model if model is not None else nominal_model(cfg)
+    supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
+    loop = ControlLoop(cfg, model, hal, trajectory, rad_per_count(cfg, model), kp=kp, kv=kv,
+                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
+    loop.sink = sink
+    executive = loop.make_executive(clock, on_warning=on_warning)
+    recorder = None
+    if log_path is not None:
+        from rtcore.log.recorder import start_run_log
+
+        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=log_extra)
+        if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
+            hal.frame_sink = recorder
+    return Controller(loop, executive, replanner, recorder)
+
+
+@dataclass
 class SimRun:
     """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
 
@@ -239,43 +297,30 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
     q0 = (traj.q[0, 0], traj.q[0, 1])
     plant = build_plant(cfg, scenario, model, q0=q0)
-    limits = cfg.control.torque_limit_nm
     clock = clock if clock is not None else SimClock()
+    hal = plant_backend(cfg, plant, model, backend, clock)
+    cycles = round((duration_s if duration_s is not None else scenario.duration_s) * cfg.timing.rate_hz)
+    trace = make_sink(RecordLayout(ControlLoop.TASK_ORDER), cycles) if make_sink is not None else None
+    ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,
+                           accommodation=accommodation, priority=priority, sink=trace,
+                           log_path=log_path, backend=backend)
+    if on_loop is not None:
+        on_loop(ctl.loop)
+    t0 = time.perf_counter()
+    result = ctl.run(max_cycles=cycles, around_run=around_run)
+    return SimRun(cfg, scenario, ctl.loop, trace, result, time.perf_counter() - t0)
+
+
+def plant_backend(cfg: RtcoreConfig, plant: Plant, model: PumaArm, backend: str, clock: Clock):
+    """The HAL around a simulated plant: ``sim`` (the plant called in-process), ``can`` (the
+    plant behind emulated CiA 402 drives on a private python-can virtual channel, pumped by
+    the controller), or another registered backend given the plant."""
+    limits = cfg.control.torque_limit_nm
     if backend == "sim":
-        hal = create_backend("sim", plant=plant, torque_limit_nm=limits, clock=clock)
-    elif backend == "can":
+        return create_backend("sim", plant=plant, torque_limit_nm=limits, clock=clock)
+    if backend == "can":
         from rtcore.sim_plant.drive import in_process_can_backend
 
-        hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model),
-                                     torque_limit_nm=limits)
-    else:
-        hal = create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
-    duration = duration_s if duration_s is not None else scenario.duration_s
-    cycles = round(duration * cfg.timing.rate_hz)
-    supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
-    loop = ControlLoop(cfg, model, hal, traj, rad_per_count(cfg, model), kp=kp, kv=kv,
-                       accommodation=accommodation, supervisor=supervisor, replanner=replanner)
-    trace = make_sink(loop.layout, cycles) if make_sink is not None else None
-    loop.sink = trace
-    executive = loop.make_executive(clock)
-    if on_loop is not None:
-        on_loop(loop)
-    recorder = result = None
-    if log_path is not None:
-        from rtcore.log.recorder import start_run_log
-
-        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend)
-        if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
-            hal.frame_sink = recorder
-    t0 = time.perf_counter()
-    if replanner is not None:
-        replanner.start()
-    try:
-        with hal, around_run():
-            result = executive.run(max_cycles=cycles)
-    finally:
-        if replanner is not None:
-            replanner.close()
-        if recorder is not None:
-            recorder.close_run(loop, result)
-    return SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t0)
+        return in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model),
+                                      torque_limit_nm=limits)
+    return create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)

@@ -21,7 +21,7 @@ from rtcore.config import RtcoreConfig
 from rtcore.control.controller import ComputedTorqueController
 from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
 from rtcore.control.state_filter import JointStateFilter
-from rtcore.planning.trajectory import Trajectory
+from rtcore.planning.trajectory import Trajectory, stop_trajectory
 from rtcore.records import (
     DRIVE_ENABLED,
     Command,
@@ -130,6 +130,13 @@ class ControlLoop:
         self.replan_pending = False
         self.replanned_at_s: float | None = None
         self.traj_k0 = 0
+        # A controlled stop (request_hold): asked for, then in force from the cycle it began.
+        self.hold_request: str | None = None
+        self.hold_cycles = 0
+        self.holding = False
+        self.hold_from_k: int | None = None
+        self.hold_reason = ""
+        self._hold_until = 0
         self.tolerance = cfg.control.tolerance_rad
         self.threshold = cfg.estimator.threshold_rad_s
         self._tau_sent_prev = _ZERO2
@@ -152,6 +159,10 @@ class ControlLoop:
                 self.executive.request_safe_stop(f"drive status {m.status.value}: {m.detail}".rstrip(": "))
 
     def _estimate(self, k: int) -> None:
+        if self.hold_request is not None:
+            self._begin_hold(k)
+        elif self.holding and k >= self._hold_until:
+            self.executive.request_stop(f"hold done ({self.hold_reason})")
         if self.replan_pending:
             result = self.replanner.poll(k)
             if result is not None:
@@ -181,6 +192,8 @@ class ControlLoop:
         self.q, self.qd, self.qdd = q, qd, qdd
 
     def _detect(self, k: int) -> None:
+        if self.holding:
+            return          # a controlled stop is no fault: nothing is judged while the arm stops
         if self.fault_estimator is not None:
             self._estimate_fault(k)
         if self.supervisor is not None:
@@ -224,7 +237,7 @@ class ControlLoop:
 
     def _supervise(self, k: int) -> None:
         sup = self.supervisor
-        if sup is None or not self.accommodation:
+        if sup is None or not self.accommodation or self.holding:
             return
         _, remedy = sup.decide(k * self.period_s)
         self._apply(remedy, k)
@@ -264,6 +277,37 @@ class ControlLoop:
         if self.fault_estimator is not None:
             self.fault_estimator.set_work_cycle(None)
         self._update_mode()
+
+    def request_hold(self, reason: str, hold_cycles: int) -> None:
+        """A controlled stop (IEC 60204-1 category 1), entered between cycles: from the next
+        cycle the reference brings the arm from its estimated state to rest, each joint no
+        faster than ``control.stop_decel_rad_s2`` (``stop_trajectory``), and holds it there,
+        gravity compensated by the computed-torque law; ``hold_cycles`` after it is at rest the
+        executive stops (the caller then disables the drives). The state filter and the
+        estimator are told as on a trajectory swap; nothing is judged and no remedy applied
+        while the arm stops. A second request changes nothing."""
+        if self.hold_request is None and not self.holding:
+            self.hold_request = reason
+            self.hold_cycles = hold_cycles
+
+    def _begin_hold(self, k: int) -> None:
+        stop = stop_trajectory(self.q, self.qd, self.cfg.control.stop_decel_rad_s2, self.trajectory.rate_hz)
+        # Its row 0 is the state estimated at the last sample, a period ago: this cycle is row 1.
+        self.trajectory, self.traj_k0 = stop, k - 1
+        self.state_filter.forget_reference()
+        if self.fault_estimator is not None:
+            self.fault_estimator.set_work_cycle(None)
+        self.replan_pending = False       # a plan in flight would swap the stop away
+        self.holding = True
+        self.hold_from_k = k
+        self.hold_reason, self.hold_request = self.hold_request, None
+        self._hold_until = k + stop.samples - 2 + self.hold_cycles
+        log_event = getattr(self.sink, "event", None)
+        if log_event is not None:
+            log_event("hold", t_s=k * self.period_s, reason=self.hold_reason, from_rad=list(self.q),
+                      at_rest_rad=list(stop.q[-1]), stop_s=stop.metadata["stop_s"], hold_cycles=self.hold_cycles)
+        if self._hold_until <= k:
+            self.executive.request_stop(f"stop ({self.hold_reason})")
 
     def _replan_failed(self, k: int, error: str) -> None:
         """The planner found no trajectory: the supervisor moves on to its other remedy now."""

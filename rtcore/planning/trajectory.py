@@ -277,3 +277,23 @@ class Trajectory:
             raise ConfigError(path, "rate_hz", "metadata rate_hz does not match the t_s column")
         return cls(rate, data[:, 1:3], data[:, 3:5], data[:, 5:7], repeat=bool(meta.get("repeat", False)),
                    metadata=meta)
+
+
+def stop_trajectory(q_rad, qd_rad_s, decel_rad_s2, rate_hz: float) -> Trajectory:
+    """From the state (q, q') to rest: every joint decelerates uniformly so that both stop
+    together, none faster than its ``decel_rad_s2``; then the rest position, which ``lookup``
+    holds past the table's end. A controlled stop's reference (IEC 60204-1 category 1): the
+    arm leaves its path by the chord of the last stretch, not by an overshoot of the held point.
+    At least 2 rows, shape (N, 2) each."""
+    q0 = np.asarray(q_rad, float)
+    v0 = np.asarray(qd_rad_s, float)
+    t_stop = float(np.max(np.abs(v0) / np.asarray(decel_rad_s2, float)))
+    n = max(math.ceil(t_stop * rate_hz - 1e-9), 1) + 1
+    t = (np.arange(n) / rate_hz)[:, None]
+    a = -v0 / ((n - 1) / rate_hz)
+    q = q0 + v0 * t + 0.5 * a * t * t
+    qd = v0 + a * t
+    qd[-1] = 0.0
+    qdd = np.repeat(a[None, :], n, axis=0)
+    qdd[-1] = 0.0
+    return Trajectory(rate_hz, q, qd, qdd, metadata={"stop_from_rad": q0.tolist(), "stop_s": (n - 1) / rate_hz})

@@ -117,7 +117,7 @@ def test_dbc_names_the_protocol_frames():
 
 
 def _missed_fraction(summary) -> float:
-    t = summary["timing"]
+    t = summary["executive"]
     return (t["deadline_misses"] + t["skipped_periods"]) / max(1, t["cycles"] + t["skipped_periods"])
 
 
@@ -152,9 +152,9 @@ def test_nominal_run_and_operator_stop(vm):
     assert s["bus"]["malformed"] == 0
     # Never at the torque limit (not the paper's tolerance: the gains are for 25 Hz, and TCG
     # makes TPDOs late and cycles miss their deadlines).
-    assert s["metrics"]["clamped_cycles"] == 0
-    assert s["stop_detail"] == "hold done on SIGINT" and s["hold_cycles"] == 50
-    assert max(s["metrics"]["max_abs_error_rad"]) < 0.1, f"{missed:.0%} of the periods missed"
+    assert s["clamped_cycles"] == 0
+    assert s["stop_detail"] == "hold done (on SIGINT)" and s["hold_cycles"] == s["stop_cycles"] + 50
+    assert max(s["max_abs_error_rad"]) < 0.1, f"{missed:.0%} of the periods missed"
     for line in ("waiting for the drives' heartbeats", "drives enabled after", "arm at the path start",
                  "max |e|", "stopping on SIGINT", "stopped on SIGINT", "exit 0"):
         assert line in c.err, line
