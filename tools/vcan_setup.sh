@@ -13,7 +13,7 @@ fail() {
     exit 1
 }
 
-[ "$(uname -s)" = Linux ] || fail "SocketCAN needs Linux; on this system use CAN_INTERFACE=virtual."
+[ "$(uname -s)" = Linux ] || fail "SocketCAN needs Linux; without it, try the daemon as rtcore run --sim-plant (drives in the same process: python-can's virtual interface joins buses within one process only)."
 command -v ip >/dev/null 2>&1 || fail "'ip' not found: install iproute2 (or busybox ip)."
 
 if ip link show "$IFACE" >/dev/null 2>&1; then
@@ -31,7 +31,7 @@ fi
 if [ ! -d /sys/module/vcan ]; then
     modprobe vcan 2>/dev/null || fail "cannot load kernel module 'vcan' for kernel $(uname -r). \
 Debian's linux-image package ships it; on Ubuntu install linux-modules-extra-$(uname -r); \
-containers need it loaded on the host. Without SocketCAN use CAN_INTERFACE=virtual."
+containers need it loaded on the host. Without SocketCAN, rtcore run --sim-plant runs the drives in the same process (python-can's virtual interface joins buses within one process only, so it cannot reach a sim-plant in another)."
 fi
 
 ip link add dev "$IFACE" type vcan || fail "'ip link add dev $IFACE type vcan' failed."

@@ -78,9 +78,11 @@ def _explain(config: dict[str, Any], exc: BaseException) -> str:
     if code == errno.EAFNOSUPPORT:
         return (
             f"cannot open {where}: this kernel has no SocketCAN (socket(AF_CAN) failed with "
-            f"errno {code}, address family not supported). Use python-can's 'virtual' "
-            "interface for in-process runs (CAN_INTERFACE=virtual), or run on a Linux machine "
-            "or VM with SocketCAN and create the interface with tools/vcan_setup.sh."
+            f"errno {code}, address family not supported). Without SocketCAN, `rtcore run --sim-plant` "
+            "runs the simulated drives in the same process (python-can's 'virtual' interface "
+            "joins buses within one process only, so CAN_INTERFACE=virtual cannot reach a "
+            "sim-plant in another process); else run on a Linux machine or VM with SocketCAN "
+            "and create the interface with tools/vcan_setup.sh."
         )
     if code == errno.ENODEV:
         return (
