@@ -168,6 +168,16 @@ class RunMonitor:
         elif len(self.stop.signals) > 1:
             loop.executive.request_stop(f"stop cut short on {self.stop.signals[1]} ({self.stop_cause})")
 
+    def event(self, kind: str, **f) -> None:
+        """What the loop tells the operator between status lines: the alarm, the supervisor."""
+        if kind == "alarm":
+            self.log(f"FAULT DETECTED at {f['t_s']:.3f} s: the detection statistic "
+                     f"({', '.join(f'{1e3 * x:.2f}' for x in f['residual_rad_s'])}) mrad/s crossed delta "
+                     f"({', '.join(f'{1e3 * x:.2f}' for x in f['threshold_rad_s'])}) mrad/s")
+        elif kind == "supervisor":
+            hyp = f" ({f['hypothesis']})" if f.get("hypothesis") else ""
+            self.log(f"supervisor at {f['t_s']:.3f} s: {f['decision'].lower()}{hyp}: {f['reason']}")
+
     def begin_hold(self, cause: str) -> None:
         loop = self.loop
         self.stop_cause = cause

@@ -220,6 +220,10 @@ class ControlLoop:
         if state is ALARM:
             if self.alarm_time_s is None:
                 self.alarm_time_s = out.alarm_time_s
+                log_event = getattr(self.sink, "event", None)
+                if log_event is not None:
+                    log_event("alarm", t_s=out.alarm_time_s, residual_rad_s=list(self.residual_detect),
+                              threshold_rad_s=list(self.threshold))
             if self.accommodation and self.supervisor is None and not self.reconfigured:
                 self._reconfigure(k)
         # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.

@@ -244,11 +244,13 @@ def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfi
 
 
 class SinkTee:
-    """Several record sinks as one; ``event`` / ``put_frame`` go to the recorder among them."""
+    """Several record sinks as one: rows and ``event`` to every sink that takes them,
+    ``put_frame`` to the recorder among them."""
 
     def __init__(self, *sinks):
         self.sinks = sinks
         self._puts = tuple(s.put for s in sinks)
+        self._events = tuple(s.event for s in sinks if hasattr(s, "event"))
         rec = [s for s in sinks if isinstance(s, McapRecorder)]
         self.recorder = rec[0] if rec else None
 
@@ -257,8 +259,8 @@ class SinkTee:
             put(row)
 
     def event(self, kind: str, **fields) -> None:
-        if self.recorder is not None:
-            self.recorder.event(kind, **fields)
+        for event in self._events:
+            event(kind, **fields)
 
     def put_frame(self, *args, **kw) -> None:
         if self.recorder is not None:
