@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -58,6 +59,46 @@ def spec(default: Any = dataclasses.MISSING, *, doc: str = "", **bounds: Any) ->
     return dataclasses.field(default=default, metadata=meta)
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML with numbers as people write them (YAML 1.2's core schema, and ``_`` between
+    digits): ``1e6``, ``1.0e12``, ``1_000``, ``-2E-3`` are numbers, where PyYAML's YAML 1.1
+    rules read the first two as strings and ``013`` as octal 11, ``1:30`` as 90."""
+
+
+_INT = r"[-+]?(?:0|[1-9][0-9_]*)|0x[0-9a-fA-F_]+|0o[0-7_]+"
+_EXP = r"[eE][-+]?[0-9]+"
+_FLOAT = (rf"[-+]?(?:\.[0-9][0-9_]*(?:{_EXP})?|[0-9][0-9_]*(?:\.[0-9_]*(?:{_EXP})?|{_EXP}))"
+          r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN)")
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver("tag:yaml.org,2002:int", re.compile(f"^(?:{_INT})$"), list("-+0123456789"))
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(f"^(?:{_FLOAT})$"), list("-+.0123456789"))
+
+
+def _construct_int(loader, node) -> int:
+    text = loader.construct_scalar(node).replace("_", "")
+    if text.startswith(("0x", "0o")):
+        return int(text[2:], 16 if text[1] == "x" else 8)
+    return int(text)
+
+
+def _construct_float(loader, node) -> float:
+    text = loader.construct_scalar(node).replace("_", "").lower()
+    if text.endswith((".inf", ".nan")):
+        return float(text.replace(".", ""))
+    return float(text)
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int", _construct_int)
+_Loader.add_constructor("tag:yaml.org,2002:float", _construct_float)
+
+
+def parse_yaml(text: str):
+    """``text`` as YAML with numbers as people write them (``_Loader``)."""
+    return yaml.load(text, Loader=_Loader)  # noqa: S506  (a SafeLoader: no Python objects)
+
+
 def load_yaml(path: str | Path) -> dict:
     """Read one YAML mapping; a missing, unreadable or non-mapping file is a ConfigError."""
     path = Path(path)
@@ -68,7 +109,7 @@ def load_yaml(path: str | Path) -> dict:
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read: {exc.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -126,3 +126,23 @@ def test_a_command_whose_module_fails_to_import_is_one_line_naming_it(monkeypatc
     assert err == ("rtcore: command 'sim' is unavailable: cannot import rtcore.cli.no_such_cmd: "
                    "No module named 'rtcore.cli.no_such_cmd'")
     assert cli.main(["fault-tree", "config/fault_tree.yaml", "--json"]) == cli.EXIT_OK   # the others still work
+
+
+def test_numbers_are_read_as_people_write_them(tmp_path):
+    # YAML 1.1 (PyYAML's default) reads 1e6 and 1.0e12 as strings, 013 as octal 11, 1:30 as 90.
+    from rtcore.schema import parse_yaml
+
+    got = parse_yaml("a: 1e6\nb: 1.0e12\nc: 1_000\nd: -2E-3\ne: .5\nf: 0x1F\ng: .inf\nh: 7\n"
+                     "i: 013\nj: 1:30\nk: 2.5e+3\nl: yes\n")
+    assert got == {"a": 1e6, "b": 1e12, "c": 1000, "d": -0.002, "e": 0.5, "f": 31, "g": float("inf"),
+                   "h": 7, "i": "013", "j": "1:30", "k": 2500.0, "l": True}
+    assert isinstance(got["c"], int) and isinstance(got["a"], float)
+    text = (DEFAULT_CONFIG.read_text().replace("robot: puma560.yaml", f"robot: {DEFAULT_CONFIG.parent / 'puma560.yaml'}")
+            .replace("threshold_file: thresholds.yaml", f"threshold_file: {DEFAULT_CONFIG.parent / 'thresholds.yaml'}"))
+    assert "  rate_hz: 1000\n" in text
+    p = tmp_path / "rtcore.yaml"
+    p.write_text(text.replace("  rate_hz: 1000\n", "  rate_hz: 1e3\n", 1))
+    assert load_config(p).timing.rate_hz == 1000.0
+    p.write_text(text.replace("  rate_hz: 1000\n", "  rate_hz: 013\n", 1))
+    with pytest.raises(ConfigError, match="rate_hz"):
+        load_config(p)

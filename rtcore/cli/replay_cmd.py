@@ -59,11 +59,12 @@ def _recorded_config(data, tmp: Path):
 
     from rtcore.config import ConfigError, load_config
     from rtcore.log.schemas import META_CONFIG
+    from rtcore.schema import parse_yaml
 
     meta = data.metadata.get(META_CONFIG)
     if not meta or not meta.get("yaml"):
         raise ConfigError(data.path, META_CONFIG, "the log holds no config: replay it with --config FILE")
-    plain = yaml.safe_load(meta["yaml"])
+    plain = parse_yaml(meta["yaml"])
     # The recorded config is the resolved one: the thresholds file was already read into it.
     if isinstance(plain.get("estimator"), dict) and "threshold_file" in plain["estimator"]:
         plain["estimator"]["threshold_file"] = ""
@@ -82,14 +83,14 @@ def _recorded_config(data, tmp: Path):
 
 def _recorded_scenario(data):
     """The log's scenario (the supervisor's replanner is built from its path), or a stand-in."""
-    import yaml
 
     from rtcore.cli.wiring import Scenario
     from rtcore.config import parse
     from rtcore.log.schemas import META_SCENARIO
+    from rtcore.schema import parse_yaml
 
     text = data.metadata.get(META_SCENARIO, {}).get("yaml")
-    plain = yaml.safe_load(text) if text else {"name": "replay", "duration_s": 1.0}
+    plain = parse_yaml(text) if text else {"name": "replay", "duration_s": 1.0}
     return parse(Scenario, plain, file=f"{data.path} ({META_SCENARIO})")
 
 
