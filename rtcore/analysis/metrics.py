@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rtcore.analysis.fault_figures import FaultFigures, _ErrorTrack
 from rtcore.records import RecordLayout
 
 
@@ -37,53 +38,21 @@ def accommodation_delay_s(t_s: np.ndarray, abs_error: np.ndarray, tolerance_rad,
                           period_s: float, hold_s: float = 0.0) -> float | None:
     """Time from the fault until every joint's |e| is back inside its tolerance and stays
     there to the end of the run; 0 if it never left. None if it is outside at the end, or
-    was back for less than ``hold_s`` (one work cycle: a periodic excursion may be due)."""
-    after = t_s >= fault_time_s
-    outside = (abs_error > np.asarray(tolerance_rad, float)).any(axis=1) & after
-    if not outside.any():
-        return 0.0 if t_s[-1] + period_s - fault_time_s >= hold_s else None
-    last = int(np.nonzero(outside)[0][-1])
-    back_s = t_s[last] + period_s
-    if t_s[-1] + period_s - back_s < max(hold_s, period_s):
+    was back for less than ``hold_s`` (one work cycle: a periodic excursion may be due).
+    The fold of ``rtcore.analysis.fault_figures`` over the whole run (the one definition)."""
+    t_s = np.asarray(t_s, float)
+    if len(t_s) == 0:
         return None
-    return float(back_s - fault_time_s)
+    track = _ErrorTrack(fault_time_s, tolerance_rad)
+    track.add(t_s, np.asarray(abs_error, float), None)
+    return track.delay(float(t_s[-1]), period_s, hold_s)
 
 
-def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_time_s: float,
+def fault_summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad, fault_time_s: float | None,
                   period_s: float, hold_s: float = 0.0) -> dict:
-    """Detection and accommodation figures of a run with a fault at ``fault_time_s``;
-    ``hold_s``: how long the error must have stayed inside before the run ends for the
-    accommodation to count (see ``accommodation_delay_s``)."""
-    t = layout.col(rows, "t_s")
-    abs_e = np.abs(tracking_error(rows, layout))
-    alarm = (layout.col(rows, "alarm_mask").astype(int) & 4) != 0
-    alarm_idx = np.nonzero(alarm)[0]
-    alarm_t = float(t[alarm_idx[0]]) if len(alarm_idx) else None
-    mode = layout.col(rows, "mode").astype(int)
-    reconf_idx = np.nonzero((mode & 1) == 1)[0]
-    reconf_t = float(t[reconf_idx[0]]) if len(reconf_idx) else None
-    over = (layout.col(rows, "alarm_mask").astype(int) & 3) != 0
-    delay = accommodation_delay_s(t, abs_e, tolerance_rad, fault_time_s, period_s, hold_s)
-    pre, post = t < fault_time_s, t >= fault_time_s
-    start_acc = None
-    if delay is not None:
-        start_acc = fault_time_s + delay
-        if reconf_t is not None:
-            start_acc = max(start_acc, reconf_t)
-    acc_phase = t >= start_acc if start_acc is not None else np.zeros_like(post)
-
-    def peak(mask):
-        return abs_e[mask].max(axis=0).tolist() if mask.any() else None
-
-    return {
-        "fault_time_s": fault_time_s,
-        "detected": alarm_t is not None and alarm_t >= fault_time_s,
-        "detection_time_s": alarm_t,
-        "detection_delay_s": (alarm_t - fault_time_s) if alarm_t is not None else None,
-        "false_alarms": int(alarm_t is not None and alarm_t < fault_time_s),
-        "over_threshold_cycles_pre_fault": int((over & pre).sum()),
-        "reconfiguration_time_s": reconf_t,
-        "accommodation_delay_s": delay,
-        "error_by_phase_rad": {"pre_fault": peak(pre), "post_fault_peak": peak(post),
-                               "post_accommodation": peak(acc_phase)},
-    }
+    """Detection, remedy and accommodation figures of a run with a fault at ``fault_time_s``
+    (None: a healthy run, every alarm a false one); ``hold_s``: how long the error must have
+    stayed inside before the run ends for the accommodation to count (see
+    ``accommodation_delay_s``). ``rtcore.analysis.fault_figures.FaultFigures`` over the whole
+    run: the log writer folds the same rows through it one batch at a time."""
+    return FaultFigures(layout.columns, fault_time_s, tolerance_rad, period_s).add_rows(rows).result(hold_s)

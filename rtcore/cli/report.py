@@ -14,6 +14,23 @@ def fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
     return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
 
 
+def run_figures(cfg, scenario, loop, rows, result=None) -> dict:
+    """Detection, remedies, accommodation, the supervisor's decisions and the timing table of a
+    run, from its rows: ``rtcore.log.summary.RunFigures``, the fold the log writer's summary
+    (and so ``rtlog info``) makes of the same rows, against the same ``SummarySpec``."""
+    from rtcore.log.summary import RunFigures, SummarySpec, end_of_run
+
+    fig = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
+    fig.add_rows(rows)
+    sup = getattr(loop, "supervisor", None)
+    for e in (sup.events if sup is not None else ()):
+        fig.add_supervisor_event({"t_s": e.t_s, "decision": e.decision.name,
+                                  "hypothesis": e.hypothesis.value if e.hypothesis else None,
+                                  "reason": e.reason, "importance": e.importance, "ranking": e.ranking})
+    fig.finish(end_of_run(loop, result))
+    return fig.result()
+
+
 def sim_report(run) -> dict:
     from rtcore.analysis import metrics
 
@@ -31,15 +48,11 @@ def sim_report(run) -> dict:
     }
     out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
     stats = run.loop.executive.stats
-    t_fault = run.scenario.first_fault_s
-    if t_fault is not None:
-        # Back inside for at least one work cycle before the run ends, or it does not count.
-        out.update(metrics.fault_summary(rows, layout, cfg.control.tolerance_rad, t_fault,
-                                         1.0 / cfg.timing.rate_hz, hold_s=run.loop.trajectory.cycle_s))
-    else:
-        # No fault in the scenario: any alarm is a false one.
-        out["alarm_time_s"] = run.loop.alarm_time_s
-        out["false_alarms"] = int(run.loop.alarm_time_s is not None)
+    # Detection (the alarm bit's first onset at or after the fault; before it, a false alarm;
+    # without a fault every alarm is a false one), the remedies (mode bits), the accommodation
+    # delay (back inside the tolerance for at least one work cycle before the run ends), the
+    # supervisor's decisions and each task's time over the cycles it ran and its overruns.
+    out.update(run_figures(cfg, run.scenario, run.loop, rows, run.result))
     out["accommodation"] = run.loop.accommodation
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
@@ -53,20 +66,10 @@ def sim_report(run) -> dict:
         out["hypothesis_order"] = [h.value for h in sup.order] if sup.order else None
         out["remedies_applied"] = [{"hypothesis": h.value, "t_s": t} for t, h in sup.applied]
         out["supervisor_phase"] = sup.phase.value
-        out["supervisor_events"] = [
-            {"t_s": e.t_s, "decision": e.decision.name.lower(),
-             "hypothesis": e.hypothesis.value if e.hypothesis else None, "reason": e.reason,
-             **({"importance": e.importance, "ranking": e.ranking} if e.importance else {})}
-            for e in sup.events]
     if run.loop.replanner is not None and run.loop.replanner.results:
         out["replanning"] = [{"planning_time_s": r.planning_time_s, "ok": r.trajectory is not None,
                               "error": r.error} for r in run.loop.replanner.results]
     out["replanned_at_s"] = run.loop.replanned_at_s
-    out["timing"] = {
-        n: {"median_us": s.time_us.percentile(50), "p99_us": s.time_us.percentile(99),
-            "max_us": s.time_us.hi, "budget_us": s.budget_us, "overruns": s.overruns}
-        for n, s in stats.tasks.items()
-    }
     out["cycle_compute_us"] = stats.cycle_compute_us.summary().as_dict()
     out["between_cycles_us"] = stats.between_cycles_us.summary().as_dict()   # the sim backend's plant
     out["wall_time_s"] = run.wall_s
@@ -98,7 +101,11 @@ def print_sim_summary(r: dict) -> None:
         print(f"  supervisor {e['t_s']:8.3f} s  {e['decision']:<22} {e['reason']}")
     print("  task      median    p99     max  budget  overruns  [us]")
     for n, s in r["timing"].items():
-        print(f"  {n:<9}{s['median_us']:7.1f}{s['p99_us']:7.1f}{s['max_us']:8.1f}{s['budget_us']:8.0f}"
-              f"{s['overruns']:10d}")
+        print(f"  {n:<9}{_num(s['median_us'], 7, '.1f')}{_num(s['p99_us'], 7, '.1f')}"
+              f"{_num(s['max_us'], 8, '.1f')}{_num(s['budget_us'], 8, '.0f')}{s['overruns']:10d}")
+
+
+def _num(v, width: int, fmt: str) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v:{width}{fmt}}"
 
 

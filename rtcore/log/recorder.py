@@ -29,6 +29,7 @@ from rtcore.log.ring import (
     FRAME_RX,
     ShmRing,
 )
+from rtcore.log.summary import SummarySpec, end_of_run
 from rtcore.log.writer import LogConfig, WriterSpec
 from rtcore.records import RecordLayout
 
@@ -220,6 +221,9 @@ class McapRecorder:
         for name in ("status_faults", "alarm_time_s", "reconfigured_at_s"):
             if hasattr(loop, name):
                 stop[name] = getattr(loop, name)
+        # What the rows cannot say (the last cycle's record time, the work cycle in use at the
+        # end): the writer's summary finishes the figures with it, as rtcore sim's report does.
+        stop["end_of_run"] = end_of_run(loop, result)
         self.close(stop=stop)
 
 
@@ -233,7 +237,10 @@ def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfi
     extra = {"accommodation": bool(getattr(loop, "accommodation", True)),
              "trajectory": {"samples": traj.samples, "repeat": bool(traj.repeat),
                             "loop_start": int(getattr(traj, "loop_start", 0))},
-             "supervisor_priority": sup.priority.value if sup is not None else None, **(extra or {})}
+             "supervisor_priority": sup.priority.value if sup is not None else None,
+             # What the summary's figures are computed against (rtcore.log.summary.SummarySpec):
+             # the writer, rtlog info / recover and rtcore sim's report use the same.
+             "summary_spec": SummarySpec.from_run(cfg, scenario, loop).as_dict(), **(extra or {})}
     meta, attachments, faults = run_metadata(cfg, scenario, layout=loop.layout, kp=loop.controller.kp,
                                              kv=loop.controller.kv, backend=backend, lossless=lossless,
                                              extra=extra)

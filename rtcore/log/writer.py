@@ -41,7 +41,7 @@ from rtcore.log.schemas import (
     cycle_json_schema,
     is_integer_column,
 )
-from rtcore.log.summary import _MODE_NAMES, RunSummary, _pct
+from rtcore.log.summary import _MODE_NAMES, RunSummary, SummarySpec, TaskTiming, _pct
 from rtcore.runtime.timing import Histogram
 from rtcore.schema import spec
 
@@ -116,7 +116,12 @@ class LogWriter:
             w.add_attachment(0, 0, name, media, data)
         lockstep = (metadata or {}).get(META_RUN, {}).get("lossless") == "true"
         self.lockstep = lockstep
-        self.summary = RunSummary(self.columns, self.task_names, scenario_faults, self.period_s, lockstep=lockstep)
+        # The figures are computed against the spec the recorder wrote into rtcore.run (the
+        # one rtcore sim's report uses), or what the metadata says for a log without it.
+        spec = SummarySpec.from_metadata(metadata or {}, self.task_names, faults=list(scenario_faults),
+                                         period_s=self.period_s, lockstep=lockstep)
+        self.summary = RunSummary(self.columns, self.task_names, scenario_faults, self.period_s,
+                                  lockstep=lockstep, spec=spec)
         self._jsc = JointStateCdr()
         self._encode_row = cycle_json_encoder(self.columns, [is_integer_column(c) for c in self.columns])
         jc = [("q2_meas_rad", "q3_meas_rad"), ("qd2_est_rad_s", "qd3_est_rad_s"),
@@ -124,20 +129,28 @@ class LogWriter:
         self._joint_ix = [tuple(self.ix.get(c) for c in pair) for pair in jc]
         self._last_stamp = 0
         self._window = self._new_window(None)
+        self._pending: list[tuple[np.ndarray, list]] = []   # rows (and log times) not yet in the figures
+        self._pending_rows = 0
         self.messages = 0
 
     # -- rows -----------------------------------------------------------------------------------
     def _new_window(self, t0):
-        return {"t0": t0, "cycles": 0, "wake": Histogram(), "tasks": {t: Histogram() for t in self.task_names},
-                "overruns": {t: 0 for t in self.task_names}, "overrun_cycles": 0, "missing": 0, "last_seq": None}
+        # The window's timing table folds the rows' attribution (rtcore.log.summary): the same
+        # definition as the run's; a lagged task's time (record) counts in the window of the
+        # row that reports it, one row after its cycle.
+        return {"t0": t0, "cycles": 0, "wake": Histogram(), "timing": TaskTiming(self.summary.spec.tasks),
+                "missing": 0, "last_seq": None}
 
     def write_rows(self, rows: np.ndarray) -> None:
         if len(rows) == 0:
             return
         sm = self.summary
         before = (len(sm.alarms), len(sm.modes), len(sm.decisions))
-        sm.add_rows(rows)
-        self._write_rows(rows)
+        sm.add_log_rows(rows)
+        self._pending.append((rows, self._write_rows(rows)))
+        self._pending_rows += len(rows)
+        if self._pending_rows >= self.FIGURE_CHUNK:
+            self._fold_pending()
         # Changes of alarm mask, mode and decision, as events derived from the record.
         for kind, lst, n0 in (("alarm", sm.alarms, before[0]), ("mode", sm.modes, before[1]),
                               ("decision", sm.decisions, before[2])):
@@ -147,35 +160,56 @@ class LogWriter:
                     ev["mode_name"] = _MODE_NAMES.get(tr["mode"], str(tr["mode"]))
                 self.write_event(ev, tr["cycle"], tr["stamp_ns"], count=False)
 
-    def _write_rows(self, rows: np.ndarray) -> None:
+    # The run's figures and the timing windows are folded in chunks of at least this many
+    # rows: at 1 kHz a drain brings ~10, and the fold's numpy work costs per call.
+    FIGURE_CHUNK = 256
+
+    def _write_rows(self, rows: np.ndarray) -> list:
+        """The rows' messages; returns each row's log time."""
         ix = self.ix
-        i_seq, i_stamp, i_t = ix["seq"], ix["stamp_ns"], ix["t_s"]
-        i_wake = ix.get("wake_latency_us")
-        i_om, i_sm = ix.get("overrun_mask"), ix.get("skipped_mask")
-        task_cols = [(t, ix.get(f"{t}_us"), b) for b, t in enumerate(self.task_names)]
+        i_seq, i_stamp = ix["seq"], ix["stamp_ns"]
         encode_row = self._encode_row
         add_msg, ch_cycle, ch_joints = self.mcap.add_message, self.ch_cycle, self.ch_joints
         enc = self._jsc.encode
         (p2, p3), (v2, v3), (e2, e3) = self._joint_ix
         joints_ok = ch_joints is not None and None not in (p2, p3, v2, v3, e2, e3)
-        win = self._window
-        interval = self.log.timing_interval_s
+        log_times = []
         for r in rows.tolist():
             stamp = int(r[i_stamp]) if r[i_stamp] == r[i_stamp] else self._last_stamp
             self._last_stamp = stamp
             seq = int(r[i_seq])
             log_time = max(stamp, 0)
+            log_times.append(log_time)
             add_msg(ch_cycle, log_time, encode_row(r), log_time, seq & 0xFFFFFFFF)
             if joints_ok:
                 add_msg(ch_joints, log_time, enc(log_time, (r[p2], r[p3]), (r[v2], r[v3]), (r[e2], r[e3])),
                         log_time, seq & 0xFFFFFFFF)
             self.messages += 2 if joints_ok else 1
+        return log_times
+
+    def _fold_pending(self) -> None:
+        """The pending rows into the run's figures and the per-second timing windows."""
+        if not self._pending:
+            return
+        rows = self._pending[0][0] if len(self._pending) == 1 else np.concatenate([p[0] for p in self._pending])
+        log_times = [lt for p in self._pending for lt in p[1]]
+        self._pending, self._pending_rows = [], 0
+        att = self.summary.figures.add_rows(rows)
+        ix = self.ix
+        i_seq, i_t = ix["seq"], ix["t_s"]
+        i_wake = ix.get("wake_latency_us")
+        win = self._window
+        interval = self.log.timing_interval_s
+        lo = 0                       # first row of this chunk in the current window
+        for i, r in enumerate(rows.tolist()):
             # Timing window (by loop time t_s).
-            t = r[i_t]
+            seq, t = int(r[i_seq]), r[i_t]
             if win["t0"] is None:
                 win["t0"] = t
             elif t - win["t0"] >= interval - 1e-9:
-                self._emit_window(win, log_time)
+                win["timing"].fold(att, lo, i)
+                lo = i
+                self._emit_window(win, log_times[i])
                 win = self._window = self._new_window(t)
             if win["last_seq"] is not None and seq - win["last_seq"] > 1:
                 win["missing"] += seq - win["last_seq"] - 1
@@ -183,24 +217,17 @@ class LogWriter:
             win["cycles"] += 1
             if i_wake is not None and not self.lockstep and r[i_wake] == r[i_wake]:
                 win["wake"].add(r[i_wake])
-            om = int(r[i_om]) if i_om is not None and r[i_om] == r[i_om] else 0
-            sm = int(r[i_sm]) if i_sm is not None and r[i_sm] == r[i_sm] else 0
-            if om:
-                win["overrun_cycles"] += 1
-            for name, c, b in task_cols:
-                if om >> b & 1:
-                    win["overruns"][name] += 1
-                if c is not None and not (sm >> b & 1) and r[c] == r[c]:
-                    win["tasks"][name].add(r[c])
             win["t_end"] = t
+        win["timing"].fold(att, lo)
 
     def _emit_window(self, win, log_time) -> None:
         if not win["cycles"]:
             return
+        tm = win["timing"]
         msg = {"t_s": win["t0"], "window_s": win.get("t_end", win["t0"]) - win["t0"] + self.period_s,
                "cycles": win["cycles"], "wake_latency_us": _pct(win["wake"]),
-               "tasks": {t: _pct(h) for t, h in win["tasks"].items()}, "overruns": win["overruns"],
-               "overrun_cycles": win["overrun_cycles"], "missing_records": win["missing"]}
+               "tasks": {t: _pct(h) for t, h in tm.hist.items()}, "overruns": dict(tm.overruns),
+               "overrun_cycles": tm.overrun_cycles, "missing_records": win["missing"]}
         self.mcap.add_message(self.ch_timing, log_time, jsonout.dumps(msg).encode(), log_time)
         self.messages += 1
 
@@ -239,6 +266,10 @@ class LogWriter:
             self.messages += 1
 
     def finish(self, extra_summary: dict | None = None) -> dict:
+        self._fold_pending()
+        last = self.summary.finish()        # the last cycle's record time, from run_end
+        if last is not None:
+            self._window["timing"].fold(last)
         self._emit_window(self._window, self._last_stamp)
         result = self.summary.result(**(extra_summary or {}))
         self.mcap.add_metadata(META_SUMMARY, {"json": jsonout.dumps(result)})

@@ -22,6 +22,7 @@ from rtcore.log.reader import (
 from rtcore.log.schemas import (
     META_SUMMARY,
     TOPIC_CYCLE,
+    TOPIC_EVENTS,
 )
 from rtcore.log.writer import LogConfig
 
@@ -265,7 +266,9 @@ def recover(src, dst, *, progress=None) -> dict:
             md = dict(metadata)
             cyc = [m.data for m in messages if channels.get(m.channel_id) is not None and
                    channels[m.channel_id].topic == TOPIC_CYCLE]
-            run = _summary_from_rows(cyc, md)
+            evs = [m.data for m in messages if channels.get(m.channel_id) is not None and
+                   channels[m.channel_id].topic == TOPIC_EVENTS]
+            run = _summary_from_rows(cyc, md, evs)
             if run is not None:
                 run["recovered_from"] = str(src)
                 run["truncated_at"] = size if truncated is not None else None

@@ -23,8 +23,16 @@ from rtcore.log.schemas import (
     META_SOFTWARE,
     META_SUMMARY,
     TOPIC_CYCLE,
+    TOPIC_EVENTS,
 )
-from rtcore.log.summary import RunSummary
+from rtcore.log.summary import RunSummary, SummarySpec
+
+# The figures rtcore sim --json reports (rtcore.log.summary.RunFigures), by its names: info
+# lists them at its top level, from rtcore.summary's "figures" (timing: under timing.tasks).
+FIGURE_KEYS = ("fault_time_s", "fault_in_run", "detected", "detection_time_s", "detection_delay_s", "false_alarms",
+               "over_threshold_cycles_pre_fault", "over_threshold_cycles", "alarm_time_s",
+               "accommodation_delay_s", "error_by_phase_rad", "reconfiguration_time_s", "replanning_time_s",
+               "first_remedy", "remedy_delay_s", "remedies", "decision_changes", "supervisor_events")
 
 
 # -- info -------------------------------------------------------------------------------------
@@ -87,11 +95,14 @@ def log_info(path, *, progress=None) -> dict:
             state["end"] = msg.log_time if state["end"] is None else max(state["end"], msg.log_time)
             if ch.topic == TOPIC_CYCLE:
                 metadata_rows.append(msg.data)
+            elif ch.topic == TOPIC_EVENTS:
+                event_messages.append(msg.data)
 
+        event_messages: list = []
         res = scan(path, on_message=on_message, progress=progress)
         metadata = res.metadata
         channels, schemas = res.channels, res.schemas
-        run = _summary_from_rows(metadata_rows, metadata)
+        run = _summary_from_rows(metadata_rows, metadata, event_messages)
         out.update(indexed=False, library=res.header.library if res.header else "",
                    profile=res.header.profile if res.header else "",
                    messages=sum(counts.values()), chunks=res.complete_chunks,
@@ -123,8 +134,16 @@ def log_info(path, *, progress=None) -> dict:
         out["first_gaps"] = run.get("seq_gaps", [])[:10]
         out["dropped"] = {k: run.get(k) for k in ("dropped_rows", "dropped_events", "dropped_frames") if k in run}
         out["faults"] = run.get("faults", [])
-        out["alarm_onsets"] = sum(1 for a in run.get("alarms", []) if a.get("mask"))
-        out["first_alarm"] = next((a for a in run.get("alarms", []) if a.get("mask")), None)
+        fig = run.get("figures")
+        if fig is not None:
+            # The alarm is the alarm bit (2) of alarm_mask; bits 0-1 (over delta) are not one.
+            out["alarm_onsets"] = fig.get("alarm_onsets", 0)
+            out["first_alarm"] = next((a for a in run.get("alarms", []) if int(a.get("mask", 0)) & 4 and
+                                       not int(a.get("from", 0)) & 4), None)
+            out.update({k: fig[k] for k in FIGURE_KEYS if k in fig})
+        else:       # a summary written before the figures: onsets of any nonzero mask
+            out["alarm_onsets"] = sum(1 for a in run.get("alarms", []) if a.get("mask"))
+            out["first_alarm"] = next((a for a in run.get("alarms", []) if a.get("mask")), None)
         out["mode_changes"] = run.get("modes", [])[:20]
         out["decisions"] = len(run.get("decisions", []))
         out["events"] = run.get("events", {})
@@ -145,26 +164,29 @@ def _strip_hist(d: dict) -> dict:
     return {k: v for k, v in d.items() if k != "histogram"}
 
 
-def _summary_from_rows(cycle_messages, metadata) -> dict | None:
-    """rtcore.summary recomputed from decoded /rtcore/cycle messages (when the writer never wrote it)."""
+def _summary_from_rows(cycle_messages, metadata, event_messages=()) -> dict | None:
+    """rtcore.summary recomputed from decoded /rtcore/cycle messages (when the writer never
+    wrote it), and the /rtcore/events messages (supervisor decisions, run_end), against the
+    spec the log records: the writer's own computation, on what the file still holds."""
     lm = metadata.get(META_LAYOUT)
     if lm is None or not cycle_messages:
         return None
     cols = json.loads(lm["columns"])
     tasks = json.loads(lm["task_names"])
     rate = float(metadata.get(META_RUN, {}).get("rate_hz", 1000.0))
-    faults = []
-    sc = metadata.get(META_SCENARIO, {}).get("yaml")
-    if sc:
-        import yaml
-
-        faults = (yaml.safe_load(sc) or {}).get("faults", []) or []
-    rs = RunSummary(cols, tasks, faults, 1.0 / rate,
-                    lockstep=metadata.get(META_RUN, {}).get("lossless") == "true")
+    spec = SummarySpec.from_metadata(metadata, tasks, period_s=1.0 / rate)
+    rs = RunSummary(cols, tasks, spec.faults, 1.0 / rate, lockstep=spec.lockstep, spec=spec)
     for i in range(0, len(cycle_messages), 8192):
         rows = np.array([[math.nan if (v := d.get(c)) is None else v for c in cols]
                          for d in map(json.loads, cycle_messages[i:i + 8192])], dtype=np.float64)
         rs.add_rows(rows)
+    for data in event_messages:
+        try:
+            ev = json.loads(data)
+        except ValueError:
+            continue
+        if ev.get("source") != "record":        # transitions derived from the rows: counted there
+            rs.add_event(ev)
     return rs.result(recomputed=True)
 
 
@@ -194,12 +216,18 @@ def print_info(r: dict) -> None:
     for g in r.get("first_gaps", [])[:5]:
         print(f"    after seq {g[0]}: {g[1]} missing")
     for f in r.get("faults", []):
-        print(f"  fault {f['kind']} at t = {f['time_s']:g} s: detected {_fmt(f['detected_t_s'], '.3f')} s "
-              f"(delay {_fmt(f['detection_delay_s'], '.3f')} s), first remedy "
-              f"{_fmt(f['remedy_t_s'], '.3f')} s (delay {_fmt(f['remedy_delay_s'], '.3f')} s)")
+        det = (f"detected {_fmt(f['detected_t_s'], '.3f')} s (delay {_fmt(f['detection_delay_s'], '.3f')} s)"
+               if f.get("detected_t_s") is not None else "NOT detected")
+        remedy = f" {f['remedy']}" if f.get("remedy") else ""
+        print(f"  fault {f['kind']} at t = {f['time_s']:g} s: {det}, false alarms {f.get('false_alarms', '-')}, "
+              f"first remedy{remedy} {_fmt(f['remedy_t_s'], '.3f')} s (delay {_fmt(f['remedy_delay_s'], '.3f')} s), "
+              f"accommodation delay {_fmt(f.get('accommodation_delay_s'), '.3f')} s")
     fa = r.get("first_alarm")
-    print(f"  alarms: {r['alarm_onsets']} onset(s)" + (f", first at t = {fa['t_s']:.3f} s (mask {fa['mask']})"
-                                                       if fa else ""))
+    print(f"  alarms: {r['alarm_onsets']} onset(s) of the alarm bit" +
+          (f", first at t = {fa['t_s']:.3f} s (mask {fa['mask']})" if fa else "") +
+          (f"; {r['over_threshold_cycles']} cycle(s) over delta" if r.get("over_threshold_cycles") is not None else ""))
+    for e in r.get("supervisor_events", [])[:10]:
+        print(f"  supervisor {e['t_s']:8.3f} s  {e['decision']:<22} {e.get('reason') or ''}")
     for m in r.get("mode_changes", [])[:5]:
         print(f"  mode {m['from']} -> {m['mode']} at t = {m['t_s']:.3f} s (cycle {m['cycle']})")
     for s in r.get("safe_stops", []):
@@ -207,13 +235,14 @@ def print_info(r: dict) -> None:
     st = r.get("stop", {})
     print(f"  stop: {st.get('reason', '?')} {st.get('detail') or ''}".rstrip())
     print(f"  clamped cycles {r['clamped_cycles']}, overrun cycles {r['overrun_cycles']}")
-    print("  timing [us]        median      p99      max  overruns")
+    print("  timing [us]        median      p99      max   budget  overruns     runs")
     wl = r["timing"]["wake_latency_us"]
     print(f"  {'wake latency':<16}{_fmt(wl.get('median'), '9.1f')}{_fmt(wl.get('p99'), '9.1f')}"
           f"{_fmt(wl.get('max'), '9.1f')}")
     for t, s in r["timing"]["tasks"].items():
+        runs = s.get("runs")
         print(f"  {t:<16}{_fmt(s.get('median'), '9.1f')}{_fmt(s.get('p99'), '9.1f')}{_fmt(s.get('max'), '9.1f')}"
-              f"{s.get('overruns', 0):10d}")
+              f"{_fmt(s.get('budget_us'), '9.0f')}{s.get('overruns', 0):10d}{'' if runs is None else f'{runs:9d}'}")
     w = r.get("writer") or {}
     if w.get("cpu_us_per_cycle") is not None:
         print(f"  writer: {w['cpu_us_per_cycle']:.1f} us CPU per cycle ({w['cpu_s']:.2f} s)")
