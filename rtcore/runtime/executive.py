@@ -40,6 +40,15 @@ goes on: a HAL that simulates its hardware in this thread lets the arm move ther
 (drivers/sim.py). Its time is measured apart (``between_cycles_us``), not in the cycle
 compute; it delays the next wake-up if it runs past the release, and the wake-up latency
 shows that. If it raises, the executive stops as for a task that raises.
+
+``watchdog`` (optional, a service manager's watchdog: rtcore run's sd_notify): called in
+the slack after a completed cycle (after ``between_cycles``, before the fold) whenever the
+loop goes on: after the first cycle, then after the first cycle that ends
+``watchdog_interval_ns`` or more (task timer) after the end of the one that last fed it. It
+is fed by completed cycles only: a task that hangs, or a hook that stalls between cycles,
+stops it, and a cycle that raised is not followed by it. It must return at once (a
+non-blocking send); if it raises, the executive stops as for a task that raises. Its cost
+when set is a comparison a cycle, and the call when due; unset, a test of ``None``.
 """
 
 from __future__ import annotations
@@ -150,7 +159,8 @@ class Executive:
                  *, response_task: str = "write",
                  on_safe_stop: Callable[[str], None] | None = None,
                  on_warning: Callable[[str], None] | None = None,
-                 between_cycles: Callable[[], None] | None = None):
+                 between_cycles: Callable[[], None] | None = None,
+                 watchdog: Callable[[], None] | None = None, watchdog_interval_ns: int = 0):
         names = [t.name for t in tasks]
         if len(set(names)) != len(names):
             raise ValueError(f"task names must be unique: {names}")
@@ -166,6 +176,8 @@ class Executive:
         self.on_safe_stop = on_safe_stop
         self.on_warning = on_warning
         self.between_cycles = between_cycles
+        self.watchdog = watchdog                    # read when run() starts
+        self.watchdog_interval_ns = int(watchdog_interval_ns)
         self.stats = ExecutiveStats({t.name: TaskStats(t.name, t.budget_us) for t in tasks})
         self._stop: tuple[StopReason, str] | None = None
         self._last_warn_ns: int | None = None
@@ -212,6 +224,8 @@ class Executive:
         timer = clock.task_timer
         stats = self.stats
         between, between_add = self.between_cycles, stats.between_cycles_us.add_ns
+        watchdog, watchdog_ns = self.watchdog, self.watchdog_interval_ns
+        watchdog_due = -(1 << 62)     # the first completed cycle feeds it
         accounting_add = stats.accounting_us.add_ns
         cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
         max_misses = self.policy.max_consecutive_misses
@@ -237,6 +251,7 @@ class Executive:
         ran = 0
         last_k = -1
         b = 0
+        end = 0                      # the end of the last completed cycle (task timer)
         task = None
         try:
             while self._stop is None:
@@ -254,6 +269,16 @@ class Executive:
                                            f"{''.join(traceback.format_exception_only(exc)).strip()}"))
                             break
                         between_add(timer() - b0)
+                    # The watchdog: fed by completed cycles only, at most once per interval.
+                    if watchdog is not None and end >= watchdog_due:
+                        watchdog_due = end + watchdog_ns
+                        try:
+                            watchdog()
+                        except Exception as exc:  # noqa: BLE001  as a task that raises
+                            self._stop = (StopReason.TASK_ERROR,
+                                          (f"after cycle {last_k}: watchdog raised "
+                                           f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                            break
                     # A fold step only where it fits twice before the next release, or half a
                     # period remains (else a later cycle's slack: a batch has 512 cycles for
                     # its ~10 steps; one that the next batch finds unfinished is finished then).
