@@ -31,6 +31,20 @@ Life of a run:
 
 Exit status: 0 stopped on request, 1 safe stop after a fault, 2 usage or config error,
 3 start-up failed (bus unavailable, drives silent or not enabled, arm not at the start).
+
+As a service (``config/systemd/rtcore.service``, ``Type=notify``; docs/service.md) it speaks
+sd_notify over ``$NOTIFY_SOCKET`` (``rtcore.runtime.notify``; nothing when unset): ``STATUS=``
+through start-up, ``READY=1`` in the slack after the first cycle (the drives are enabled by
+then), ``STATUS=`` a one-line summary every ``--status-interval``, ``WATCHDOG=1`` from the
+executive's watchdog hook (in the slack after a completed cycle, at most every half
+``$WATCHDOG_USEC``: a hung loop stops feeding it), ``STOPPING=1`` when the controlled stop
+begins (or, after a fault, when the executive's safe stop has run). ``faulthandler`` is on, so
+the watchdog's SIGABRT leaves every thread's Python stack in the journal.
+
+Test hook, for the tests only: ``RTCORE_TEST_STALL_AT_CYCLE=N`` in the environment, honoured
+with ``--sim-plant`` alone (never against real drives), hangs the loop in the record task of
+the N-th cycle (a sleep that signals do not end), as a stuck controller would; the daemon says
+so in a warning at start.
 """
 
 from __future__ import annotations
@@ -38,14 +52,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import faulthandler
+import os
 import signal
 import sys
 import time
 
 from rtcore import jsonout
-from rtcore.config import load_config
+from rtcore.cli.eventlog import EventLog, add_log_format_argument
+from rtcore.config import ConfigError, load_config
+from rtcore.runtime.notify import Notifier
 
 EXIT_OK, EXIT_SAFE_STOP, EXIT_USAGE, EXIT_STARTUP = 0, 1, 2, 3
+TEST_STALL_ENV = "RTCORE_TEST_STALL_AT_CYCLE"
 
 _EPILOG = """\
 what the operator sees (stderr):
@@ -58,6 +77,10 @@ exit status:
   1  safe stop after a fault (the reason is logged): drives disabled
   2  usage or config error
   3  start-up failed: bus unavailable, no heartbeat, enable timeout, arm not at the path start
+
+as a systemd service (config/systemd/rtcore.service, docs/service.md): with $NOTIFY_SOCKET set
+it sends READY=1 after the first cycle, STATUS= every --status-interval, WATCHDOG=1 while
+cycles complete (at most every half $WATCHDOG_USEC) and STOPPING=1 when it begins to stop.
 """
 
 
@@ -94,18 +117,11 @@ def add_parser(sub) -> None:
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary on stdout at the end: with --duration, the fields of "
                         "`rtcore sim --json` (detection, supervisor, errors by phase, timing) and the bus's")
+    add_log_format_argument(p)
     p.set_defaults(func=run)
 
 
-class Log:
-    """``rtcore run: [   1.234] text`` on stderr (seconds since start)."""
-
-    def __init__(self, prefix: str = "rtcore run:"):
-        self.prefix = prefix
-        self.t0 = time.monotonic()
-
-    def __call__(self, text: str) -> None:
-        print(f"{self.prefix} [{time.monotonic() - self.t0:8.3f}] {text}", file=sys.stderr, flush=True)
+Log = EventLog      # ``rtcore run: [   1.234] text`` on stderr, or JSON lines (rtcore.cli.eventlog)
 
 
 class _Interrupted(Exception):
@@ -131,9 +147,10 @@ class RunMonitor:
     """
 
     def __init__(self, layout, hal, stop: StopControl, log, *, status_cycles: int, hold_cycles: int,
-                 stop_after_cycles: int | None = None, trace=None):
+                 stop_after_cycles: int | None = None, trace=None, service: Service | None = None):
         self.loop = None
         self.hal, self.stop, self.log = hal, stop, log
+        self.service = service if service is not None else Service(Notifier(None), log)
         idx = layout.index
         self._i = (idx["q2_ref_rad"], idx["q3_ref_rad"], idx["q2_meas_rad"], idx["q3_meas_rad"])
         self.status_cycles = status_cycles
@@ -172,21 +189,95 @@ class RunMonitor:
         loop = self.loop
         self.stop_cause = cause
         loop.request_hold(cause, self.hold_cycles)
+        self.service.stopping(f"stopping {cause}: to rest, hold {self.hold_cycles} cycles, then "
+                              f"disabling the drives (cycle {loop.executive.cycle})")
         self.log(f"stopping {cause}: to rest from ({loop.q[0]:.4f}, {loop.q[1]:.4f}) rad, hold "
-                 f"{self.hold_cycles} cycles, then disabling the drives")
+                 f"{self.hold_cycles} cycles, then disabling the drives", event="stopping", level="notice",
+                 cause=cause, cycle=loop.executive.cycle, from_rad=list(loop.q), hold_cycles=self.hold_cycles)
 
     def _status(self) -> None:
-        ex, c = self.loop.executive, self.hal.counters
+        loop = self.loop
+        ex, c = loop.executive, self.hal.counters
         s = ex.stats
         over = sum(t.overruns for t in s.tasks.values())
-        det = self.loop.detection.name.lower()
+        det, mode = loop.detection.name.lower(), loop.mode.name.lower()
+        e2, e3 = 1e3 * self.max_e[0], 1e3 * self.max_e[1]
+        stopping = " (stopping)" if loop.holding else ""
+        if self.service.enabled:
+            self.service.status(f"cycle {ex.cycle}{stopping}: max |e| ({e2:.3f}, {e3:.3f}) mrad, deadline "
+                                f"misses {s.deadline_misses}, estimator {det}, mode {mode}")
         self.log(
-            f"cycle {ex.cycle}: max |e| ({1e3 * self.max_e[0]:.3f}, {1e3 * self.max_e[1]:.3f}) mrad"
-            f"{' (stopping)' if self.loop.holding else ''}, estimator {det}, mode {self.loop.mode.name.lower()}, "
+            f"cycle {ex.cycle}: max |e| ({e2:.3f}, {e3:.3f}) mrad{stopping}, estimator {det}, mode {mode}, "
             f"deadline misses {s.deadline_misses}, overruns {over}; bus rx {c['rx']} tx {c['tx']}, "
             f"missed TPDO {c['missed_tpdo']}, late {c['late_tpdo']}, unknown {c['unknown']}, bad length "
-            f"{c['bad_length']}, error frames {c['bus_errors']}, send errors {c['tx_errors']}")
+            f"{c['bad_length']}, error frames {c['bus_errors']}, send errors {c['tx_errors']}",
+            event="status", cycle=ex.cycle, max_error_mrad=[e2, e3], stopping=loop.holding, detection=det,
+            mode=mode, deadline_misses=s.deadline_misses, overruns=over, bus=dict(c))
         self.max_e = [0.0, 0.0]
+
+
+class Service:
+    """What the daemon tells a service manager (sd_notify, ``rtcore.runtime.notify``).
+
+    ``alive`` is the executive's watchdog hook: the executive calls it in the slack after the
+    first completed cycle (READY=1: the drives were enabled before it, and the loop has run a
+    cycle) and then at most every ``watchdog_interval_ns`` after a completed cycle (WATCHDOG=1).
+    A loop that hangs, or stalls between cycles, calls it no more. With no manager (the
+    notifier disabled) every method returns at once."""
+
+    def __init__(self, notifier: Notifier, log):
+        self.notifier, self.log = notifier, log
+        self.ready_sent = False
+        self.stopping_sent = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.notifier.enabled
+
+    def status(self, text: str) -> None:
+        self.notifier.status(text)
+
+    def alive(self) -> None:
+        n = self.notifier
+        if self.ready_sent:
+            n.watchdog()
+            return
+        self.ready_sent = True
+        n.ready("running: first cycle done, drives enabled")
+        self.log("ready: READY=1 sent after the first cycle", event="ready")
+
+    def stopping(self, text: str) -> None:
+        if self.stopping_sent:
+            self.notifier.status(text)
+        else:
+            self.stopping_sent = True
+            self.notifier.stopping(text)
+
+    def install(self, executive) -> None:
+        """Feed the manager from ``executive``'s watchdog hook (nothing without a manager)."""
+        if not self.enabled:
+            return
+        executive.watchdog = self.alive
+        # Without a watchdog only READY=1 is sent (on the first call): the next is never due.
+        executive.watchdog_interval_ns = self.notifier.watchdog_interval_ns or 1 << 62
+
+
+class _StallingMonitor(RunMonitor):
+    """Test hook (``RTCORE_TEST_STALL_AT_CYCLE``, ``--sim-plant`` only): the loop hangs in the
+    record task of the ``stall_at``-th cycle run, in a sleep that signals do not end, as a
+    stuck controller's would. It says so first, on stderr and as ``X_RTCORE_TEST_STALL=1`` on
+    the notify socket (a variable of its own, which systemd ignores)."""
+
+    stall_at = 0
+
+    def put(self, row) -> None:
+        super().put(row)
+        if self.cycles == self.stall_at:
+            self.service.notifier.notify(f"X_RTCORE_TEST_STALL={self.cycles}")
+            self.log(f"test hook {TEST_STALL_ENV}: the loop hangs now, in cycle {self.loop.executive.cycle}",
+                     event="test_stall", level="warning", cycle=self.loop.executive.cycle)
+            while True:
+                time.sleep(3600)
 
 
 class TimedDrives:
@@ -212,12 +303,38 @@ def _realtime_session(cfg, log):
     try:
         from rtcore.runtime.realtime import RealtimeSession
     except ImportError:
-        log("real-time set-up unavailable (rtcore.runtime.realtime missing): plain scheduling")
+        log("real-time set-up unavailable (rtcore.runtime.realtime missing): plain scheduling",
+            event="realtime", level="warning")
         return contextlib.nullcontext(None)
     return RealtimeSession(cfg.timing.realtime)
 
 
 def run(args) -> int:
+    log = Log(fmt=getattr(args, "log_format", "text"))
+    log.capture_python_logging()
+    notifier = Notifier.from_environ(unset=True)
+    try:
+        return _run(args, log, Service(notifier, log))
+    except ConfigError as exc:
+        if log.fmt != "json":
+            raise                   # rtcore's main prints it: one line naming file and key, exit 2
+        log(f"config error: {exc}", event="usage_error", level="error")
+        return EXIT_USAGE
+    finally:
+        notifier.close()
+        log.release_python_logging()
+
+
+def _usage(log, service, text: str) -> int:
+    service.status(f"usage error: {text}")
+    if log.fmt == "json":
+        log(text, event="usage_error", level="error")
+    else:
+        print(f"rtcore run: {text}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _run(args, log, service: Service) -> int:
     from rtcore.cli.wiring import (
         build_controller,
         build_plant,
@@ -233,12 +350,19 @@ def run(args) -> int:
     from rtcore.records import RecordLayout, TraceBuffer
     from rtcore.runtime.clock import WallClock
 
-    log = Log()
+    if not faulthandler.is_enabled():
+        # A hang ended by the service manager's watchdog (SIGABRT) leaves every thread's stack.
+        faulthandler.enable()
+    notifier = service.notifier
+    if notifier.enabled or notifier.problem:
+        log(f"service manager: {notifier.describe()}", event="notify",
+            level="warning" if notifier.problem else "info", enabled=notifier.enabled,
+            watchdog_usec=notifier.watchdog_usec, problem=notifier.problem)
+    service.status("start-up: loading the config and the path")
     cfg = load_config(args.config)
     if args.rate is not None:
         if not 1.0 <= args.rate <= 20000.0:
-            print(f"rtcore run: --rate {args.rate:g} outside 1..20000 Hz", file=sys.stderr)
-            return EXIT_USAGE
+            return _usage(log, service, f"--rate {args.rate:g} outside 1..20000 Hz")
         cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, rate_hz=args.rate))
     bus_over = {k: v for k, v in (("interface", args.interface), ("channel", args.channel),
                                   ("bitrate", args.bitrate), ("stop_hold_cycles", args.hold_cycles))
@@ -246,12 +370,13 @@ def run(args) -> int:
     if bus_over:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, **bus_over))
     if cfg.bus.stop_hold_cycles < 0 or (args.duration is not None and args.duration <= 0):
-        print("rtcore run: --hold-cycles must be >= 0 and --duration > 0", file=sys.stderr)
-        return EXIT_USAGE
+        return _usage(log, service, "--hold-cycles must be >= 0 and --duration > 0")
     if args.sim_plant and (args.interface or args.channel or args.bitrate):
-        print("rtcore run: --sim-plant runs its drives on a private virtual channel; it takes no "
-              "--interface, --channel or --bitrate", file=sys.stderr)
-        return EXIT_USAGE
+        return _usage(log, service, "--sim-plant runs its drives on a private virtual channel; it takes no "
+                                    "--interface, --channel or --bitrate")
+    stall_at = _test_stall_cycle(args, log)
+    if stall_at is None:
+        return _usage(log, service, f"{TEST_STALL_ENV} must be a cycle count >= 1")
     scenario = load_scenario(args.scenario)
     rate = cfg.timing.rate_hz
     kp = kv = None
@@ -259,31 +384,35 @@ def run(args) -> int:
         traj = Trajectory.load(args.trajectory)
         kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
         if abs(traj.rate_hz - rate) > 1e-9:
-            print(f"rtcore run: {args.trajectory} is sampled at {traj.rate_hz:g} Hz, the loop runs at "
-                  f"{rate:g} Hz (use --rate {traj.rate_hz:g})", file=sys.stderr)
-            return EXIT_USAGE
+            return _usage(log, service, f"{args.trajectory} is sampled at {traj.rate_hz:g} Hz, the loop runs at "
+                                        f"{rate:g} Hz (use --rate {traj.rate_hz:g})")
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
     model = nominal_model(cfg)
-    log(f"config {cfg.source}; path of scenario {scenario.name} ({scenario.reference}), {rate:g} Hz")
+    log(f"config {cfg.source}; path of scenario {scenario.name} ({scenario.reference}), {rate:g} Hz",
+        event="config", config=str(cfg.source), scenario=scenario.name, reference=scenario.reference,
+        rate_hz=rate)
     drives = None
+    bus_log = log.bind("can")
     try:
         if args.sim_plant:
             from rtcore.sim_plant.drive import in_process_can_backend
 
             plant = build_plant(cfg, scenario, model, q0=(traj.q[0, 0], traj.q[0, 1]))
-            hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), log=log)
+            hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), log=bus_log)
             hal.drives = drives = TimedDrives(hal.drives)
             faults = ", ".join(f"{f.kind.value} at {f.time_s:g} s" for f in scenario.faults) or "none"
             log(f"simulated drives of scenario {scenario.name} in this process (faults: {faults}); "
-                f"python-can's virtual interface joins buses within one process only")
+                f"python-can's virtual interface joins buses within one process only", event="sim_plant",
+                scenario=scenario.name, faults=faults)
         else:
-            hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=log)
+            hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=bus_log)
     except BusUnavailableError as exc:
-        log(f"error: {exc}; exit {EXIT_STARTUP}")
+        service.status(f"start-up failed: {exc}")
+        log(f"error: {exc}; exit {EXIT_STARTUP}", event="startup_failed", level="error", exit_status=EXIT_STARTUP)
         return EXIT_STARTUP
     log(f"bus {hal.description}; drive nodes {cfg.bus.node_ids[0]} (joint 2), "
-        f"{cfg.bus.node_ids[1]} (joint 3)")
+        f"{cfg.bus.node_ids[1]} (joint 3)", event="bus", bus=hal.description, nodes=list(cfg.bus.node_ids))
 
     # Everything slow is built before start-up: once the drives are enabled they expect
     # SYNC every period (their watchdog is tens of ms; building the loop takes longer).
@@ -292,25 +421,37 @@ def run(args) -> int:
     layout = RecordLayout(ControlLoop.TASK_ORDER)
     trace = TraceBuffer(layout, cycles) if cycles else None
     status_cycles = max(round(args.status_interval * rate), 1) if args.status_interval > 0 else 0
-    monitor = RunMonitor(layout, hal, stop, log, status_cycles=status_cycles,
-                         hold_cycles=cfg.bus.stop_hold_cycles, stop_after_cycles=cycles, trace=trace)
+    monitor_cls = RunMonitor
+    if stall_at:
+        monitor_cls = type("StallingMonitor", (_StallingMonitor,), {"stall_at": stall_at})
+    monitor = monitor_cls(layout, hal, stop, log, status_cycles=status_cycles, hold_cycles=cfg.bus.stop_hold_cycles,
+                          stop_after_cycles=cycles, trace=trace, service=service)
     from rtcore.log.recorder import RecorderError
 
     try:
         ctl = build_controller(cfg, scenario, hal, WallClock.from_timing(cfg.timing), trajectory=traj,
                                model=model, kp=kp, kv=kv, sink=monitor, log_path=args.log, backend="can",
-                               on_warning=log)
+                               on_warning=log.bind("overrun", "warning"))
     except RecorderError as exc:
-        log(f"error: {exc}; exit {EXIT_USAGE}")
+        service.status(f"start-up failed: {exc}")
+        log(f"error: {exc}; exit {EXIT_USAGE}", event="startup_failed", level="error", exit_status=EXIT_USAGE)
         return EXIT_USAGE
     loop, executive = ctl.loop, ctl.executive
     monitor.loop = loop
     stop.executive = executive
+    service.install(executive)
+    if service.enabled:
+        def safe_stop_then_tell(detail: str, _safe_stop=executive.on_safe_stop) -> None:
+            _safe_stop(detail)                # zero torque, drives disabled: first
+            service.stopping(f"SAFE STOP: {detail}")
+        executive.on_safe_stop = safe_stop_then_tell
     sup = loop.supervisor
     log(f"controller: estimator {'on' if loop.fault_estimator else 'off'}, supervisor "
         f"{f'on (priority {sup.priority.value})' if sup else 'off'}, replanning "
         f"{type(ctl.replanner).__name__ if ctl.replanner else 'off'}"
-        + (f"; recording to {args.log}" if args.log else ""))
+        + (f"; recording to {args.log}" if args.log else ""), event="controller",
+        estimator=loop.fault_estimator is not None, supervisor=sup.priority.value if sup else None,
+        replanning=type(ctl.replanner).__name__ if ctl.replanner else None, log=args.log)
 
     def on_signal(signum, frame):
         name = signal.Signals(signum).name
@@ -319,6 +460,13 @@ def run(args) -> int:
         stop.signals.append(name)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # The replanner's worker is forked before the real-time set-up, so that it inherits neither
+    # SCHED_FIFO nor the control CPU (the set-up then moves it to the other CPUs); the run
+    # itself neither starts nor closes it.
+    replanner = ctl.replanner
+    if replanner is not None:
+        replanner.start()
+        ctl = dataclasses.replace(ctl, replanner=None)
     session = _realtime_session(cfg, log)
     report: dict = {"scenario": scenario.name, "rate_hz": rate}
     result = None
@@ -326,34 +474,47 @@ def run(args) -> int:
     try:
         with session:
             for item in getattr(session, "items", None) or ():
-                log(f"real-time: {item.name} {item.grant.value}"
-                    + (f" ({item.detail})" if item.detail else ""))
+                log(f"real-time: {item.name} {item.grant.value}" + (f" ({item.detail})" if item.detail else ""),
+                    event="realtime", level="info" if item.grant.value != "refused" else "warning",
+                    **item.as_dict())
+            service.status(f"start-up: enabling the drives on {hal.description}")
             try:
                 hal.start()
             except HalError as exc:
-                log(f"start-up failed: {exc}; drives left disabled; exit {EXIT_STARTUP}")
+                service.status(f"start-up failed: {exc}")
+                log(f"start-up failed: {exc}; drives left disabled; exit {EXIT_STARTUP}", event="startup_failed",
+                    level="error", exit_status=EXIT_STARTUP)
                 return EXIT_STARTUP
             except _Interrupted as exc:
-                log(f"interrupted by {exc} during start-up; drives left disabled; exit {EXIT_OK}")
+                service.stopping(f"interrupted by {exc} during start-up")
+                log(f"interrupted by {exc} during start-up; drives left disabled; exit {EXIT_OK}",
+                    event="startup_interrupted", level="notice", signal=str(exc), exit_status=EXIT_OK)
                 return EXIT_OK
             stop.in_startup = False  # from here a signal asks for the controlled stop
             q_start, q_ref, tol = hal.position_rad, traj.row(0)[:2], cfg.control.tolerance_rad
             if any(abs(a - b) > t for a, b, t in zip(q_start, q_ref, tol)):
                 hal.stop()
-                log(f"start-up failed: the arm is at ({q_start[0]:.4f}, {q_start[1]:.4f}) rad, the "
-                    f"path starts at ({q_ref[0]:.4f}, {q_ref[1]:.4f}) rad (tolerance {tol[0]:g}, "
-                    f"{tol[1]:g}); drives disabled; exit {EXIT_STARTUP}")
+                text = (f"the arm is at ({q_start[0]:.4f}, {q_start[1]:.4f}) rad, the path starts at "
+                        f"({q_ref[0]:.4f}, {q_ref[1]:.4f}) rad (tolerance {tol[0]:g}, {tol[1]:g})")
+                service.status(f"start-up failed: {text}")
+                log(f"start-up failed: {text}; drives disabled; exit {EXIT_STARTUP}", event="startup_failed",
+                    level="error", exit_status=EXIT_STARTUP, arm_rad=list(q_start), path_start_rad=list(q_ref))
                 return EXIT_STARTUP
+            if stall_at:
+                log(f"test hook {TEST_STALL_ENV}={stall_at}: the loop will hang in cycle {stall_at} run "
+                    f"(tests only)", event="test_stall", level="warning", stall_at=stall_at)
+            service.status("start-up: drives enabled, arm at the path start; first cycle")
             log(f"arm at the path start; running{f' for {args.duration:g} s' if cycles else ''}: "
-                f"SIGINT/SIGTERM stops (to rest, hold {cfg.bus.stop_hold_cycles} cycles, then disable)")
+                f"SIGINT/SIGTERM stops (to rest, hold {cfg.bus.stop_hold_cycles} cycles, then disable)",
+                event="running", duration_s=args.duration, hold_cycles=cfg.bus.stop_hold_cycles)
             t_run = time.perf_counter()
             result = ctl.run(start_hal=False)
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
     finally:
         if result is None and ctl.recorder is not None:
             ctl.recorder.close_run(loop, None)
-        if result is None and ctl.replanner is not None:
-            ctl.replanner.close()
+        if replanner is not None:
+            replanner.close()
         for s, h in previous.items():
             signal.signal(s, h)
     if args.log:
@@ -369,30 +530,56 @@ def run(args) -> int:
         period_us = 1e6 / rate
         report["sim_plant_us"] = {"median": h.percentile(50), "p99": h.percentile(99), "max": h.hi,
                                   "share_of_period_median": h.percentile(50) / period_us}
+    if service.enabled:
+        report["notify"] = {"sent": service.notifier.sent, "dropped": service.notifier.dropped,
+                            "watchdog_usec": service.notifier.watchdog_usec}
     if args.json:
         report["exit_status"] = code
         print(jsonout.dumps(report, indent=2))
     return code
 
 
+def _test_stall_cycle(args, log) -> int | None:
+    """The test hook's cycle (0: none; None: a bad value). Without --sim-plant it is ignored."""
+    text = os.environ.get(TEST_STALL_ENV, "")
+    if not text:
+        return 0
+    if not args.sim_plant:
+        log(f"{TEST_STALL_ENV} ignored: the test hook works with --sim-plant only", event="test_stall",
+            level="warning")
+        return 0
+    try:
+        n = int(text)
+    except ValueError:
+        return None
+    return n if n >= 1 else None
+
+
 def _finish(cfg, hal, loop, monitor, result, log, report, trace) -> int:
     from rtcore.runtime.executive import StopReason
 
     normal = result.reason in (StopReason.COMPLETED, StopReason.REQUESTED)
+    service = monitor.service
     if normal:
         loop.safe_stop("operator stop")  # zero torque, DISABLE_OPERATION: brakes on
+    service.stopping(f"disabling the drives after {result.reason.value}")
     hal.stop()
     rate = cfg.timing.rate_hz
     stats = loop.executive.stats
     if normal:
         code = EXIT_OK
         how = f"stopped {monitor.stop_cause or 'on request'}"
+        event, level = "stopped", "info"
     else:
         code = EXIT_SAFE_STOP
         how = f"SAFE STOP ({result.reason.value}) at cycle {result.last_cycle}: {result.detail}"
+        event, level = "safe_stop", "error"
+    service.status(f"{how}; drives disabled; exit {code}")
     log(f"{how}; {result.cycles} cycles ({result.cycles / rate:.3f} s), held {monitor.held} cycles; "
         f"drives disabled ({hal.describe_final_states()}); deadline misses {stats.deadline_misses}; "
-        f"exit {code}")
+        f"exit {code}", event=event, level=level, stop_reason=result.reason.value, detail=result.detail,
+        cycles=result.cycles, last_cycle=result.last_cycle, hold_cycles=monitor.held,
+        deadline_misses=stats.deadline_misses, exit_status=code)
     report.update({
         "stop_reason": result.reason.value, "stop_detail": result.detail, "cycles": result.cycles,
         "last_cycle": result.last_cycle, "hold_cycles": monitor.held,

@@ -13,18 +13,29 @@ periodic status line go to stderr.
 
 Exit status: 0 stopped by SIGINT or SIGTERM; 1 the plant failed (diverged); 2 bad arguments
 or config; 3 the bus cannot be opened.
+
+As a service (``config/systemd/sim-plant.service``, ``Type=notify``; docs/service.md), over
+``$NOTIFY_SOCKET`` when set (``rtcore.runtime.notify``): ``READY=1`` once the bus is open and
+the drives have powered on (boot-up sent), so that a controller ordered after it finds them;
+``STATUS=`` at the status interval; ``WATCHDOG=1`` from the serve loop, at most every half
+``$WATCHDOG_USEC``; ``STOPPING=1`` when a signal ends it. ``--log-format json``: one JSON
+object a line on stderr (``rtcore.cli.eventlog``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import faulthandler
 import gc
 import signal
 import sys
 import time
 
 import can
+
+from rtcore.cli.eventlog import EventLog, add_log_format_argument
+from rtcore.runtime.notify import Notifier
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUS = 0, 1, 2, 3
 
@@ -67,16 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="power NODE up in FAULT (as after an earlier error); repeatable")
     p.add_argument("--status-interval", type=float, default=5.0, metavar="S",
                    help="seconds between status lines on stderr (0: none; default 5)")
+    add_log_format_argument(p)
     return p
-
-
-class _Log:
-    def __init__(self, prefix: str):
-        self.prefix = prefix
-        self.t0 = time.monotonic()
-
-    def __call__(self, text: str) -> None:
-        print(f"{self.prefix} [{time.monotonic() - self.t0:8.3f}] {text}", file=sys.stderr, flush=True)
 
 
 class SyncRateCheck:
@@ -106,12 +109,36 @@ class SyncRateCheck:
             self.warned = True
             self.log(f"warning: SYNC every {1e3 * mean:.2f} ms but the plant steps "
                      f"{1e3 * self.period_s:.2f} ms per SYNC: the simulated arm runs "
-                     f"{self.period_s / mean:.2f}x real time (give sim-plant the controller's --rate)")
+                     f"{self.period_s / mean:.2f}x real time (give sim-plant the controller's --rate)",
+                     **({"event": "sync_rate", "level": "warning"} if isinstance(self.log, EventLog) else {}))
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    log = _Log("sim-plant:")
+    log = EventLog("sim-plant:", fmt=args.log_format)
+    log.capture_python_logging()
+    notifier = Notifier.from_environ(unset=True)
+    try:
+        return _main(args, log, notifier)
+    finally:
+        notifier.close()
+        log.release_python_logging()
+
+
+def _error(log, text: str, event: str) -> None:
+    if log.fmt == "json":
+        log(text, event=event, level="error")
+    else:
+        print(f"sim-plant: {text}", file=sys.stderr)
+
+
+def _main(args, log: EventLog, notifier: Notifier) -> int:
+    if not faulthandler.is_enabled():
+        faulthandler.enable()   # the watchdog's SIGABRT leaves the Python stack in the journal
+    if notifier.enabled or notifier.problem:
+        log(f"service manager: {notifier.describe()}", event="notify",
+            level="warning" if notifier.problem else "info", enabled=notifier.enabled,
+            watchdog_usec=notifier.watchdog_usec, problem=notifier.problem)
 
     from rtcore.cli.wiring import build_plant, load_scenario, nominal_model
     from rtcore.config import ConfigError, load_config
@@ -136,10 +163,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(None, "--fault-at-power-on", f"node {n} is not one of {nodes}")
         plant = build_plant(cfg, scenario, nominal_model(cfg))
     except ConfigError as exc:
-        print(f"sim-plant: config error: {exc}", file=sys.stderr)
+        notifier.status(f"config error: {exc}")
+        _error(log, f"config error: {exc}", "usage_error")
         return EXIT_USAGE
     except ValueError as exc:
-        print(f"sim-plant: error: {exc}", file=sys.stderr)
+        notifier.status(f"error: {exc}")
+        _error(log, f"error: {exc}", "usage_error")
         return EXIT_USAGE
 
     b = cfg.bus
@@ -150,14 +179,15 @@ def main(argv: list[str] | None = None) -> int:
         resolved = resolve_bus_config(interface, channel, bitrate)
         bus = open_bus(interface, channel, bitrate)
     except BusUnavailableError as exc:
-        print(f"sim-plant: error: {exc}", file=sys.stderr)
+        notifier.status(f"bus unavailable: {exc}")
+        _error(log, f"error: {exc}", "bus_unavailable")
         return EXIT_BUS
 
     def send(frame):
         arbitration_id, data = frame
         bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
-    drives = DriveSet(plant, nodes, spec, send=send, log=log)
+    drives = DriveSet(plant, nodes, spec, send=send, log=log.bind("drive"))
     for n in args.fault_at_power_on:
         drives.inject_fault(n, why="at power-on")
     period = 1.0 / cfg.timing.rate_hz
@@ -169,39 +199,55 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     log(f"scenario {scenario.name}: arm at ({plant.q[0]:.4f}, {plant.q[1]:.4f}) rad, "
-        f"{cfg.timing.rate_hz:g} Hz ({1e3 * period:g} ms per SYNC), {len(scenario.faults)} plant fault(s)")
+        f"{cfg.timing.rate_hz:g} Hz ({1e3 * period:g} ms per SYNC), {len(scenario.faults)} plant fault(s)",
+        event="plant", scenario=scenario.name, arm_rad=list(plant.q), rate_hz=cfg.timing.rate_hz,
+        faults=len(scenario.faults))
     log(f"bus {resolved.get('interface')} channel {resolved.get('channel')!r}; drive nodes "
         f"{nodes[0]} (joint 2), {nodes[1]} (joint 3); heartbeat {spec.heartbeat_period_s:g} s, "
-        f"SYNC timeout {spec.sync_timeout_s:g} s")
+        f"SYNC timeout {spec.sync_timeout_s:g} s", event="bus", interface=resolved.get("interface"),
+        channel=resolved.get("channel"), nodes=list(nodes))
 
-    code = serve(bus, drives, plant, stop, log, period_s=period, status_every_s=args.status_interval)
+    code = serve(bus, drives, plant, stop, log, period_s=period, status_every_s=args.status_interval,
+                 notifier=notifier)
     how = f"on {stop[0]}" if stop else "after a plant failure"
     c = drives.counters
+    notifier.status(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC; exit {code}")
     log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps, "
-        f"{c['emcy_sent']} EMCY sent; {drives.describe()}; exit {code}")
+        f"{c['emcy_sent']} EMCY sent; {drives.describe()}; exit {code}",
+        event="stopped" if code == EXIT_OK else "plant_failed", level="info" if code == EXIT_OK else "error",
+        plant_t_s=plant.t_s, syncs=c["sync"], steps=drives.steps, emcy_sent=c["emcy_sent"], exit_status=code)
     return code
 
 
 def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
-          status_every_s: float = 5.0) -> int:
+          status_every_s: float = 5.0, notifier: Notifier | None = None) -> int:
     """Power the drives on and serve the bus until ``stop`` is non-empty; closes the bus.
 
-    Returns EXIT_OK, or EXIT_FAILED if the plant diverged.
+    ``notifier`` (sd_notify): READY=1 once the drives have powered on, STATUS= with each
+    status line, WATCHDOG=1 from the loop at most every ``notifier.watchdog_interval_ns``,
+    STOPPING=1 when ``stop`` ends it. Returns EXIT_OK, or EXIT_FAILED if the plant diverged.
     """
     from rtcore.drivers.can.protocol import SYNC_ID
 
+    notifier = notifier if notifier is not None else Notifier(None)
+    watchdog_s = notifier.watchdog_interval_ns / 1e9 if notifier.watchdog_usec else float("inf")
     rate_check = SyncRateCheck(period_s, log)
     gc.collect()
     gc.freeze()  # the start-up heap: later collections do not walk it (shorter pauses per SYNC)
     now = time.monotonic()
     drives.start(now)
+    notifier.ready(f"serving: drives powered on, plant t {plant.t_s:.3f} s")
     next_status = now + status_every_s if status_every_s > 0 else float("inf")
+    next_watchdog = now + watchdog_s
     rx_error_logged = 0.0
     code = EXIT_OK
     try:
         while not stop:
             now = time.monotonic()
-            timeout = min(drives.next_timer_s(), next_status) - now
+            if now >= next_watchdog:
+                next_watchdog = now + watchdog_s
+                notifier.watchdog()
+            timeout = min(drives.next_timer_s(), next_status, next_watchdog) - now
             try:
                 msg = bus.recv(min(max(timeout, 0.0), 0.2))
             except can.CanError as exc:
@@ -220,14 +266,24 @@ def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
             if now >= next_status:
                 next_status += status_every_s
                 c = drives.counters
-                log(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps; "
-                    f"{drives.describe()}; rx {c['rx']} (unknown {c['unknown']}, bad length "
-                    f"{c['bad_length']}, malformed {c['malformed']}, error frames {c['bus_errors']}), "
-                    f"tx {c['tx']} (errors {c['tx_errors']})")
+                notifier.status(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC; {drives.describe()}")
+                text = (f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps; "
+                        f"{drives.describe()}; rx {c['rx']} (unknown {c['unknown']}, bad length "
+                        f"{c['bad_length']}, malformed {c['malformed']}, error frames {c['bus_errors']}), "
+                        f"tx {c['tx']} (errors {c['tx_errors']})")
+                if isinstance(log, EventLog):
+                    log(text, event="status", plant_t_s=plant.t_s, steps=drives.steps, drives=drives.describe(),
+                        counters=dict(c))
+                else:
+                    log(text)
     except FloatingPointError as exc:
-        log(f"plant failed: {exc}")
+        notifier.stopping(f"plant failed: {exc}")
+        log(f"plant failed: {exc}", **({"event": "plant_failed", "level": "error"} if isinstance(log, EventLog)
+                                        else {}))
         code = EXIT_FAILED
     finally:
+        if stop:
+            notifier.stopping(f"stopping on {stop[0]}")
         bus.shutdown()
     return code
 
