@@ -182,9 +182,8 @@ def test_bench_summary_is_printed(capsys):
 
 @pytest.mark.parametrize("argv", [["--duration", "0"], ["--duration", "abc"], ["--backend", "bogus"]])
 def test_bad_arguments_exit_2(argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main(["bench", *argv])
-    assert e.value.code == 2
+    assert cli.main(["bench", *argv]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
 def test_missing_can_backend_is_one_line_exit_2(capsys, monkeypatch):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import re
 from pathlib import Path
@@ -12,7 +11,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtcore.cli import fault_tree_cmd
 from rtcore.cli.fault_tree_cmd import load_tree
 from rtcore.config import ConfigError
 from rtcore.fuzzy.numbers import (
@@ -407,10 +405,9 @@ def test_good_config_loads(tmp_path):
 # --- CLI ----------------------------------------------------------------------------------
 
 def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="rtcore")
-    fault_tree_cmd.add_parser(parser.add_subparsers())
-    args = parser.parse_args(argv)
-    return fault_tree_cmd.run(args)
+    from rtcore.cli.main import main
+
+    return main(argv)
 
 
 def test_cli_json_on_shipped_tree(capsys):
@@ -451,9 +448,7 @@ def test_cli_plot(tmp_path, capsys):
 
 
 def test_cli_help_describes_the_format(capsys):
-    with pytest.raises(SystemExit) as done:
-        _cli(["fault-tree", "--help"])
-    assert done.value.code == 0
+    assert _cli(["fault-tree", "--help"]) == 0
     out = capsys.readouterr().out
     assert "fault_tree:" in out and "--plot PNG" in out and "V(P_Ai, P_A)" in out
 

@@ -27,6 +27,7 @@ import numpy as np
 import yaml
 
 from rtcore import jsonout
+from rtcore.cli.args import COUNT, SECONDS, number
 from rtcore.config import load_config
 
 
@@ -37,12 +38,12 @@ def add_parser(sub) -> None:
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
     p.add_argument("--scenario", default="paper-fault", metavar="NAME|FILE",
                    help="scenario whose healthy version is run (default: paper-fault)")
-    p.add_argument("--runs", type=int, default=20, help="healthy runs (default: 20)")
-    p.add_argument("--model-error", type=float, default=0.05, metavar="FRAC",
+    p.add_argument("--runs", type=COUNT, default=20, help="healthy runs (default: 20)")
+    p.add_argument("--model-error", type=number(float, min=0.0, max=0.5), default=0.05, metavar="FRAC",
                    help="healthy model error drawn within +-FRAC (default: 0.05)")
-    p.add_argument("--margin", type=float, default=1.5, help="delta = margin * max |E| (default: 1.5)")
-    p.add_argument("--seed", type=int, default=1000, help="first seed of the runs (default: 1000)")
-    p.add_argument("--duration", type=float, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--margin", type=number(float, gt=0.0), default=1.5, help="delta = margin * max |E| (default: 1.5)")
+    p.add_argument("--seed", type=number(int, min=0), default=1000, help="first seed of the runs (default: 1000)")
+    p.add_argument("--duration", type=SECONDS, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--out", metavar="FILE", help="write the thresholds YAML here (default: print only)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from rtcore import jsonout
+from rtcore.cli.args import existing_file
 from rtcore.config import ConfigError, load_yaml
 from rtcore.fuzzy.tree import FaultTree
 
@@ -51,7 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("file", metavar="FILE", type=Path, help="YAML file with a fault_tree section")
+    parser.add_argument("file", metavar="FILE", type=existing_file, help="YAML file with a fault_tree section")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object instead of the table")
     parser.add_argument("--plot", metavar="PNG", type=Path,

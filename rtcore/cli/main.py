@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 
+from rtcore.cli.args import OneLineParser, parse
 from rtcore.config import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -44,11 +45,11 @@ def _chosen(argv) -> str | None:
 def build_parser(argv=()) -> argparse.ArgumentParser:
     """The parser with the full sub-parser of the command in ``argv`` and a one-line entry
     for every other command."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="rtcore",
         description="Real-time fault-tolerant computed-torque controller for PUMA 560 joints 2-3 "
                     "(time-optimal path tracking, NN fault estimation, fuzzy supervisor).")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
     chosen = _chosen(argv)
     for name, (module, summary) in COMMANDS.items():
@@ -70,7 +71,9 @@ def main(argv=None) -> int:
     except CommandUnavailable as exc:
         print(f"rtcore: {exc}", file=sys.stderr)
         return EXIT_FAILED
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
+    if isinstance(args, int):
+        return args
     try:
         return args.func(args)
     except ConfigError as exc:

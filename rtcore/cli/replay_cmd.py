@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from rtcore import jsonout
+from rtcore.cli.args import number
 from rtcore.runtime.clock import SimClock, WallClock
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -42,11 +43,11 @@ def add_parser(sub) -> None:
     p.add_argument("log", metavar="LOG", help="an MCAP log written by `rtcore sim --log` (or a daemon)")
     p.add_argument("--config", metavar="FILE", help="what-if: another controller config (default: the log's)")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, metavar="X",
+    pace.add_argument("--speed", type=number(float, gt=0.0), metavar="X",
                       help="pace on the wall clock at X times the recorded rate (1 = real time)")
     pace.add_argument("--as-fast-as-possible", action="store_true",
                       help="lockstep SimClock, no sleeping (the default)")
-    p.add_argument("--tolerance", type=float, default=0.0, metavar="NM",
+    p.add_argument("--tolerance", type=number(float, min=0.0), default=0.0, metavar="NM",
                    help="torque difference counted as a divergence (default 0: exact)")
     p.add_argument("--log", dest="out_log", metavar="OUT.mcap", help="also record the replayed run")
     p.add_argument("--json", action="store_true", help="print one JSON object")

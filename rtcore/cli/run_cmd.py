@@ -59,6 +59,7 @@ import sys
 import time
 
 from rtcore import jsonout
+from rtcore.cli.args import SECONDS, number
 from rtcore.cli.eventlog import EventLog, add_log_format_argument
 from rtcore.config import ConfigError, load_config
 from rtcore.runtime.notify import Notifier
@@ -97,15 +98,15 @@ def add_parser(sub) -> None:
                    help="the path to track (its reference: nominal or planned; default: nominal)")
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="track a trajectory file written by `rtcore plan --out` (its gains too)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default: timing.rate_hz)")
-    p.add_argument("--duration", type=float, metavar="S",
+    p.add_argument("--rate", type=number(float, min=1.0, max=20000.0), metavar="HZ", help="control rate (default: timing.rate_hz)")
+    p.add_argument("--duration", type=SECONDS, metavar="S",
                    help="stop (as on SIGINT) after S seconds (default: run until a signal)")
     p.add_argument("--interface", help="python-can interface (default: bus.interface, python-can config)")
     p.add_argument("--channel", help="python-can channel (default: bus.channel, python-can config)")
-    p.add_argument("--bitrate", type=int, help="bit/s (default: bus.bitrate, python-can config)")
-    p.add_argument("--hold-cycles", type=int, metavar="N",
+    p.add_argument("--bitrate", type=number(int, min=1), help="bit/s (default: bus.bitrate, python-can config)")
+    p.add_argument("--hold-cycles", type=number(int, min=0), metavar="N",
                    help="cycles of position hold before disabling on a stop (default: bus.stop_hold_cycles)")
-    p.add_argument("--status-interval", type=float, default=1.0, metavar="S",
+    p.add_argument("--status-interval", type=number(float, min=0.0), default=1.0, metavar="S",
                    help="seconds between status lines (0: none; default 1)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle and every CAN frame to this MCAP log (writer in its own process)")
@@ -379,8 +380,6 @@ def _run(args, log, service: Service) -> int:
                 if v is not None}
     if bus_over:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, **bus_over))
-    if cfg.bus.stop_hold_cycles < 0 or (args.duration is not None and args.duration <= 0):
-        return _usage(log, service, "--hold-cycles must be >= 0 and --duration > 0")
     if args.sim_plant and (args.interface or args.channel or args.bitrate):
         return _usage(log, service, "--sim-plant runs its drives on a private virtual channel; it takes no "
                                     "--interface, --channel or --bitrate")
@@ -470,13 +469,7 @@ def _run(args, log, service: Service) -> int:
         stop.signals.append(name)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    # The replanner's worker is forked before the real-time set-up, so that it inherits neither
-    # SCHED_FIFO nor the control CPU (the set-up then moves it to the other CPUs); the run
-    # itself neither starts nor closes it.
-    replanner = ctl.replanner
-    if replanner is not None:
-        replanner.start()
-        ctl = dataclasses.replace(ctl, replanner=None)
+    ctl.start()       # the replanner's worker, forked before the real-time set-up (Controller.start)
     session = _realtime_session(cfg, log)
     report: dict = {"scenario": scenario.name, "rate_hz": rate}
     result = None
@@ -521,10 +514,8 @@ def _run(args, log, service: Service) -> int:
             result = ctl.run(start_hal=False)
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
     finally:
-        if result is None and ctl.recorder is not None:
-            ctl.recorder.close_run(loop, None)
-        if replanner is not None:
-            replanner.close()
+        if result is None:
+            ctl.close()          # it never ran: the worker and the log still need closing
         for s, h in previous.items():
             signal.signal(s, h)
     if args.log:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from rtcore.cli.args import SECONDS
 from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from rtcore.cli.report import print_json, print_sim_summary, sim_report
 from rtcore.config import load_config
@@ -17,7 +18,7 @@ def add_parser(sub) -> None:
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
     p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
                    help="shipped scenario name (config/scenarios/NAME.yaml) or a YAML file (default: nominal)")
-    p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration, s")
+    p.add_argument("--duration", type=SECONDS, metavar="S", help="override the scenario's duration, s")
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
     p.add_argument("--plot", metavar="PNG",

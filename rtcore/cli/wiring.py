@@ -215,22 +215,36 @@ class Controller:
     executive: Executive
     replanner: object | None = None
     recorder: object | None = None
+    started: bool = False
+
+    def start(self) -> None:
+        """Start the replanner's worker. Under the wall clock it is a forked process: start it
+        before the real-time set-up, so that it inherits neither SCHED_FIFO nor the control
+        CPU (the daemon does). ``run`` starts it if this was not called."""
+        if not self.started and self.replanner is not None:
+            self.replanner.start()
+        self.started = True
+
+    def close(self, result: RunResult | None = None) -> None:
+        """Stop the replanner's worker and close the log with the run's outcome (None: it
+        never ran)."""
+        if self.replanner is not None and self.started:
+            self.replanner.close()
+        if self.recorder is not None:
+            self.recorder.close_run(self.loop, result)
+            self.recorder = None
 
     def run(self, max_cycles: int | None = None, around_run=contextlib.nullcontext,
             start_hal: bool = True) -> RunResult:
-        """The run; ``start_hal=False`` when the caller started the HAL itself (the daemon's
-        start-up is its own phase, with its own errors)."""
+        """The run, then ``close``; ``start_hal=False`` when the caller started the HAL itself
+        (the daemon's start-up is its own phase, with its own errors)."""
         result = None
-        if self.replanner is not None:
-            self.replanner.start()
+        self.start()
         try:
             with (self.loop.hal if start_hal else contextlib.nullcontext()), around_run():
                 result = self.executive.run(max_cycles=max_cycles)
         finally:
-            if self.replanner is not None:
-                self.replanner.close()
-            if self.recorder is not None:
-                self.recorder.close_run(self.loop, result)
+            self.close(result)
         return result
 
 

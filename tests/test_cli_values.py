@@ -1,0 +1,72 @@
+"""Every numeric command-line value is validated where it enters: one line, exit 2."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from rtcore.cli import main as cli
+from rtcore.cli.args import number
+
+FAULT_TREE = str(cli.__file__).rsplit("/rtcore/", 1)[0] + "/config/fault_tree.yaml"
+POSITIONAL = {"fault-tree": [FAULT_TREE], "replay": ["no-such.mcap"]}
+
+
+def _options():
+    """(command, option string, its argparse type) for every option of every rtcore command."""
+    for name in cli.COMMANDS:
+        parser = cli.build_parser([name])
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        for action in sub.choices[name]._actions:
+            if action.option_strings:
+                yield name, action.option_strings[-1], action.type
+
+
+def _refused(tp: number):
+    """Values the option must refuse: not numbers, not finite, and past each of its bounds."""
+    out = ["nan", "inf", "-inf", "abc", ""]
+    b = tp.bounds
+    if "gt" in b:
+        out.append(repr(b["gt"]))
+    if "min" in b:
+        out.append(str(b["min"] - 1))
+    if "max" in b:
+        out.append(str(b["max"] + 1))
+    if tp.tp is int:
+        out.append("2.5")
+    return out
+
+
+OPTIONS = list(_options())
+NUMERIC = [(c, o, t) for c, o, t in OPTIONS if isinstance(t, number)]
+
+
+def test_no_option_takes_a_bare_int_or_float():
+    bare = [(c, o) for c, o, t in OPTIONS if t in (int, float)]
+    assert not bare, f"options parsed without validation: {bare}"
+    assert len(NUMERIC) >= 8
+
+
+@pytest.mark.parametrize("command, option, tp", NUMERIC, ids=[f"{c} {o}" for c, o, _ in NUMERIC])
+def test_every_numeric_option_refuses_bad_values_in_one_line(command, option, tp, capsys):
+    for value in _refused(tp):
+        code = cli.main([command, *POSITIONAL.get(command, []), option, value])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2, (option, value)
+        assert len(err) == 1 and err[0].startswith(f"rtcore {command}: error: argument {option}"), err
+
+
+def test_a_number_reads_as_the_config_reads_it():
+    assert number(float, gt=0.0)("1e3") == 1000.0
+    assert number(int, min=1)("1_000") == 1000
+    with pytest.raises(argparse.ArgumentTypeError, match="expected an integer"):
+        number(int, min=1)("1e3")
+    with pytest.raises(argparse.ArgumentTypeError, match="below the minimum 1"):
+        number(int, min=1)("0")
+
+
+def test_the_four_durations_of_the_issue(capsys):
+    for value in ("nan", "-1", "0", "inf"):
+        assert cli.main(["sim", "--duration", value]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
