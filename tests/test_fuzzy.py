@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import re
 from pathlib import Path
 
@@ -464,3 +465,125 @@ def test_every_event_combination_of_paper_tree_matches_boolean_truth_table():
     for x1, x2, x3 in itertools.product((0.0, 1.0), repeat=3):
         vals = {"X1": x1, "X2": x2, "X3": x3}
         assert probability(expr, vals) == float(bool(x3) or (bool(x1) and bool(x2)))
+
+
+# --- the compiled importance kernel against the alpha-cut reference ------------------------
+# FaultTree.importance and the supervisor's trigger run ImportanceKernel; the module's
+# importance() / corner_trapezoid() (numpy alpha-cuts) are kept as the reference, and the
+# kernel must give the same floats, bit for bit (the same operations in the same order).
+
+def _kernel_and_reference(text, events):
+    from rtcore.fuzzy.compiled import ImportanceKernel
+
+    expr = parse_expression(text, events)
+    kernel = ImportanceKernel(expr)
+    corners = [events[n].corners for n in kernel.names]
+    got = dict(zip(kernel.names, kernel.importance(corners)))
+    return kernel.trapezoid(corners), got, corner_trapezoid(expr, events).corners, importance(expr, events)
+
+
+def _assert_same_floats(got: dict, ref: dict):
+    assert list(got) == list(ref)
+    for name, value in ref.items():        # ==, and the same sign of zero: bit for bit
+        assert got[name] == value and math.copysign(1, got[name]) == math.copysign(1, value), name
+
+
+@pytest.mark.parametrize("path", [PAPER_TREE, OTHER_TREE])
+def test_kernel_is_the_alpha_cut_reference_on_the_shipped_trees(path):
+    tree = load_tree(path)
+    ref = importance(tree.expr, tree.probabilities)
+    _assert_same_floats(tree.importance(), {n: ref[n] for n in tree.names})
+    assert tree.kernel.trapezoid([e.probability.corners for e in tree.events]) == tree.top_event().corners
+    # ... and on the trees the supervisor ranks: every event raised, lowered, certain or absent.
+    for scale in (0.0, 0.3, 1.0):
+        for lift in (0.0, 0.5, 1.0):
+            moved = {n: F(*(scale * c + lift * (1 - scale * c) for c in p.corners))
+                     for n, p in tree.probabilities.items()}
+            other = tree.with_events(moved)
+            ref = importance(other.expr, other.probabilities)
+            _assert_same_floats(other.importance(), {n: ref[n] for n in other.names})
+
+
+HAND_TREES = [
+    "A",
+    "~A",
+    "A & A",                                  # repeated: P = p, not p^2
+    "A | ~A",                                 # certain whatever A is
+    "(A & B) | (A & C)",                      # A repeated
+    "(A & ~B) | (B & C)",                     # B of mixed polarity
+    "~(A | B) & (C | ~~D) | A & ~C",          # A and C mixed, D under a double negation
+    "(A | B | C | D) & ~(A & B & C & D)",     # every event mixed and repeated
+    "X3 | (X1 & X2) | (X1 & ~X4) | (X3 & X4)",
+]
+HAND_EVENTS = {"A": F(0.1, 0.2, 0.3, 0.4), "B": F(0.5, 0.5, 0.6, 0.9), "C": F.crisp(0.25),
+               "D": F(0.0, 0.0, 0.01, 0.02), "X1": F(0.15, 0.2, 0.25, 0.3), "X2": F(0.05, 0.06, 0.07, 0.1),
+               "X3": F(0.012, 0.014, 0.016, 0.018), "X4": F(0.9, 0.95, 0.97, 0.99)}
+
+
+@pytest.mark.parametrize("text", HAND_TREES)
+@pytest.mark.parametrize("variant", ["as given", "certain", "impossible", "crisp"])
+def test_kernel_is_the_alpha_cut_reference_on_repeated_and_negated_events(text, variant):
+    names = set(re.findall(r"[A-Za-z_]\w*", text))
+    events = {n: p for n, p in HAND_EVENTS.items() if n in names}
+    first = min(events)
+    if variant == "certain":
+        events[first] = F.crisp(1.0)
+    elif variant == "impossible":
+        events[first] = ZERO
+    elif variant == "crisp":
+        events = {n: F.crisp(p.pL) for n, p in events.items()}
+    top, got, ref_top, ref = _kernel_and_reference(text, events)
+    assert top == ref_top
+    _assert_same_floats(got, ref)
+
+
+_NAMES = ("A", "B", "C", "D")
+_expressions = st.recursive(
+    st.sampled_from(_NAMES),
+    lambda inner: st.one_of(
+        inner.map(lambda e: f"~{e}"),
+        st.tuples(st.sampled_from([" & ", " | "]), st.lists(inner, min_size=2, max_size=3)).map(
+            lambda t: "(" + t[0].join(t[1]) + ")")),
+    max_leaves=7)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_expressions, st.lists(fuzzy(), min_size=4, max_size=4))
+def test_kernel_is_the_alpha_cut_reference_on_random_trees(text, sets):
+    events = {n: p for n, p in zip(_NAMES, sets) if re.search(rf"\b{n}\b", text)}
+    try:
+        ref_top = corner_trapezoid(text, events).corners
+        ref = importance(text, events)
+    except ArithmeticError:                    # the reference refuses: so must the kernel
+        with pytest.raises(ArithmeticError):
+            _kernel_and_reference(text, events)
+        return
+    top, got, _, _ = _kernel_and_reference(text, events)
+    assert top == ref_top
+    _assert_same_floats(got, ref)
+
+
+def test_kernel_takes_the_order_it_is_given_and_only_the_expressions_events():
+    from rtcore.fuzzy.compiled import ImportanceKernel
+
+    expr = parse_expression("X3 | (X1 & X2)")
+    assert ImportanceKernel(expr).names == ("X3", "X1", "X2")          # first appearance
+    kernel = ImportanceKernel(expr, ("X1", "X2", "X3"))
+    corners = [HAND_EVENTS[n].corners for n in kernel.names]
+    assert kernel.importance(corners) == [importance(expr, HAND_EVENTS)[n] for n in kernel.names]
+    with pytest.raises(ValueError, match="not the events"):
+        ImportanceKernel(expr, ("X1", "X2"))
+    assert load_tree(PAPER_TREE).kernel is load_tree(PAPER_TREE).kernel   # compiled once per tree text
+
+
+def test_a_tree_too_deep_to_compile_falls_back_to_the_reference():
+    from rtcore.fuzzy.compiled import ImportanceKernel
+
+    text = "A & " + "~" * 250 + "(B | C)"          # 250 nested parentheses once written out
+    events = {"A": F(0.1, 0.2, 0.3, 0.4), "B": F(0.2, 0.3, 0.3, 0.5), "C": F.crisp(0.1)}
+    kernel = ImportanceKernel(parse_expression(text))
+    assert not kernel.compiled
+    corners = [events[n].corners for n in kernel.names]
+    assert kernel.importance(corners) == [importance(text, events)[n] for n in kernel.names]
+    assert kernel.trapezoid(corners) == corner_trapezoid(text, events).corners
+    assert ImportanceKernel(parse_expression("A & ~(B | C)")).compiled

@@ -214,3 +214,164 @@ def test_the_supervisor_decides_on_the_evidence_of_its_own_cycle(cfg):
     run_sim(cfg, load_scenario("nominal"), duration_s=0.2, on_loop=hook)
     assert len(seen) >= 15
     assert all(observed == t for t, observed in seen)
+
+
+# --- the trigger's ranking against the implementation it replaced -------------------------
+# The supervisor ranks with the compiled kernel (rtcore.fuzzy.tree.ImportanceKernel) and its
+# prepared priors. The oracle is the ranking as it was computed before (commit 4859b69): the
+# tree rebuilt with the evidence-updated events, importance by numpy alpha-cuts
+# (rtcore.fuzzy.tree.importance, kept as the reference), the same order rule. Decisions,
+# hypothesis order, ranking and importance values must be the same floats, bit for bit.
+
+def reference_rank(sup, ratios):
+    import math
+
+    from rtcore.fuzzy.tree import importance, rank
+
+    by_signal = dict(zip((Signal.TRACKING_ERROR, Signal.SATURATION, Signal.RESIDUAL), ratios))
+    raised = {}
+    for ev, es in sup.cfg.evidence.items():
+        prior, ratio = sup.tree.probabilities[ev], by_signal[es.signal]
+        if ratio >= 1.0:
+            s = min((ratio - 1.0) / (es.full_at - 1.0), 1.0)
+            raised[ev] = FuzzyProbability(*(c + s * (1.0 - c) for c in prior.corners))
+        else:
+            raised[ev] = FuzzyProbability(*(max(ratio, 0.0) * c for c in prior.corners))
+    tree = sup.tree.with_events(raised)
+    values = importance(tree.expr, tree.probabilities)
+    values = {name: values[name] for name in tree.names}
+    ranking = rank(values)
+    order = []
+    for group in ranking:
+        for ev in group:
+            h = sup.cfg.hypotheses.get(ev)
+            if h is not None and h not in order:
+                order.append(h)
+    for group in ranking:
+        hs = {sup.cfg.hypotheses.get(ev) for ev in group} - {None}
+        if hs == set(Hypothesis) and order[0] is Hypothesis.SATURATION:
+            order = [Hypothesis.DYNAMICS, Hypothesis.SATURATION]
+        if hs:
+            break
+    assert all(not math.isnan(v) for v in values.values())
+    return (order[0], order[1]), values, ranking
+
+
+class ReferenceSupervisor(Supervisor):
+    """The supervisor with the oracle's ranking."""
+
+    def _rank(self, ratios):
+        return reference_rank(self, ratios)
+
+
+def _same(got, ref):
+    import math
+
+    (order, values, ranking), (ref_order, ref_values, ref_ranking) = got, ref
+    assert order == ref_order and ranking == ref_ranking
+    assert list(values) == list(ref_values)
+    assert all(values[n] == ref_values[n] and math.copysign(1, values[n]) == math.copysign(1, ref_values[n])
+               for n in values), (values, ref_values)
+
+
+OTHER_TREE_FILE = {
+    "top": "ENC | (CAN & ~HB) | (DER & (TEMP | SUPPLY)) | (MASS & ~ACC)",
+    "events": {"ENC": {"probability": [0.001, 0.002, 0.003, 0.005]},
+               "CAN": {"probability": [0.01, 0.02, 0.03, 0.05]},
+               "HB": {"probability": [0.90, 0.95, 0.97, 0.99]},
+               "DER": {"probability": [0.10, 0.20, 0.30, 0.40]},
+               "TEMP": {"probability": [0.02, 0.03, 0.04, 0.06]},
+               "SUPPLY": {"probability": [0.01, 0.015, 0.02, 0.03]},
+               "MASS": {"probability": [0.05, 0.08, 0.10, 0.15]},
+               "ACC": {"probability": [0.80, 0.90, 0.95, 0.98]}},
+}
+REPEATED_TREE = {   # X1 and X3 repeated, X4 a barrier of mixed polarity without evidence
+    "top": "X3 | (X1 & X2) | (X1 & ~X4) | (X3 & X4)",
+    "events": {**PAPER_TREE["events"], "X4": {"probability": [0.90, 0.95, 0.97, 0.99]}},
+}
+TWO_DYNAMICS_TREE = {
+    "top": "X3 | X4 | (X1 & X2)",
+    "events": {"X1": {"probability": [0.15, 0.2, 0.25, 0.3]},
+               "X2": {"probability": [0.3, 0.35, 0.4, 0.45]},
+               "X3": {"probability": [0.01, 0.02, 0.03, 0.04]},
+               "X4": {"probability": [0.001, 0.002, 0.003, 0.004]}},
+}
+SUPERVISED_TREES = {
+    "paper": (PAPER_TREE, {}),
+    "shipped other": (OTHER_TREE_FILE, dict(
+        hypotheses={"MASS": Hypothesis.DYNAMICS, "DER": Hypothesis.SATURATION},
+        evidence={"ENC": EvidenceSpec(Signal.TRACKING_ERROR, 2.0), "DER": EvidenceSpec(Signal.SATURATION, 3.0),
+                  "MASS": EvidenceSpec(Signal.RESIDUAL, 3.0)})),
+    "repeated and negated": (REPEATED_TREE, {}),
+    "two dynamics events": (TWO_DYNAMICS_TREE, dict(
+        hypotheses={"X3": Hypothesis.DYNAMICS, "X4": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION},
+        evidence={"X1": EvidenceSpec(Signal.TRACKING_ERROR, 2.0), "X2": EvidenceSpec(Signal.SATURATION, 3.0),
+                  "X4": EvidenceSpec(Signal.RESIDUAL, 3.0)})),
+}
+# Evidence ratios the trigger can see: none, below, at and just past the trigger, past full_at.
+RATIOS = (0.0, 0.3, 0.99, 1.0, 1.002, 1.5, 2.0, 3.0, 10.0)
+
+
+@pytest.mark.parametrize("tree", list(SUPERVISED_TREES))
+def test_the_trigger_ranks_as_the_alpha_cut_reference(tree):
+    import itertools
+
+    data, kw = SUPERVISED_TREES[tree]
+    sup = _sup(data, **kw)
+    for ratios in itertools.product(RATIOS, repeat=3):
+        _same(sup._rank(ratios), reference_rank(sup, ratios))
+    # What the supervisor prepared at start-up is the priors' own ranking.
+    _same((sup.prior_order, sup.prior_importance, sup.prior_ranking), reference_rank(sup, (1.0, 1.0, 1.0)))
+
+
+def test_the_priors_alone_would_try_replanning_first():
+    sup = _sup()
+    assert sup.prior_ranking == [["X1", "X2"], ["X3"]]
+    assert sup.prior_order == (Hypothesis.SATURATION, Hypothesis.DYNAMICS)
+
+
+@pytest.mark.parametrize("tree", list(SUPERVISED_TREES))
+@pytest.mark.parametrize("evidence", [
+    dict(track=0.5, resid=2.5, alarm=True),            # dynamics
+    dict(track=0.5, resid=1.0, alarm=True),            # an alarm just at its threshold
+    dict(track=1.4, sat=0b01, tau=(45.0, 5.0)),        # saturation
+    dict(track=1.2, sat=0b10, resid=3.0, alarm=True, tau=(10.0, 20.0)),
+    dict(track=2.5, sat=0b11, resid=0.9, alarm=True),  # everything
+])
+def test_decisions_are_those_of_the_reference_supervisor(tree, evidence):
+    data, kw = SUPERVISED_TREES[tree]
+    cfg = SupervisorConfig(window_s=0.2, settle_s=0.1, **kw)
+    new = Supervisor(cfg, build_tree(data), DT, (90.0, 90.0))
+    ref = ReferenceSupervisor(cfg, build_tree(data), DT, (90.0, 90.0))
+    outs = []
+    for sup in (new, ref):
+        out = _feed(sup, 60, **evidence)
+        out += _feed(sup, 300, track=1.5, resid=2.5, alarm=True, t0=0.06)    # the first remedy fails
+        out += _feed(sup, 300, track=0.3, t0=0.36)                            # the second works
+        outs.append(out)
+    assert new.events[0].decision is Decision.TRIGGER
+    assert new.events == ref.events            # every field: time, decision, reason, importance, ranking
+    assert [r for _, r in outs[0]] == [r for _, r in outs[1]]
+    assert new.order == ref.order and new.phase is ref.phase and new.applied == ref.applied
+
+
+@pytest.mark.parametrize("scenario", ["paper-fault", "derating"])
+def test_the_loop_decides_as_with_the_reference_ranking(cfg, scenario, monkeypatch):
+    """The shipped scenarios in lockstep: the same supervisor events with the reference's
+    ranking as with the kernel's (the records' digests are held by rtcore.tools.lockstep_digest)."""
+    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+
+    sc = load_scenario(scenario)
+    traj, kp, kv = planned_trajectory(cfg, sc)
+    runs = []
+    for reference in (False, True):
+        if reference:
+            monkeypatch.setattr(Supervisor, "_rank", reference_rank)
+        run = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=4.3)
+        runs.append(run)
+    from rtcore.tools.lockstep_digest import digest
+
+    new, ref = (r.loop.supervisor_events for r in runs)
+    assert new and new[0].decision is Decision.TRIGGER
+    assert new == ref
+    assert digest(runs[0].rows, runs[0].loop.layout.columns) == digest(runs[1].rows, runs[1].loop.layout.columns)

@@ -38,7 +38,7 @@ from typing import Any
 
 from rtcore.config import Hypothesis, Priority, Signal, SupervisorConfig
 from rtcore.fuzzy.numbers import FuzzyProbability
-from rtcore.fuzzy.tree import EventRef, FaultTree, GateKind, Not
+from rtcore.fuzzy.tree import EventRef, FaultTree, GateKind, Not, rank
 from rtcore.schema import ConfigError
 
 
@@ -52,6 +52,7 @@ class Phase(enum.Enum):
 
 # Read at the supervisor's rate: a member as a module constant (why: rtcore.control.estimator's LEARNING).
 _MONITORING = Phase.MONITORING
+_DYNAMICS, _SATURATION = Hypothesis.DYNAMICS, Hypothesis.SATURATION
 
 
 class Decision(enum.IntEnum):
@@ -103,6 +104,22 @@ class Supervisor:
                 if ev not in names:
                     raise ConfigError(None, f"supervisor.{section}.{ev}", f"no event {ev!r} in the fault tree")
         self._top = crisp_predicate(tree.expr)
+        # The trigger's ranking, prepared here, before the drives are enabled: the tree compiled
+        # for importance (rtcore.fuzzy.compiled.ImportanceKernel: exact, on Python floats), each
+        # event's prior corners, and which of them the evidence moves. The cycle of the alarm
+        # then only moves those corners and runs the compiled code (docs/supervisor.md).
+        self._kernel = tree.kernel                     # over the events in declaration order
+        self._names = self._kernel.names
+        priors = tree.probabilities
+        self._prior_corners = tuple(priors[n].corners for n in self._names)
+        position = {n: i for i, n in enumerate(self._names)}
+        self._evidence_plan = tuple((position[ev], priors[ev].corners, _SIGNAL_INDEX[es.signal], es.full_at)
+                                    for ev, es in cfg.evidence.items())
+        self._hypothesis_of = dict(cfg.hypotheses)
+        self._reason_text = (tuple(s.value for s in _SIGNAL_INDEX), self.priority.value)
+        # What the priors alone say (every signal just at its trigger, ratio 1, leaves the
+        # corners as they are); computing it here also runs the trigger's code once, at start-up.
+        self.prior_order, self.prior_importance, self.prior_ranking = self._rank((1.0, 1.0, 1.0))
         # decide() runs at the supervisor's rate on every cycle's evidence: the event -> signal
         # mapping resolved once (an enum-keyed dict costs a Python-level __hash__ per lookup).
         self._no_evidence = dict.fromkeys(tree.names, False)   # an event with no evidence is not observed
@@ -157,31 +174,36 @@ class Supervisor:
         n = self._n_window
         return (n - self._sat.count(0)) / n / self.cfg.saturation_trigger
 
-    def _ratios(self) -> dict[Signal, float]:
-        return {Signal.TRACKING_ERROR: max(self._track),
-                Signal.SATURATION: self._saturation_ratio(),
-                Signal.RESIDUAL: max(self._resid)}
+    def _ratios(self) -> tuple[float, float, float]:
+        """The window's evidence ratio of each signal, in ``_SIGNAL_INDEX`` order."""
+        return max(self._track), self._saturation_ratio(), max(self._resid)
 
-    def _rank(self) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
-        ratios = self._ratios()
-        raised = {}
-        for ev, es in self.cfg.evidence.items():
-            raised[ev] = evidence_update(self.tree.probabilities[ev], ratios[es.signal], es.full_at)
-        tree = self.tree.with_events(raised)
-        importance = tree.importance()
-        ranking = tree.ranking()
+    def _importance_ranking(self, corners) -> tuple[dict, list]:
+        """Importance (Eqs. 37-38) and its ranking (Eq. 39) from every event's corners, both
+        in the tree's declaration order."""
+        importance = dict(zip(self._names, self._kernel.importance(corners)))
+        return importance, rank(importance)
+
+    def _rank(self, ratios: tuple[float, float, float]) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
+        """The hypotheses' order on the evidence ``ratios`` (``_ratios``), with the importance
+        values and the ranking it follows from."""
+        corners = list(self._prior_corners)
+        for i, prior, signal, full_at in self._evidence_plan:
+            corners[i] = evidence_corners(prior, ratios[signal], full_at)
+        importance, ranking = self._importance_ranking(corners)
+        hypothesis = self._hypothesis_of
         order: list[Hypothesis] = []
         for group in ranking:
             for ev in group:
-                h = self.cfg.hypotheses.get(ev)
+                h = hypothesis.get(ev)
                 if h is not None and h not in order:
                     order.append(h)
         # A tie between the two hypotheses' events keeps the paper's default: dynamics first.
         for group in ranking:
-            hs = {self.cfg.hypotheses.get(ev) for ev in group} - {None}
-            if hs == set(Hypothesis) and order[0] is Hypothesis.SATURATION:
-                order = [Hypothesis.DYNAMICS, Hypothesis.SATURATION]
+            hs = [hypothesis[ev] for ev in group if ev in hypothesis]
             if hs:
+                if order[0] is _SATURATION and _DYNAMICS in hs and _SATURATION in hs:
+                    order = [_DYNAMICS, _SATURATION]
                 break
         return (order[0], order[1]), importance, ranking
 
@@ -211,18 +233,20 @@ class Supervisor:
         if self.phase is _MONITORING:
             flags = self._flags()
             if self._top(flags):
-                order, importance, ranking = self._rank()
+                ratios = self._ratios()
+                order, importance, ranking = self._rank(ratios)
                 if self.priority is Priority.DYNAMICS:
                     order = (Hypothesis.DYNAMICS, Hypothesis.SATURATION)
                 elif self.priority is Priority.SATURATION:
                     order = (Hypothesis.SATURATION, Hypothesis.DYNAMICS)
                 self.order = order
                 true_events = [e for e, v in flags.items() if v]
-                ratio_txt = ", ".join(f"{s.value} {r:.2f}" for s, r in self._ratios().items())
+                signals, priority = self._reason_text
+                ratio_txt = ", ".join(f"{s} {r:.2f}" for s, r in zip(signals, ratios))
                 new.append(self._emit(
                     t_s, Decision.TRIGGER, order[0],
                     f"top event true on {', '.join(true_events)} ({ratio_txt}); "
-                    f"priority {self.priority.value}: {order[0].value} first",
+                    f"priority {priority}: {order[0].value} first",
                     importance=importance, ranking=ranking))
                 remedy = self._apply(t_s, order[0], new, first=True)
         elif self.phase in (Phase.TRYING_FIRST, Phase.TRYING_SECOND) and \
@@ -307,11 +331,22 @@ def evidence_update(prior: FuzzyProbability, ratio: float, full_at: float) -> Fu
     evidence below it scales the corners down towards 0, so an event that is plainly not
     happening cannot outrank one that is on the strength of its prior alone. Monotone in
     ``ratio`` and keeps the corners ordered in [0, 1]."""
+    return FuzzyProbability(*evidence_corners(prior.corners, ratio, full_at))
+
+
+def evidence_corners(corners, ratio: float, full_at: float) -> tuple[float, float, float, float]:
+    """``evidence_update`` on bare corners (qL, pL, pR, qR): the same arithmetic, without
+    building a FuzzyProbability unless the result is not one (which then raises as it would)."""
+    qL, pL, pR, qR = corners
     if ratio >= 1.0:
         s = min((ratio - 1.0) / (full_at - 1.0), 1.0)
-        return FuzzyProbability(*(c + s * (1.0 - c) for c in prior.corners))
-    r = max(ratio, 0.0)
-    return FuzzyProbability(*(r * c for c in prior.corners))
+        out = (qL + s * (1.0 - qL), pL + s * (1.0 - pL), pR + s * (1.0 - pR), qR + s * (1.0 - qR))
+    else:
+        r = max(ratio, 0.0)
+        out = (r * qL, r * pL, r * pR, r * qR)
+    if not 0.0 <= out[0] <= out[1] <= out[2] <= out[3] <= 1.0:     # NaN included
+        return FuzzyProbability(*out).corners    # raises ValueError naming the corner
+    return out
 
 
 def build_tree(data: Any, file=None) -> FaultTree:

@@ -8,6 +8,10 @@ of a config (``rtcore.cli.fault_tree_cmd.load_tree`` reads one from a file).
   ``exact_membership``     exact membership of any expression, from the alpha-cuts
   ``FaultTree``            top event (Eqs. 28-30), importance and ranking (Eqs. 37-39)
 
+``importance`` and ``corner_trapezoid`` here build each trapezoid from numpy alpha-cuts;
+``FaultTree.importance`` runs the same arithmetic compiled to Python floats
+(``rtcore.fuzzy.compiled``), and these stay as its reference.
+
 Eq. 39: "more efficient than removing fault X_i" means X_j.
 
 What "the probability of the top event" means here. The paper's rule (Eq. 29) multiplies
@@ -33,7 +37,7 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +51,9 @@ from rtcore.fuzzy.numbers import (
     v_index,
 )
 from rtcore.schema import ConfigError, parse
+
+if TYPE_CHECKING:
+    from rtcore.fuzzy.compiled import ImportanceKernel
 
 # --------------------------------------------------------------------------------------
 # Expressions: parser
@@ -492,10 +499,18 @@ class FaultTree:
         """Exact membership of P_A (the trapezoid's sides are curves in truth)."""
         return exact_membership(self.expr, self.probabilities, p_grid)
 
+    @property
+    def kernel(self) -> ImportanceKernel:
+        """The top expression compiled for importance over the events in declaration order
+        (``rtcore.fuzzy.compiled.ImportanceKernel``, cached by the expression's text and the names)."""
+        from rtcore.fuzzy.compiled import importance_kernel  # it imports this module
+
+        return importance_kernel(self.top, self.names)
+
     def importance(self) -> dict[str, float]:
-        """V(P_Ai, P_A) per event (Eqs. 37-39), in declaration order."""
-        values = importance(self.expr, self.probabilities)
-        return {name: values[name] for name in self.names}
+        """V(P_Ai, P_A) per event (Eqs. 37-39), in declaration order; by the compiled kernel,
+        equal bit for bit to the module's ``importance`` (the alpha-cut reference)."""
+        return dict(zip(self.names, self.kernel.importance([e.probability.corners for e in self.events])))
 
     def ranking(self, rel_tol: float = TIE_REL_TOL) -> list[list[str]]:
         """Events by importance, most important first; ties share a group."""
