@@ -142,6 +142,7 @@ def test_bench_report_has_every_figure(capsys, tmp_path):
     assert r["detection"] == {"armed_at_s": None, "rows_without_baseline": 0, "alarm_time_s": None,
                               "reconfigured_at_s": None, "scenario_faults": 0,
                               "false_alarm": False}          # nominal, 0.4 s
+    assert r["alarm_cycle"] is None and r["supervisor_cycles"] == []     # no decision: the fields say so
     assert 0 <= r["wake_later_than_period"] <= r["deadline_misses"] + r["cycles"]
     assert 0 <= r["baseline"]["wake_later_than_period"] <= r["baseline"]["wake_latency_us"]["count"]
     assert {i["name"] for i in r["realtime"]} >= {"sched_fifo", "affinity", "mlockall", "timer_slack",
@@ -512,3 +513,73 @@ def test_summary_says_when_the_estimator_alarmed(capsys):
     r["detection"].update(alarm_time_s=4.03, false_alarm=False, scenario_faults=1)
     print_summary(r)
     assert "fault alarm at 4.030 s (the scenario's fault)" in capsys.readouterr().out
+
+
+# --- the alarm cycle: the cycle in which the supervisor triggered ----------------------------
+
+def _paper_fault_run(cfg, duration_s, probe=None):
+    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+
+    sc = load_scenario("paper-fault")
+    traj, kp, kv = planned_trajectory(cfg, sc)
+    seen = {}
+
+    def on_loop(loop):
+        seen["hal"] = loop.hal
+        if probe is not None:
+            probe.install(loop)
+
+    run = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s, on_loop=on_loop)
+    if probe is not None:
+        probe.finish()
+    return run, seen["hal"]
+
+
+def test_decision_cycles_take_the_alarm_cycle_and_change_nothing(cfg):
+    from rtcore.tools.lockstep_digest import digest
+
+    from rtcore.cli.bench import DecisionCycles
+
+    probe = DecisionCycles()
+    run, hal = _paper_fault_run(cfg, 4.2, probe)
+    plain, _ = _paper_fault_run(cfg, 4.2)
+    cols = run.loop.layout.columns
+    assert digest(run.rows, cols) == digest(plain.rows, cols)        # the probe changes no record
+    assert run.loop.hal is hal                                       # and gave the HAL back
+    ac = probe.alarm_cycle
+    trigger = run.loop.supervisor_events[0]
+    assert ac is probe.cycles[0] and ac["cycle"] == round(trigger.t_s * 1000) and ac["t_s"] == trigger.t_s
+    assert ac["decisions"] == ["trigger", "apply_reconfiguration"]
+    assert list(ac["tasks_us"]) == list(run.loop.TASK_ORDER) and ac["tasks_us"]["supervise"] > 0
+    assert ac["compute_us"] == pytest.approx(sum(ac["tasks_us"].values()))
+    assert ac["deadline_missed"] is False and ac["period_us"] == 1000.0  # lockstep: no deadline
+    assert set(ac) >= {"wake_latency_us", "end_after_release_us", "over_budget"}
+
+
+def test_a_decision_in_the_last_cycle_is_taken_when_the_run_ends(cfg):
+    from rtcore.cli.bench import DecisionCycles
+
+    probe = DecisionCycles()
+    full, _ = _paper_fault_run(cfg, 4.2)
+    k = round(full.loop.supervisor_events[0].t_s * 1000)
+    run, hal = _paper_fault_run(cfg, (k + 1) / 1000.0, probe)        # the trigger's cycle is the last
+    assert run.result.last_cycle == k and run.loop.hal is hal
+    assert [c["cycle"] for c in probe.cycles] == [k] and probe.alarm_cycle["decisions"][0] == "trigger"
+
+
+def test_summary_shows_the_alarm_cycle(capsys):
+    from rtcore.cli.bench_cmd import print_summary
+
+    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--no-log", "--baseline", "none", "--no-lockstep")
+    assert rc == 0 and r["alarm_cycle"] is None
+    print_summary(r)
+    assert "alarm cycle" not in capsys.readouterr().out
+    r["alarm_cycle"] = {"cycle": 4030, "t_s": 4.03, "decisions": ["trigger", "apply_reconfiguration"],
+                        "wake_latency_us": 3.0, "tasks_us": dict.fromkeys(r["tasks"], 10.0) | {"supervise": 300.0},
+                        "compute_us": 360.0, "end_after_release_us": 363.0, "period_us": 1000.0,
+                        "over_budget": ["supervise"], "deadline_missed": False}
+    print_summary(r)
+    out = capsys.readouterr().out
+    assert "alarm cycle 4030 (the supervisor triggered at 4.030 s: trigger, apply_reconfiguration): " \
+           "supervise 300.0 us, tasks 360.0 us, ended 363.0 us after its release, deadline met; " \
+           "over budget: supervise" in out

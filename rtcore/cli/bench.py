@@ -188,6 +188,104 @@ def load_report(a: CpuSnapshot, b: CpuSnapshot) -> dict:
             "other_cpu_pct": pct(busy - own - base), "loadavg": list(os.getloadavg())}
 
 
+# -- the cycles in which the supervisor decided --------------------------------------------------
+class DecisionCycles:
+    """The cycles in which the supervisor decided, above all the alarm cycle (its TRIGGER):
+    each task's time in that cycle and whether the cycle missed its deadline.
+
+    Nothing is added to the other cycles. ``install(loop)`` (before the run) swaps the
+    supervisor's ``events`` list for one whose ``append`` notes the cycle in progress; a
+    decision then arms a one-shot stand-in for the loop's HAL whose next ``read`` (cycle k + 1)
+    takes cycle k's task times (``TaskStats.last_ns``) and deadline (the executive counts a
+    miss between the two cycles) and puts the HAL back. That capture is in cycle k + 1's read
+    task time. ``finish()`` takes a decision of the run's last cycle. Under a lockstep clock
+    no deadline is counted, so ``deadline_missed`` is then false.
+    """
+
+    def __init__(self):
+        self.cycles: list[dict] = []
+        self._loop = None
+        self._pending: dict | None = None
+
+    def install(self, loop) -> None:
+        sup = loop.supervisor
+        if sup is None:
+            return
+        self._loop = loop
+        tap = _EventTap(sup.events, self._on_event)
+        sup.events = tap
+
+    def _on_event(self, ev) -> None:
+        loop = self._loop
+        ex = loop.executive
+        if self._pending is not None and self._pending["cycle"] == ex.cycle:
+            self._pending["decisions"].append(ev.decision.name.lower())
+            return
+        if self._pending is not None:          # a decision in the cycle after another
+            self._capture()
+        self._pending = {"cycle": ex.cycle, "t_s": ev.t_s, "decisions": [ev.decision.name.lower()],
+                         "wake_latency_us": ex.wake_latency_ns / 1000.0,
+                         "_misses": ex.stats.deadline_misses}
+        loop.hal = _ReadOnce(loop.hal, self._read_after)
+
+    def _read_after(self, hal) -> None:
+        self._loop.hal = hal
+        self._capture()
+
+    def _capture(self) -> None:
+        entry, self._pending = self._pending, None
+        ex = self._loop.executive
+        period_us = ex.period_ns / 1000.0
+        tasks = {n: ts.last_ns / 1000.0 for n, ts in ex.stats.tasks.items()}
+        compute = sum(tasks.values())
+        entry.update(tasks_us=tasks, compute_us=compute,
+                     end_after_release_us=entry["wake_latency_us"] + compute, period_us=period_us,
+                     over_budget=[n for n, ts in ex.stats.tasks.items() if ts.last_ns > ts.budget_us * 1000.0],
+                     deadline_missed=ex.stats.deadline_misses > entry.pop("_misses"))
+        self.cycles.append(entry)
+
+    def finish(self) -> None:
+        """After the run: a decision of its last cycle, and the loop's HAL put back."""
+        if self._pending is not None:
+            hal = self._loop.hal
+            if isinstance(hal, _ReadOnce):
+                self._loop.hal = hal.hal
+            self._capture()
+
+    @property
+    def alarm_cycle(self) -> dict | None:
+        """The cycle in which the supervisor triggered (None: it never did)."""
+        return next((c for c in self.cycles if "trigger" in c["decisions"]), None)
+
+
+class _EventTap(list):
+    """The supervisor's event list, calling ``on_event`` on each decision as it is appended."""
+
+    def __init__(self, events, on_event):
+        super().__init__(events)
+        self._on_event = on_event
+
+    def append(self, ev) -> None:
+        super().append(ev)
+        self._on_event(ev)
+
+
+class _ReadOnce:
+    """The loop's HAL for one cycle: its first ``read`` calls ``before(hal)`` first."""
+
+    def __init__(self, hal, before):
+        self.hal = hal
+        self.write = hal.write
+        self._before = before
+
+    def read(self):
+        self._before(self.hal)
+        return self.hal.read()
+
+    def __getattr__(self, name):
+        return getattr(self.hal, name)
+
+
 # -- the benchmark ----------------------------------------------------------------------------
 @dataclass
 class BenchResult:
@@ -263,11 +361,19 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                 prog.terminate()
                 prog.wait()
 
+    decisions = DecisionCycles()
+
+    def install(loop):
+        decisions.install(loop)
+        if on_loop is not None:
+            on_loop(loop)
+
     try:
         run = run_sim(cfg, scenario, duration_s=duration_s, backend=backend, clock=clock,
                       make_sink=TraceBuffer if recording == "trace" else None,
                       log_path=log_path if recording == "mcap" else None, around_run=around_run,
-                      on_loop=on_loop)
+                      on_loop=install)
+        decisions.finish()
         base = base_proc.finish(timeout_s=duration_s + 30.0) if base_proc is not None else None
     finally:
         if base_proc is not None:
@@ -329,6 +435,10 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                       "alarm_time_s": alarm_s, "reconfigured_at_s": run.loop.reconfigured_at_s,
                       "scenario_faults": len(scenario.faults),
                       "false_alarm": alarm_s is not None and (t_fault is None or alarm_s < t_fault)},
+        # The supervisor's trigger (the alarm cycle) and its other decisions: each task's time
+        # in that cycle, whether it missed its deadline (DecisionCycles).
+        "alarm_cycle": decisions.alarm_cycle,
+        "supervisor_cycles": decisions.cycles,
         "lockstep_reference": back_to_back,
         "compute_wall_to_lockstep": back_to_back["wall_to_lockstep"] if back_to_back else None,
         "sleep_overshoot_us": figures(clock.sleep_overshoot_us),

@@ -51,6 +51,10 @@ figures (us; min, median, p99, p999, max):
                     the cycle compute (the fold at the end of the run is not timed)
   tasks             each task's time per run
   deadline misses   cycles that ended after release + period; skipped periods counted apart
+  alarm_cycle       the cycle in which the supervisor triggered (its remedy chosen and applied):
+                    each task's time then, when the cycle ended after its release, whether it
+                    missed its deadline; supervisor_cycles: every cycle with a decision (null /
+                    empty when the supervisor never decided, e.g. --scenario nominal)
   cpu_reference_us  a fixed pure-Python workload timed before and after the run: the CPU's
                     speed then (a shared VM's varies up to 2x by the hour); compare compute
                     across runs as cycle_compute_per_reference
@@ -66,6 +70,7 @@ examples:
   rtcore bench --duration 60 --no-log --json > off.json
   rtcore bench --duration 10 --plot bench.png
   rtcore bench --duration 60 --suggest-budgets    # budgets for config/rtcore.yaml, from this machine
+  rtcore bench --duration 20 --scenario paper-fault --json    # with the alarm cycle (alarm_cycle)
   rtcore bench --duration 30 --no-log --spin-us 0 --no-realtime     # plain sleeping, no set-up
 """
 
@@ -308,6 +313,14 @@ def print_summary(r: dict) -> None:
     if det["alarm_time_s"] is not None:
         what = "a FALSE alarm: the robot had no fault then" if det["false_alarm"] else "the scenario's fault"
         print(f"  fault alarm at {det['alarm_time_s']:.3f} s ({what}); the cycle's work differs from then on")
+    ac = r.get("alarm_cycle")
+    if ac is not None:
+        t = ac["tasks_us"]
+        print(f"  alarm cycle {ac['cycle']} (the supervisor triggered at {ac['t_s']:.3f} s: "
+              f"{', '.join(ac['decisions'])}): supervise {t['supervise']:.1f} us, tasks "
+              f"{ac['compute_us']:.1f} us, ended {ac['end_after_release_us']:.1f} us after its release, "
+              f"deadline {'MISSED' if ac['deadline_missed'] else 'met'}"
+              + (f"; over budget: {', '.join(ac['over_budget'])}" if ac["over_budget"] else ""))
     print(f"  deadline misses {r['deadline_misses']} ({r['deadline_miss_pct']:.3f} %), "
           f"skipped periods {r['skipped_periods']}, longest miss streak {r['longest_miss_streak']}, "
           f"task overruns {r['overruns']}, late sleeps {r['late_sleeps']} (spin {r['spin_us']:g} us)")
