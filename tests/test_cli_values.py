@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -42,10 +43,15 @@ OPTIONS = list(_options())
 NUMERIC = [(c, o, t) for c, o, t in OPTIONS if isinstance(t, number)]
 
 
-def test_no_option_takes_a_bare_int_or_float():
-    bare = [(c, o) for c, o, t in OPTIONS if t in (int, float)]
-    assert not bare, f"options parsed without validation: {bare}"
-    assert len(NUMERIC) >= 8
+def test_every_typed_option_is_validated_by_rtcore_cli_args():
+    # A number is a `number`; other typed values are paths (an output) or existing files. A bare int or float, or a
+    # converter of the command's own, would let through what the config refuses.
+    from rtcore.cli.args import existing_file
+
+    other = [(c, o, t) for c, o, t in OPTIONS
+             if t is not None and not isinstance(t, number) and t not in (str, Path, existing_file)]
+    assert not other, f"options parsed without the shared validation: {other}"
+    assert len(NUMERIC) >= 14
 
 
 @pytest.mark.parametrize("command, option, tp", NUMERIC, ids=[f"{c} {o}" for c, o, _ in NUMERIC])

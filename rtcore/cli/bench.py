@@ -100,13 +100,15 @@ LOCKSTEP_REFERENCE_MAX_S = 60.0      # each of the two lockstep runs, before and
 
 
 def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[int, ...] = (),
-                 recording: bool = True):
+                 recording: bool = True, reference=(None, None, None)):
     """The cycle run back to back under the lockstep clock (no sleeping between cycles) on
     ``cpus``, the collector off when ``timing.realtime.gc_disable`` (as in the wall-clock
     loop): the executive's stats of the code's cost with warm caches. ``recording``: into
     the in-memory TraceBuffer (a lockstep run cannot use the MCAP recorder's lossy ring: it
-    outruns the writer), else none."""
+    outruns the writer), else none. ``reference``: (trajectory, kp, kv) as the wall-clock run's."""
     from rtcore.cli.wiring import run_sim
+
+    traj, kp, kv = reference
 
     before = os.sched_getaffinity(0)
     gc_was_on = gc.isenabled()
@@ -117,7 +119,8 @@ def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[
         if cfg.timing.realtime.gc_disable:
             gc.collect()
             gc.disable()
-        run = run_sim(cfg, scenario, duration_s=duration_s, make_sink=TraceBuffer if recording else None)
+        run = run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s,
+                      make_sink=TraceBuffer if recording else None)
     finally:
         if gc_was_on:
             gc.enable()
@@ -322,8 +325,13 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     ``on_setup`` is called with the real-time session once it is in force, just before
     the first cycle (to print its items); ``on_loop`` is ``run_sim``'s. ``lockstep``: run
     the same cycles back to back before and after (``lockstep_reference``; sim backend only).
+    The reference is the scenario's, as ``rtcore sim`` runs it (the planned trajectory of a
+    ``reference: planned`` scenario, with its gains).
     """
-    from rtcore.cli.wiring import run_sim
+    from rtcore.cli.wiring import planned_trajectory, run_sim
+
+    reference = planned_trajectory(cfg, scenario)
+    traj, kp, kv = reference
 
     t = cfg.timing
     rt = t.realtime
@@ -338,7 +346,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     lockstep_s = min(duration_s, LOCKSTEP_REFERENCE_MAX_S)
 
     def back_to_back_run():
-        return lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus, recording=recording is not None)
+        return lockstep_run(cfg, scenario, duration_s=lockstep_s, cpus=rt.cpus, recording=recording is not None,
+                            reference=reference)
 
     lockstep_before = back_to_back_run() if lockstep else None
     reference_before = cpu_reference_us()        # right around the wall-clock run
@@ -369,7 +378,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
             on_loop(loop)
 
     try:
-        run = run_sim(cfg, scenario, duration_s=duration_s, backend=backend, clock=clock,
+        run = run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s, backend=backend, clock=clock,
                       make_sink=TraceBuffer if recording == "trace" else None,
                       log_path=log_path if recording == "mcap" else None, around_run=around_run,
                       on_loop=install)

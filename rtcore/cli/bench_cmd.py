@@ -10,13 +10,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import math
 import os
 import sys
 import tempfile
 from pathlib import Path
 
 from rtcore import jsonout
+from rtcore.cli.args import number
 from rtcore.config import RealtimeConfig, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -85,7 +85,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
     p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
                    help="scenario whose plant and path are used (default: nominal)")
-    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S",
+    p.add_argument("--duration", type=number(float, gt=0.0), default=10.0, metavar="S",
                    help="run length, s (default: 10)")
     p.add_argument("--backend", choices=("sim", "can"), default="sim",
                    help="sim: in-process plant; can: drive emulation on python-can's virtual bus")
@@ -94,9 +94,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="keep the MCAP log here (default: a temporary file, deleted)")
     p.add_argument("--baseline", choices=("auto", "cyclictest", "python", "none"), default="auto",
                    help="auto: cyclictest when installed, else the idle Python loop (default: auto)")
-    p.add_argument("--spin-us", type=_nonnegative_float, metavar="US",
+    p.add_argument("--spin-us", type=number(float, min=0.0), metavar="US",
                    help="override timing.spin_us: spin this long before each release (0: plain sleep)")
-    p.add_argument("--sleep-slice-us", type=_nonnegative_float, metavar="US",
+    p.add_argument("--sleep-slice-us", type=number(float, min=0.0), metavar="US",
                    help="override timing.sleep_slice_us: sleep in pieces no longer than this (0: one sleep)")
     p.add_argument("--no-realtime", action="store_true",
                    help="apply none of the timing.realtime set-up (to see what it buys)")
@@ -104,7 +104,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="instead: one --duration run with the recording switched on and off every "
                         "--segment-s (ABBA order), each mode's wake-up latency pooled, and a "
                         "bootstrap 95 %% interval of the p99 change (no baseline)")
-    p.add_argument("--segment-s", type=_positive_float, default=0.5, metavar="S",
+    p.add_argument("--segment-s", type=number(float, gt=0.0), default=0.5, metavar="S",
                    help="--compare-recording: length of an on or off segment, s (default: 0.5)")
     p.add_argument("--no-lockstep", action="store_true",
                    help="skip the back-to-back (lockstep) runs of the same cycles before and after the wall-clock one")
@@ -116,26 +116,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="write the latency and time histograms")
     p.set_defaults(func=run)
     return p
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
-    return v
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be >= 0: {text!r}")
-    return v
 
 
 def _fail(msg: str) -> int:
