@@ -92,7 +92,8 @@ bus:                             # the CAN bus of `rtcore run` (drivers/can/back
   interface: null                # null: python-can's config (CAN_INTERFACE, can.conf), else socketcan
   channel: null                  # null: python-can's config (CAN_CHANNEL, can.conf), else vcan0
   bitrate: null                  # null: python-can's config
-  stale_tpdo_cycles: 2           # a drive's TPDO may be missing 2 cycles in a row; the 3rd: safe stop
+  stale_tpdo_cycles: 2           # a drive's TPDO may miss its window (late or missing) 2 cycles in a row; the 3rd: safe stop
+  silent_tpdo_cycles: 2          # no TPDO at all, not even late, 2 cycles in a row; the 3rd: drive lost, safe stop
   tpdo_wait_fraction: 0.5        # read() waits up to half a period for the TPDOs after SYNC
   heartbeat_timeout_s: 0.5       # CiA 301 consumer heartbeat time (the drives beat every 0.1 s)
   startup_timeout_s: 10.0        # start-up waits this long for every drive's heartbeat

@@ -310,9 +310,23 @@ def _first_rpdo_disable_after(sent, index):
     return None
 
 
-@pytest.mark.parametrize("stale", [0, 2, 5])
-def test_missing_tpdos_stop_safely_after_the_configured_cycles(lcfg, rig, stale):
-    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, stale_tpdo_cycles=stale))
+def _disable_follows_cycle(r, cycle):
+    """The frames the controller sent after the SYNC of loop cycle ``cycle``: that cycle's
+    RPDOs, then the safe stop's zero-torque DISABLE_OPERATION, before any further SYNC."""
+    syncs = [i for i, m in enumerate(r.sent) if m.arbitration_id == p.SYNC_ID]
+    last_loop_sync = syncs[r.hal.startup_cycles + cycle]
+    after = r.sent[last_loop_sync + 1:]
+    kinds = [(m.arbitration_id, p.decode_rpdo(bytes(m.data)).controlword if m.arbitration_id in
+              (0x202, 0x203) else None) for m in after[:4]]
+    assert kinds == [(0x202, Cw.ENABLE_OPERATION), (0x203, Cw.ENABLE_OPERATION),
+                     (0x202, Cw.DISABLE_OPERATION), (0x203, Cw.DISABLE_OPERATION)]
+    assert all(p.decode_rpdo(bytes(m.data)).torque_nm == 0.0 for m in after[2:4])
+
+
+@pytest.mark.parametrize("stale,silent", [(0, 2), (2, 2), (5, 2), (5, 4), (15, 0), (15, 2)])
+def test_missing_tpdos_stop_safely_after_the_configured_cycles(lcfg, rig, stale, silent):
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(
+        lcfg.bus, stale_tpdo_cycles=stale, silent_tpdo_cycles=silent))
     r = rig(cfg=cfg)
     k_lost = 300
     send = r.drive_set.send
@@ -324,21 +338,52 @@ def test_missing_tpdos_stop_safely_after_the_configured_cycles(lcfg, rig, stale)
 
     r.drive_set.send = lossy
     result = r.run(1000)
+    tolerated = min(stale, silent)  # not even a late TPDO: both limits apply
     assert result.reason is StopReason.SAFE_STOP
-    assert result.detail == f"drive status lost: node 3: no TPDO for {stale + 1} cycles"
-    # Cycles k_lost .. k_lost + stale are tolerated (last values held); the next one stops.
-    assert result.last_cycle == k_lost + stale
-    # The disable command follows that cycle's write, before any further SYNC.
-    syncs = [i for i, m in enumerate(r.sent) if m.arbitration_id == p.SYNC_ID]
-    last_loop_sync = syncs[r.hal.startup_cycles + result.last_cycle]
-    after = r.sent[last_loop_sync + 1:]
-    kinds = [(m.arbitration_id, p.decode_rpdo(bytes(m.data)).controlword if m.arbitration_id in
-              (0x202, 0x203) else None) for m in after[:4]]
-    assert kinds == [(0x202, Cw.ENABLE_OPERATION), (0x203, Cw.ENABLE_OPERATION),
-                     (0x202, Cw.DISABLE_OPERATION), (0x203, Cw.DISABLE_OPERATION)]
-    assert all(p.decode_rpdo(bytes(m.data)).torque_nm == 0.0 for m in after[2:4])
+    assert result.detail == f"drive status lost: node 3: no TPDO for {tolerated + 1} cycles"
+    # Cycles k_lost .. k_lost + tolerated are tolerated (last values held); the next one stops.
+    assert result.last_cycle == k_lost + tolerated
+    _disable_follows_cycle(r, result.last_cycle)
     rows = r.loop.sink.view()
-    assert rows.shape[0] == k_lost + stale + 1
+    assert rows.shape[0] == k_lost + tolerated + 1
+
+
+def _silence(r, nodes, k):
+    """From the SYNC of loop cycle ``k`` on, ``nodes`` send nothing at all (process killed,
+    node gone): no TPDO, no heartbeat, no EMCY."""
+    ids = {f(n) for n in nodes for f in (p.tpdo1_id, p.heartbeat_id, p.emcy_id)}
+    send = r.drive_set.send
+
+    def gone(frame):
+        if frame[0] in ids and r.hal.running and r.drive_set.sync_index > k + r.hal.startup_cycles:
+            return
+        send(frame)
+
+    r.drive_set.send = gone
+
+
+@pytest.mark.parametrize("stale", [2, 15])  # the shipped tolerance of late TPDOs, the VM suite's
+@pytest.mark.parametrize("nodes", [(3,), (2,), (2, 3)], ids=["node3", "node2", "both"])
+@pytest.mark.parametrize("k", [0, 137, 400])
+def test_a_silent_drive_stops_the_run_within_3_cycles_naming_it(lcfg, rig, stale, nodes, k):
+    """Shipped silent_tpdo_cycles (2): the cycle of the first missing TPDO and the next are
+    held; the third without a word is the lost drive, and its safe stop is that cycle's."""
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, stale_tpdo_cycles=stale))
+    r = rig(cfg=cfg)
+    _silence(r, nodes, k)
+    result = r.run(1000)
+    assert result.reason is StopReason.SAFE_STOP
+    assert result.last_cycle == k + 2 <= k + 3
+    assert result.detail == "drive status lost: " + "; ".join(
+        f"node {n}: no TPDO for 3 cycles" for n in nodes)
+    _disable_follows_cycle(r, result.last_cycle)
+    # Measured on the wire: SYNCs from the first one unanswered to the disable command.
+    syncs = [i for i, m in enumerate(r.sent) if m.arbitration_id == p.SYNC_ID]
+    first_unanswered = syncs[r.hal.startup_cycles + k]
+    disable = next(i for i, m in enumerate(r.sent) if i > first_unanswered and m.arbitration_id in
+                   (0x202, 0x203) and p.decode_rpdo(bytes(m.data)).controlword == Cw.DISABLE_OPERATION)
+    assert sum(1 for i in syncs if first_unanswered <= i < disable) == 3
+    assert r.hal.counters["missed_tpdo"] == 3 * len(nodes)
 
 
 def test_emcy_stops_safely_in_the_same_cycle(rig):
@@ -664,9 +709,10 @@ def _delay_tpdos(r, cycles):
     r.hal._write = write_then_release
 
 
-@pytest.mark.parametrize("late", [2, 3])
+@pytest.mark.parametrize("late", [1, 2, 3])
 def test_late_tpdos_are_used_but_count_as_stale(rig, late):
     r = rig()  # stale_tpdo_cycles = 2
+    k = 600  # the arm moves a count or more per cycle here: held and late values differ
     sent_counts = {}
     send = r.drive_set.send
 
@@ -677,20 +723,41 @@ def test_late_tpdos_are_used_but_count_as_stale(rig, late):
         send(frame)
 
     r.drive_set.send = spy
-    _delay_tpdos(r, range(100, 100 + late))
-    result = r.run(300)
+    _delay_tpdos(r, range(k, k + late))
+    result = r.run(800)
     counts2 = r.loop.layout.col(r.loop.sink.view(), "counts2")
-    # Cycle 100 has no TPDO in its window (the last values stand in); cycle 101 uses the
-    # late answer to cycle 100's SYNC, not the older values.
-    assert counts2[100] == sent_counts[99] and counts2[101] == sent_counts[100]
+    # Cycle k has no TPDO in its window (the last values stand in); cycle k+1 uses the
+    # late answer to cycle k's SYNC, not the older values.
+    assert sent_counts[k] != sent_counts[k - 1]
+    assert counts2[k] == sent_counts[k - 1] and counts2[k + 1] == sent_counts[k]
     if late <= 2:
         assert result.reason is StopReason.COMPLETED
         assert r.hal.counters["late_tpdo"] == 2 * late
-        assert counts2[102 + late] == sent_counts[102 + late]  # fresh again
+        assert counts2[k + 2 + late] == sent_counts[k + 2 + late]  # fresh again
     else:
-        # Cycles 100, 101, 102 without a fresh TPDO: the third is one too many.
-        assert result.reason is StopReason.SAFE_STOP and result.last_cycle == 102
-        assert "node 2: no TPDO for 3 cycles" in result.detail
+        # Cycles k, k+1, k+2 without a fresh TPDO: the third is one too many. Not a silent
+        # drive (k+1 and k+2 brought late ones): the stale rule, which says so.
+        assert result.reason is StopReason.SAFE_STOP and result.last_cycle == k + 2
+        assert result.detail == ("drive status lost: node 2: no TPDO in time for 3 cycles (late or "
+                                 "missing); node 3: no TPDO in time for 3 cycles (late or missing)")
+
+
+@pytest.mark.parametrize("stale,late,stops", [(15, 1, False), (15, 12, False), (15, 16, True),
+                                              (2, 1, False)])
+def test_late_tpdos_are_not_a_silent_drive(lcfg, rig, stale, late, stops):
+    """A drive that answers, if late, is there: only the stale limit applies to it, however
+    small silent_tpdo_cycles (2). The VM suite tolerates 15 late cycles this way."""
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, stale_tpdo_cycles=stale))
+    r = rig(cfg=cfg)
+    _delay_tpdos(r, range(100, 100 + late))
+    result = r.run(300)
+    if stops:
+        assert result.reason is StopReason.SAFE_STOP and result.last_cycle == 100 + stale
+        assert "node 2: no TPDO in time for 16 cycles (late or missing)" in result.detail
+    else:
+        assert result.reason is StopReason.COMPLETED, result.detail
+        assert r.hal.counters["late_tpdo"] == 2 * late
+        assert r.hal.counters["missed_tpdo"] == 2 * late
 
 
 @pytest.mark.parametrize("cycle,stops", [(0, False), (50, True)])

@@ -370,8 +370,9 @@ def _daemon_config(tmp_path, **bus) -> Path:
     rt = data["timing"]["realtime"]
     # Two Python threads share the GIL here: no SCHED_FIFO spinning over the plant's thread.
     rt.update(sched_fifo=False, mlockall=False, cpu_dma_latency=False, cpus=[])
-    data["bus"] = {"stale_tpdo_cycles": 10, "tpdo_wait_fraction": 0.8, "heartbeat_timeout_s": 2.0,
-                   "startup_timeout_s": 5.0, **bus}
+    # Two threads of one process share the GIL: the plant's may wait its turn for cycles.
+    data["bus"] = {"stale_tpdo_cycles": 10, "silent_tpdo_cycles": 10, "tpdo_wait_fraction": 0.8,
+                   "heartbeat_timeout_s": 2.0, "startup_timeout_s": 5.0, **bus}
     path = tmp_path / "rtcore.yaml"
     path.write_text(yaml.safe_dump(data))
     return path

@@ -19,9 +19,12 @@ loop stop safely in the same cycle):
   FAULT_REACTION_ACTIVE; a malformed frame sequence: a statusword that is no CiA 402 state, a
   heartbeat with an undefined NMT state, or a SYNC, RPDO or NMT frame this controller did not
   send (another master on the bus).
-* LOST: a drive's TPDO missing more than ``stale_tpdo_cycles`` cycles in a row (until then the
-  last values are held and counted as ``missed_tpdo``); no heartbeat for ``heartbeat_timeout_s``;
-  a heartbeat saying the drive left NMT OPERATIONAL.
+* LOST: a silent drive, no TPDO at all from it (not even a late one) for more than
+  ``silent_tpdo_cycles`` cycles in a row (shipped 2: the third such cycle stops the run,
+  naming the node: a killed process, a node gone, a cut cable); a drive whose TPDOs keep
+  missing their window (late ones count) for more than ``stale_tpdo_cycles`` cycles in a row
+  (until then the last values are held and counted as ``missed_tpdo``); no heartbeat for
+  ``heartbeat_timeout_s``; a heartbeat saying the drive left NMT OPERATIONAL.
 * DISABLED: a drive answers but is not OPERATION_ENABLED (someone disabled it).
 
 Never a crash: unknown ids, wrong lengths, error frames, late and duplicate TPDOs are counted
@@ -125,7 +128,8 @@ class CanJointIO(JointIO):
         self._late: list = [None, None]  # a TPDO1 that came after its window, per node
         self._confirming = [False, False]  # enabled at start-up, not yet seen OPERATION_ENABLED
         self._last: list = [None, None]  # last TPDO1 received per node
-        self._missed = [0, 0]
+        self._missed = [0, 0]  # cycles in a row without a fresh TPDO (late ones count)
+        self._silent = [0, 0]  # cycles in a row without any TPDO (late ones do not count)
         self._heard_s: list[float | None] = [None, None]
         self._nmt: list[NmtState | None] = [None, None]
         self._latched: tuple[DriveStatus, str] | None = None
@@ -172,7 +176,6 @@ class CanJointIO(JointIO):
     def _send_sync(self) -> bool:
         self.sync_counter = next_sync_counter(self.sync_counter)
         self._tpdo[0] = self._tpdo[1] = None
-        self._late[0] = self._late[1] = None
         self._sync_ns = time.monotonic_ns()
         ok = self._send(encode_sync(self.sync_counter))
         if self.drives is not None:
@@ -288,6 +291,9 @@ class CanJointIO(JointIO):
 
     # -- the HAL ------------------------------------------------------------------------------
     def _read(self) -> Measurement:
+        # What the drain finds came after the last window: late answers, used by _measure
+        # (cleared here, not at the SYNC, which follows the drain).
+        self._late[0] = self._late[1] = None
         self._drain(False)
         sync_ok = self._send_sync()
         self._collect()
@@ -302,10 +308,13 @@ class CanJointIO(JointIO):
         for i, node in enumerate(self.nodes):
             rec = self._tpdo[i]
             if rec is not None:
+                self._silent[i] = 0
                 s, text = self._judge(i, node, rec, fresh=True)
             elif self._late[i] is not None:
+                self._silent[i] = 0  # late, but the drive is there
                 s, text = self._judge(i, node, self._late[i], fresh=False)
             else:
+                self._silent[i] += 1
                 s, text = self._judge_missing(i, node, sync_ok)
             heard = self._heard_s[i]
             if (heard is not None and now - heard > self.cfg.heartbeat_timeout_s
@@ -334,13 +343,18 @@ class CanJointIO(JointIO):
             true_position_rad=q_true, true_velocity_rad_s=qd_true, detail="; ".join(details))
 
     def _judge_missing(self, i: int, node: int, sync_ok: bool = True) -> tuple[DriveStatus | None, str]:
-        """No fresh TPDO this cycle: tolerated ``stale_tpdo_cycles`` times in a row."""
+        """No fresh TPDO this cycle: tolerated ``stale_tpdo_cycles`` times in a row, and
+        ``silent_tpdo_cycles`` times in a row if not even a late one came."""
         self._missed[i] += 1
         self.counters["missed_tpdo"] += 1
-        if self._missed[i] <= self.cfg.stale_tpdo_cycles:
-            return None, ""  # the last values stand in
+        missed, silent = self._missed[i], self._silent[i]
         why = "" if sync_ok else " (SYNC not sent: bus error)"
-        return DriveStatus.LOST, f"node {node}: no TPDO for {self._missed[i]} cycles{why}"
+        if silent > self.cfg.silent_tpdo_cycles or (missed > self.cfg.stale_tpdo_cycles
+                                                    and silent == missed):
+            return DriveStatus.LOST, f"node {node}: no TPDO for {silent} cycles{why}"
+        if missed > self.cfg.stale_tpdo_cycles:
+            return DriveStatus.LOST, f"node {node}: no TPDO in time for {missed} cycles (late or missing){why}"
+        return None, ""  # the last values stand in
 
     def _malformed(self, text: str) -> tuple[DriveStatus, str]:
         self.counters["malformed"] += 1
@@ -415,6 +429,7 @@ class CanJointIO(JointIO):
             self._stop()
             raise
         self._missed = [0, 0]
+        self._silent = [0, 0]
         self._confirming = [True, True]
         self._latched = None
         self.running = True
