@@ -35,9 +35,14 @@ Behaviour (what the controller can rely on):
   (0x8100), or an injected drive fault (``inject_fault``). Each sends EMCY once; a fault reset
   (controlword bit 7 rising edge) clears a fault that is no longer present and sends EMCY
   0x0000, or, for a persistent one, re-enters FAULT and repeats the EMCY.
+* SYNC with its counter (1 data byte, 1..240) or without (0 bytes: CiA 301 with the counter
+  overflow value 0x1019 = 0, as canopen's ``SyncProducer`` sends it). Both step the plant and
+  are answered alike; without a counter a lost SYNC is seen only by the SYNC timeout, and
+  the counter checks resume at the second counted SYNC after a change of form.
 * RPDO1 is accepted only in NMT OPERATIONAL, and only if its SYNC-counter echo is 0 or the
-  counter of the last SYNC (else it is stale: counted, ignored). Wrong-length RPDO or SYNC:
-  not processed, EMCY 0x8210 / 0x8240 (CiA 301), no fault.
+  counter of the last SYNC (else it is stale: counted, ignored; after a SYNC without counter
+  only echo 0 is fresh). Wrong-length RPDO or SYNC (a SYNC of 2..8 bytes): not processed,
+  EMCY 0x8210 / 0x8240 (CiA 301), no fault.
 * NMT: boot-up message then PRE_OPERATIONAL at power-on and after a reset; START, STOP,
   ENTER_PRE_OPERATIONAL, RESET_NODE (also resets the PDS to SWITCH_ON_DISABLED and clears
   non-persistent faults), RESET_COMMUNICATION. TPDOs only in OPERATIONAL; heartbeats every
@@ -58,6 +63,7 @@ from rtcore.drivers.can.cia402 import DriveState, Event
 from rtcore.drivers.can.protocol import (
     SYNC_COUNTER_MAX,
     SYNC_ID,
+    SYNC_NO_COUNTER,
     TORQUE_NM_PER_BIT,
     EmcyCode,
     ErrorRegister,
@@ -112,7 +118,8 @@ class DriveNode:
     fault_code: int = 0  # the present fault's EMCY code, 0: none
     fault_persistent: bool = False
     powered: bool = False  # OPERATION_ENABLED at the last SYNC and ever since
-    last_counter: int | None = None  # SYNC counter last seen (None: not monitoring)
+    # SYNC counter last seen (None: not monitoring; SYNC_NO_COUNTER: the last SYNC had none)
+    last_counter: int | None = None
     last_rpdo_sync: int = 0  # DriveSet.sync_index when the last RPDO was accepted
     next_heartbeat_s: float = 0.0
     limit_active: bool = False  # the last step saturated this joint's torque
@@ -144,9 +151,9 @@ class DriveSet:
         self.started = False
         self._sample = None  # the encoders' last reading (PlantSample)
         self.counters: dict[str, int] = dict.fromkeys(
-            ("rx", "sync", "rpdo", "nmt", "unknown", "bad_length", "foreign", "bus_errors",
-             "stale_rpdo", "ignored_rpdo", "malformed", "missed_syncs", "tx", "tx_errors",
-             "emcy_sent"), 0)
+            ("rx", "sync", "sync_no_counter", "rpdo", "nmt", "unknown", "bad_length", "foreign",
+             "bus_errors", "stale_rpdo", "ignored_rpdo", "malformed", "missed_syncs", "tx",
+             "tx_errors", "emcy_sent"), 0)
 
     # -- frames out -----------------------------------------------------------------------
     def _emit(self, frame: tuple[int, bytes]) -> None:
@@ -250,7 +257,10 @@ class DriveSet:
         try:
             if kind is MessageKind.SYNC:
                 c["sync"] += 1
-                self._on_sync(decode_sync(bytes(data)), now_s)
+                counter = decode_sync(bytes(data))
+                if counter == SYNC_NO_COUNTER:
+                    c["sync_no_counter"] += 1
+                self._on_sync(counter, now_s)
             elif kind is MessageKind.RPDO1:
                 c["rpdo"] += 1
                 self._on_rpdo(self._by_node[cls.node], bytes(data))
@@ -327,7 +337,8 @@ class DriveSet:
         spec = self.spec
         operational = [d for d in self.nodes if d.nmt is NmtState.OPERATIONAL]
         for d in operational:
-            if d.last_counter is not None:
+            # A counter gap only between two counted SYNCs.
+            if d.last_counter not in (None, SYNC_NO_COUNTER) and counter != SYNC_NO_COUNTER:
                 missed = (counter - d.last_counter - 1) % SYNC_COUNTER_MAX
                 if missed > spec.max_missed_syncs:
                     self._fault(d, EmcyCode.SYNC_CONTROLLER, ErrorRegister.COMMUNICATION,

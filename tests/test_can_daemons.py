@@ -71,6 +71,11 @@ class Drives:
         self.counter = p.next_sync_counter(self.counter) if counter is None else counter
         self.feed(p.encode_sync(self.counter), dt)
 
+    def bare_sync(self, dt: float = 1e-3):
+        """A SYNC without counter (0 data bytes); the RPDOs then echo 0."""
+        self.counter = 0
+        self.feed(p.encode_sync(None), dt)
+
     def rpdo(self, node, cw, torque=0.0, echo=None):
         self.feed(p.encode_rpdo(node, cw, torque, self.counter if echo is None else echo))
 

@@ -341,9 +341,9 @@ def test_encoders_refuse_what_the_wire_cannot_carry(call):
         (p.decode_tpdo, bytes(9)),
         (p.decode_rpdo, bytes(4)),
         (p.decode_rpdo, bytes(8)),
-        (p.decode_sync, b""),
         (p.decode_sync, b"\x00"),
         (p.decode_sync, b"\xf1"),
+        (p.decode_sync, b"\x01\x00"),
         (p.decode_nmt, b"\x01"),
         (p.decode_nmt, b"\x07\x00"),
         (p.decode_nmt, b"\x01\x80"),
@@ -372,12 +372,28 @@ def test_classifier_on_every_protocol_id_and_every_length():
         kind, node = _kind_node(m)
         assert kind not in (MessageKind.UNKNOWN, MessageKind.BAD_LENGTH)
         assert node == (0 if kind in (MessageKind.NMT, MessageKind.SYNC) else int(m.name[5]))
+        # The DBC's length, and for SYNC also 0 (no counter): nothing else.
+        accepted = {m.length, 0} if kind is MessageKind.SYNC else {m.length}
+        assert set(p.accepted_dlcs(kind)) == accepted and p.accepted_dlcs(kind)[0] == m.length
         for dlc in range(9):
             c = p.classify(m.frame_id, dlc)
-            if dlc == m.length:
+            if dlc in accepted:
                 assert c == (kind, node, kind)
             else:
                 assert c == (MessageKind.BAD_LENGTH, node, kind)
+
+
+def test_sync_without_counter_golden_bytes():
+    # CiA 301 with 0x1019 = 0, as canopen's SyncProducer sends it: COB-ID 0x080, no data.
+    assert p.encode_sync(None) == (0x080, b"")
+    assert p.classify(0x080, 0) == (MessageKind.SYNC, 0, MessageKind.SYNC)
+    assert p.decode_sync(b"") == p.SYNC_NO_COUNTER == 0
+    msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    assert p.classify_message(msg).kind is MessageKind.SYNC
+    # With the counter: one byte, 1..240; two to eight bytes are no SYNC (EMCY 0x8240 at a drive).
+    assert p.encode_sync(17) == (0x080, b"\x11")
+    for n in range(2, 9):
+        assert p.classify(0x080, n) == (MessageKind.BAD_LENGTH, 0, MessageKind.SYNC)
 
 
 @pytest.mark.parametrize(

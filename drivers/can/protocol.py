@@ -13,6 +13,7 @@ message               COB-ID     DLC  payload (byte offsets)
 ====================  =========  ===  =====================================================
 NMT node control      0x000        2  0: command specifier (NmtCommand), 1: node id (0 = all)
 SYNC                  0x080        1  0: sync counter 1..240 (CiA 301 object 0x1019 = 240)
+                                   0  no counter (0x1019 = 0): accepted, never sent by rtcore
 EMCY                  0x080+n      8  0-1: error code u16 (0x603F / 0x1003), 2: error register
                                       u8 (0x1001), 3-7: manufacturer-specific (opaque)
 TPDO1  drive -> ctrl  0x180+n      8  0-3: position actual value i32 counts (0x6064),
@@ -36,6 +37,10 @@ Choices and why:
   SYNC), a capture shows gaps, and RPDO1 echoes the counter so a drive can tell a command
   meant for this cycle from a stale one. TPDO1 is full (8 bytes), so its freshness is by the
   window it arrives in (after SYNC k, before SYNC k+1), as on a real synchronous TPDO.
+  A SYNC without data is a SYNC too: CiA 301 sends it so when the counter overflow value
+  (0x1019) is 0, as canopen's ``SyncProducer`` does. ``classify`` takes both lengths as SYNC,
+  ``decode_sync`` returns ``SYNC_NO_COUNTER`` (0) for it and ``encode_sync(None)`` builds it;
+  any other length is BAD_LENGTH (the drives answer it with EMCY 0x8240).
 * Torque that cannot be represented is never wrapped: NaN/inf always raise
   ``TorqueEncodingError``; finite values beyond ±327.67 N·m raise unless ``saturate=True``.
   (Limiting to the arm's ±90 N·m is the controller's torque clamp, not the codec's job.)
@@ -66,6 +71,7 @@ HEARTBEAT_BASE = 0x700
 DEFAULT_NODE_IDS: tuple[int, ...] = (2, 3)  # node id = joint number (PUMA joints 2 and 3)
 
 SYNC_COUNTER_MAX = 240  # CiA 301 0x1019 "synchronous counter overflow value", 2..240
+SYNC_NO_COUNTER = 0  # decode_sync of a SYNC without data (0x1019 = 0: no counter)
 
 TORQUE_NM_PER_BIT = 0.01
 _INT16_MIN, _INT16_MAX = -0x8000, 0x7FFF
@@ -276,7 +282,7 @@ _EMCY = struct.Struct("<HB5s")
 _HEARTBEAT = struct.Struct("<B")
 
 NMT_DLC = _NMT.size  # 2
-SYNC_DLC = _SYNC.size  # 1
+SYNC_DLC = _SYNC.size  # 1, the SYNC rtcore sends; 0 (no counter) is accepted too
 TPDO1_DLC = _TPDO1.size  # 8
 RPDO1_DLC = _RPDO1.size  # 5
 EMCY_DLC = _EMCY.size  # 8
@@ -341,15 +347,21 @@ def next_sync_counter(counter: int) -> int:
     return 1 if counter >= SYNC_COUNTER_MAX else counter + 1
 
 
-def encode_sync(counter: int) -> tuple[int, bytes]:
-    """SYNC (COB-ID 0x080) with its sync counter, 1..240."""
+def encode_sync(counter: int | None) -> tuple[int, bytes]:
+    """SYNC (COB-ID 0x080) with its sync counter, 1..240; ``None``: the SYNC without data
+    (CiA 301 with 0x1019 = 0, as canopen's ``SyncProducer`` sends it)."""
+    if counter is None:
+        return SYNC_ID, b""
     if not 1 <= counter <= SYNC_COUNTER_MAX:
         raise ValueError(f"sync counter must be 1..{SYNC_COUNTER_MAX}, got {counter!r}")
     return SYNC_ID, _SYNC.pack(counter)
 
 
 def decode_sync(data: bytes) -> int:
-    """The sync counter of a SYNC frame (FrameError for 0, >240 or a wrong length)."""
+    """The sync counter of a SYNC frame: 1..240, or ``SYNC_NO_COUNTER`` (0) for a SYNC without
+    data. FrameError for a counter byte of 0 or >240, or another length."""
+    if not data:
+        return SYNC_NO_COUNTER
     (counter,) = _unpack(_SYNC, data, "SYNC")
     if not 1 <= counter <= SYNC_COUNTER_MAX:
         raise FrameError(f"SYNC: counter {counter} outside 1..{SYNC_COUNTER_MAX}")
@@ -462,13 +474,21 @@ _DLC = {
     MessageKind.RPDO1: RPDO1_DLC,
     MessageKind.HEARTBEAT: HEARTBEAT_DLC,
 }
+# Message kinds that come in more than one length: SYNC with and without its counter.
+_DLCS = {MessageKind.SYNC: (SYNC_DLC, 0)}
 _UNKNOWN = Classification(MessageKind.UNKNOWN, 0, MessageKind.UNKNOWN)
 _BUS_ERROR = Classification(MessageKind.BUS_ERROR, 0, MessageKind.BUS_ERROR)
 
 
 def expected_dlc(kind: MessageKind) -> int:
-    """The data length of a message kind (KeyError for UNKNOWN/BAD_LENGTH/BUS_ERROR)."""
+    """The data length of a message kind as rtcore sends it (KeyError for
+    UNKNOWN/BAD_LENGTH/BUS_ERROR)."""
     return _DLC[kind]
+
+
+def accepted_dlcs(kind: MessageKind) -> tuple[int, ...]:
+    """Every data length ``classify`` takes as ``kind``: ``expected_dlc`` first; SYNC also 0."""
+    return _DLCS.get(kind, (_DLC[kind],))
 
 
 def check_node_ids(nodes: tuple[int, ...]) -> tuple[int, ...]:
@@ -481,9 +501,9 @@ def check_node_ids(nodes: tuple[int, ...]) -> tuple[int, ...]:
 
 
 @lru_cache(maxsize=8)
-def _id_table(nodes: tuple[int, ...]) -> dict[int, tuple[Classification, Classification]]:
-    # arbitration id -> (verdict when the DLC is right, verdict when it is wrong); built once
-    # per node set so classify is one dict lookup and one compare.
+def _id_table(nodes: tuple[int, ...]) -> dict[int, tuple[Classification, Classification, tuple]]:
+    # arbitration id -> (verdict when the DLC is right, verdict when it is wrong, the right
+    # DLCs); built once per node set so classify is one dict lookup and one membership test.
     entries = [(NMT_ID, MessageKind.NMT, 0), (SYNC_ID, MessageKind.SYNC, 0)]
     for n in check_node_ids(nodes):
         entries += [
@@ -493,7 +513,8 @@ def _id_table(nodes: tuple[int, ...]) -> dict[int, tuple[Classification, Classif
             (heartbeat_id(n), MessageKind.HEARTBEAT, n),
         ]
     return {
-        cob_id: (Classification(kind, n, kind), Classification(MessageKind.BAD_LENGTH, n, kind))
+        cob_id: (Classification(kind, n, kind), Classification(MessageKind.BAD_LENGTH, n, kind),
+                 accepted_dlcs(kind))
         for cob_id, kind, n in entries
     }
 
@@ -510,7 +531,8 @@ def classify(
     """Which of our messages a frame is, from its id and DLC alone. Never raises.
 
     Frames with an extended id or the RTR bit are UNKNOWN (the protocol uses neither; CiA 301
-    discourages RTR); our ids with another DLC are BAD_LENGTH.
+    discourages RTR); our ids with another DLC are BAD_LENGTH (``accepted_dlcs``: SYNC is
+    taken with 1 or 0 data bytes).
     """
     if is_error_frame:
         return _BUS_ERROR
@@ -527,8 +549,7 @@ def classify(
         return _UNKNOWN
     if entry is None:
         return _UNKNOWN
-    good = entry[0]
-    return good if dlc == _DLC[good.kind] else entry[1]
+    return entry[0] if dlc in entry[2] else entry[1]
 
 
 def classify_message(msg, nodes: tuple[int, ...] = DEFAULT_NODE_IDS) -> Classification:

@@ -177,8 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     code = serve(bus, drives, plant, stop, log, period_s=period, status_every_s=args.status_interval)
     how = f"on {stop[0]}" if stop else "after a plant failure"
     c = drives.counters
-    log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps, "
-        f"{c['emcy_sent']} EMCY sent; {drives.describe()}; exit {code}")
+    log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC ({c['sync_no_counter']} "
+        f"without counter), {drives.steps} steps, {c['emcy_sent']} EMCY sent; {drives.describe()}; "
+        f"exit {code}")
     return code
 
 
@@ -220,7 +221,8 @@ def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
             if now >= next_status:
                 next_status += status_every_s
                 c = drives.counters
-                log(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps; "
+                log(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC ({c['sync_no_counter']} without "
+                    f"counter), {drives.steps} steps; "
                     f"{drives.describe()}; rx {c['rx']} (unknown {c['unknown']}, bad length "
                     f"{c['bad_length']}, malformed {c['malformed']}, error frames {c['bus_errors']}), "
                     f"tx {c['tx']} (errors {c['tx_errors']})")
