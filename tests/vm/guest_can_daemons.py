@@ -7,9 +7,13 @@ nominal     the console scripts themselves (exec); error frames, unknown ids and
             lengths sent meanwhile (to be counted and ignored); SIGINT ends the run.
 burst       10 000 seeded random frames sent as fast as vcan takes them, mid-run.
 sync_loss   rtcore run stopped (SIGSTOP) for 1.5 s: the drives lose SYNC, then SIGCONT.
-drive_loss  sim-plant killed (SIGKILL) mid-run.
+drive_loss  sim-plant killed (SIGKILL) mid-run, at 10 Hz with the shipped silent-drive rule
+            (``bus.silent_tpdo_cycles`` = 2: the third cycle without a TPDO stops the run).
 link_down   vcan0 set down mid-run for twice the stale-TPDO tolerance (every send fails),
             then up again.
+canopen_sync  sim-plant alone, driven by canopen's own NMT master and SyncProducer (SYNC
+            without counter, 0 data bytes, at 25 Hz); then one 2-byte SYNC, which must still
+            be answered with EMCY 0x8240.
 
 Python under TCG imports numpy/scipy in about a minute, so only the ``nominal`` case pays
 that for every process; the fault cases run the same ``main`` functions in processes forked
@@ -45,13 +49,49 @@ GAINS = {"kp": [20.0, 50.0], "kv": [8.9, 14.1]}
 BURST_SEED = 20240601
 # TCG on a loaded host answers SYNC late now and then: tolerate 15 stale cycles (0.6 s).
 STALE_TPDO_CYCLES = 15
+# ... and at 25 Hz the healthy sim-plant also goes silent for whole cycles: in the nominal
+# capture of 2026-12-18 for 3 cycles (120 ms, then a TPDO answering the first of them), while
+# it lagged up to 16 SYNCs behind. A 3-cycle silence rule cannot tell that from a killed
+# plant, so the 25-Hz cases tolerate silence as long as lateness, and the drive-loss case
+# runs at 10 Hz (a 120 ms stall is at most 2 cycles there) with the shipped rule.
+SILENT_TPDO_CYCLES_25HZ = STALE_TPDO_CYCLES
+# The cause of most of that lateness: sim-plant integrates in RK4 steps of at most 1 ms
+# (plant.max_step_s), 40 per SYNC at 25 Hz and 8x that in a period where a velocity changes
+# sign: about 0.25 ms a SYNC on the host, about a whole period under TCG. The VM's plant
+# steps 10 ms (4 per SYNC at 25 Hz; 16 across a sign change), in process the same tracking
+# within 3 mrad (nominal, 25 Hz: 16.7 / 5.3 mrad against 16.7 / 2.8). The controller does
+# not see the plant's step.
+VM_PLANT = {"max_step_s": 0.01, "switch_substeps": 4}
+DRIVE_LOSS_RATE_HZ = 10
+# Gains for 10 Hz (kv * period <= 0.6); in process, this tracks the nominal path to 41 / 8 mrad.
+DRIVE_LOSS_GAINS = {"kp": [8.0, 20.0], "kv": [5.0, 6.0]}
 
 
 def say(text: str) -> None:
     print(f"[guest] {time.monotonic():9.2f} {text}", flush=True)
 
 
-def write_config(case_dir: Path) -> Path:
+def shipped_bus() -> dict:
+    """The ``bus:`` section of the shipped config/rtcore.yaml."""
+    import yaml
+
+    return yaml.safe_load((REPO / "config" / "rtcore.yaml").read_text())["bus"]
+
+
+def write_scenario(case_dir: Path) -> Path:
+    """The shipped nominal scenario with the VM's plant integration (VM_PLANT), for sim-plant."""
+    import yaml
+
+    data = yaml.safe_load((REPO / "config" / "scenarios" / "nominal.yaml").read_text())
+    data.setdefault("plant", {}).update(VM_PLANT)
+    path = case_dir / "scenario.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def write_config(case_dir: Path, rate_hz: float = RATE_HZ, gains=None, **bus) -> Path:
+    """The case's config: the shipped one at ``rate_hz`` with ``gains``, TCG's tolerances and
+    ``bus`` (keys of the ``bus:`` section) over them."""
     import yaml
 
     data = yaml.safe_load((REPO / "config" / "rtcore.yaml").read_text())
@@ -59,19 +99,20 @@ def write_config(case_dir: Path) -> Path:
     est = data.setdefault("estimator", {})
     if est.get("threshold_file"):
         est["threshold_file"] = str(REPO / "config" / est["threshold_file"])
-    data["control"].update(GAINS)
+    data["control"].update(gains or GAINS)
     est["enabled"] = False
     data.setdefault("supervisor", {})["enabled"] = False
     t = data["timing"]
-    t["rate_hz"] = RATE_HZ
+    t["rate_hz"] = rate_hz
     # Under TCG on a busy host most 40 ms cycles can miss (a 2.5x slower host than usual made
     # 167 of 240 miss, 50 in a row in the hold): deadlines measure the emulator here, so the
     # deadline safe stop is left to the fake-clock tests and the benchmark.
     t["max_consecutive_misses"] = 1 << 30
-    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=STALE_TPDO_CYCLES, tpdo_wait_fraction=0.8,
+    data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=STALE_TPDO_CYCLES,
+                       silent_tpdo_cycles=SILENT_TPDO_CYCLES_25HZ, tpdo_wait_fraction=0.8,
                        heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
-                       disable_timeout_s=20.0,
-                       stop_hold_cycles=50)
+                       disable_timeout_s=20.0, stop_hold_cycles=50)
+    data["bus"].update(bus)
     path = case_dir / "config.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -160,10 +201,12 @@ def _logger_main(capture: Path) -> int:
     return 0
 
 
-def start_case(name: str, fork: bool, rtcore_args=(), plant_args=()):
+def start_case(name: str, fork: bool, rtcore_args=(), plant_args=(), config=None, controller=True):
+    """can.logger, sim-plant and (``controller``) rtcore run for case ``name``; ``config``: the
+    keyword arguments of ``write_config``."""
     d = RESULTS / name
     d.mkdir(parents=True, exist_ok=True)
-    cfg = write_config(d)
+    cfg = write_config(d, **(config or {}))
     cap = d / "capture.log"
     if fork:
         logger = Proc("logger", d / "logger.out", d / "logger.err", fn=lambda: _logger_main(cap))
@@ -173,7 +216,8 @@ def start_case(name: str, fork: bool, rtcore_args=(), plant_args=()):
                             "-f", str(cap)])
     if not wait_for(d / "logger.out", "Connected to", 300, logger):
         raise RuntimeError(f"{name}: can.logger did not start: {(d / 'logger.err').read_text()}")
-    plant_argv = ["--config", str(cfg), "--sync-timeout", "0.5", "--status-interval", "2", *plant_args]
+    plant_argv = ["--config", str(cfg), "--scenario", str(write_scenario(d)), "--sync-timeout", "0.5",
+                  "--status-interval", "2", *plant_args]
     run_argv = ["run", "--config", str(cfg), "--json", "--status-interval", "1", *rtcore_args]
     if fork:
         from rtcore.cli.main import main as rtcore_main
@@ -182,6 +226,8 @@ def start_case(name: str, fork: bool, rtcore_args=(), plant_args=()):
         plant = Proc("sim-plant", d / "plant.out", d / "plant.err", fn=lambda: plant_main(plant_argv))
         if not wait_for(d / "plant.err", "drive nodes", 60, plant):
             raise RuntimeError(f"{name}: sim-plant did not start")
+        if not controller:
+            return d, logger, plant, None
         ctrl = Proc("rtcore", d / "rtcore.json", d / "rtcore.err", fn=lambda: rtcore_main(run_argv))
     else:
         plant = Proc("sim-plant", d / "plant.out", d / "plant.err", argv=[str(BIN / "sim-plant"), *plant_argv])
@@ -255,7 +301,10 @@ def case_nominal() -> dict:
     result["injected_expect"] = expect
     (d / "injected.json").write_text(json.dumps(sent))
     time.sleep(2.0)
-    ctrl.send_signal(signal.SIGINT)
+    err = (d / "rtcore.err").read_text(errors="replace")
+    result["stopped_before_sigint"] = "SAFE STOP" in err or ctrl.poll() is not None
+    if not result["stopped_before_sigint"]:  # a SIGINT in its teardown would kill it (-2)
+        ctrl.send_signal(signal.SIGINT)
     return finish_case(name, d, logger, plant, ctrl, result)
 
 
@@ -292,9 +341,10 @@ def case_burst() -> dict:
     return finish_case(name, d, logger, plant, ctrl, result)
 
 
-def fault_case(name: str, act) -> dict:
+def fault_case(name: str, act, config=None) -> dict:
     """A fresh run; 1.5 s into it, ``act(plant, ctrl, result)``; then wait for the outcome."""
-    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"])
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "30"],
+                                        config=config)
     result = {"case": name}
     time.sleep(1.5)
     act(plant, ctrl, result)
@@ -308,6 +358,7 @@ def _stop_controller(plant, ctrl, result) -> None:
 
 
 def _kill_plant(plant, ctrl, result) -> None:
+    result["kill_time"] = time.time()  # the capture's clock (socket timestamps, epoch)
     plant.send_signal(signal.SIGKILL)
 
 
@@ -323,10 +374,49 @@ def _link_down(plant, ctrl, result) -> None:
     result["ip"] = [down.returncode, up.returncode, down.stderr + up.stderr]
 
 
+def case_canopen_sync() -> dict:
+    """sim-plant alone under canopen's NMT master and SyncProducer (SYNC without counter)."""
+    import can
+    import canopen
+
+    name = "canopen_sync"
+    _, logger, plant, _ = start_case(name, fork=True, controller=False)
+    result = {"case": name}
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel=CHANNEL)
+    try:
+        network.nmt.send_command(0x01)  # start all nodes
+        time.sleep(0.5)
+        network.sync.start(1.0 / RATE_HZ)  # the kernel's cyclic task (BCM): 0-byte SYNCs
+        time.sleep(4.0)
+        # The positive control, among the producer's SYNCs: a SYNC of a length CiA 301 does
+        # not define still gives EMCY 0x8240.
+        network.send_message(0x080, b"\x01\x00")
+        time.sleep(0.5)
+        network.nmt.send_command(0x80)  # pre-operational, then no SYNC: no watchdog left armed
+        time.sleep(0.2)
+        network.sync.stop()
+        time.sleep(1.0)
+    finally:
+        network.disconnect()
+    result["canopen"] = canopen.__version__
+    result["python_can"] = can.__version__
+    result["rtcore_exit"] = None
+    result["plant_exit"] = plant.stop(signal.SIGTERM)
+    time.sleep(0.5)
+    result["logger_exit"] = logger.stop(signal.SIGINT)
+    say(f"{name}: sim-plant exit {result['plant_exit']}")
+    return result
+
+
 CASES = {"nominal": case_nominal, "burst": case_burst,
          "sync_loss": lambda: fault_case("sync_loss", _stop_controller),
-         "drive_loss": lambda: fault_case("drive_loss", _kill_plant),
-         "link_down": lambda: fault_case("link_down", _link_down)}
+         "drive_loss": lambda: fault_case(
+             "drive_loss", _kill_plant, config={"rate_hz": DRIVE_LOSS_RATE_HZ,
+                                                "gains": DRIVE_LOSS_GAINS,
+                                                "silent_tpdo_cycles": shipped_bus()["silent_tpdo_cycles"]}),
+         "link_down": lambda: fault_case("link_down", _link_down),
+         "canopen_sync": case_canopen_sync}
 
 
 def main() -> int:
@@ -334,7 +424,8 @@ def main() -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     wanted = sys.argv[1:] or list(CASES)
     report = {"in_vm": os.environ.get("RTCORE_IN_VM"), "rate_hz": RATE_HZ,
-              "stale_tpdo_cycles": STALE_TPDO_CYCLES, "cases": {}}
+              "stale_tpdo_cycles": STALE_TPDO_CYCLES, "drive_loss_rate_hz": DRIVE_LOSS_RATE_HZ,
+              "drive_loss_silent_tpdo_cycles": shipped_bus()["silent_tpdo_cycles"], "cases": {}}
     t = time.monotonic()
     import rtcore.cli.main  # noqa: F401  (once here: the forked cases start without re-importing)
     import rtcore.cli.sim_plant_cmd  # noqa: F401

@@ -48,11 +48,15 @@ class Case:
         self.dir = out / name
         self.result = report["cases"][name]
         assert "error" not in self.result, self.result["error"]
-        self.err = (self.dir / "rtcore.err").read_text()
-        self.plant_err = (self.dir / "plant.err").read_text()
-        text = (self.dir / "rtcore.json").read_text()
+        self.err = self._text("rtcore.err")  # no rtcore run in the canopen_sync case
+        self.plant_err = self._text("plant.err")
+        text = self._text("rtcore.json")
         self.summary = json.loads(text) if text.strip() else {}
         self.frames = self._capture()
+
+    def _text(self, name: str) -> str:
+        path = self.dir / name
+        return path.read_text() if path.exists() else ""
 
     def _capture(self) -> list[can.Message]:
         msgs = [m for m in can.LogReader(str(self.dir / "capture.log"))]
@@ -126,10 +130,16 @@ def test_nominal_run_and_operator_stop(vm):
     r = c.result
     s = c.summary
     assert r["plant_exit"] == 0 and r["logger_exit"] == 0
-    # What the guest injected was counted and ignored: exact counts.
+    # What the guest injected was counted and ignored: exact counts (fewer if the run had
+    # stopped before the last of them, see below).
     for key, n in r["injected_expect"].items():
-        assert s["bus"][key] == n, key
+        if r.get("stopped_before_sigint"):
+            assert s["bus"][key] <= n, key
+        else:
+            assert s["bus"][key] == n, key
     assert s["bus"]["foreign"] == 0
+    print(f"nominal: longest silence of a drive {_longest_silence(c.frames)} cycles; "
+          f"{s['bus']['late_tpdo']} late TPDOs, {s['bus']['missed_tpdo']} missed")
     missed = _missed_fraction(s)
     if missed > 0.25:
         # TCG on a host slower than usual (two CI runs on 2026-12-16: 204 of 279 and 130 of
@@ -213,20 +223,65 @@ def test_sync_loss_faults_the_drives_and_stops_the_controller(vm):
     _check_torques(c.decoded())
 
 
-def test_drive_loss_stops_the_controller(vm):
+def _longest_silence(frames: list[can.Message]) -> int:
+    """The most SYNC intervals in a row in which a drive sent no TPDO1 (the capture's view
+    of the controller's silent-drive count), over both drives, to the last TPDO."""
+    longest = 0
+    for n in (2, 3):
+        run = 0
+        for m in frames:
+            if m.arbitration_id == 0x080:
+                run += 1
+            elif m.arbitration_id == 0x180 + n:
+                longest, run = max(longest, run - 1), 0
+    return longest
+
+
+def cycles_to_safe_stop(frames: list[can.Message]) -> tuple[int, can.Message, can.Message, int]:
+    """(cycles, first SYNC without TPDO, disable command, SYNCs never answered).
+
+    cycles: the SYNCs from the first one after which no drive sent a TPDO1 any more (the
+    cycle of the first missing TPDO, as the controller sees it: a TPDO carries no counter)
+    up to the zero-torque DISABLE_OPERATION, which follows the RPDOs of the last of them.
+    SYNCs never answered: each drive answers every SYNC after NMT START with one TPDO1, so
+    this is how many the drives had not answered when they went: cycles plus the SYNCs a
+    lagging plant still had queued."""
+    last_tpdo = max(i for i, m in enumerate(frames) if m.arbitration_id in (0x182, 0x183))
+    after = frames[last_tpdo + 1:]
+    first = next(m for m in after if m.arbitration_id == 0x080)
+    disable = next(m for m in after if m.arbitration_id in (0x202, 0x203)
+                   and DB.decode_message(m.arbitration_id, bytes(m.data))["controlword"] == 0x07)
+    cycles = sum(1 for m in after[:after.index(disable)] if m.arbitration_id == 0x080)
+    syncs = sum(1 for m in frames[:frames.index(disable)] if m.arbitration_id == 0x080)
+    answered = min(sum(1 for m in frames if m.arbitration_id == 0x180 + n) for n in (2, 3))
+    return cycles, first, disable, syncs - answered
+
+
+def test_drive_loss_stops_the_controller_within_3_cycles(vm):
+    """sim-plant killed: both nodes silent. The shipped silent-drive rule (the third cycle
+    without any TPDO) at 10 Hz, while the TCG tolerance of late TPDOs stays 15 cycles."""
     c = Case(vm, "drive_loss")
     assert c.result["rtcore_exit"] == 1, c.err[-3000:]
     assert c.result["plant_exit"] == -9
-    stale = vm[1]["stale_tpdo_cycles"]
-    assert f"no TPDO for {stale + 1} cycles" in c.summary["stop_detail"]
-    frames = c.decoded()
-    last_tpdo = max(i for i, (name, n, s) in enumerate(frames) if _kind(name) == "TPDO1")
-    after = frames[last_tpdo + 1:]
-    disable = next(i for i, (name, n, s) in enumerate(after)
-                   if _kind(name) == "RPDO1" and s["controlword"] == 0x07)
-    syncs = sum(1 for name, n, s in after[:disable] if _kind(name) == "SYNC")
-    assert syncs <= stale + 1  # the safe stop follows the last tolerated cycle
-    _check_torques(frames)
+    silent = vm[1]["drive_loss_silent_tpdo_cycles"]
+    assert silent + 1 <= 3
+    # The log names the nodes and the count.
+    detail = c.summary["stop_detail"]
+    assert detail == ("drive status lost: " + "; ".join(
+        f"node {n}: no TPDO for {silent + 1} cycles" for n in (2, 3))), detail
+    assert f"SAFE STOP (safe_stop) at cycle {c.summary['cycles'] - 1}: {detail}" in c.err
+    # The capture: from the first SYNC left unanswered to the safe stop's disable command.
+    cycles, first, disable, unanswered = cycles_to_safe_stop(c.frames)
+    kill = c.result["kill_time"]
+    print(f"drive loss: {cycles} cycles from the first missing TPDO to the safe stop "
+          f"(kill -> disable {disable.timestamp - kill:.3f} s at {vm[1]['drive_loss_rate_hz']} Hz; "
+          f"{unanswered} SYNCs never answered; longest silence before: "
+          f"{_longest_silence([m for m in c.frames if m.timestamp < kill])} cycles)")
+    assert cycles <= silent + 1 <= 3
+    # Not a stop before the kill (a stalled but living plant): the kill came first, and no
+    # SYNC sent after it was answered.
+    assert first.timestamp > kill - 0.01 and disable.timestamp > kill
+    _check_torques(c.decoded())
 
 
 def test_interface_down_stops_the_controller(vm):
@@ -236,3 +291,32 @@ def test_interface_down_stops_the_controller(vm):
     assert "SYNC not sent: bus error" in c.summary["stop_detail"]
     assert c.summary["bus"]["tx_errors"] > 0 and "send failed" in c.err
     assert "Traceback" not in c.err
+
+
+def test_canopen_sync_without_counter_raises_no_emcy(vm):
+    """canopen's SyncProducer (0-byte SYNC, CiA 301 with 0x1019 = 0) on vcan0: sim-plant
+    answers every SYNC with both TPDOs and no EMCY; the 2-byte SYNC after it still gets EMCY
+    0x8240 from each node (so the capture would have shown one)."""
+    c = Case(vm, "canopen_sync")
+    r = c.result
+    assert r["plant_exit"] == 0 and r["logger_exit"] == 0, c.plant_err[-3000:]
+    frames = c.frames
+    nmt = [(i, bytes(m.data)) for i, m in enumerate(frames) if m.arbitration_id == 0x000]
+    assert [data for i, data in nmt] == [b"\x01\x00", b"\x80\x00"]  # start, pre-operational (all)
+    started, stopped = nmt[0][0], nmt[1][0]
+    syncs = [(i, bytes(m.data)) for i, m in enumerate(frames) if m.arbitration_id == 0x080]
+    assert {data for i, data in syncs} == {b"", b"\x01\x00"}
+    bad = next(i for i, data in syncs if data == b"\x01\x00")
+    answered = [i for i, data in syncs if data == b"" and started < i < stopped]
+    assert len(answered) >= 20  # 4 s at 25 Hz, whatever TCG made of it
+    emcy = [(i, m.arbitration_id - 0x080,
+             DB.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)["error_code"])
+            for i, m in enumerate(frames) if m.arbitration_id in (0x082, 0x083)]
+    assert [e for e in emcy if e[0] < bad] == []  # not one for the SYNCs without counter
+    assert sorted((n, code) for i, n, code in emcy) == [(2, 0x8240), (3, 0x8240)]  # the 2-byte one
+    # Every SYNC without counter in OPERATIONAL answered by both drives.
+    tpdos = {n: sum(1 for m in frames if m.arbitration_id == 0x180 + n) for n in (2, 3)}
+    assert tpdos == {2: len(answered), 3: len(answered)}, (tpdos, len(answered))
+    bare = sum(1 for i, data in syncs if data == b"")
+    assert f"{bare} SYNC ({bare} without counter)" in c.plant_err
+    assert "2 EMCY sent" in c.plant_err and "Traceback" not in c.plant_err

@@ -10,7 +10,8 @@ The development and CI machines of rtcore run a kernel without SocketCAN
 (``socket.socket(socket.AF_CAN, ...)`` fails with errno 97) and without KVM. python-can's
 in-process ``virtual`` bus covers most tests, but the real path -- ``socketcan`` on
 ``vcan0``, daemons as separate processes, ``can.logger`` capturing the traffic -- needs a
-kernel with can, can-raw and vcan. Debian's kernel package ships those as modules, and qemu
+kernel with can, can-raw and vcan (and can-bcm, the kernel's cyclic sender that python-can's
+``send_periodic`` uses on socketcan). Debian's kernel package ships those as modules, and qemu
 with TCG (pure emulation) boots that kernel in a few seconds.
 
 What it does
@@ -21,7 +22,7 @@ What it does
    modules are zstd-compressed and python's zstandard is missing).
 2. Builds an initramfs (cached in ``tools/vm/cache/<kernel version>/``, rebuilt when the
    kernel, busybox, ``init.sh`` or this file's module list change) with busybox-static,
-   ``tools/vm/init.sh`` as ``/init`` and the modules can, can-raw, vcan, 9p, 9pnet,
+   ``tools/vm/init.sh`` as ``/init`` and the modules can, can-raw, can-bcm, vcan, 9p, 9pnet,
    9pnet_virtio, virtio, virtio_ring, virtio_pci and their dependencies (resolved from the
    kernel's modules.dep, decompressed on the host so that busybox insmod can load them).
 3. Boots the kernel with ``qemu-system-x86_64 -accel tcg -nographic -no-reboot -nic none``
@@ -114,6 +115,7 @@ MODULES = [
     "9p",
     "can",
     "can_raw",
+    "can_bcm",  # the broadcast manager: python-can's send_periodic on socketcan (canopen's SYNC)
     "vcan",
 ]
 # Bump to invalidate every cached initramfs (layout changes).
