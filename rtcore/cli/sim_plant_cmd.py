@@ -212,10 +212,12 @@ def _main(args, log: EventLog, notifier: Notifier) -> int:
     how = f"on {stop[0]}" if stop else "after a plant failure"
     c = drives.counters
     notifier.status(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC; exit {code}")
-    log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps, "
-        f"{c['emcy_sent']} EMCY sent; {drives.describe()}; exit {code}",
+    log(f"stopped {how}: plant t {plant.t_s:.3f} s, {c['sync']} SYNC ({c['sync_no_counter']} "
+        f"without counter), {drives.steps} steps, {c['emcy_sent']} EMCY sent; {drives.describe()}; "
+        f"exit {code}",
         event="stopped" if code == EXIT_OK else "plant_failed", level="info" if code == EXIT_OK else "error",
-        plant_t_s=plant.t_s, syncs=c["sync"], steps=drives.steps, emcy_sent=c["emcy_sent"], exit_status=code)
+        plant_t_s=plant.t_s, syncs=c["sync"], syncs_without_counter=c["sync_no_counter"], steps=drives.steps,
+        emcy_sent=c["emcy_sent"], exit_status=code)
     return code
 
 
@@ -267,7 +269,8 @@ def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
                 next_status += status_every_s
                 c = drives.counters
                 notifier.status(f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC; {drives.describe()}")
-                text = (f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC, {drives.steps} steps; "
+                text = (f"plant t {plant.t_s:.3f} s, {c['sync']} SYNC ({c['sync_no_counter']} without "
+                        f"counter), {drives.steps} steps; "
                         f"{drives.describe()}; rx {c['rx']} (unknown {c['unknown']}, bad length "
                         f"{c['bad_length']}, malformed {c['malformed']}, error frames {c['bus_errors']}), "
                         f"tx {c['tx']} (errors {c['tx_errors']})")
