@@ -56,6 +56,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import can
 from rtcore.drivers.can import cia402
@@ -102,6 +103,9 @@ class DriveSpec:
     sync_timeout_s: float = spec(0.05, gt=0.0, doc="no SYNC for this long while monitoring: fault")
     max_missed_syncs: int = spec(2, min=0, doc="a larger jump of the SYNC counter: fault")
     rpdo_timeout_syncs: int = spec(3, min=1, doc="enabled without a fresh RPDO this many SYNCs: fault")
+    step_on: Literal["sync", "elapsed"] = spec(
+        "sync", doc="sync: the arm moves one control period per SYNC (lockstep runs); elapsed: by the "
+                    "periods since the last SYNC, from the frames' receive times (drives on a wall clock)")
 
 
 @dataclass
@@ -147,6 +151,9 @@ class DriveSet:
         self.log = log or (lambda text: None)
         self.sync_index = 0  # SYNCs processed since power-on
         self.steps = 0  # periods integrated
+        # step_on elapsed: the first SYNC's receive time, and the periods counted since it.
+        self._sync_t0: float | None = None
+        self._sync_periods = 0
         self.last_sync_s: float | None = None
         self.started = False
         self._sample = None  # the encoders' last reading (PlantSample)
@@ -242,13 +249,33 @@ class DriveSet:
 
     # -- frames in ------------------------------------------------------------------------
     def handle_message(self, msg: can.Message, now_s: float) -> None:
-        """One received python-can message (see ``handle``)."""
+        """One received python-can message (see ``handle``); its ``timestamp`` is its receive time."""
         self.handle(msg.arbitration_id, msg.data, now_s, is_extended_id=msg.is_extended_id,
-                    is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)
+                    is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                    received_s=msg.timestamp)
+
+    def sync_periods(self, received_s: float | None) -> int:
+        """How many control periods the arm moves at this SYNC: one (``step_on: sync``), or the
+        periods since the last SYNC by the receive times (``elapsed``): a SYNC sent late by a
+        master that missed its release finds the arm moved on under the torque it held, as a
+        real one would have. Counted from the first SYNC, so rounding does not accumulate;
+        at most the SYNC watchdog's time (``sync_timeout_s``), past which a drive faults."""
+        if self.spec.step_on == "sync" or received_s is None:
+            return 1
+        period = self.plant.period_s
+        if self._sync_t0 is None:
+            self._sync_t0 = received_s - period
+        total = round((received_s - self._sync_t0) / period)
+        n = min(max(total - self._sync_periods, 1), max(1, round(self.spec.sync_timeout_s / period)))
+        self._sync_periods = max(total, self._sync_periods + n)
+        return n
 
     def handle(self, arbitration_id: int, data, now_s: float, *, is_extended_id: bool = False,
-               is_remote_frame: bool = False, is_error_frame: bool = False) -> None:
-        """One received frame. Never raises on bad input: it is counted instead."""
+               is_remote_frame: bool = False, is_error_frame: bool = False,
+               received_s: float | None = None, periods: int | None = None) -> None:
+        """One received frame. Never raises on bad input: it is counted instead.
+        ``received_s``: its receive time (``step_on: elapsed``); ``periods``: for a SYNC, the
+        periods the arm moves, when whoever pumps the drives knows them (``InProcessDrives``)."""
         c = self.counters
         c["rx"] += 1
         cls = classify(arbitration_id, len(data), self.node_ids, is_extended_id=is_extended_id,
@@ -260,7 +287,7 @@ class DriveSet:
                 counter = decode_sync(bytes(data))
                 if counter == SYNC_NO_COUNTER:
                     c["sync_no_counter"] += 1
-                self._on_sync(counter, now_s)
+                self._on_sync(counter, now_s, periods if periods is not None else self.sync_periods(received_s))
             elif kind is MessageKind.RPDO1:
                 c["rpdo"] += 1
                 self._on_rpdo(self._by_node[cls.node], bytes(data))
@@ -331,7 +358,7 @@ class DriveSet:
         else:
             d.target_torque_nm = rec.torque_nm
 
-    def _on_sync(self, counter: int, now_s: float) -> None:
+    def _on_sync(self, counter: int, now_s: float, periods: int = 1) -> None:
         self.sync_index += 1
         self.last_sync_s = now_s
         spec = self.spec
@@ -355,8 +382,10 @@ class DriveSet:
         stepped = n2.powered and n3.powered
         if stepped:
             lim = plant.torque_limit_at(plant.t_s)
-            plant.step((n2.target_torque_nm, n3.target_torque_nm))
-            self.steps += 1
+            tau = (n2.target_torque_nm, n3.target_torque_nm)
+            for _ in range(periods):            # the torque held over every period that passed
+                plant.step(tau)
+            self.steps += periods
             for d in self.nodes:
                 d.limit_active = abs(d.target_torque_nm) > lim[d.joint]
         for d in self.nodes:
@@ -442,13 +471,18 @@ class InProcessDrives:
     def start(self) -> None:
         self.drives.start(self.now_s)
 
-    def pump(self) -> None:
-        """Handle every frame queued for the drives, then run their timers."""
-        recv, handle, drives = self.bus.recv, self.drives.handle_message, self.drives
+    def pump(self, periods: int = 1) -> None:
+        """Handle every frame queued for the drives, then run their timers. ``periods``: the
+        control periods since the last SYNC (the controller's releases: more than one after
+        it missed some), which the arm moves at this SYNC and the drives' time advances by."""
+        recv, handle, drives = self.bus.recv, self.drives.handle, self.drives
         while (msg := recv(0.0)) is not None:
-            if msg.arbitration_id == SYNC_ID and not msg.is_extended_id:
-                self.now_s += self.period_s
-            handle(msg, self.now_s)
+            sync = msg.arbitration_id == SYNC_ID and not msg.is_extended_id
+            if sync:
+                self.now_s += self.period_s * periods
+            handle(msg.arbitration_id, msg.data, self.now_s, is_extended_id=msg.is_extended_id,
+                   is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                   periods=periods if sync else None)
         drives.tick(self.now_s)
 
     def idle(self, dt_s: float) -> None:
@@ -467,10 +501,12 @@ class InProcessDrives:
 
 
 def in_process_can_backend(*, cfg, plant: Plant, rad_per_count, torque_limit_nm=None, log=None,
-                           channel: str | None = None, drive_spec: DriveSpec | None = None):
+                           channel: str | None = None, drive_spec: DriveSpec | None = None, clock=None):
     """The controller's CAN backend and an emulation of its drives around ``plant``, on a
     private python-can ``virtual`` channel, pumped in lockstep (``rtcore sim --backend can``,
-    benchmarks): every SYNC, TPDO and RPDO encoded as on a real bus."""
+    benchmarks, ``rtcore run --sim-plant``): every SYNC, TPDO and RPDO encoded as on a real bus.
+    ``clock``: the executive's; under a wall clock a SYNC after missed releases moves the arm by
+    the periods that passed (``InProcessDrives.pump``), as the controller counts them."""
     from rtcore.drivers.base import create_backend
 
     channel = channel or f"rtcore-inprocess-{id(plant):x}"
@@ -480,5 +516,5 @@ def in_process_can_backend(*, cfg, plant: Plant, rad_per_count, torque_limit_nm=
     pumped = InProcessDrives(drive_set, drive_bus, 1.0 / cfg.timing.rate_hz)
     pumped.start()
     return create_backend("can", cfg=cfg, rad_per_count=rad_per_count, torque_limit_nm=torque_limit_nm,
-                          bus=ctrl_bus, drives=pumped, owns_bus=True, log=log,
+                          bus=ctrl_bus, drives=pumped, owns_bus=True, log=log, clock=clock,
                           description=f"virtual channel {channel!r} (in-process drives)")

@@ -391,8 +391,8 @@ def test_emcy_stops_safely_in_the_same_cycle(rig):
     k_fault = 200
     pump = r.pumped.pump
 
-    def pump_with_fault():
-        pump()
+    def pump_with_fault(periods=1):
+        pump(periods)
         if r.drive_set.sync_index == k_fault + 1 + r.hal.startup_cycles:
             r.drive_set.inject_fault(2, 0x4210, why="over-temperature")  # CiA 301: temperature
 
@@ -410,8 +410,8 @@ def _inject_in_window(r, frames_at: dict[int, list]):
     """Send frames from the attacker right after the drives answered SYNC of loop cycle k."""
     pump = r.pumped.pump
 
-    def pump_and_inject():
-        pump()
+    def pump_and_inject(periods=1):
+        pump(periods)
         if not r.hal.running:
             return
         k = r.drive_set.sync_index - r.hal.startup_cycles - 1
@@ -809,3 +809,27 @@ def test_frame_sink_sees_every_frame_sent_and_received(rig):
     assert tx == [(m.arbitration_id, bytes(m.data)) for m in r.sent]
     rx = [cob for is_rx, cob, _ in sink.frames if is_rx]
     assert rx.count(p.tpdo1_id(2)) == rx.count(p.tpdo1_id(3)) == 50 + r.hal.startup_cycles + 1
+
+
+def test_skipped_releases_move_the_in_process_drives_as_many_periods(lcfg):
+    # A wall-clock run that misses releases (a scripted clock skips some) on the in-process
+    # CAN drives: each SYNC after missed ones moves the arm by the periods that passed, and
+    # the sample says how many it spans, as the in-process sim backend does under the same
+    # clock. Before, the drives stepped one period per SYNC: the reference ran ahead of the
+    # arm by every skipped period (7 mrad and more on paper-fault after 37 misses).
+    from tests.clocks import LateWakeClock
+
+    sc = load_scenario("nominal")
+    period = lcfg.timing.period_ns
+    runs = {be: run_sim(lcfg, sc, backend=be, duration_s=2.0, clock=LateWakeClock(period, 97)) for be in ("sim", "can")}
+    lay = runs["can"].loop.layout
+    spans = {be: lay.col(r.rows, "sample_periods") for be, r in runs.items()}
+    assert spans["can"].max() >= 2 and (spans["can"] == spans["sim"]).all()
+    # The plant's time at each sample is the release's, on both: as many periods as releases.
+    t_s = {be: lay.col(r.rows, "t_s") for be, r in runs.items()}
+    stamps = {be: lay.col(r.rows, "stamp_ns") / 1e9 for be, r in runs.items()}
+    for be in runs:
+        assert np.allclose(stamps[be] - stamps[be][0], t_s[be] - t_s[be][0], atol=1e-9), be
+    a, b = (sim_report(r) for r in runs.values())
+    tol = np.asarray(lcfg.control.tolerance_rad)
+    assert np.all(np.abs(np.subtract(a["max_abs_error_rad"], b["max_abs_error_rad"])) < 0.05 * tol)

@@ -100,7 +100,7 @@ class CanJointIO(JointIO):
     name = "can"
 
     def __init__(self, bus: can.BusABC, bus_cfg, *, rate_hz: float, torque_limit_nm,
-                 rad_per_count, drives=None, owns_bus: bool = True,
+                 rad_per_count, drives=None, owns_bus: bool = True, clock=None,
                  log: Callable[[str], None] | None = None, description: str = ""):
         super().__init__(torque_limit_nm)
         self.bus = bus
@@ -120,6 +120,12 @@ class CanJointIO(JointIO):
         # (rtcore.log's recorder): every frame sent and received, as it happens.
         self.frame_sink = None
         self.running = False
+        # The executive's clock (a wall clock; None in lockstep): how many periods each SYNC
+        # follows the last by, when the loop missed releases (Measurement.sample_periods).
+        self.clock = clock if clock is not None and not clock.is_lockstep else None
+        self._period_ns = round(1e9 / rate_hz)
+        self._last_sync_release_ns: int | None = None
+        self._sample_periods = 1
         self.sync_counter = 0
         self.startup_cycles = 0
         self.final_states: dict[int, DriveState | None] = {}
@@ -177,9 +183,16 @@ class CanJointIO(JointIO):
         self.sync_counter = next_sync_counter(self.sync_counter)
         self._tpdo[0] = self._tpdo[1] = None
         self._sync_ns = time.monotonic_ns()
+        periods = 1
+        release = self.clock.release_ns if self.clock is not None else None
+        if release is not None:
+            if self._last_sync_release_ns is not None:
+                periods = max(1, round((release - self._last_sync_release_ns) / self._period_ns))
+            self._last_sync_release_ns = release
+        self._sample_periods = periods
         ok = self._send(encode_sync(self.sync_counter))
         if self.drives is not None:
-            self.drives.pump()
+            self.drives.pump(periods)
         return ok
 
     # -- frames in --------------------------------------------------------------------------
@@ -340,7 +353,8 @@ class CanJointIO(JointIO):
         return Measurement(
             seq=self._seq, stamp_ns=stamp_ns, counts=(c2, c3), position_rad=(c2 * r2, c3 * r3),
             torque_actual_nm=(a.torque_nm, b.torque_nm), status=status,
-            true_position_rad=q_true, true_velocity_rad_s=qd_true, detail="; ".join(details))
+            true_position_rad=q_true, true_velocity_rad_s=qd_true, detail="; ".join(details),
+            sample_periods=self._sample_periods)
 
     def _judge_missing(self, i: int, node: int, sync_ok: bool = True) -> tuple[DriveStatus | None, str]:
         """No fresh TPDO this cycle: tolerated ``stale_tpdo_cycles`` times in a row, and
@@ -560,18 +574,19 @@ class CanJointIO(JointIO):
 
 
 def create_can_backend(*, cfg, rad_per_count, torque_limit_nm=None, bus=None, drives=None, owns_bus=None,
-                       log=None, description: str = "", **_ignored) -> CanJointIO:
+                       log=None, description: str = "", clock=None, **_ignored) -> CanJointIO:
     """The ``can`` backend for ``create_backend``.
 
     With ``bus``: that open python-can bus (``drives``: an in-process emulation pumped in
     lockstep, ``rtcore.sim_plant.drive.in_process_can_backend``). Without: the bus of
     ``cfg.bus`` opened by python-can's conventions (``rtcore.drivers.can.bus.open_bus``), for
-    real drives or ``sim-plant``; ``BusUnavailableError`` if it cannot be opened.
+    real drives or ``sim-plant``; ``BusUnavailableError`` if it cannot be opened. ``clock``: the
+    executive's (a wall clock), by whose releases a SYNC after missed ones spans its periods.
     """
     b = cfg.bus
     limits = torque_limit_nm if torque_limit_nm is not None else cfg.control.torque_limit_nm
     common = {"rate_hz": cfg.timing.rate_hz, "torque_limit_nm": limits,
-              "rad_per_count": rad_per_count, "log": log}
+              "rad_per_count": rad_per_count, "log": log, "clock": clock}
     if bus is not None:
         return CanJointIO(bus, b, drives=drives, owns_bus=bool(owns_bus), description=description, **common)
     resolved = resolve_bus_config(b.interface, b.channel, b.bitrate)

@@ -301,9 +301,9 @@ class TimedDrives:
         self._drives = drives
         self.pump_us = Histogram()
 
-    def pump(self) -> None:
+    def pump(self, periods: int = 1) -> None:
         t0 = time.perf_counter_ns()
-        self._drives.pump()
+        self._drives.pump(periods)
         self.pump_us.add((time.perf_counter_ns() - t0) / 1000.0)
 
     def __getattr__(self, name):
@@ -401,6 +401,7 @@ def _run(args, log, service: Service) -> int:
     log(f"config {cfg.source}; path of scenario {scenario.name} ({scenario.reference}), {rate:g} Hz",
         event="config", config=str(cfg.source), scenario=scenario.name, reference=scenario.reference,
         rate_hz=rate)
+    clock = WallClock.from_timing(cfg.timing)
     drives = None
     bus_log = log.bind("can")
     try:
@@ -408,14 +409,15 @@ def _run(args, log, service: Service) -> int:
             from rtcore.sim_plant.drive import in_process_can_backend
 
             plant = build_plant(cfg, scenario, model, q0=(traj.q[0, 0], traj.q[0, 1]))
-            hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), log=bus_log)
+            hal = in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), log=bus_log,
+                                         clock=clock)
             hal.drives = drives = TimedDrives(hal.drives)
             faults = ", ".join(f"{f.kind.value} at {f.time_s:g} s" for f in scenario.faults) or "none"
             log(f"simulated drives of scenario {scenario.name} in this process (faults: {faults}); "
                 f"python-can's virtual interface joins buses within one process only", event="sim_plant",
                 scenario=scenario.name, faults=faults)
         else:
-            hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=bus_log)
+            hal = create_backend("can", cfg=cfg, rad_per_count=rad_per_count(cfg, model), log=bus_log, clock=clock)
     except BusUnavailableError as exc:
         service.status(f"start-up failed: {exc}")
         log(f"error: {exc}; exit {EXIT_STARTUP}", event="startup_failed", level="error", exit_status=EXIT_STARTUP)
@@ -438,7 +440,7 @@ def _run(args, log, service: Service) -> int:
     from rtcore.log.recorder import RecorderError
 
     try:
-        ctl = build_controller(cfg, scenario, hal, WallClock.from_timing(cfg.timing), trajectory=traj,
+        ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj,
                                model=model, kp=kp, kv=kv, sink=monitor, log_path=args.log, backend="can",
                                on_warning=log.bind("overrun", "warning"))
     except RecorderError as exc:

@@ -336,5 +336,5 @@ def plant_backend(cfg: RtcoreConfig, plant: Plant, model: PumaArm, backend: str,
         from rtcore.sim_plant.drive import in_process_can_backend
 
         return in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model),
-                                      torque_limit_nm=limits)
+                                      torque_limit_nm=limits, clock=clock)
     return create_backend(backend, plant=plant, torque_limit_nm=limits, cfg=cfg)
