@@ -324,9 +324,12 @@ def test_random_frames_never_crash_the_drives():
 
 
 def test_sim_plant_usage_errors(capsys):
-    with pytest.raises(SystemExit) as exc:
-        sim_plant_cmd.main(["--nodes", "2"])
-    assert exc.value.code == 2
+    assert sim_plant_cmd.main(["--nodes", "2"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "sim-plant: error: argument --nodes: expected two node ids (joints 2 and 3), got '2' (see --help)"]
+    for bad in ("2,2", "0,3", "2,128", "2,x"):
+        assert sim_plant_cmd.main(["--nodes", bad]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert sim_plant_cmd.main(["--scenario", "no-such-scenario"]) == sim_plant_cmd.EXIT_USAGE
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("sim-plant: config error:") and "no scenario named" in err[-1]

@@ -166,22 +166,20 @@ def test_a_long_stall_on_the_time_optimal_path_raises_no_false_alarm(cfg):
 
 
 @pytest.mark.parametrize("scenario", ["paper-fault", "nominal"])
-def test_missed_deadlines_on_drives_that_step_per_sync(cfg, scenario):
-    """The CAN emulation's drives step one period per SYNC: a skipped release is a period the
-    arm did not move, each sample spans one period, and the reference's change over it is its
-    last row's. No false alarm (before that last point, paper-fault alarmed at 3.0 s, a second
-    before its fault). The fault is found within 0.1 s of it, plus the time the arm stood still
-    (28 ms in lockstep): the arm's
-    phase on the path lags the reference's rows by the periods it stood still, and the per-row
-    residual baseline of the estimator is indexed by the rows."""
+def test_missed_deadlines_on_the_bus_move_the_arm_by_the_periods_that_passed(cfg, scenario):
+    """On the CAN emulation under a clock that misses releases, a SYNC after skipped ones
+    moves the arm by the periods that passed and the sample spans them (as on the sim
+    backend): no false alarm, and the fault is found within 0.1 s of it. (When the drives
+    stepped one period per SYNC, the arm lagged its reference by every skipped period.)"""
     sc = load_scenario(scenario)
     traj, kp, kv = planned_trajectory(cfg, sc)
     late = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=6.0, backend="can",
                    clock=LateWakeClock(cfg.timing.period_ns, 250))
-    assert late.loop.executive.stats.skipped_periods >= 10
-    assert set(late.loop.layout.col(late.rows, "sample_periods")) == {1.0}
+    stats = late.loop.executive.stats
+    assert stats.skipped_periods >= 10
+    spans = late.loop.layout.col(late.rows, "sample_periods")
+    assert spans.max() >= 2 and spans.sum() == len(late.rows) + stats.skipped_periods
     if not sc.faults:
         assert late.loop.alarm_time_s is None
     else:
-        still = late.loop.executive.stats.skipped_periods / cfg.timing.rate_hz
-        assert sc.faults[0].time_s <= late.loop.alarm_time_s <= sc.faults[0].time_s + still + 0.1
+        assert sc.faults[0].time_s <= late.loop.alarm_time_s <= sc.faults[0].time_s + 0.1

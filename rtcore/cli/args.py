@@ -89,6 +89,20 @@ def existing_file(text: str) -> Path:
     return path
 
 
+_NODE_ID = number(int, min=1, max=127)       # CiA 301: node ids 1..127
+
+
+def node_ids(text: str) -> tuple[int, int]:
+    """An argparse type: the joint 2 and joint 3 drives' CANopen node ids, ``2,3``."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected two node ids (joints 2 and 3), got {text!r}")
+    ids = tuple(_NODE_ID(p.strip()) for p in parts)
+    if ids[0] == ids[1]:
+        raise argparse.ArgumentTypeError(f"the two node ids must differ, got {text!r}")
+    return ids
+
+
 # The values options take most often.
 SECONDS = number(float, gt=0.0)
 HERTZ = number(float, gt=0.0)

@@ -34,50 +34,47 @@ import time
 
 import can
 
+from rtcore.cli.args import OneLineParser, node_ids, number, parse
 from rtcore.cli.eventlog import EventLog, add_log_format_argument
 from rtcore.runtime.notify import Notifier
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUS = 0, 1, 2, 3
 
 
-def _node_list(text: str) -> tuple[int, ...]:
-    try:
-        nodes = tuple(int(x, 0) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected two node ids like 2,3, got {text!r}") from None
-    if len(nodes) != 2:
-        raise argparse.ArgumentTypeError(f"expected two node ids (joints 2 and 3), got {text!r}")
-    return nodes
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="sim-plant",
         description="Simulated PUMA 560 joints 2-3 as two CiA 402 cyclic-synchronous-torque drive "
-                    "nodes on a CAN bus: the physics steps one control period per SYNC, the "
-                    "drives answer with TPDO1, heartbeat, fault with EMCY. Run `rtcore run` on "
+                    "nodes on a CAN bus: at each SYNC the physics moves on by the control periods "
+                    "since the last one (--step-on), the drives answer with TPDO1, heartbeat, fault "
+                    "with EMCY. Run `rtcore run` on "
                     "the same bus to control it. Exit status: 0 stopped by SIGINT/SIGTERM, "
                     "1 plant failure, 2 usage or config error, 3 bus unavailable.")
     p.add_argument("--config", metavar="FILE", help="rtcore config: rate, encoders, robot, bus node ids "
                    "(default: config/rtcore.yaml)")
     p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
                    help="the arm and its faults: a shipped scenario name or a YAML file (default: nominal)")
-    p.add_argument("--rate", type=float, metavar="HZ",
+    p.add_argument("--rate", type=number(float, min=1.0, max=20000.0), metavar="HZ",
                    help="control rate the controller sends SYNC at (default: the config's timing.rate_hz)")
     p.add_argument("--interface", help="python-can interface (default: python-can config, else socketcan)")
     p.add_argument("--channel", help="python-can channel (default: python-can config, else vcan0)")
-    p.add_argument("--bitrate", type=int, help="bit/s (default: python-can config)")
-    p.add_argument("--nodes", type=_node_list, metavar="N2,N3",
+    p.add_argument("--bitrate", type=number(int, min=1), help="bit/s (default: python-can config)")
+    p.add_argument("--nodes", type=node_ids, metavar="N2,N3",
                    help="node ids of the joint 2 and joint 3 drives (default: the config's bus.node_ids)")
-    p.add_argument("--heartbeat", type=float, metavar="S", help="heartbeat period, s (default 0.1)")
-    p.add_argument("--sync-timeout", type=float, metavar="S",
+    p.add_argument("--heartbeat", type=number(float, gt=0.0), metavar="S", help="heartbeat period, s (default 0.1)")
+    p.add_argument("--sync-timeout", type=number(float, gt=0.0), metavar="S",
                    help="fault (EMCY 0x8700) when no SYNC comes for this long, s (default 0.05)")
-    p.add_argument("--max-missed-syncs", type=int, metavar="N",
+    p.add_argument("--max-missed-syncs", type=number(int, min=0), metavar="N",
                    help="fault when the SYNC counter skips more than N (default 2)")
-    p.add_argument("--fault-at-power-on", type=int, action="append", default=[], metavar="NODE",
+    p.add_argument("--fault-at-power-on", type=number(int, min=1, max=127), action="append", default=[], metavar="NODE",
                    help="power NODE up in FAULT (as after an earlier error); repeatable")
-    p.add_argument("--status-interval", type=float, default=5.0, metavar="S",
+    p.add_argument("--status-interval", type=number(float, min=0.0), default=5.0, metavar="S",
                    help="seconds between status lines on stderr (0: none; default 5)")
+    p.add_argument("--step-on", choices=("elapsed", "sync"), default="elapsed",
+                   help="elapsed (default): a SYNC moves the arm by the control periods since the last "
+                        "one, by the frames' receive times, so the arm runs in real time even when the "
+                        "controller misses releases; sync: one period per SYNC (the arm runs at the "
+                        "SYNC rate, as in a lockstep simulation)")
     add_log_format_argument(p)
     return p
 
@@ -114,7 +111,9 @@ class SyncRateCheck:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
     log = EventLog("sim-plant:", fmt=args.log_format)
     log.capture_python_logging()
     notifier = Notifier.from_environ(unset=True)
@@ -154,10 +153,7 @@ def _main(args, log: EventLog, notifier: Notifier) -> int:
         overrides = {k: v for k, v in (("heartbeat_period_s", args.heartbeat),
                                        ("sync_timeout_s", args.sync_timeout),
                                        ("max_missed_syncs", args.max_missed_syncs)) if v is not None}
-        for key, value in overrides.items():
-            if value < 0 or (key != "max_missed_syncs" and value <= 0):
-                raise ConfigError(None, key, f"must be positive, got {value}")
-        spec = dataclasses.replace(DriveSpec(), **overrides)
+        spec = dataclasses.replace(DriveSpec(), step_on=args.step_on, **overrides)
         for n in args.fault_at_power_on:
             if n not in nodes:
                 raise ConfigError(None, "--fault-at-power-on", f"node {n} is not one of {nodes}")
@@ -233,7 +229,9 @@ def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
 
     notifier = notifier if notifier is not None else Notifier(None)
     watchdog_s = notifier.watchdog_interval_ns / 1e9 if notifier.watchdog_usec else float("inf")
-    rate_check = SyncRateCheck(period_s, log)
+    # Only when the arm moves one period per SYNC does a SYNC rate unlike the plant's period
+    # make it run faster or slower than real time.
+    rate_check = SyncRateCheck(period_s, log) if drives.spec.step_on == "sync" else None
     gc.collect()
     gc.freeze()  # the start-up heap: later collections do not walk it (shorter pauses per SYNC)
     now = time.monotonic()
@@ -261,7 +259,7 @@ def serve(bus: can.BusABC, drives, plant, stop: list, log, *, period_s: float,
                 msg = None
             now = time.monotonic()
             if msg is not None:
-                if msg.arbitration_id == SYNC_ID and not msg.is_extended_id:
+                if rate_check is not None and msg.arbitration_id == SYNC_ID and not msg.is_extended_id:
                     rate_check.sync(now)
                 drives.handle_message(msg, now)
             drives.tick(now)

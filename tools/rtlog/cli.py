@@ -32,6 +32,7 @@ from rtcore.tools.rtlog.figures import (
 from rtcore.tools.rtlog.info import _config_plain, _fmt, log_info, print_info
 
 from rtcore import jsonout
+from rtcore.cli.args import OneLineParser, parse
 from rtcore.log.reader import (
     LogError,
     read_log,
@@ -73,11 +74,11 @@ class Progress:
 
 # -- the command -----------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="rtlog", description="Inspect, plot, export, check and repair rtcore MCAP logs "
                                   "(written by `rtcore sim --log`, `rtcore demo`, the daemon).",
         epilog="Channels:\n" + LOG_CHANNEL_DOCS, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
     s = sub.add_parser("info", help="channels, counts, duration, gaps, faults, delays, timing",
                        description="Summarise a log from its summary section and rtcore.summary metadata "
@@ -258,7 +259,9 @@ def _cmd_recover(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
     try:
         return args.func(args)
     except LogError as exc:
