@@ -5,6 +5,9 @@
 
 nominal     the console scripts themselves (exec); error frames, unknown ids and wrong
             lengths sent meanwhile (to be counted and ignored); SIGINT ends the run.
+paper_fault the paper's fault (+10 % link-3 mass at 4 s) with the NN estimator and the fuzzy
+            supervisor on, at 25 Hz on the paper's path at a 2 s period, delta calibrated
+            in the guest first (PAPER_FAULT_25HZ says how the path and config are scaled).
 burst       10 000 seeded random frames sent as fast as vcan takes them, mid-run.
 sync_loss   rtcore run stopped (SIGSTOP) for 1.5 s: the drives lose SYNC, then SIGCONT.
 drive_loss  sim-plant killed (SIGKILL) mid-run, at 10 Hz with the shipped silent-drive rule
@@ -78,20 +81,24 @@ def shipped_bus() -> dict:
     return yaml.safe_load((REPO / "config" / "rtcore.yaml").read_text())["bus"]
 
 
-def write_scenario(case_dir: Path) -> Path:
-    """The shipped nominal scenario with the VM's plant integration (VM_PLANT), for sim-plant."""
+def write_scenario(case_dir: Path, source: str = "nominal", **changes) -> Path:
+    """A shipped scenario with the VM's plant integration (VM_PLANT) and ``changes`` (top-level
+    keys; ``path`` is merged), for sim-plant and rtcore run."""
     import yaml
 
-    data = yaml.safe_load((REPO / "config" / "scenarios" / "nominal.yaml").read_text())
+    data = yaml.safe_load((REPO / "config" / "scenarios" / f"{source}.yaml").read_text())
     data.setdefault("plant", {}).update(VM_PLANT)
+    data.setdefault("path", {}).update(changes.pop("path", {}))
+    data.update(changes)
     path = case_dir / "scenario.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
 
-def write_config(case_dir: Path, rate_hz: float = RATE_HZ, gains=None, **bus) -> Path:
+def write_config(case_dir: Path, rate_hz: float = RATE_HZ, gains=None, detection=None, **bus) -> Path:
     """The case's config: the shipped one at ``rate_hz`` with ``gains``, TCG's tolerances and
-    ``bus`` (keys of the ``bus:`` section) over them."""
+    ``bus`` (keys of the ``bus:`` section) over them. ``detection`` (None: the estimator and
+    the supervisor off): sections merged over the shipped ones with both on (PAPER_FAULT_25HZ)."""
     import yaml
 
     data = yaml.safe_load((REPO / "config" / "rtcore.yaml").read_text())
@@ -108,6 +115,17 @@ def write_config(case_dir: Path, rate_hz: float = RATE_HZ, gains=None, **bus) ->
     # 167 of 240 miss, 50 in a row in the hold): deadlines measure the emulator here, so the
     # deadline safe stop is left to the fake-clock tests and the benchmark.
     t["max_consecutive_misses"] = 1 << 30
+    for section, values in (detection or {}).items():
+        data.setdefault(section, {}).update(values)
+    if detection:
+        est["enabled"] = data["supervisor"]["enabled"] = True
+        # 25 Hz: judged every cycle. TCG runs Python 20-50x slower, so a cycle is past the 1 kHz
+        # cycle budget (0.6 ms) at once and the optional supervise task would be skipped in
+        # every cycle: the budgets scaled to the period (x40), and supervise not optional.
+        data["timing"]["cycle_budget_us"] = 40 * data["timing"]["cycle_budget_us"]
+        for task in data["timing"]["tasks"].values():
+            task["budget_us"] = 40 * task["budget_us"]
+        data["timing"]["tasks"]["supervise"].update(every=1, optional=False)
     data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=STALE_TPDO_CYCLES,
                        silent_tpdo_cycles=SILENT_TPDO_CYCLES_25HZ, tpdo_wait_fraction=0.8,
                        heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
@@ -201,9 +219,10 @@ def _logger_main(capture: Path) -> int:
     return 0
 
 
-def start_case(name: str, fork: bool, rtcore_args=(), plant_args=(), config=None, controller=True):
+def start_case(name: str, fork: bool, rtcore_args=(), plant_args=(), config=None, controller=True,
+               scenario: Path | None = None):
     """can.logger, sim-plant and (``controller``) rtcore run for case ``name``; ``config``: the
-    keyword arguments of ``write_config``."""
+    keyword arguments of ``write_config``; ``scenario``: sim-plant's (default: nominal's)."""
     d = RESULTS / name
     d.mkdir(parents=True, exist_ok=True)
     cfg = write_config(d, **(config or {}))
@@ -216,7 +235,7 @@ def start_case(name: str, fork: bool, rtcore_args=(), plant_args=(), config=None
                             "-f", str(cap)])
     if not wait_for(d / "logger.out", "Connected to", 300, logger):
         raise RuntimeError(f"{name}: can.logger did not start: {(d / 'logger.err').read_text()}")
-    plant_argv = ["--config", str(cfg), "--scenario", str(write_scenario(d)), "--sync-timeout", "0.5",
+    plant_argv = ["--config", str(cfg), "--scenario", str(scenario or write_scenario(d)), "--sync-timeout", "0.5",
                   "--status-interval", "2", *plant_args]
     run_argv = ["run", "--config", str(cfg), "--json", "--status-interval", "1", *rtcore_args]
     if fork:
@@ -409,7 +428,40 @@ def case_canopen_sync() -> dict:
     return result
 
 
-CASES = {"nominal": case_nominal, "burst": case_burst,
+# The paper's fault at the rate the VM sustains (25 Hz): the paper's path (each joint a 20 deg
+# bump) at a 2 s period, 50 samples a traversal (its time-optimal 0.6 s would be 15), +10 %
+# link-3 mass at 4 s; the tolerance widened to what a 25 Hz loop holds on it (pre-fault
+# 17 / 11 mrad in process), the fault's learning rate lowered (Gamma * period small), delta
+# calibrated in the guest at this rate and on this path (rtcore calibrate, 10 healthy
+# robots). In process (rtcore run --sim-plant, host): detected 80 ms after the fault,
+# reconfigured at the first supervise, the error inside the widened tolerance.
+PAPER_FAULT_25HZ = {"control": {"tolerance_rad": [0.03, 0.02]},
+                    "estimator": {"fault_learning_rate": 5.0}}
+
+
+def case_paper_fault() -> dict:
+    name = "paper_fault"
+    d = RESULTS / name
+    d.mkdir(parents=True, exist_ok=True)
+    scenario = write_scenario(d, "paper-fault", reference="nominal", path={"period_s": 2.0})
+    thresholds = d / "thresholds.yaml"
+    detection = {**PAPER_FAULT_25HZ, "estimator": {**PAPER_FAULT_25HZ["estimator"],
+                                                   "threshold_file": str(thresholds)}}
+    cfg = write_config(d, detection=detection)
+    from rtcore.cli.main import main as rtcore_main
+
+    t = time.monotonic()
+    code = rtcore_main(["calibrate", "--config", str(cfg), "--scenario", str(scenario), "--runs", "10",
+                        "--out", str(thresholds)])
+    result = {"case": name, "calibrate_exit": code, "calibrate_s": time.monotonic() - t}
+    say(f"{name}: delta calibrated in {result['calibrate_s']:.1f} s (exit {code})")
+    d2, logger, plant, ctrl = start_case(name, fork=True, config={"detection": detection},
+                                         rtcore_args=["--scenario", str(scenario), "--duration", "7"],
+                                         plant_args=[], scenario=scenario)
+    return finish_case(name, d2, logger, plant, ctrl, result, ctrl_timeout=300.0)
+
+
+CASES = {"nominal": case_nominal, "paper_fault": case_paper_fault, "burst": case_burst,
          "sync_loss": lambda: fault_case("sync_loss", _stop_controller),
          "drive_loss": lambda: fault_case(
              "drive_loss", _kill_plant, config={"rate_hz": DRIVE_LOSS_RATE_HZ,

@@ -267,6 +267,28 @@ def cycles_to_safe_stop(frames: list[can.Message]) -> tuple[int, can.Message, ca
     return cycles, first, disable, syncs - answered
 
 
+def test_paper_fault_detected_and_the_supervisor_decides_over_the_bus(vm):
+    """The paper's fault in sim-plant's arm (another process, real vcan0), the whole controller
+    in rtcore run: the estimator detects it and the supervisor chooses and applies a remedy,
+    reported in rtcore run --json (the fields of rtcore sim --json) and on its stderr."""
+    c = Case(vm, "paper_fault")
+    assert c.result["calibrate_exit"] == 0
+    assert c.result["rtcore_exit"] == 0, c.err[-3000:]
+    s = c.summary
+    print(f"paper fault over vcan0 at {vm[1]['rate_hz']} Hz: detected {s['detected']} "
+          f"{s['detection_delay_s']} s after the fault, first remedy {s['first_remedy']}, "
+          f"decisions {[(e['t_s'], e['decision'], e['hypothesis']) for e in s['supervisor_events']]}, "
+          f"error by phase {s['error_by_phase_rad']}, deadline misses {s['executive']['deadline_misses']} "
+          f"in {s['cycles']} cycles")
+    assert s["detected"] is True and s["false_alarms"] == 0
+    assert 0.0 <= s["detection_delay_s"] < 1.0
+    decisions = [e["decision"] for e in s["supervisor_events"]]
+    assert decisions[0] == "trigger" and decisions[1].startswith("apply_")
+    assert s["first_remedy"] is not None and s["first_remedy"]["t_s"] >= s["detection_time_s"]
+    assert "FAULT DETECTED" in c.err and "supervisor at" in c.err
+    assert s["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
+
+
 def test_drive_loss_stops_the_controller_within_3_cycles(vm):
     """sim-plant killed: both nodes silent. The shipped silent-drive rule (the third cycle
     without any TPDO) at 10 Hz, while the TCG tolerance of late TPDOs stays 15 cycles."""
