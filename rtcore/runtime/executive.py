@@ -106,6 +106,16 @@ class TaskStats:
     last_ns: int = 0                    # duration of its latest run
 
 
+def _hook_failed(hook, name: str, last_k: int):
+    """Run a between-cycles hook; None, or the stop a hook that raises causes (as a task's)."""
+    try:
+        hook()
+    except Exception as exc:  # noqa: BLE001  as a task that raises
+        why = "".join(traceback.format_exception_only(exc)).strip()
+        return (StopReason.TASK_ERROR, f"after cycle {last_k}: {name} raised {why}")
+    return None
+
+
 @dataclass
 class ExecutiveStats:
     tasks: dict[str, TaskStats]
@@ -261,23 +271,15 @@ class Executive:
                 if ran:
                     if between is not None:
                         b0 = timer()
-                        try:
-                            between()
-                        except Exception as exc:  # noqa: BLE001  as a task that raises
-                            self._stop = (StopReason.TASK_ERROR,
-                                          (f"after cycle {last_k}: between_cycles raised "
-                                           f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                        if (failed := _hook_failed(between, "between_cycles", last_k)) is not None:
+                            self._stop = failed
                             break
                         between_add(timer() - b0)
                     # The watchdog: fed by completed cycles only, at most once per interval.
                     if watchdog is not None and end >= watchdog_due:
                         watchdog_due = end + watchdog_ns
-                        try:
-                            watchdog()
-                        except Exception as exc:  # noqa: BLE001  as a task that raises
-                            self._stop = (StopReason.TASK_ERROR,
-                                          (f"after cycle {last_k}: watchdog raised "
-                                           f"{''.join(traceback.format_exception_only(exc)).strip()}"))
+                        if (failed := _hook_failed(watchdog, "watchdog", last_k)) is not None:
+                            self._stop = failed
                             break
                     # A fold step only where it fits twice before the next release, or half a
                     # period remains (else a later cycle's slack: a batch has 512 cycles for
