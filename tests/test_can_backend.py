@@ -833,3 +833,19 @@ def test_skipped_releases_move_the_in_process_drives_as_many_periods(lcfg):
     a, b = (sim_report(r) for r in runs.values())
     tol = np.asarray(lcfg.control.tolerance_rad)
     assert np.all(np.abs(np.subtract(a["max_abs_error_rad"], b["max_abs_error_rad"])) < 0.05 * tol)
+
+
+def test_a_long_stall_on_the_bus_is_no_implausible_position_jump(lcfg):
+    # After a 12-period stall at the time-optimal path's speed the arm moved ~30 mrad in one
+    # SYNC: plausible for 12 periods, not for one (the check spans the periods the SYNC did).
+    from rtcore.cli.wiring import planned_trajectory
+    from tests.clocks import StallClock
+
+    sc = load_scenario("paper-fault")
+    traj, kp, kv = planned_trajectory(lcfg, sc)
+    speed = np.abs(traj.qd).max(axis=1)
+    k_fast = 3000 + int(np.argmax([speed[traj.index(3000 + i)] for i in range(700)]))
+    run = run_sim(lcfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=k_fast / 1000 + 0.5, backend="can",
+                  clock=StallClock(lcfg.timing.period_ns, [k_fast], 12.3))
+    assert run.loop.executive.stats.skipped_periods >= 11
+    assert run.result.reason.value == "completed", run.result.detail

@@ -126,6 +126,9 @@ class CanJointIO(JointIO):
         self._period_ns = round(1e9 / rate_hz)
         self._last_sync_release_ns: int | None = None
         self._sample_periods = 1
+        # Per drive: control periods since its last accepted TPDO (its position may move that
+        # many periods' worth: a SYNC after missed releases spans several).
+        self._periods_since = [0, 0]
         self.sync_counter = 0
         self.startup_cycles = 0
         self.final_states: dict[int, DriveState | None] = {}
@@ -190,6 +193,8 @@ class CanJointIO(JointIO):
                 periods = max(1, round((release - self._last_sync_release_ns) / self._period_ns))
             self._last_sync_release_ns = release
         self._sample_periods = periods
+        self._periods_since[0] += periods
+        self._periods_since[1] += periods
         ok = self._send(encode_sync(self.sync_counter))
         if self.drives is not None:
             self.drives.pump(periods)
@@ -382,14 +387,16 @@ class CanJointIO(JointIO):
         last = self._last[i]
         if last is not None:
             jump = abs(rec.position_counts - last.position_counts)
-            if jump > self._max_step_counts[i] * (self._missed[i] + 1):
+            periods = max(self._periods_since[i], self._missed[i] + 1)
+            if jump > self._max_step_counts[i] * periods:
                 return self._malformed(
-                    f"node {node} position jumped {jump} counts in {self._missed[i] + 1} cycle(s) "
+                    f"node {node} position jumped {jump} counts in {periods} period(s) "
                     f"(faster than {self.cfg.max_speed_rad_s:g} rad/s)")
         state = cia402.state_from_statusword(rec.statusword)
         if state is None:
             return self._malformed(f"node {node} statusword 0x{rec.statusword:04X} is no CiA 402 state")
         self._last[i] = rec
+        self._periods_since[i] = 0
         # Just after start-up, SWITCHED_ON is the answer to the last start-up SYNC, still in
         # flight when the enable command went out: stale, not disabled.
         confirming = self._confirming[i] and state is DriveState.SWITCHED_ON
