@@ -10,7 +10,10 @@ One cycle, as ``read()`` then ``write()``:
    SYNC counter k it answers.
 
 The drives step their physics on SYNC k with the torque of cycle k-1: the zero-order hold of
-the in-process ``sim`` backend, so ``rtcore sim --backend can`` runs the same loop.
+the in-process ``sim`` backend, so ``rtcore sim --backend can`` runs the same loop. Under a
+wall clock (``clock``) a SYNC after missed releases spans their periods: the measurement
+says so (``sample_periods``), in-process drives move the arm by as many, and the position
+plausibility check allows as many periods' worth.
 
 What ``read()`` reports (``Measurement.status`` / ``detail``; anything but ENABLED makes the
 loop stop safely in the same cycle):
@@ -42,6 +45,9 @@ Shutdown (``stop``): RPDO SHUTDOWN with zero torque (drives to READY_TO_SWITCH_O
 stage off; the controller's last disabled command already applied the brakes), SYNCs to
 read back their states (``final_states``) until none is enabled or ``disable_timeout_s``, NMT ENTER_PRE_OPERATIONAL (no PDOs, no SYNC
 watchdog, so the drives do not fault when the controller goes away), close the bus.
+
+One module because it is one master's cyclic conversation: the start-up, the cycle and the
+shutdown share the frame windows, the counters and the per-drive judgements.
 """
 
 from __future__ import annotations
