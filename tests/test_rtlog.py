@@ -238,3 +238,59 @@ def test_ten_minute_log_info_from_the_index(tmp_path):
     r = make_log(tmp_path / "long.mcap", 600.0, progress=False)
     assert r["records"] == r["cycles"] == 600_000 and r["missing_records"] == 0 and r["dropped_rows"] == 0
     print(json.dumps(r, indent=2))
+
+
+def _foreign_log(path, compression):
+    """1000 JSON messages written by the mcap library itself, in ``compression`` chunks."""
+    import json
+
+    from mcap.writer import Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh, compression=compression, chunk_size=4096)
+        w.start()
+        cid = w.register_channel("/x", "json", w.register_schema("x", "jsonschema", b'{"type": "object"}'))
+        for i in range(1000):
+            w.add_message(cid, log_time=i * 1000, publish_time=i * 1000, data=json.dumps({"i": i}).encode(),
+                          sequence=i)
+        w.finish()
+
+
+def test_lz4_logs_are_read_checked_and_recovered_whole(tmp_path, capsys):
+    # MCAP's other compression: rtlog read only zstd and none, so doctor said DAMAGED and
+    # recover wrote 0 of 1000 messages with exit 0.
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType
+
+    src = tmp_path / "lz4.mcap"
+    _foreign_log(src, CompressionType.LZ4)
+    assert rtlog_main(["doctor", str(src)]) == 0
+    assert "OK:" in capsys.readouterr().out
+    assert rtlog_main(["recover", str(src), str(tmp_path / "out.mcap"), "--json"]) == 0
+    assert strict_json.loads(capsys.readouterr().out)["messages"] == 1000
+    with open(tmp_path / "out.mcap", "rb") as fh:
+        assert [m.sequence for _, _, m in make_reader(fh).iter_messages()] == list(range(1000))
+    # Cut off mid-file: every complete lz4 chunk comes back.
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[:20000])
+    assert rtlog_main(["recover", str(cut), str(tmp_path / "cut-out.mcap")]) == 0
+    with open(tmp_path / "cut-out.mcap", "rb") as fh:
+        kept = [m.sequence for _, _, m in make_reader(fh).iter_messages()]
+    assert kept == list(range(len(kept))) and len(kept) >= 500
+
+
+def test_a_chunk_in_an_unknown_compression_is_damage_and_recover_says_so(tmp_path, capsys):
+    from mcap.writer import CompressionType
+
+    src = tmp_path / "lz4.mcap"
+    _foreign_log(src, CompressionType.LZ4)
+    data = bytearray(src.read_bytes())
+    at = data.find(b"\x03\x00\x00\x00lz4")          # the first chunk's compression string
+    data[at + 4: at + 7] = b"xyz"
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert rtlog_main(["doctor", str(bad)]) == 1
+    assert "unsupported chunk compression 'xyz'" in capsys.readouterr().out
+    assert rtlog_main(["recover", str(bad), str(tmp_path / "out.mcap")]) == 1
+    assert "1 damaged chunk(s) skipped" in capsys.readouterr().out

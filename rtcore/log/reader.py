@@ -113,8 +113,8 @@ def parse_record(rec: RawRecord):
 def chunk_records(chunk, *, partial: bool = False):
     """(records, complete) inside a chunk: Schema, Channel and Message objects.
 
-    ``partial``: the chunk's data is cut off; decode what the zstd stream gives and keep
-    every complete record. A complete chunk's CRC is checked (ValueError on mismatch)."""
+    ``partial``: the chunk's data is cut off; decode what the zstd or lz4 stream gives and
+    keep every complete record. MCAP's compressions: zstd, lz4 (frame format) and none. A complete chunk's CRC is checked (ValueError on mismatch)."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Message, Schema
 
@@ -125,6 +125,13 @@ def chunk_records(chunk, *, partial: bool = False):
             data = zstandard.ZstdDecompressor().decompressobj().decompress(chunk.data)
         else:
             data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        if partial:
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data)
+        else:
+            data = lz4.frame.decompress(chunk.data)
     elif chunk.compression == "":
         data = chunk.data
     else:

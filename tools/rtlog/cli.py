@@ -255,7 +255,8 @@ def _cmd_recover(args) -> int:
         print(f"{r['output']}: {r['messages']} messages from {r['complete_chunks']} complete chunk(s)"
               f" + {r['salvaged_messages']} salvaged from a cut-off chunk{cut}"
               + (f"; {r['bad_chunks']} damaged chunk(s) skipped" if r["bad_chunks"] else ""))
-    return EXIT_OK
+    # Whole chunks that could not be read are messages lost, not a cut-off tail: not a success.
+    return EXIT_DAMAGED if r["bad_chunks"] else EXIT_OK
 
 
 def main(argv=None) -> int:
