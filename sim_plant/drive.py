@@ -248,11 +248,11 @@ class DriveSet:
             self._boot(d, now_s, reset_application=True, power_on=True)
 
     # -- frames in ------------------------------------------------------------------------
-    def handle_message(self, msg: can.Message, now_s: float) -> None:
+    def handle_message(self, msg: can.Message, now_s: float, periods: int | None = None) -> None:
         """One received python-can message (see ``handle``); its ``timestamp`` is its receive time."""
         self.handle(msg.arbitration_id, msg.data, now_s, is_extended_id=msg.is_extended_id,
                     is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                    received_s=msg.timestamp)
+                    received_s=msg.timestamp, periods=periods)
 
     def sync_periods(self, received_s: float | None) -> int:
         """How many control periods the arm moves at this SYNC: one (``step_on: sync``), or the
@@ -475,14 +475,12 @@ class InProcessDrives:
         """Handle every frame queued for the drives, then run their timers. ``periods``: the
         control periods since the last SYNC (the controller's releases: more than one after
         it missed some), which the arm moves at this SYNC and the drives' time advances by."""
-        recv, handle, drives = self.bus.recv, self.drives.handle, self.drives
+        recv, handle, drives = self.bus.recv, self.drives.handle_message, self.drives
         while (msg := recv(0.0)) is not None:
             sync = msg.arbitration_id == SYNC_ID and not msg.is_extended_id
             if sync:
                 self.now_s += self.period_s * periods
-            handle(msg.arbitration_id, msg.data, self.now_s, is_extended_id=msg.is_extended_id,
-                   is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                   periods=periods if sync else None)
+            handle(msg, self.now_s, periods if sync else None)
         drives.tick(self.now_s)
 
     def idle(self, dt_s: float) -> None:

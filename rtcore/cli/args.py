@@ -105,5 +105,5 @@ def node_ids(text: str) -> tuple[int, int]:
 
 # The values options take most often.
 SECONDS = number(float, gt=0.0)
-HERTZ = number(float, gt=0.0)
+CONTROL_RATE_HZ = number(float, min=1.0, max=20000.0)
 COUNT = number(int, min=1)

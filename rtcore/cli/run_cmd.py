@@ -59,7 +59,7 @@ import sys
 import time
 
 from rtcore import jsonout
-from rtcore.cli.args import SECONDS, number
+from rtcore.cli.args import CONTROL_RATE_HZ, SECONDS, number
 from rtcore.cli.eventlog import EventLog, add_log_format_argument
 from rtcore.config import ConfigError, load_config
 from rtcore.runtime.notify import Notifier
@@ -98,7 +98,7 @@ def add_parser(sub) -> None:
                    help="the path to track (its reference: nominal or planned; default: nominal)")
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="track a trajectory file written by `rtcore plan --out` (its gains too)")
-    p.add_argument("--rate", type=number(float, min=1.0, max=20000.0), metavar="HZ", help="control rate (default: timing.rate_hz)")
+    p.add_argument("--rate", type=CONTROL_RATE_HZ, metavar="HZ", help="control rate (default: timing.rate_hz)")
     p.add_argument("--duration", type=SECONDS, metavar="S",
                    help="stop (as on SIGINT) after S seconds (default: run until a signal)")
     p.add_argument("--interface", help="python-can interface (default: bus.interface, python-can config)")

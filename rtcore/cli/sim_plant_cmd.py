@@ -34,7 +34,7 @@ import time
 
 import can
 
-from rtcore.cli.args import OneLineParser, node_ids, number, parse
+from rtcore.cli.args import CONTROL_RATE_HZ, OneLineParser, node_ids, number, parse
 from rtcore.cli.eventlog import EventLog, add_log_format_argument
 from rtcore.runtime.notify import Notifier
 
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: config/rtcore.yaml)")
     p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
                    help="the arm and its faults: a shipped scenario name or a YAML file (default: nominal)")
-    p.add_argument("--rate", type=number(float, min=1.0, max=20000.0), metavar="HZ",
+    p.add_argument("--rate", type=CONTROL_RATE_HZ, metavar="HZ",
                    help="control rate the controller sends SYNC at (default: the config's timing.rate_hz)")
     p.add_argument("--interface", help="python-can interface (default: python-can config, else socketcan)")
     p.add_argument("--channel", help="python-can channel (default: python-can config, else vcan0)")

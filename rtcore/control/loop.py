@@ -220,10 +220,8 @@ class ControlLoop:
         if state is ALARM:
             if self.alarm_time_s is None:
                 self.alarm_time_s = out.alarm_time_s
-                log_event = getattr(self.sink, "event", None)
-                if log_event is not None:
-                    log_event("alarm", t_s=out.alarm_time_s, residual_rad_s=list(self.residual_detect),
-                              threshold_rad_s=list(self.threshold))
+                self._event("alarm", t_s=out.alarm_time_s, residual_rad_s=list(self.residual_detect),
+                            threshold_rad_s=list(self.threshold))
             if self.accommodation and self.supervisor is None and not self.reconfigured:
                 self._reconfigure(k)
         # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.
@@ -251,14 +249,12 @@ class ControlLoop:
         events = self.supervisor.events
         if remedy is None and len(events) == len(self.supervisor_events):
             return          # nothing new: the usual case, at the supervisor's rate
-        log_event = getattr(self.sink, "event", None)
         for ev in events[len(self.supervisor_events):]:
             self.decision = int(ev.decision)
             self.supervisor_events.append(ev)
-            if log_event is not None:
-                log_event("supervisor", t_s=ev.t_s, decision=ev.decision.name,
-                          hypothesis=ev.hypothesis.value if ev.hypothesis else None,
-                          reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
+            self._event("supervisor", t_s=ev.t_s, decision=ev.decision.name,
+                        hypothesis=ev.hypothesis.value if ev.hypothesis else None,
+                        reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
         if remedy is None:
             return
         if remedy.hypothesis.value == "dynamics":
@@ -281,6 +277,12 @@ class ControlLoop:
         if self.fault_estimator is not None:
             self.fault_estimator.set_work_cycle(None)
         self._update_mode()
+
+    def _event(self, kind: str, **fields) -> None:
+        """An event for the sink's log, when the sink keeps one (the recorder, the daemon's)."""
+        log_event = getattr(self.sink, "event", None)
+        if log_event is not None:
+            log_event(kind, **fields)
 
     def request_hold(self, reason: str, hold_cycles: int) -> None:
         """A controlled stop (IEC 60204-1 category 1), entered between cycles: from the next
@@ -306,10 +308,8 @@ class ControlLoop:
         self.hold_from_k = k
         self.hold_reason, self.hold_request = self.hold_request, None
         self._hold_until = k + stop.samples - 2 + self.hold_cycles
-        log_event = getattr(self.sink, "event", None)
-        if log_event is not None:
-            log_event("hold", t_s=k * self.period_s, reason=self.hold_reason, from_rad=list(self.q),
-                      at_rest_rad=list(stop.q[-1]), stop_s=stop.metadata["stop_s"], hold_cycles=self.hold_cycles)
+        self._event("hold", t_s=k * self.period_s, reason=self.hold_reason, from_rad=list(self.q),
+                    at_rest_rad=list(stop.q[-1]), stop_s=stop.metadata["stop_s"], hold_cycles=self.hold_cycles)
         if self._hold_until <= k:
             self.executive.request_stop(f"stop ({self.hold_reason})")
 
