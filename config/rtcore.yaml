@@ -20,7 +20,7 @@ estimator:                       # NN fault estimator, Sec. IV; docs/estimator.m
   filter_pole: 30.0              # p, 1/s (paper: 1; docs/estimator.md says why)
   learning_rate: 2.6             # Gamma while learning the healthy robot (paper: 2.6)
   monitor_learning_rate: 0.0     # Gamma while armed: the network holds the healthy model still
-  fault_learning_rate: 50.0      # Gamma once a fault is declared: learn it fast for Eq. 27
+  fault_learning_rate: 800.0     # Gamma once a fault is declared: learn it fast for Eq. 27 (docs/estimator.md: measured)
   projection_radius: 12.0        # the ball of the projection G (paper: 12)
   dead_zone_rad_s: 0.0
   input_offset: [0.17, 0.17, 0.0, 0.0]   # q centred on the path, q' on rest
@@ -43,7 +43,15 @@ supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/contro
   tracking_trigger: 1.0          # X1: |e| reaches the tolerance
   saturation_torque_nm: 0.5      # X2: a drive delivered this much less than it was sent ...
   saturation_trigger: 0.2        # ... in this fraction of the evidence window
-  available_torque_margin: 0.95
+  available_torque_margin: 1.0   # the torque a saturated drive delivered is its limit (the replan keeps Eq. 19's margin)
+  early_settle_s: 0.25           # judged sooner: worked once inside this long and not rising ...
+  early_fail_s: 0.15             # ... failed once outside this long and not falling
+  trend_s: 0.1                   # rising / falling: the error's peak over the last 0.1 s against the one before
+  relapse_s: 0.005               # accommodated, then outside this long: the other remedy, or the fallback
+  fallback:                      # once both remedies have failed (docs/supervisor.md)
+    slowdown_factors: [0.8, 0.6, 0.4, 0.25]   # time scaling of the work cycle, tried in turn
+    ramp_s: 0.2                  # the speed moves to a new factor over this long
+    stop_within_s: 3.0           # controlled stop if nothing holds the error inside by then
   hypotheses: {X3: dynamics, X2: saturation}
   evidence:
     X1: {signal: tracking_error, full_at: 2.0}

@@ -128,7 +128,10 @@ class DisturbanceFilterTuning:
 @dataclass(frozen=True)
 class EstimatorConfig:
     enabled: bool = spec(True, doc="run the fault estimator task")
-    inputs: Literal["q_qd", "q_qd_tau"] = spec("q_qd", doc="network inputs (Sec. VI: q and q')")
+    inputs: Literal["q_qd", "q_qd_tau", "q_qd_sign", "q_qd_sign_acc"] = spec(
+        "q_qd", doc="network inputs (Sec. VI: q and q'); _tau adds the torque delivered, _sign "
+                    "tanh(q_r' / sign_width) per joint, _acc the reference acceleration q_r''")
+    sign_width_rad_s: float = spec(0.05, gt=0.0, doc="velocity over which the _sign input turns over")
     hidden: int = spec(35, min=1, max=1000, doc="hidden sigmoid units (paper: 35)")
     filter_pole: float = spec(1.0, gt=0.0, doc="p of Eqs. 22-24, 1/s (paper: 1)")
     learning_rate: float = spec(2.6, min=0.0, doc="Gamma of Eq. 25 (paper: 2.6) while learning the healthy robot")
@@ -150,7 +153,7 @@ class EstimatorConfig:
 
     @property
     def n_inputs(self) -> int:
-        return 4 if self.inputs == "q_qd" else 6
+        return {"q_qd": 4, "q_qd_tau": 6, "q_qd_sign": 6, "q_qd_sign_acc": 8}[self.inputs]
 
     def _validate(self, file, key):
         if self.phase_baseline and self.baseline_from_s >= self.arm_after_s:
@@ -213,6 +216,25 @@ class EvidenceSpec:
 
 
 @dataclass(frozen=True)
+class FallbackConfig:
+    """What the supervisor does once both hypotheses' remedies have failed: slow the work
+    cycle down, factor by factor, and stop in a controlled way if nothing holds."""
+
+    slowdown_factors: tuple[float, ...] = spec(
+        (0.8, 0.6, 0.4, 0.25), gt=0.0, max=1.0,
+        doc="work-cycle speed relative to the plan in force, tried in turn (empty: no time scaling)")
+    ramp_s: float = spec(0.2, gt=0.0, doc="the time scale moves to a new factor over this long")
+    stop_within_s: float | None = spec(
+        3.0, gt=0.0, doc="controlled stop if the error is not back inside this long after the "
+                         "second remedy failed (null: never)")
+
+    def _validate(self, file, key):
+        f = self.slowdown_factors
+        if any(b >= a for a, b in zip(f, f[1:])):
+            raise ConfigError(file, f"{key}.slowdown_factors", "must decrease (each factor slower than the last)")
+
+
+@dataclass(frozen=True)
 class SupervisorConfig:
     hypotheses: dict[str, Hypothesis] = field(
         default_factory=lambda: {"X3": Hypothesis.DYNAMICS, "X2": Hypothesis.SATURATION},
@@ -232,10 +254,19 @@ class SupervisorConfig:
     saturation_trigger: float = spec(0.2, gt=0.0, max=1.0, doc="X2 true when this fraction of recent cycles saturated")
     available_torque_margin: float = spec(0.95, gt=0.0, max=1.0, doc="replan with this share of the torque seen delivered")
     replan_latency_s: float = spec(0.05, min=0.0, doc="the new trajectory is swapped in no sooner (lockstep: exactly then)")
+    early_settle_s: float = spec(
+        0.25, min=0.0, doc="a remedy has evidently worked once the error is inside for this long and not rising")
+    early_fail_s: float = spec(
+        0.15, min=0.0, doc="a remedy has evidently failed once the error is outside for this long and not falling")
+    trend_s: float = spec(0.1, gt=0.0, doc="rising or falling: the error's peak over the last trend_s against the one before")
+    relapse_s: float = spec(
+        0.005, gt=0.0, doc="accommodated, then outside the tolerance this long: the other remedy or the fallback")
+    fallback: FallbackConfig = FallbackConfig()
 
     def _validate(self, file, key):
-        if self.settle_s > self.window_s:
-            raise ConfigError(file, f"{key}.settle_s", "must not exceed window_s")
+        for name in ("settle_s", "early_settle_s", "early_fail_s"):
+            if getattr(self, name) > self.window_s:
+                raise ConfigError(file, f"{key}.{name}", "must not exceed window_s")
         if set(self.hypotheses.values()) != set(Hypothesis):
             raise ConfigError(file, f"{key}.hypotheses", "must name events for both 'dynamics' and 'saturation'")
 

@@ -70,12 +70,16 @@ class Command:
 
 class Mode(enum.IntEnum):
     """Supervisor mode, recorded every cycle: bit 0 = Eq. 27 in force, bit 1 = a replanned
-    trajectory in use, 8 = safe stop."""
+    trajectory in use, bit 2 = the work cycle slowed (the supervisor's fallback), 8 = safe stop."""
 
     NOMINAL = 0
     RECONFIGURED = 1
     REPLANNED = 2
     RECONFIGURED_REPLANNED = 3
+    SLOWED = 4
+    RECONFIGURED_SLOWED = 5
+    REPLANNED_SLOWED = 6
+    RECONFIGURED_REPLANNED_SLOWED = 7
     SAFE_STOP = 8
 
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from rtcore.config import EvidenceSpec, Hypothesis, Priority, Signal, SupervisorConfig
-from rtcore.control.supervisor import Decision, Phase, Supervisor, build_tree, evidence_update
+from rtcore.config import EvidenceSpec, FallbackConfig, Hypothesis, Priority, Signal, SupervisorConfig
+from rtcore.control.supervisor import Decision, Phase, RemedyKind, Supervisor, build_tree, evidence_update
 from rtcore.fuzzy.numbers import FuzzyProbability
 from rtcore.fuzzy.tree import FaultTree
 
@@ -123,7 +123,8 @@ def test_a_remedy_that_fails_is_followed_by_the_other_then_success():
 
 
 def test_both_remedies_failing_is_reported():
-    sup = _sup(window_s=0.1, settle_s=0.05)
+    # Without a fallback (tests/test_fallback.py has the slowdown and the stop).
+    sup = _sup(window_s=0.1, settle_s=0.05, fallback=FallbackConfig(slowdown_factors=(), stop_within_s=None))
     _feed(sup, 400, track=1.5, resid=2.5, alarm=True)
     assert sup.phase is Phase.FAILED
     assert _events([(sup.events, None)])[-1].decision is Decision.FAILED
@@ -164,7 +165,8 @@ def test_a_remedy_that_cannot_be_carried_out_switches_at_once():
     rem = sup.remedy_failed(0.05, "replanning failed: static torque beyond a limit")
     assert rem.hypothesis is Hypothesis.DYNAMICS and sup.phase is Phase.TRYING_SECOND
     assert sup.events[-2].decision is Decision.SWITCH and "static torque" in sup.events[-2].reason
-    assert sup.remedy_failed(0.06, "again") is None and sup.phase is Phase.FAILED
+    rem = sup.remedy_failed(0.06, "again")               # the second failed too: the fallback
+    assert rem.kind is RemedyKind.SLOWDOWN and sup.phase is Phase.SLOWING
 
 
 @pytest.mark.parametrize("text", [

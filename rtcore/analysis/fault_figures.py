@@ -16,8 +16,9 @@ Read from the record (docs/logging.md, "The record"), with ``T`` the fault time:
   the estimator latches its alarm, so a false alarm leaves the fault itself undetected.
   Without a fault (``T`` None) every onset is a false alarm.
 - **remedies**: onsets of ``mode`` bit 0 (Eq. 27 in force: reconfiguration, the dynamics
-  remedy) and bit 1 (a replanned trajectory swapped in: the saturation remedy);
-  ``reconfiguration_time_s`` / ``replanning_time_s`` are the first of each, at any time,
+  remedy), bit 1 (a replanned trajectory swapped in: the saturation remedy) and bit 2 (the
+  work cycle slowed: the fallback); ``reconfiguration_time_s`` / ``replanning_time_s`` /
+  ``slowdown_time_s`` are the first of each, at any time,
   ``first_remedy`` the first of either at or after ``T``. ``decision_changes``: the rows where
   the ``decision`` column (the supervisor's last decision in that cycle) changes.
 - **accommodation delay**: from ``T`` until every joint's |e| is back inside its tolerance
@@ -42,8 +43,8 @@ import numpy as np
 # The record's ``decision`` codes (rtcore.control.supervisor.Decision; the analysis layer does
 # not import the controller, tests/test_run_figures.py holds the two together).
 DECISION_NAMES = {0: "none", 1: "trigger", 2: "apply_reconfiguration", 3: "apply_replanning",
-                  4: "switch", 5: "accommodated", 6: "failed"}
-REMEDY_BITS = ((1, "reconfiguration"), (2, "replanning"))   # mode bit -> remedy
+                  4: "switch", 5: "accommodated", 6: "failed", 7: "slowdown", 8: "stop"}
+REMEDY_BITS = ((1, "reconfiguration"), (2, "replanning"), (4, "slowdown"))   # mode bit -> remedy
 MAX_LISTED = 1000       # remedies and decision changes kept (a chattering supervisor is capped)
 
 _EPS_T = 1e-12          # t_s is k * period: "at or after T" with that much slack
@@ -148,6 +149,7 @@ class FaultFigures:
         self.over_threshold_cycles_pre_fault = 0
         self.reconfiguration_time_s = None
         self.replanning_time_s = None
+        self.slowdown_time_s = None
         self.remedies: list[dict] = []
         self.first_remedy = None
         self.decision_changes: list[dict] = []
@@ -211,6 +213,8 @@ class FaultFigures:
                 self.reconfiguration_time_s = tr["t_s"]
             if bit == 2 and self.replanning_time_s is None:
                 self.replanning_time_s = tr["t_s"]
+            if bit == 4 and self.slowdown_time_s is None:
+                self.slowdown_time_s = tr["t_s"]
             if self.first_remedy is None and (fault is None or not before[i]):
                 self.first_remedy = tr
             if len(self.remedies) < MAX_LISTED:
@@ -285,6 +289,7 @@ class FaultFigures:
             "over_threshold_cycles": self.over_threshold_cycles,
             "reconfiguration_time_s": self.reconfiguration_time_s,
             "replanning_time_s": self.replanning_time_s,
+            "slowdown_time_s": self.slowdown_time_s,
             "first_remedy": fr,
             "remedy_delay_s": fr["t_s"] - fault if fr is not None and fault is not None else None,
             "remedies": list(self.remedies),

@@ -31,6 +31,46 @@ def run_figures(cfg, scenario, loop, rows, result=None) -> dict:
     return fig.result()
 
 
+def run_outcome(cfg, loop, rows, result) -> dict:
+    """How the run ended for the robot (``rtcore sim --json``'s ``outcome``), judged on its
+    last whole work cycle (the last ``cycle_s`` of the trajectory in force, or the run if
+    shorter): ``max_abs_error_last_cycle_rad`` per joint, and
+
+    - ``stopped``: the supervisor's controlled stop (``outcome_reason`` says why), or a run
+      that ended in a safe stop, a task error or deadline misses;
+    - ``not_accommodated``: outside the tolerance over the last work cycle;
+    - ``degraded``: inside it on a work cycle the supervisor slowed (``slowdown``: the speed
+      relative to the plan);
+    - ``accommodated``: inside it with a remedy in force (Eq. 27, a replanned trajectory);
+    - ``healthy``: inside it with no remedy applied.
+    """
+    import numpy as np
+
+    from rtcore.analysis.metrics import tracking_error
+
+    rate = cfg.timing.rate_hz
+    n = max(1, min(len(rows), round(loop.trajectory.cycle_s * rate)))
+    last = np.abs(tracking_error(rows[-n:], loop.layout)).max(axis=0) if len(rows) else np.full(2, np.nan)
+    sup = loop.supervisor
+    slowdown = sup.slowdown if sup is not None else 1.0
+    inside = bool(np.all(last < np.asarray(cfg.control.tolerance_rad)))
+    reason = ""
+    if loop.supervisor_stop is not None:
+        outcome, reason = "stopped", loop.supervisor_stop
+    elif result is not None and result.reason.value not in ("completed", "requested"):
+        outcome, reason = "stopped", f"{result.reason.value}: {result.detail}".rstrip(": ")
+    elif not inside:
+        outcome = "not_accommodated"
+    elif slowdown < 1.0:
+        outcome = "degraded"
+    elif loop.reconfigured or loop.replanned:
+        outcome = "accommodated"
+    else:
+        outcome = "healthy"
+    return {"outcome": outcome, "outcome_reason": reason, "slowdown": slowdown,
+            "max_abs_error_last_cycle_rad": last.tolist(), "last_cycle_s": n / rate}
+
+
 def sim_report(run) -> dict:
     from rtcore.analysis import metrics
 
@@ -53,6 +93,7 @@ def sim_report(run) -> dict:
     # delay (back inside the tolerance for at least one work cycle before the run ends), the
     # supervisor's decisions and each task's time over the cycles it ran and its overruns.
     out.update(run_figures(cfg, run.scenario, run.loop, rows, run.result))
+    out.update(run_outcome(cfg, run.loop, rows, run.result))
     out["accommodation"] = run.loop.accommodation
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:

@@ -129,16 +129,24 @@ def plan_scenario(cfg: RtcoreConfig, scenario: Scenario, *, verify: bool = False
 
 
 def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
-    """The supervisor's SATURATION remedy: Cahill's planning steps repeated with the torque
-    the drives really deliver, from where the robot is on the path now.
+    """The supervisor's SATURATION remedy, Cahill's planning steps repeated with the torque
+    the drives really deliver from where the robot is on the path now, and its fallback's
+    time scaling (a request with ``slowdown``: ``rtcore.planning.trajectory.time_scaled``).
 
     The robot's path parameter is found by projecting its angles onto the path near the
     reference's s; the rest of this traversal is re-timed from there (at the robot's own
     path velocity, or the fastest the new limits can still bring to rest), then the whole
-    path repeats as the work cycle under the new limits. The compensation-torque reserve
-    of the plan in force (Eq. 19) and the accommodation reserve are kept.
+    path repeats as the work cycle under the new limits. What the fault estimator has
+    learned since its alarm is planned for as a torque beyond the model along the path
+    (``learned_torque``). The plan in force's reserves are kept, once, on the torque
+    delivered: Eq. 19's compensation margin and the accommodation reserve of Eq. 27
+    (``planner.accommodation_reserve_nm``); where the torque left cannot hold the arm still
+    with them, they are halved until it can (the feedback torque a creep needs is small),
+    down to none, and only then is the path refused: slower is always possible while the
+    static torques fit.
     """
     from rtcore.planning.topp import PlanFailure, PlanningError, TorqueLimits, plan_time_optimal
+    from rtcore.planning.trajectory import time_scaled
 
     path = scenario.path.build()
     rate = cfg.timing.rate_hz
@@ -146,8 +154,11 @@ def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
     f_grid = path.eval(grid)
     fd_grid = path.d(grid)
     tol = np.asarray(cfg.control.tolerance_rad)
+    ramp_s = cfg.supervisor.fallback.ramp_s
 
     def plan(req) -> Trajectory:
+        if req.slowdown is not None:
+            return time_scaled(req.trajectory, req.row_k, req.slowdown, ramp_s)
         s_ref = req.s_ref if req.s_ref is not None else 0.0
         qd = np.asarray(req.qd_rad_s)
         # Near the reference, and moving the way the path goes there (a turning point is
@@ -161,27 +172,74 @@ def replan_function(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm):
         fd = path.d(s0)[0]
         sd0 = max(float(fd @ np.asarray(req.qd_rad_s) / (fd @ fd)), 0.0) if fd @ fd > 1e-12 else 0.0
         hi = req.torque_limit_nm
-        limits = TorqueLimits.symmetric(hi)
-        margin = req.metadata.get("tau_cm_margin_nm")
-        if margin:
-            limits = limits.reserve(margin["low"], margin["high"])
-        acc = cfg.planner.accommodation_reserve_nm
-        limits = limits.tightened(acc, acc)
-        meta = dict(req.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi))
-        cycle = plan_time_optimal(path, model, limits, rate, repeat=True, metadata=meta)
+        extra = learned_torque(cfg, path, model, req)
+        margin = req.metadata.get("tau_cm_margin_nm", {"low": [0.0, 0.0], "high": [0.0, 0.0]})
+        acc = np.asarray(cfg.planner.accommodation_reserve_nm)
+        low, high = np.asarray(margin["low"]) - acc, np.asarray(margin["high"]) + acc
+        meta = dict(req.metadata, replanned_from_s=s0, replanned_torque_limit_nm=list(hi),
+                    replanned_with_learned_torque=extra is not None)
+        reserved = bool(np.any(low != 0.0) or np.any(high != 0.0))
+        for share in (1.0, 0.5, 0.25, 0.0) if reserved else (0.0,):
+            limits = TorqueLimits.symmetric(hi)
+            if share > 0.0:
+                limits = limits.reserve(share * low, share * high)
+            try:
+                cycle = plan_time_optimal(path, model, limits, rate, repeat=True, extra_torque=extra,
+                                          metadata=dict(meta, replan_margin_share=share))
+                break
+            except PlanningError as exc:
+                if share == 0.0 or exc.reason not in (PlanFailure.STATIC_TORQUE, PlanFailure.INVALID_LIMITS):
+                    raise
         for _ in range(8):
             try:
-                prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=sd0)
+                prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=sd0,
+                                           extra_torque=extra)
                 break
             except PlanningError as exc:
                 if exc.reason is not PlanFailure.START_VELOCITY:
                     raise
                 sd0 *= 0.7           # faster than the new limits can stop on the path: slow the start
         else:
-            prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=0.0)
+            prefix = plan_time_optimal(path, model, limits, rate, s_start=s0, sd_start=0.0, extra_torque=extra)
         return Trajectory.then_repeat(prefix, cycle)
 
     return plan
+
+
+def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
+    """What the fault estimator has learned since its alarm, as the torque the robot needs
+    beyond the model along ``path``: -M(q) beta_hat(q, q') (Eq. 27's correction, Eq. 26's
+    eta) at each path point, with q' the velocity of the trajectory in force there (the
+    network has learned the fault at that speed). A function s (G,) -> (G, 2), or None
+    without learned weights or a path parameter in the trajectory."""
+    from rtcore.control.estimator import NNFaultEstimator, fill_inputs
+
+    traj = req.trajectory
+    ec = cfg.estimator
+    if req.learned_theta is None or traj is None or traj.s is None or ec.inputs == "q_qd_tau":
+        return None
+    est = NNFaultEstimator(cfg.estimator, 1.0 / cfg.timing.rate_hz)
+    est.theta[:] = req.learned_theta
+    first = traj.loop_start if traj.repeat else 0
+    s_rows = traj.s[first:]
+    order = np.argsort(s_rows, kind="stable")
+    s_sorted = s_rows[order]
+    ref_sorted = np.hstack([traj.q, traj.qd, traj.qdd])[first:][order]
+    x = [0.0] * ec.n_inputs
+
+    def extra(s):
+        s = np.asarray(s, float)
+        q = path.eval(s)
+        ref = np.column_stack([np.interp(s, s_sorted, ref_sorted[:, j]) for j in range(6)])
+        out = np.empty((len(s), 2))
+        for i in range(len(s)):
+            fill_inputs(x, ec.inputs, q[i], ref[i, 2:4], ref[i], None, ec.sign_width_rad_s)
+            b2, b3 = est.output_at(x)
+            m11, m12, m22 = model.mass_matrix_f(float(q[i, 0]), float(q[i, 1]))
+            out[i] = (-(m11 * b2 + m12 * b3), -(m12 * b2 + m22 * b3))
+        return out
+
+    return extra
 
 
 def build_supervision(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, clock, priority=None):

@@ -44,6 +44,26 @@ from rtcore.config import EstimatorConfig
 UNJUDGED_ROWS_MAX_FRACTION = 0.01
 
 
+def fill_inputs(x: list, inputs: str, q, qd, ref, tau_nm, sign_width_rad_s: float) -> None:
+    """The network's raw inputs (``EstimatorConfig.inputs``) into ``x`` (a list of n_inputs):
+    q, q' of joints 2 and 3, then the delivered torque (``_tau``), or tanh(q_r' / w) (``_sign``:
+    the reference's direction of motion, which Coulomb friction follows; the reference's, as
+    the controller's friction term, because a measured velocity near zero flips with noise)
+    and the reference acceleration q_r'' (``_acc``: an inertia change scales with it, so the
+    learned fault carries over to another timing of the path). ``ref``: the trajectory row
+    (q2, q3, q2', q3', q2'', q3'')."""
+    x[0], x[1], x[2], x[3] = q[0], q[1], qd[0], qd[1]
+    if inputs == "q_qd":
+        return
+    if inputs == "q_qd_tau":
+        x[4], x[5] = tau_nm
+        return
+    w = sign_width_rad_s
+    x[4], x[5] = math.tanh(ref[2] / w), math.tanh(ref[3] / w)
+    if inputs == "q_qd_sign_acc":
+        x[6], x[7] = ref[4], ref[5]
+
+
 class Detection(enum.IntEnum):
     LEARNING = 0     # not armed yet
     ARMED = 1

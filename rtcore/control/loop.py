@@ -19,8 +19,9 @@ import operator
 
 from rtcore.config import RtcoreConfig
 from rtcore.control.controller import ComputedTorqueController
-from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
+from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator, fill_inputs
 from rtcore.control.state_filter import JointStateFilter
+from rtcore.control.supervisor import RemedyKind
 from rtcore.planning.trajectory import Trajectory, stop_trajectory
 from rtcore.records import (
     DRIVE_ENABLED,
@@ -127,8 +128,11 @@ class ControlLoop:
         self.replanner = replanner
         self.reconfigured = False
         self.replanned = False
+        self.slowed = False
         self.replan_pending = False
         self.replanned_at_s: float | None = None
+        self.slowed_at_s: float | None = None
+        self.supervisor_stop: str | None = None    # the supervisor's reason for a controlled stop
         self.traj_k0 = 0
         # A controlled stop (request_hold): asked for, then in force from the cycle it began.
         self.hold_request: str | None = None
@@ -143,6 +147,7 @@ class ControlLoop:
         self._clamped_prev = (False, False)
         self.supervisor_events = []
         self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
+        self._inputs, self._sign_width = cfg.estimator.inputs, cfg.estimator.sign_width_rad_s
         if self.fault_estimator is not None:
             self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None,
                                                 trajectory.loop_start + 1)
@@ -168,7 +173,7 @@ class ControlLoop:
             if result is not None:
                 self.replan_pending = False
                 if result.trajectory is None:
-                    self._replan_failed(k, result.error)
+                    self._replan_failed(k, result.error, result.no_speed_fits)
                 else:
                     self._swap_in(k, result.trajectory)
         self.ref_index, r = self.trajectory.lookup(k - self.traj_k0)
@@ -204,9 +209,7 @@ class ControlLoop:
         m = self.meas
         tau_act = m.torque_actual_nm
         x = self._raw_inputs
-        x[0], x[1], x[2], x[3] = self.q[0], self.q[1], self.qd[0], self.qd[1]
-        if len(x) == 6:
-            x[4], x[5] = tau_act
+        fill_inputs(x, self._inputs, self.q, self.qd, self.ref, tau_act, self._sign_width)
         # Since the last sample the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
                        self.ref_index, m.sample_periods)
@@ -235,7 +238,7 @@ class ControlLoop:
 
     def _update_mode(self) -> None:
         if self.mode is not Mode.SAFE_STOP:
-            self.mode = Mode(int(self.reconfigured) | (int(self.replanned) << 1))
+            self.mode = Mode(int(self.reconfigured) | (int(self.replanned) << 1) | (int(self.slowed) << 2))
 
     def _supervise(self, k: int) -> None:
         sup = self.supervisor
@@ -257,10 +260,15 @@ class ControlLoop:
                         reason=ev.reason, importance=ev.importance, ranking=ev.ranking)
         if remedy is None:
             return
-        if remedy.hypothesis.value == "dynamics":
+        kind = remedy.kind
+        if kind is RemedyKind.RECONFIGURE:
             self._reconfigure(k)
+        elif kind is RemedyKind.STOP:
+            self.supervisor_stop = remedy.reason
+            self.request_hold(f"supervisor: {remedy.reason}", self.cfg.bus.stop_hold_cycles)
         elif self.replanner is not None:
-            self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self)
+            self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self,
+                                   slowdown=remedy.slowdown)
             self.replan_pending = True
 
     def _swap_in(self, k: int, swap: Trajectory) -> None:
@@ -271,8 +279,14 @@ class ControlLoop:
         waited = k - self.replanner.requested_at
         j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
         self.trajectory, self.traj_k0 = swap, k - j
-        self.replanned = True
-        self.replanned_at_s = k * self.period_s
+        if "slowdown" in swap.metadata:
+            self.slowed = True
+            self.slowed_at_s = k * self.period_s
+        else:
+            self.replanned = True
+            self.replanned_at_s = k * self.period_s
+        if self.supervisor is not None:
+            self.supervisor.remedy_in_force(k * self.period_s)
         self.state_filter.forget_reference()
         if self.fault_estimator is not None:
             self.fault_estimator.set_work_cycle(None)
@@ -313,9 +327,10 @@ class ControlLoop:
         if self._hold_until <= k:
             self.executive.request_stop(f"stop ({self.hold_reason})")
 
-    def _replan_failed(self, k: int, error: str) -> None:
+    def _replan_failed(self, k: int, error: str, no_speed_fits: bool = False) -> None:
         """The planner found no trajectory: the supervisor moves on to its other remedy now."""
-        self._apply(self.supervisor.remedy_failed(k * self.period_s, f"replanning failed: {error}"), k)
+        self._apply(self.supervisor.remedy_failed(k * self.period_s, f"replanning failed: {error}",
+                                                  no_speed_fits=no_speed_fits), k)
 
     def _gather_evidence(self, k: int) -> None:
         """This cycle's evidence for the supervisor (Sec. V's events X1-X3), every cycle and

@@ -47,7 +47,10 @@ class Phase(enum.Enum):
     TRYING_FIRST = "trying_first"
     TRYING_SECOND = "trying_second"
     ACCOMMODATED = "accommodated"
-    FAILED = "failed"
+    SLOWING = "slowing"              # both remedies failed: the work cycle is slowed (fallback)
+    DEGRADED = "degraded"            # inside the tolerance on a slowed work cycle
+    STOPPED = "stopped"              # nothing held: a controlled stop was asked for
+    FAILED = "failed"                # both remedies failed and no fallback is configured
 
 
 # Read at the supervisor's rate: a member as a module constant (why: rtcore.control.estimator's LEARNING).
@@ -65,9 +68,20 @@ class Decision(enum.IntEnum):
     SWITCH = 4
     ACCOMMODATED = 5
     FAILED = 6
+    SLOWDOWN = 7          # the work cycle slowed by a factor (fallback)
+    STOP = 8              # a controlled stop (last resort)
 
 
 _SIGNAL_INDEX = {Signal.TRACKING_ERROR: 0, Signal.SATURATION: 1, Signal.RESIDUAL: 2}
+_JUDGED = (Phase.TRYING_FIRST, Phase.TRYING_SECOND, Phase.SLOWING)
+_HOLDING = (Phase.ACCOMMODATED, Phase.DEGRADED)
+
+
+class RemedyKind(enum.Enum):
+    RECONFIGURE = "reconfiguration"      # DYNAMICS: Eq. 27
+    REPLAN = "replanning"                # SATURATION: Cahill's planning steps again
+    SLOWDOWN = "slowdown"                # fallback: the work cycle slowed (time scaling)
+    STOP = "stop"                        # last resort: a controlled stop
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,8 +98,11 @@ class SupervisorEvent:
 class Remedy:
     """What the loop must do now."""
 
-    hypothesis: Hypothesis
-    available_torque_nm: tuple[float, float] | None = None   # SATURATION: plan within this
+    kind: RemedyKind
+    hypothesis: Hypothesis | None = None
+    available_torque_nm: tuple[float, float] | None = None   # REPLAN: plan within this
+    slowdown: float | None = None          # SLOWDOWN: speed relative to the plan in force before the fallback
+    reason: str = ""                       # STOP: why
 
 
 class Supervisor:
@@ -134,11 +151,26 @@ class Supervisor:
         self._i = 0
         self._alarm = False
         self._inside_since: float | None = 0.0
+        self._outside_since: float | None = None
+        # The error's trend (rising, falling) in constant memory: its peak over the bucket of
+        # trend_s being filled, over the last whole one, and over the whole ones before it
+        # since the remedy took effect.
+        self._bucket_peak = 0.0
+        self._bucket_t0 = 0.0
+        self._last_peak: float | None = None
+        self._before_peak: float | None = None
         self.phase = Phase.MONITORING
         self.order: tuple[Hypothesis, Hypothesis] | None = None
         self.applied: list[tuple[float, Hypothesis]] = []
         self.events: list[SupervisorEvent] = []
         self._applied_at = 0.0
+        self._fallback = cfg.fallback
+        self._slowdown_step = 0               # factors of the fallback tried so far
+        self.slowdown = 1.0                   # the work cycle's speed relative to the plan before the fallback
+        self._failed_at: float | None = None  # when the second remedy failed
+        self.stop_reason: str | None = None
+        self._verdict_text = ""
+        self._no_speed_fits = ""          # the planner's reason, once it found no speed fits
 
     # -- every cycle ---------------------------------------------------------------------
     def observe(self, t_s: float, tracking_ratio: float, saturated_mask: int, residual_ratio: float,
@@ -155,8 +187,19 @@ class Supervisor:
         if tracking_ratio < 1.0:
             if self._inside_since is None:
                 self._inside_since = t_s
-        else:
+                self._outside_since = None
+        elif self._outside_since is None:
+            self._outside_since = t_s
             self._inside_since = None
+        if tracking_ratio > self._bucket_peak:
+            self._bucket_peak = tracking_ratio
+        if t_s - self._bucket_t0 >= self.cfg.trend_s:
+            last = self._last_peak
+            if last is not None:
+                self._before_peak = last if self._before_peak is None else max(self._before_peak, last)
+            self._last_peak = self._bucket_peak
+            self._bucket_peak = 0.0
+            self._bucket_t0 = t_s
 
     # -- at the supervisor's rate ------------------------------------------------------------
     def _flags(self) -> dict[str, bool]:
@@ -216,11 +259,6 @@ class Supervisor:
             out.append(min(lim, self.cfg.available_torque_margin * max(seen)) if seen else lim)
         return out[0], out[1]
 
-    def _remedy(self, h: Hypothesis) -> Remedy:
-        if h is Hypothesis.SATURATION:
-            return Remedy(h, self._available_torque())
-        return Remedy(h)
-
     def _emit(self, t, decision, hypothesis, reason, **kw) -> SupervisorEvent:
         ev = SupervisorEvent(t, decision, hypothesis, reason, **kw)
         self.events.append(ev)
@@ -230,7 +268,8 @@ class Supervisor:
         """Advance the decision logic; returns the new events and the remedy to apply now."""
         new: list[SupervisorEvent] = []
         remedy = None
-        if self.phase is _MONITORING:
+        phase = self.phase
+        if phase is _MONITORING:
             flags = self._flags()
             if self._top(flags):
                 ratios = self._ratios()
@@ -249,51 +288,172 @@ class Supervisor:
                     f"priority {priority}: {order[0].value} first",
                     importance=importance, ranking=ranking))
                 remedy = self._apply(t_s, order[0], new, first=True)
-        elif self.phase in (Phase.TRYING_FIRST, Phase.TRYING_SECOND) and \
-                t_s - self._applied_at >= self.cfg.window_s:
-            inside = self._inside_since is not None and t_s - self._inside_since >= self.cfg.settle_s
-            if inside:
-                self.phase = Phase.ACCOMMODATED
-                h = self.applied[-1][1]
-                new.append(self._emit(t_s, Decision.ACCOMMODATED, h,
-                                      f"error inside tolerance for {self.cfg.settle_s:g} s after {h.value}"))
-            else:
-                if self.phase is Phase.TRYING_FIRST:
+        elif phase in _JUDGED:
+            verdict = self._judge(t_s)
+            if verdict is True:
+                if phase is Phase.SLOWING:
+                    self.phase = Phase.DEGRADED
+                    new.append(self._emit(t_s, Decision.ACCOMMODATED, None,
+                                          f"error inside the tolerance at {self.slowdown:.3g} of the planned speed"))
+                else:
+                    self.phase = Phase.ACCOMMODATED
+                    h = self.applied[-1][1]
+                    new.append(self._emit(t_s, Decision.ACCOMMODATED, h,
+                                          f"error inside the tolerance {self._verdict_text} after {h.value}"))
+            elif verdict is False:
+                if phase is Phase.TRYING_FIRST:
                     h = self.order[1]
                     new.append(self._emit(t_s, Decision.SWITCH, h,
                                           f"{self.order[0].value} did not bring the error inside the tolerance "
-                                          f"within {self.cfg.window_s:g} s: trying {h.value}"))
+                                          f"({self._verdict_text}): trying {h.value}"))
                     remedy = self._apply(t_s, h, new, first=False)
                 else:
-                    self.phase = Phase.FAILED
-                    new.append(self._emit(t_s, Decision.FAILED, None,
-                                          "neither remedy brought the error inside the tolerance"))
+                    what = ("neither remedy brought" if phase is Phase.TRYING_SECOND
+                            else f"slowing to {self.slowdown:.3g} of the planned speed did not bring")
+                    remedy = self._fall_back(t_s, f"{what} the error inside the tolerance "
+                                                  f"({self._verdict_text})", new)
+            elif phase is Phase.SLOWING:
+                remedy = self._stop_if_late(t_s, new)
+        elif phase in _HOLDING and self._outside_since is not None \
+                and t_s - self._outside_since >= self.cfg.relapse_s:
+            # Accommodated, then out again: a remedy judged early that does not hold over the
+            # whole work cycle, or another fault. The other hypothesis first, if it is untried.
+            why = f"the error left the tolerance again for {t_s - self._outside_since:.3f} s"
+            tried = {h for _, h in self.applied}
+            if phase is Phase.ACCOMMODATED and len(tried) < 2:
+                h = self.order[1] if self.order[0] in tried else self.order[0]
+                new.append(self._emit(t_s, Decision.SWITCH, h, f"{why}: trying {h.value}"))
+                remedy = self._apply(t_s, h, new, first=False)
+            else:
+                remedy = self._fall_back(t_s, why, new)
         return new, remedy
 
-    def remedy_failed(self, t_s: float, reason: str) -> Remedy | None:
+    # -- judging a remedy -------------------------------------------------------------------
+    def _trend(self) -> tuple[bool, bool]:
+        """(rising, falling): the error's peak over the last trend_s against its peak over the
+        trend windows before it since the remedy took effect; neither until there are both."""
+        last, before = self._last_peak, self._before_peak
+        if last is None or before is None:
+            return False, False
+        return last > before, last < before
+
+    def _evidently_failing(self, t_s: float) -> bool:
+        """Outside for ``early_fail_s`` and, on a trend measured since the remedy took effect,
+        not falling."""
+        out = self._outside_since
+        if out is None or t_s - out < self.cfg.early_fail_s or self._before_peak is None:
+            return False
+        return not self._trend()[1]
+
+    def _judge(self, t_s: float) -> bool | None:
+        """Whether the remedy in force worked (True), failed (False) or is still being judged
+        (None). It is judged ``window_s`` after it took effect (worked: the error inside the
+        tolerance for the last ``settle_s``), or sooner when the evidence is clear: inside for
+        ``early_settle_s`` and not rising (worked), outside for ``early_fail_s`` and not falling
+        (failed)."""
+        cfg = self.cfg
+        inside = self._inside_since
+        rising, _ = self._trend()
+        if inside is not None and t_s - inside >= cfg.early_settle_s and not rising \
+                and t_s - self._applied_at >= cfg.early_settle_s:
+            self._verdict_text = f"for {t_s - inside:.2f} s and not rising"
+            return True
+        if self._evidently_failing(t_s) and t_s - self._applied_at >= cfg.early_fail_s:
+            self._verdict_text = f"outside for {t_s - self._outside_since:.2f} s and not falling"
+            return False
+        if t_s - self._applied_at >= cfg.window_s:
+            if inside is not None and t_s - inside >= cfg.settle_s:
+                self._verdict_text = f"for {cfg.settle_s:g} s"
+                return True
+            self._verdict_text = f"within {cfg.window_s:g} s"
+            return False
+        return None
+
+    def remedy_in_force(self, t_s: float) -> None:
+        """The loop put the remedy asked for into force now (a trajectory swapped in): it is
+        judged from here (a slowdown from the end of its ramp), on the error's trend from here."""
+        self._applied_at = t_s + (self._fallback.ramp_s if self.phase is Phase.SLOWING else 0.0)
+        self._restart_trend(t_s)
+
+    def _restart_trend(self, t_s: float) -> None:
+        self._bucket_peak = 0.0
+        self._bucket_t0 = t_s
+        self._last_peak = self._before_peak = None
+
+    # -- the fallback: time scaling, then a controlled stop ---------------------------------
+    def _fall_back(self, t_s: float, reason: str, new: list) -> Remedy | None:
+        """The remedies in force did not hold: the next slowdown factor, or the controlled stop
+        once the factors are used up or ``stop_within_s`` has passed; ``FAILED`` without a
+        fallback."""
+        fb = self._fallback
+        if self._failed_at is None:
+            self._failed_at = t_s
+        if not fb.slowdown_factors and fb.stop_within_s is None:
+            self.phase = Phase.FAILED
+            new.append(self._emit(t_s, Decision.FAILED, None, reason))
+            return None
+        if self._no_speed_fits:
+            return self._stop(t_s, f"{reason}; no speed fits the torque left ({self._no_speed_fits})", new)
+        late = fb.stop_within_s is not None and t_s - self._failed_at >= fb.stop_within_s
+        if self._slowdown_step < len(fb.slowdown_factors) and not late:
+            factor = fb.slowdown_factors[self._slowdown_step]
+            self._slowdown_step += 1
+            relative = factor / self.slowdown
+            self.slowdown = factor
+            self.phase = Phase.SLOWING
+            self._applied_at = t_s
+            self._restart_trend(t_s)
+            new.append(self._emit(t_s, Decision.SLOWDOWN, None,
+                                  f"{reason}: slowing the work cycle to {factor:.3g} of the planned speed"))
+            return Remedy(RemedyKind.SLOWDOWN, slowdown=relative)
+        if fb.stop_within_s is None:
+            self.phase = Phase.FAILED
+            new.append(self._emit(t_s, Decision.FAILED, None, f"{reason}; no slower speed to try"))
+            return None
+        return self._stop(t_s, reason, new)
+
+    def _stop_if_late(self, t_s: float, new: list) -> Remedy | None:
+        fb = self._fallback
+        if fb.stop_within_s is not None and self._failed_at is not None \
+                and t_s - self._failed_at >= fb.stop_within_s and self._inside_since is None:
+            return self._stop(t_s, f"the error is still outside the tolerance {fb.stop_within_s:g} s "
+                                   f"after the second remedy failed", new)
+        return None
+
+    def _stop(self, t_s: float, reason: str, new: list) -> Remedy:
+        self.phase = Phase.STOPPED
+        self.stop_reason = reason
+        new.append(self._emit(t_s, Decision.STOP, None, f"{reason}: controlled stop"))
+        return Remedy(RemedyKind.STOP, reason=reason)
+
+    def remedy_failed(self, t_s: float, reason: str, no_speed_fits: bool = False) -> Remedy | None:
         """The remedy in force could not be carried out (no trajectory within the limits):
-        switch to the other one now, or report failure if it was the second."""
+        switch to the other one now, or fall back if it was the second. ``no_speed_fits``: the
+        planner found that the torque left cannot hold the arm on the path even at rest, so
+        no slowdown can help: the fallback goes straight to the controlled stop."""
         new: list[SupervisorEvent] = []
+        if no_speed_fits:
+            self._no_speed_fits = reason
         if self.phase is Phase.TRYING_FIRST:
             h = self.order[1]
             new.append(self._emit(t_s, Decision.SWITCH, h, f"{reason}: trying {h.value}"))
             return self._apply(t_s, h, new, first=False)
-        if self.phase is Phase.TRYING_SECOND:
-            self.phase = Phase.FAILED
-            self._emit(t_s, Decision.FAILED, None, reason)
+        if self.phase in (Phase.TRYING_SECOND, Phase.SLOWING):
+            return self._fall_back(t_s, reason, new)
         return None
 
     def _apply(self, t_s, h: Hypothesis, new: list, first: bool) -> Remedy:
         self.phase = Phase.TRYING_FIRST if first else Phase.TRYING_SECOND
         self._applied_at = t_s
+        self._restart_trend(t_s)
         self.applied.append((t_s, h))
-        r = self._remedy(h)
         if h is Hypothesis.DYNAMICS:
             new.append(self._emit(t_s, Decision.APPLY_RECONFIGURATION, h, "control law reconfigured (Eq. 27)"))
-        else:
-            lim = ", ".join(f"{x:.1f}" for x in r.available_torque_nm)
-            new.append(self._emit(t_s, Decision.APPLY_REPLANNING, h,
-                                  f"replanning within the torque delivered: ({lim}) N m"))
+            return Remedy(RemedyKind.RECONFIGURE, h)
+        r = Remedy(RemedyKind.REPLAN, h, self._available_torque())
+        lim = ", ".join(f"{x:.1f}" for x in r.available_torque_nm)
+        new.append(self._emit(t_s, Decision.APPLY_REPLANNING, h,
+                              f"replanning within the torque delivered: ({lim}) N m"))
         return r
 
 

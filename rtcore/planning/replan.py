@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from rtcore.planning.topp import PlanFailure, PlanningError
 from rtcore.planning.trajectory import Trajectory
 
 
@@ -37,14 +38,26 @@ class ReplanRequest:
     torque_limit_nm: tuple[float, float]      # what the drives can really deliver
     s_ref: float | None                       # path parameter of the reference at the request
     metadata: dict                            # the trajectory in force's (gains, margins)
+    slowdown: float | None = None             # time scaling: the speed relative to the trajectory in force
+    trajectory: Trajectory | None = None      # the trajectory in force ...
+    row_k: int = 0                            # ... and the cycle on it of the request (k - traj_k0)
+    learned_theta: object = None              # the fault estimator's weights once it has an alarm (ndarray)
 
 
-def make_request(k: int, period_s: float, q, qd, torque_limit_nm, loop) -> ReplanRequest:
+def make_request(k: int, period_s: float, q, qd, torque_limit_nm, loop, slowdown=None) -> ReplanRequest:
+    """A plan from the loop's state at cycle k: re-timed within ``torque_limit_nm`` with what
+    the fault estimator has learned since its alarm, or with ``slowdown`` the trajectory in
+    force time-scaled (``rtcore.planning.trajectory.time_scaled``). The request carries the
+    trajectory in force and a copy of the weights (a one-off pickle of some 50 kB when it
+    crosses to the planning process)."""
     traj = loop.trajectory
     row = traj.index(k - loop.traj_k0)
     s_ref = float(traj.s[row]) if traj.s is not None else None
+    limit = None if torque_limit_nm is None else (float(torque_limit_nm[0]), float(torque_limit_nm[1]))
+    est = getattr(loop, "fault_estimator", None)
+    theta = est.theta.copy() if est is not None and getattr(loop, "alarm_time_s", None) is not None else None
     return ReplanRequest(k, k * period_s, (float(q[0]), float(q[1])), (float(qd[0]), float(qd[1])),
-                         (float(torque_limit_nm[0]), float(torque_limit_nm[1])), s_ref, dict(traj.metadata))
+                         limit, s_ref, dict(traj.metadata), slowdown, traj, k - loop.traj_k0, theta)
 
 
 @dataclass(frozen=True)
@@ -52,6 +65,13 @@ class ReplanResult:
     trajectory: Trajectory | None
     planning_time_s: float
     error: str = ""
+    no_speed_fits: bool = False       # the torque left cannot hold the arm on the path even at rest
+
+
+def _failed(exc: Exception, planning_time_s: float) -> ReplanResult:
+    static = isinstance(exc, PlanningError) and exc.reason in (PlanFailure.STATIC_TORQUE,
+                                                                 PlanFailure.INVALID_LIMITS)
+    return ReplanResult(None, planning_time_s, f"{type(exc).__name__}: {exc}", static)
 
 
 class ThreadedReplanner:
@@ -66,10 +86,10 @@ class ThreadedReplanner:
         self._request: ReplanRequest | None = None
         self.results: list[ReplanResult] = []
 
-    def request(self, k: int, q, qd, torque_limit_nm, loop) -> None:
+    def request(self, k: int, q, qd, torque_limit_nm, loop, slowdown=None) -> None:
         if self._thread is not None:
             return                                # one plan at a time; the first one stands
-        req = make_request(k, self.period_s, q, qd, torque_limit_nm, loop)
+        req = make_request(k, self.period_s, q, qd, torque_limit_nm, loop, slowdown)
         self._request = req
         self._result = None
         self._thread = threading.Thread(target=self._work, args=(req,), name="rtcore-replan", daemon=True)
@@ -81,7 +101,7 @@ class ThreadedReplanner:
             traj = self.plan(req)
             self._result = ReplanResult(traj, time.perf_counter() - t0)
         except Exception as exc:  # noqa: BLE001  reported through poll(); the loop keeps its trajectory
-            self._result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
+            self._result = _failed(exc, time.perf_counter() - t0)
 
     def start(self) -> ThreadedReplanner:
         return self
@@ -123,7 +143,7 @@ def _serve(plan, conn, parent_end) -> None:
         try:
             result = ReplanResult(plan(req), time.perf_counter() - t0)
         except Exception as exc:  # noqa: BLE001  travels back; the loop keeps its trajectory
-            result = ReplanResult(None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}")
+            result = _failed(exc, time.perf_counter() - t0)
         conn.send(result)
 
 
@@ -162,10 +182,10 @@ class ProcessReplanner:
     def requested_at(self) -> int:
         return self._request.cycle if self._request is not None else 0
 
-    def request(self, k: int, q, qd, torque_limit_nm, loop) -> None:
+    def request(self, k: int, q, qd, torque_limit_nm, loop, slowdown=None) -> None:
         if self._busy or self._proc is None:
             return
-        self._request = make_request(k, self.period_s, q, qd, torque_limit_nm, loop)
+        self._request = make_request(k, self.period_s, q, qd, torque_limit_nm, loop, slowdown)
         self._conn.send(self._request)
         self._busy = True
 

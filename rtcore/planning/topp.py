@@ -171,6 +171,7 @@ class PathDynamics:
     v: np.ndarray
     c: np.ndarray
     gravity: np.ndarray
+    extra: np.ndarray | None = None       # the torque beyond the model in c (path_dynamics's extra_torque)
 
     def torque(self, sd, sdd) -> np.ndarray:
         """tau at the path points for s' = sd >= 0, s'' = sdd (shapes (G,)), shape (G, 2)."""
@@ -178,8 +179,12 @@ class PathDynamics:
         return self.a * np.asarray(sdd, float)[:, None] + self.b * sd ** 2 + self.v * sd + self.c
 
 
-def path_dynamics(path: Path, model, s) -> PathDynamics:
-    """Eq. 8 along ``path`` for the nominal ``model`` (PumaArm API), for s' > 0."""
+def path_dynamics(path: Path, model, s, extra_torque=None) -> PathDynamics:
+    """Eq. 8 along ``path`` for the nominal ``model`` (PumaArm API), for s' > 0.
+
+    ``extra_torque(s) -> (G, 2)``: a torque the robot needs beyond the model at path point s,
+    whatever the timing (what the fault estimator has learned; ``solve_time_optimal``): it
+    joins c, as gravity does."""
     s = np.asarray(s, float)
     f, fd, fdd = path.eval(s), path.d(s), path.dd(s)
     visc = np.asarray(model.viscous_coefficients(), float)
@@ -196,7 +201,10 @@ def path_dynamics(path: Path, model, s) -> PathDynamics:
         quadratic = model.bias_torque(q, d) - g[i] - visc * d - coulomb[i]
         a[i] = m @ d
         b[i] = m @ fdd[i] + quadratic
-    return PathDynamics(s, a, b, visc * fd, g + coulomb, g)
+    if extra_torque is None:
+        return PathDynamics(s, a, b, visc * fd, g + coulomb, g)
+    extra = np.asarray(extra_torque(s), float)
+    return PathDynamics(s, a, b, visc * fd, g + coulomb + extra, g, extra)
 
 
 def feedforward_torque(model, q, qd, qdd) -> np.ndarray:
@@ -206,11 +214,14 @@ def feedforward_torque(model, q, qd, qdd) -> np.ndarray:
     return np.array([model.inverse_dynamics(a, b, c) for a, b, c in zip(q, qd, qdd)])
 
 
-def dense_check(model, trajectory_or_arrays, limits: TorqueLimits) -> DenseCheck:
-    """Check the feed-forward torque of every control cycle against ``limits``."""
+def dense_check(model, trajectory_or_arrays, limits: TorqueLimits, extra_nm=None) -> DenseCheck:
+    """Check the feed-forward torque of every control cycle against ``limits`` (``extra_nm``,
+    shape (N, 2): a torque needed beyond the model at each cycle, ``path_dynamics``)."""
     t = trajectory_or_arrays
     q, qd, qdd = (t.q, t.qd, t.qdd) if isinstance(t, Trajectory) else t
     tau = feedforward_torque(model, q, qd, qdd)
+    if extra_nm is not None:
+        tau = tau + extra_nm
     lo, hi = np.asarray(limits.lower_nm), np.asarray(limits.upper_nm)
     excess = max(float((tau - hi).max()), float((lo - tau).max()))
     return DenseCheck(tuple(map(float, tau.max(axis=0))), tuple(map(float, tau.min(axis=0))),
@@ -313,11 +324,13 @@ def _static_check(dyn: PathDynamics, limits: TorqueLimits, path: Path) -> None:
         i, j = (int(x) for x in np.argwhere(bad)[0])
         q = np.degrees(path.eval(dyn.s[i])[0])
         side, lim = ("upper", hi[j]) if dyn.c[i, j] >= hi[j] else ("lower", lo[j])
+        extra = 0.0 if dyn.extra is None else float(dyn.extra[i, j])
+        learned = "" if dyn.extra is None else f", beyond the model {extra:.2f} N m"
         raise PlanningError(
             PlanFailure.STATIC_TORQUE,
             f"joint {j + 2} needs {dyn.c[i, j]:.2f} N m to creep along the path at s = {dyn.s[i]:.4f} "
             f"(q = ({q[0]:.2f}, {q[1]:.2f}) deg: gravity {dyn.gravity[i, j]:.2f} N m, Coulomb friction "
-            f"{dyn.c[i, j] - dyn.gravity[i, j]:.2f} N m), beyond its {side} limit {lim:.2f} N m")
+            f"{dyn.c[i, j] - dyn.gravity[i, j] - extra:.2f} N m{learned}), beyond its {side} limit {lim:.2f} N m")
 
 
 def _sample_timing(grid: np.ndarray, sd: np.ndarray, rate_hz: float, *, stretch: bool):
@@ -346,15 +359,17 @@ def _sample_timing(grid: np.ndarray, sd: np.ndarray, rate_hz: float, *, stretch:
 
 
 def solve_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start: float = 0.0,
-                       sd_start: float = 0.0, sd_end: float = 0.0, cfg: PlannerConfig = PlannerConfig()
-                       ) -> TimeOptimalSolution:
+                       sd_start: float = 0.0, sd_end: float = 0.0, cfg: PlannerConfig = PlannerConfig(),
+                       extra_torque=None) -> TimeOptimalSolution:
     """The fastest timing of ``path`` from ``s_start`` (at path velocity ``sd_start``) to s = 1
     (at ``sd_end``) under ``limits_nm`` (a TorqueLimits, or a pair for symmetric limits),
     sampled at ``rate_hz`` and checked at every control cycle. Raises ``PlanningError``.
 
     For replanning from the current path state (e.g. after a saturation fault, with derated
     limits): pass the current s and s' and the reduced limits; the returned timing starts
-    there. Pure computation, no shared state: call it off the control thread.
+    there. ``extra_torque(s) -> (G, 2)``: torque needed beyond the model along the path
+    (``path_dynamics``), planned for like gravity. Pure computation, no shared state: call it
+    off the control thread.
     """
     t0 = time.perf_counter()
     limits = TorqueLimits.coerce(limits_nm)
@@ -364,7 +379,7 @@ def solve_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start:
         raise PlanningError(PlanFailure.BAD_REQUEST, f"path velocities must be finite and >= 0 "
                                                      f"(sd_start = {sd_start}, sd_end = {sd_end})")
     grid = planning_grid(path, s_start, cfg.grid_intervals, cfg.grid_refine_levels)
-    dyn = path_dynamics(path, model, grid)
+    dyn = path_dynamics(path, model, grid, extra_torque)
     _static_check(dyn, limits, path)
     planned = limits
     dense_iterations = 0
@@ -374,7 +389,8 @@ def solve_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start:
         total_visc += iters
         s, v, a, tf = _sample_timing(grid, sd, rate_hz, stretch=sd_start == 0.0)
         arrays = reference_rows(path, s, v, a, rate_hz)
-        check = dense_check(model, arrays, limits)
+        extra = None if extra_torque is None else np.asarray(extra_torque(s), float)
+        check = dense_check(model, arrays, limits, extra)
         dense_iterations += 1
         if check.passed:
             break
@@ -382,7 +398,7 @@ def solve_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start:
             raise PlanningError(PlanFailure.DENSE_CHECK,
                                 f"after {dense_iterations} solves a control cycle still exceeds a "
                                 f"limit by {check.worst_excess_nm:.3g} N m (raise planner.grid_intervals)")
-        tau = feedforward_torque(model, *arrays)
+        tau = feedforward_torque(model, *arrays) + (0.0 if extra is None else extra)
         over_hi = np.maximum(tau.max(axis=0) - np.asarray(limits.upper_nm), 0.0)
         over_lo = np.maximum(np.asarray(limits.lower_nm) - tau.min(axis=0), 0.0)
         # Tighten only what was exceeded, by a little more than the excess.
@@ -431,10 +447,10 @@ def _explain_failure(dyn: PathDynamics, K, sd_start, path: Path):
 def plan_time_optimal(path: Path, model, limits_nm, rate_hz: float, *, s_start: float = 0.0,
                       sd_start: float = 0.0, sd_end: float = 0.0, repeat: bool = False,
                       dwell_s: float = 0.0, cfg: PlannerConfig = PlannerConfig(),
-                      metadata: dict | None = None) -> Trajectory:
+                      metadata: dict | None = None, extra_torque=None) -> Trajectory:
     """``solve_time_optimal`` as a Trajectory sampled at ``rate_hz`` (see there)."""
     sol = solve_time_optimal(path, model, limits_nm, rate_hz, s_start=s_start, sd_start=sd_start,
-                             sd_end=sd_end, cfg=cfg)
+                             sd_end=sd_end, cfg=cfg, extra_torque=extra_torque)
     return sol.trajectory(repeat=repeat, dwell_s=dwell_s, metadata=metadata)
 
 

@@ -297,3 +297,72 @@ def stop_trajectory(q_rad, qd_rad_s, decel_rad_s2, rate_hz: float) -> Trajectory
     qdd = np.repeat(a[None, :], n, axis=0)
     qdd[-1] = 0.0
     return Trajectory(rate_hz, q, qd, qdd, metadata={"stop_from_rad": q0.tolist(), "stop_s": (n - 1) / rate_hz})
+
+
+def _hermite(table_q, table_qd, rate_hz: float, phi):
+    """q and q' at fractional rows ``phi`` (shape (M,)) of a table sampled at ``rate_hz``:
+    the cubic Hermite interpolant of q through its rows with slopes q' (O(h^4) in q,
+    O(h^3) in q'). Shapes (M, 2) each."""
+    n = len(table_q)
+    i = np.clip(np.floor(phi).astype(int), 0, n - 2)
+    u = (phi - i)[:, None]
+    h = 1.0 / rate_hz
+    p0, p1 = table_q[i], table_q[i + 1]
+    m0, m1 = table_qd[i] * h, table_qd[i + 1] * h
+    u2, u3 = u * u, u * u * u
+    q = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * m0 + (-2 * u3 + 3 * u2) * p1 + (u3 - u2) * m1
+    dq = (6 * u2 - 6 * u) * p0 + (3 * u2 - 4 * u + 1) * m0 + (-6 * u2 + 6 * u) * p1 + (3 * u2 - 2 * u) * m1
+    return q, dq * rate_hz
+
+
+def time_scaled(traj: Trajectory, k: int, factor: float, ramp_s: float) -> Trajectory:
+    """``traj`` from its cycle k on, slowed to ``factor`` (0 < factor <= 1) of its speed: time
+    scaling t -> phi(t) with phi' = lambda(t), lambda moving from 1 to ``factor`` over ``ramp_s``
+    (a smoothstep, so the reference's velocity stays continuous), until the end of the
+    traversal in progress; then, if ``traj`` repeats, its work cycle at ``factor`` throughout.
+
+        q(t) = q_old(phi),  q'(t) = lambda q_old'(phi),  q''(t) = lambda^2 q_old'' + lambda' q_old'
+
+    q and q' are interpolated between the table's rows (``_hermite``); q'' is, as in
+    ``rtcore.planning.topp.reference_rows``, the mean over the period that starts at the row.
+    The geometry is the old one exactly; the metadata's ``slowdown`` is the speed relative to
+    the plan before any time scaling. Pure: call it off the control thread."""
+    if not 0.0 < factor <= 1.0:
+        raise ValueError(f"slowdown factor {factor} must lie in (0, 1]")
+    rate = traj.rate_hz
+    n, ls = traj.samples, traj.loop_start
+    end = float(n - 1)
+    i0 = traj.index(k)
+    ramp_n = max(1, round(ramp_s * rate))
+    steps = int(math.ceil((end - i0) / factor)) + ramp_n + 2
+    x = np.minimum(np.arange(steps + 1) / ramp_n, 1.0)
+    lam = 1.0 + (factor - 1.0) * x * x * (3.0 - 2.0 * x)
+    phi = i0 + np.r_[0.0, np.cumsum(0.5 * (lam[1:] + lam[:-1]))]
+    last = int(np.searchsorted(phi, end))           # the first row at or past the traversal's end
+    phi, lam = phi[: last + 1].copy(), lam[: last + 1].copy()
+    phi[-1] = end
+    if len(phi) < 2:
+        phi, lam = np.r_[phi, end], np.r_[lam, lam[-1]]
+    meta = dict(traj.metadata, slowdown=float(traj.metadata.get("slowdown", 1.0)) * factor,
+                slowed_from_row=int(i0))
+
+    def rows(phi, lam, wrap):
+        q, qd_old = _hermite(traj.q, traj.qd, rate, phi)
+        qd = qd_old * lam[:, None]
+        qdd = np.empty_like(qd)
+        qdd[:-1] = np.diff(qd, axis=0) * rate
+        qdd[-1] = qdd[0] if wrap else traj.qdd[int(phi[-1])] * lam[-1] ** 2
+        s = None if traj.s is None else np.interp(phi, np.arange(n), traj.s)
+        return q, qd, qdd, s
+
+    q, qd, qdd, s = rows(phi, lam, wrap=False)
+    if not traj.repeat:
+        return Trajectory(rate, q, qd, qdd, s=s, metadata=meta)
+    m = max(2, int(math.ceil((end - ls) / factor - 1e-9)))
+    phi_c = ls + np.arange(m + 1) * ((end - ls) / m)
+    lam_c = np.full(m + 1, (end - ls) / m)
+    cq, cqd, cqdd, cs = rows(phi_c, lam_c, wrap=True)
+    qdd[-1] = (cqd[1] - qd[-1]) * rate          # the junction's mean, into the cycle's first period
+    prefix = Trajectory(rate, q, qd, qdd, s=s, metadata=meta)
+    cycle = Trajectory(rate, cq, cqd, cqdd, s=cs, repeat=True, metadata=meta)
+    return Trajectory.then_repeat(prefix, cycle)
