@@ -1,12 +1,29 @@
 """Fault kinds and their time profiles gamma(t - T) (Eq. 1 / Eq. 3 of the paper).
 
-A parameter fault blends the healthy and the faulted plant accelerations,
+A parameter fault i changes the robot's parameters by dp_i (a link's mass and inertia
+scaled, a joint's viscous or Coulomb friction scaled, the payload's mass set); at time t
+the real robot is the one arm with the parameters
 
-    q'' = (1 - gamma) M^-1 (tau - n) + gamma M_f^-1 (tau - n_f)
-        = M^-1 (tau - n) + gamma beta,   beta = M_f^-1 (tau - n_f) - M^-1 (tau - n)   (Eqs. 3, 4)
+    p(t) = p_h + sum_i gamma_i(t) dp_i
 
-so gamma = 0 is the healthy robot and gamma = 1 the changed one. A derating fault
-lowers a drive's deliverable torque: limit = limit0 (1 - gamma (1 - factor)).
+of every active fault, each weighted by its own profile, and
+
+    q'' = M(p(t))^-1 (tau - n(p(t)))
+        = M_h^-1 (tau - n_h) + beta(t),   beta(t) = M(p(t))^-1 (tau - n(p(t))) - M_h^-1 (tau - n_h)
+
+which is Eqs. 3-4 with beta evaluated at the current parameters: gamma = 0 is the healthy
+robot, gamma = 1 the changed one, as in the paper. For one abrupt fault (gamma in {0, 1})
+this is the paper's q'' = M^-1 (tau - n) + gamma beta exactly. For an incipient fault
+between 0 and 1 it is a blend of parameters, not the paper's blend (1 - gamma) q''_h +
+gamma q''_f of the two arms' accelerations (they agree at gamma 0 and 1): the robot that
+is physically there while, say, a link gains mass is the one with the intermediate mass.
+M and n are affine in every parameter a fault changes, so the plant computes this arm
+exactly from the healthy and the single-fault arms (``model.ArmConstants``, ``blend``).
+
+Changes of two faults on the same parameter add (link-3 mass x1.25 and x1.10 make x1.35;
+a payload fault's change is from the healthy payload mass to ``scale`` kg). A derating
+fault lowers a drive's deliverable torque: limit = limit0 prod_i (1 - gamma_i (1 - factor_i)),
+so two deratings of one joint multiply.
 """
 
 from __future__ import annotations
@@ -53,6 +70,14 @@ class FaultSpec:
         if self.profile is Profile.ABRUPT:
             return 1.0
         return 1.0 - math.exp(-dt / self.tau_s)
+
+    @property
+    def settled_s(self) -> float:
+        """The time from which gamma is exactly 1: T for an abrupt fault, T + 40 tau for an
+        incipient one (1 - e^-40 rounds to 1.0: e^-40 < 2^-54, half an ulp below 1)."""
+        if self.profile is Profile.ABRUPT:
+            return self.time_s
+        return self.time_s + 40.0 * self.tau_s
 
     @property
     def changes_dynamics(self) -> bool:

@@ -30,6 +30,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -116,13 +117,114 @@ def _axis_inertia(inertia6, alpha: float) -> float:
     return iyy * s * s + izz * c * c + 2.0 * iyz * s * c
 
 
+class ArmConstants(NamedTuple):
+    """The parameters folded into the constants of Eq. 1's closed form (``hot_path``), SI.
+
+    M and n are linear in these, and each is affine in every parameter a plant fault
+    changes (a link's mass and inertia scaled together about a fixed COM, the payload
+    mass through the composite link's first and second moments, the friction scales), so
+    the arm with parameters p_h + sum_i w_i dp_i has the constants
+    (1 - sum_i w_i) K_h + sum_i w_i K_i (``blend``), K_i those of p_h + dp_i.
+    """
+
+    k11: float      # M11 - 2 mh
+    k12: float      # M12 - mh
+    k22: float      # M22
+    ax: float       # m3 a2 c3x
+    ay: float       # m3 a2 c3y
+    g2x: float      # g0 (m2 c2x + m3 a2)
+    g2y: float      # g0 m2 c2y
+    g3x: float      # g0 m3 c3x
+    g3y: float      # g0 m3 c3y
+    b2: float       # joint-side viscous B G^2
+    b3: float
+    cp2: float      # joint-side Coulomb |G| Tc for q' > 0
+    cp3: float
+    cn2: float      # ... for q' < 0
+    cn3: float
+
+
+def blend(base: ArmConstants, others, weights) -> ArmConstants:
+    """(1 - sum w) ``base`` + sum_i w_i ``others[i]``: the constants of the arm whose parameters
+    are the base's plus the weighted changes (see ``ArmConstants``). Weights 0 and 1 give
+    the constants exactly (0 * x + y == y)."""
+    w0 = 1.0 - sum(weights)
+    pairs = tuple(zip(weights, others))
+    return ArmConstants._make(w0 * b + sum(w * k[i] for w, k in pairs) for i, b in enumerate(base))
+
+
+def hot_path(constants: ArmConstants):
+    """``(dynamics_f, accel_f)``: Eq. 1's terms as two closures over folded constants.
+
+    ``dynamics_f(q2, q3, qd2, qd3, vs2, vs3) -> (M11, M12, M22, n2, n3)``: M(q)
+    (armature included) and n(q, q') in one evaluation; the Coulomb term takes its
+    sign from (vs2, vs3) (pass q' for the physical friction, see ``bias_torque_f``).
+    ``accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0) -> (q2'', q3'')``: M^-1 (tau - n)
+    with the physical friction, by the closed-form 2x2 inverse; ``t_s`` is ignored (the
+    arm is time-invariant) and is there so that the plant's faulted, time-dependent
+    dynamics share the signature.
+
+    The controller calls the first once a cycle, the plant's RK4 the second four times
+    a period: constants in closure cells with the parameter products folded (m3 a2 c3,
+    g0 m3 c3, ...) cost about half the interpreted operations of attribute loads. The
+    two share their first lines on purpose: ``accel_f`` calling ``dynamics_f`` would add a
+    frame to every RK4 stage (tests/test_model.py checks one against the other).
+    With c the COM offsets in the links' planes, mh = m3 a2 (c3x cos q3 - c3y sin q3):
+        M11 = k11 + 2 mh,  M12 = k12 + mh,  M22 = k22
+        n2 = g2 + b2 q2' - hn q3' (2 q2' + q3') + coulomb,  n3 = hn q2'^2 + g3 + b3 q3' + coulomb
+    with hn = m3 a2 (c3x sin q3 + c3y cos q3) and g2, g3 the gravity torques.
+    """
+    k11, k12, k22, ax, ay, g2x, g2y, g3x, g3y, b2, b3, cp2, cp3, cn2, cn3 = constants
+    sin, cos = math.sin, math.cos
+
+    def dynamics_f(q2, q3, qd2, qd3, vs2, vs3):
+        s3, k3 = sin(q3), cos(q3)
+        mh = ax * k3 - ay * s3
+        hn = ax * s3 + ay * k3
+        q23 = q2 + q3
+        g3 = g3x * cos(q23) - g3y * sin(q23)
+        n2 = g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3)
+        n3 = hn * qd2 * qd2 + g3 + b3 * qd3
+        if vs2 > 0.0:
+            n2 += cp2
+        elif vs2 < 0.0:
+            n2 += cn2
+        if vs3 > 0.0:
+            n3 += cp3
+        elif vs3 < 0.0:
+            n3 += cn3
+        return k11 + mh + mh, k12 + mh, k22, n2, n3
+
+    def accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0):
+        s3, k3 = sin(q3), cos(q3)
+        mh = ax * k3 - ay * s3
+        hn = ax * s3 + ay * k3
+        q23 = q2 + q3
+        g3 = g3x * cos(q23) - g3y * sin(q23)
+        r2 = tau2 - (g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3))
+        r3 = tau3 - (hn * qd2 * qd2 + g3 + b3 * qd3)
+        if qd2 > 0.0:
+            r2 -= cp2
+        elif qd2 < 0.0:
+            r2 -= cn2
+        if qd3 > 0.0:
+            r3 -= cp3
+        elif qd3 < 0.0:
+            r3 -= cn3
+        m11, m12 = k11 + mh + mh, k12 + mh
+        det = m11 * k22 - m12 * m12
+        return (k22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+
+    return dynamics_f, accel_f
+
+
 class PumaArm:
     """M(q), n(q, q') and forward / inverse dynamics of PUMA 560 joints 2-3.
 
     Angles in rad, velocities in rad/s, torques in N*m at the joint. Vectors are
     length-2 sequences (joint 2, joint 3); outputs are numpy arrays of shape (2,)
     or (2, 2). The ``*_f`` functions are the float-tuple hot path used by the loop;
-    ``dynamics_f`` and ``accel_f`` are closures built per instance (``_make_hot_path``).
+    ``dynamics_f`` and ``accel_f`` are closures over the instance's ``constants`` (``hot_path``).
     """
 
     def __init__(self, params: RobotParams):
@@ -146,21 +248,22 @@ class PumaArm:
             i3 = (i3 + m3 * ((c3x - cx) ** 2 + (c3y - cy) ** 2)
                   + pm * ((ppx - cx) ** 2 + (ppy - cy) ** 2))
             m3, c3x, c3y = mt, cx, cy
-        self._a2 = l2.a_m
-        self._m2, self._m3 = m2, m3
-        self._c2 = (c2x, c2y)
-        self._c3 = (c3x, c3y)
-        self._g0 = params.gravity_m_s2
         arm2 = l2.motor_inertia_kgm2 * l2.gear_ratio ** 2
         arm3 = l3.motor_inertia_kgm2 * l3.gear_ratio ** 2
         c3sq = c3x * c3x + c3y * c3y
-        self._k11 = i2 + m2 * (c2x * c2x + c2y * c2y) + i3 + m3 * (l2.a_m ** 2 + c3sq) + arm2
-        self._k12 = i3 + m3 * c3sq
-        self._k22 = i3 + m3 * c3sq + arm3
-        self._visc = (l2.viscous_nms_rad * l2.gear_ratio ** 2, l3.viscous_nms_rad * l3.gear_ratio ** 2)
-        self._coul_pos = (abs(l2.gear_ratio) * l2.coulomb_nm[0], abs(l3.gear_ratio) * l3.coulomb_nm[0])
-        self._coul_neg = (abs(l2.gear_ratio) * l2.coulomb_nm[1], abs(l3.gear_ratio) * l3.coulomb_nm[1])
-        self.dynamics_f, self.accel_f = self._make_hot_path()
+        a2, g0 = l2.a_m, params.gravity_m_s2
+        gr2, gr3 = abs(l2.gear_ratio), abs(l3.gear_ratio)
+        self.constants = ArmConstants(
+            k11=i2 + m2 * (c2x * c2x + c2y * c2y) + i3 + m3 * (a2 ** 2 + c3sq) + arm2,
+            k12=i3 + m3 * c3sq,
+            k22=i3 + m3 * c3sq + arm3,
+            ax=m3 * a2 * c3x, ay=m3 * a2 * c3y,
+            g2x=g0 * (m2 * c2x + m3 * a2), g2y=g0 * m2 * c2y,
+            g3x=g0 * m3 * c3x, g3y=g0 * m3 * c3y,
+            b2=l2.viscous_nms_rad * l2.gear_ratio ** 2, b3=l3.viscous_nms_rad * l3.gear_ratio ** 2,
+            cp2=gr2 * l2.coulomb_nm[0], cp3=gr3 * l3.coulomb_nm[0],
+            cn2=gr2 * l2.coulomb_nm[1], cn3=gr3 * l3.coulomb_nm[1])
+        self.dynamics_f, self.accel_f = hot_path(self.constants)
 
     def __reduce__(self):
         # The hot-path closures do not pickle; the parameters rebuild them.
@@ -191,79 +294,6 @@ class PumaArm:
         """q'' = M^-1 (tau - n), by the closed-form 2x2 inverse (Eq. 1 solved for q'')."""
         return self.accel_f(q2, q3, qd2, qd3, tau2, tau3)
 
-    def _make_hot_path(self):
-        """``(dynamics_f, accel_f)``: Eq. 1's terms as two closures over folded constants.
-
-        ``dynamics_f(q2, q3, qd2, qd3, vs2, vs3) -> (M11, M12, M22, n2, n3)``: M(q)
-        (armature included) and n(q, q') in one evaluation; the Coulomb term takes its
-        sign from (vs2, vs3) (pass q' for the physical friction, see ``bias_torque_f``).
-        ``accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0) -> (q2'', q3'')``: M^-1 (tau - n)
-        with the physical friction, by the closed-form 2x2 inverse; ``t_s`` is ignored (the
-        arm is time-invariant) and is there so that the plant's faulted, time-dependent
-        dynamics share the signature.
-
-        The controller calls the first once a cycle, the plant's RK4 the second four times
-        a period: constants in closure cells with the parameter products folded (m3 a2 c3,
-        g0 m3 c3, ...) cost about half the interpreted operations of attribute loads. The
-        two share their first lines on purpose: ``accel_f`` calling ``dynamics_f`` would add a
-        frame to every RK4 stage (tests/test_model.py checks one against the other).
-        With c the COM offsets in the links' planes, mh = m3 a2 (c3x cos q3 - c3y sin q3):
-            M11 = k11 + 2 mh,  M12 = k12 + mh,  M22 = k22
-            n2 = g2 + b2 q2' - hn q3' (2 q2' + q3') + coulomb,  n3 = hn q2'^2 + g3 + b3 q3' + coulomb
-        with hn = m3 a2 (c3x sin q3 + c3y cos q3) and g2, g3 the gravity torques.
-        """
-        c3x, c3y = self._c3
-        c2x, c2y = self._c2
-        a2, m2, m3, g0 = self._a2, self._m2, self._m3, self._g0
-        ax, ay = m3 * a2 * c3x, m3 * a2 * c3y
-        g3x, g3y = g0 * m3 * c3x, g0 * m3 * c3y
-        g2x, g2y = g0 * (m2 * c2x + m3 * a2), g0 * m2 * c2y
-        b2, b3 = self._visc
-        cp2, cp3 = self._coul_pos
-        cn2, cn3 = self._coul_neg
-        k11, k12, k22 = self._k11, self._k12, self._k22
-        sin, cos = math.sin, math.cos
-
-        def dynamics_f(q2, q3, qd2, qd3, vs2, vs3):
-            s3, k3 = sin(q3), cos(q3)
-            mh = ax * k3 - ay * s3
-            hn = ax * s3 + ay * k3
-            q23 = q2 + q3
-            g3 = g3x * cos(q23) - g3y * sin(q23)
-            n2 = g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3)
-            n3 = hn * qd2 * qd2 + g3 + b3 * qd3
-            if vs2 > 0.0:
-                n2 += cp2
-            elif vs2 < 0.0:
-                n2 += cn2
-            if vs3 > 0.0:
-                n3 += cp3
-            elif vs3 < 0.0:
-                n3 += cn3
-            return k11 + mh + mh, k12 + mh, k22, n2, n3
-
-        def accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0):
-            s3, k3 = sin(q3), cos(q3)
-            mh = ax * k3 - ay * s3
-            hn = ax * s3 + ay * k3
-            q23 = q2 + q3
-            g3 = g3x * cos(q23) - g3y * sin(q23)
-            r2 = tau2 - (g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3))
-            r3 = tau3 - (hn * qd2 * qd2 + g3 + b3 * qd3)
-            if qd2 > 0.0:
-                r2 -= cp2
-            elif qd2 < 0.0:
-                r2 -= cn2
-            if qd3 > 0.0:
-                r3 -= cp3
-            elif qd3 < 0.0:
-                r3 -= cn3
-            m11, m12 = k11 + mh + mh, k12 + mh
-            det = m11 * k22 - m12 * m12
-            return (k22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
-
-        return dynamics_f, accel_f
-
     # -- array API ----------------------------------------------------------------------
     def mass_matrix(self, q) -> np.ndarray:
         """M(q), shape (2, 2), kg*m^2."""
@@ -292,8 +322,9 @@ class PumaArm:
 
     def viscous_coefficients(self) -> tuple[float, float]:
         """Joint-side viscous friction B G^2 per joint, N*m*s/rad."""
-        return self._visc
+        return self.constants.b2, self.constants.b3
 
     def coulomb_torques(self) -> tuple[tuple[float, float], tuple[float, float]]:
         """Joint-side Coulomb friction |G| Tc: ((j2 for qd>0, j2 for qd<0), (j3 ...)), N*m."""
-        return (self._coul_pos[0], self._coul_neg[0]), (self._coul_pos[1], self._coul_neg[1])
+        c = self.constants
+        return (c.cp2, c.cn2), (c.cp3, c.cn3)

@@ -10,6 +10,11 @@ joint velocity changes sign is integrated again in ``switch_substeps`` (8) steps
 the switch is resolved to 1/8 of a period; RK4 is first order across the switch
 itself, which is the honest cost of a discontinuous friction model (a test shows
 it still converges with the step).
+
+Faults: at time t the plant integrates one arm, the healthy parameters plus every active
+fault's change weighted by its own gamma_i(t) (``faults``' docstring: Eqs. 3-4 with beta
+evaluated at the current parameters); the drive limits are derated by every derating fault
+of the joint in turn.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from rtcore.sim_plant.faults import FaultKind, FaultSpec
-from rtcore.sim_plant.model import PumaArm, RobotParams
+from rtcore.sim_plant.model import PumaArm, RobotParams, blend, hot_path
 from rtcore.sim_plant.sensors import Encoder, SensorSpec
 
 from rtcore.schema import spec
@@ -68,8 +73,9 @@ class Plant:
                                  coulomb_scale=plant.coulomb_scale, payload_kg=plant.payload_kg)
         self._arm = PumaArm(healthy)
         self.faults = tuple(faults)
-        self._param_faults = [(f, PumaArm(_apply_fault(healthy, f))) for f in self.faults
-                              if f.changes_dynamics]
+        self._param_faults = tuple(f for f in self.faults if f.changes_dynamics)
+        self._fault_constants = tuple(PumaArm(_apply_fault(healthy, f)).constants for f in self._param_faults)
+        self._fault_arms = tuple(hot_path(k)[0] for k in self._fault_constants)
         self._derating = [f for f in self.faults if not f.changes_dynamics]
         self._accel = self._make_accel()
         rng = np.random.default_rng(seed)
@@ -100,23 +106,49 @@ class Plant:
 
     def _make_accel(self):
         """q'' of the real robot at (q, q', tau, t): the healthy arm's closure itself when no
-        fault changes the dynamics, else Eqs. 3-4's blend (1 - gamma) healthy + gamma faulted."""
+        fault changes the dynamics, else that of the one arm whose parameters are the healthy
+        ones plus every active fault's change weighted by its gamma_i(t) (Eqs. 3-4, see
+        ``faults``). While the gammas sit at 0 or 1 (abrupt faults, and incipient ones before
+        and long after their time) that arm's closure is built once per weight vector and
+        kept; while an incipient fault's gamma is strictly between 0 and 1, M and n of the
+        blended arm are formed at each stage from those of the healthy and the single-fault
+        arms (both linear in the constants, ``model.ArmConstants``) and solved."""
         healthy = self._arm.accel_f
         if not self._param_faults:
             return healthy
-        faulted = [(f.gamma, arm_f.accel_f) for f, arm_f in self._param_faults]
+        gammas = tuple(f.gamma for f in self._param_faults)
+        arms = (self._arm.dynamics_f,) + self._fault_arms
+        closures = {}
+
+        def one_arm(w):
+            f = closures[w] = hot_path(blend(self._arm.constants, self._fault_constants, w))[1]
+            return f
+
+        # Before the first fault the healthy arm, once every gamma is 1 the arm with all the
+        # changes: two comparisons instead of the gammas on most stages of a run.
+        first_s = min(f.time_s for f in self._param_faults)
+        settled_s = max(f.settled_s for f in self._param_faults)
+        settled = one_arm((1.0,) * len(gammas))
 
         def accel(q2, q3, qd2, qd3, tau2, tau3, t):
-            a2, a3 = healthy(q2, q3, qd2, qd3, tau2, tau3)
-            for gamma, accel_f in faulted:
-                g = gamma(t)
-                if g > 0.0:
-                    b2, b3 = accel_f(q2, q3, qd2, qd3, tau2, tau3)
-                    a2 += g * (b2 - a2)
-                    a3 += g * (b3 - a3)
-            return a2, a3
+            if t < first_s:
+                return healthy(q2, q3, qd2, qd3, tau2, tau3)
+            if t >= settled_s:
+                return settled(q2, q3, qd2, qd3, tau2, tau3)
+            w = tuple([gamma(t) for gamma in gammas])
+            f = closures.get(w)
+            if f is None:
+                if w.count(0.0) + w.count(1.0) < len(w):
+                    return _blended_accel(arms, (1.0 - sum(w),) + w, q2, q3, qd2, qd3, tau2, tau3)
+                f = one_arm(w)
+            return f(q2, q3, qd2, qd3, tau2, tau3)
 
         return accel
+
+    def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3, t_s) -> tuple[float, float]:
+        """q'' of the real robot at time ``t_s``, every fault active then included, rad/s^2
+        (the function the RK4 integrates; the drive limits are ``step``'s)."""
+        return self._accel(q2, q3, qd2, qd3, tau2, tau3, t_s)
 
     def step(self, tau_cmd_nm) -> None:
         """Apply a drive torque command for one control period (saturated to the drive limits)."""
@@ -184,6 +216,23 @@ class Plant:
             q_meas = (e2.angle(c2), e3.angle(c3))
         return PlantSample(self.t_s, (c2, c3), (self.q[0], self.q[1]), (self.qd[0], self.qd[1]),
                            q_meas, tau, self.torque_limit_at(self.t_s))
+
+
+def _blended_accel(arms, weights, q2, q3, qd2, qd3, tau2, tau3):
+    """M^-1 (tau - n) with M = sum_i w_i M_i and n = sum_i w_i n_i over the arms'
+    ``dynamics_f`` (Coulomb signs from q'): the arm at the weighted constants, since M and n
+    are linear in them."""
+    m11 = m12 = m22 = n2 = n3 = 0.0
+    for w, dyn in zip(weights, arms):
+        a11, a12, a22, b2, b3 = dyn(q2, q3, qd2, qd3, qd2, qd3)
+        m11 += w * a11
+        m12 += w * a12
+        m22 += w * a22
+        n2 += w * b2
+        n3 += w * b3
+    r2, r3 = tau2 - n2, tau3 - n3
+    det = m11 * m22 - m12 * m12
+    return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
 
 
 def _apply_fault(params: RobotParams, f: FaultSpec) -> RobotParams:
