@@ -14,6 +14,11 @@ Field metadata understood by ``parse``:
   ``gt``                 exclusive lower bound
   ``len``                required length of a tuple
   ``doc``                one line, shown by ``rtcore config --explain``
+
+A dataclass whose keys depend on its values (a fault's ``kind`` decides whether it takes
+``link`` or ``joint``) defines ``_keys(self) -> Keys``: the keys this instance takes and what
+a message calls it. ``parse`` refuses a given key outside them, naming it, and
+``to_plain`` writes only them, so that what it writes parses again.
 """
 
 from __future__ import annotations
@@ -49,6 +54,14 @@ class ConfigError(Exception):
     def __str__(self) -> str:
         where = f"{self.file}: {self.key}" if self.key else self.file
         return f"{where}: {self.message}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Keys:
+    """The keys one instance of a dataclass takes, when not all of its fields (``_keys``)."""
+
+    names: frozenset[str]
+    subject: str            # what a message calls the instance: "a torque_derating fault"
 
 
 def spec(default: Any = dataclasses.MISSING, *, doc: str = "", **bounds: Any) -> Any:
@@ -235,6 +248,13 @@ def parse(cls: type, data: Any, *, file: Any = None, key: str = "") -> Any:
             continue
         values[name] = _convert(hints[name], data[name], f.metadata, file, sub)
     obj = cls(**values)
+    keys = getattr(obj, "_keys", None)
+    if keys is not None:
+        taken = keys()
+        extra = [k for k in data if k not in taken.names]
+        if extra:
+            raise ConfigError(file, _join(key, str(extra[0])), f"not a key of {taken.subject} "
+                                                              f"(its keys: {', '.join(sorted(taken.names))})")
     check = getattr(obj, "_validate", None)
     if check is not None:
         check(file, key)
@@ -244,7 +264,9 @@ def parse(cls: type, data: Any, *, file: Any = None, key: str = "") -> Any:
 def to_plain(obj: Any) -> Any:
     """The inverse of ``parse``: dataclasses, enums and tuples to YAML/JSON-able data."""
     if dataclasses.is_dataclass(obj):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        keys = obj._keys().names if hasattr(obj, "_keys") else None
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if keys is None or f.name in keys}
     if isinstance(obj, enum.Enum):
         return obj.value
     if isinstance(obj, (list, tuple)):

@@ -32,15 +32,24 @@ import enum
 import math
 from dataclasses import dataclass
 
-from rtcore.schema import ConfigError, spec
+from rtcore.schema import ConfigError, Keys, spec
 
 
 class FaultKind(enum.Enum):
-    LINK_MASS = "link_mass"           # mass (and inertia tensor) of a link scaled by `scale`
-    VISCOUS_FRICTION = "viscous_friction"
-    COULOMB_FRICTION = "coulomb_friction"
-    PAYLOAD = "payload"               # payload mass set to `scale` kg
+    LINK_MASS = "link_mass"           # mass (and inertia tensor) of `link` scaled by `scale`
+    VISCOUS_FRICTION = "viscous_friction"     # viscous friction of `joint` scaled by `scale`
+    COULOMB_FRICTION = "coulomb_friction"     # Coulomb friction of `joint` scaled by `scale`
+    PAYLOAD = "payload"               # payload mass (at the robot's payload position) set to `scale` kg
     TORQUE_DERATING = "torque_derating"   # drive of `joint` delivers only `scale` of its limit
+
+    @property
+    def place_key(self) -> str | None:
+        """The key that says where the fault is: ``link``, ``joint`` or none (the payload)."""
+        if self is FaultKind.LINK_MASS:
+            return "link"
+        if self is FaultKind.PAYLOAD:
+            return None
+        return "joint"
 
 
 class Profile(enum.Enum):
@@ -50,17 +59,40 @@ class Profile(enum.Enum):
 
 @dataclass(frozen=True)
 class FaultSpec:
+    """One fault of a scenario. Every fault takes ``kind``, ``time_s``, ``scale`` and
+    ``profile``; a ``link_mass`` fault takes ``link``, the friction and derating faults take
+    ``joint``, a payload none of the two; ``tau_s`` only an incipient fault (``_keys``). A
+    key a fault does not take is refused, not ignored: ``link`` on a derating would
+    otherwise leave it on its default joint, and ``tau_s`` without ``profile: incipient``
+    would leave it abrupt."""
+
     kind: FaultKind
     time_s: float = spec(min=0.0, doc="fault occurrence T")
-    scale: float = spec(min=0.0)
-    link: int = spec(3, min=2, max=3, doc="link (2 or 3) for link faults")
-    joint: int = spec(2, min=2, max=3, doc="joint (2 or 3) for friction and derating faults")
+    scale: float = spec(min=0.0, doc="link_mass, friction: factor (> 0 for a mass); payload: kg; "
+                                      "torque_derating: factor in (0, 1]")
+    link: int = spec(3, min=2, max=3, doc="link (2 or 3) of a link_mass fault")
+    joint: int = spec(2, min=2, max=3, doc="joint (2 or 3) of a friction or torque_derating fault")
     profile: Profile = Profile.ABRUPT
     tau_s: float = spec(0.1, gt=0.0, doc="time constant of an incipient fault")
+
+    @staticmethod
+    def keys_of(kind: FaultKind, profile: Profile) -> frozenset[str]:
+        """The keys a fault of this kind and profile takes."""
+        names = {"kind", "time_s", "scale", "profile"}
+        if kind.place_key is not None:
+            names.add(kind.place_key)
+        if profile is Profile.INCIPIENT:
+            names.add("tau_s")
+        return frozenset(names)
+
+    def _keys(self) -> Keys:
+        return Keys(self.keys_of(self.kind, self.profile), f"an {self.profile.value} {self.kind.value} fault")
 
     def _validate(self, file, key):
         if self.kind is FaultKind.TORQUE_DERATING and not 0.0 < self.scale <= 1.0:
             raise ConfigError(file, f"{key}.scale", "derating factor must be in (0, 1]")
+        if self.kind is FaultKind.LINK_MASS and self.scale == 0.0:
+            raise ConfigError(file, f"{key}.scale", "a link's mass scale must be > 0")
 
     def gamma(self, t_s: float) -> float:
         """Time profile gamma(t - T) in [0, 1]."""

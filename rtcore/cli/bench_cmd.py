@@ -139,7 +139,7 @@ def _recording(args) -> tuple[str | None, str | None, bool]:
 def run(args) -> int:
     from rtcore.cli.bench import bench_figure, run_bench
     from rtcore.cli.bench_baseline import choose_baseline
-    from rtcore.cli.wiring import load_scenario
+    from rtcore.cli.wiring import load_scenario, run_end_s
     from rtcore.drivers.base import HalError
 
     cfg = load_config(args.config)
@@ -152,6 +152,7 @@ def run(args) -> int:
         timing = dataclasses.replace(timing, realtime=RealtimeConfig(gc_freeze=False, gc_disable=False))
     cfg = dataclasses.replace(cfg, timing=timing)
     scenario = load_scenario(args.scenario)
+    run_end_s(scenario, args.duration)
     if args.baseline == "cyclictest" and choose_baseline("auto") != "cyclictest":
         return _fail("--baseline cyclictest: cyclictest is not installed (apt-get install rt-tests)")
     if args.plot:

@@ -92,7 +92,22 @@ def _recorded_scenario(data):
 
     text = data.metadata.get(META_SCENARIO, {}).get("yaml")
     plain = parse_yaml(text) if text else {"name": "replay", "duration_s": 1.0}
+    _drop_keys_faults_do_not_take(plain.get("faults"))
     return parse(Scenario, plain, file=f"{data.path} ({META_SCENARIO})")
+
+
+def _drop_keys_faults_do_not_take(faults) -> None:
+    """Logs written before a fault's keys were checked against its kind record every key of
+    every fault (``link`` on a derating, ``tau_s`` on an abrupt fault): the ones the fault
+    does not take were ignored by that run, so they are dropped here, in place."""
+    from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
+
+    kinds, profiles = {k.value: k for k in FaultKind}, {p.value: p for p in Profile}
+    for f in faults if isinstance(faults, list) else ():
+        if isinstance(f, dict) and f.get("kind") in kinds and f.get("profile", "abrupt") in profiles:
+            taken = FaultSpec.keys_of(kinds[f["kind"]], profiles[f.get("profile", "abrupt")])
+            for k in [k for k in f if k not in taken and k in FaultSpec.__dataclass_fields__]:
+                del f[k]
 
 
 def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):

@@ -353,6 +353,7 @@ def _run(args, log, service: Service) -> int:
         nominal_model,
         planned_trajectory,
         rad_per_count,
+        run_end_s,
     )
     from rtcore.control.loop import ControlLoop
     from rtcore.drivers.base import HalError, create_backend
@@ -387,6 +388,8 @@ def _run(args, log, service: Service) -> int:
     if stall_at is None:
         return _usage(log, service, f"{TEST_STALL_ENV} must be a cycle count >= 1")
     scenario = load_scenario(args.scenario)
+    if args.sim_plant and args.duration:
+        run_end_s(scenario, args.duration)      # without --duration the run ends on a signal
     rate = cfg.timing.rate_hz
     kp = kv = None
     if args.trajectory:

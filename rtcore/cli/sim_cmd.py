@@ -43,11 +43,12 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_end_s, run_sim
     from rtcore.planning.trajectory import Trajectory
 
     cfg = load_config(args.config)
     scenario = load_scenario(args.scenario)
+    run_end_s(scenario, args.duration)
     if args.trajectory:
         traj = Trajectory.load(args.trajectory)
         kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")

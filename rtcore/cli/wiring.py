@@ -57,6 +57,21 @@ class Scenario:
                               f"{self.reference!r} is not one of 'nominal', 'planned'")
 
 
+def run_end_s(scenario: Scenario, duration_s: float | None = None, option: str = "--duration") -> float:
+    """The end of a run of ``scenario``, s: ``duration_s`` when the command line's ``option``
+    gives it, else the scenario's ``duration_s``. A fault at or after the end would never act
+    and the run would report a healthy robot: refused (ConfigError naming the scenario file,
+    the fault's ``time_s`` and what set the end). Each command that simulates the scenario's
+    faults calls this once with the duration it runs for, before any planning."""
+    end = scenario.duration_s if duration_s is None else duration_s
+    by = f"{option} {end:g} s" if duration_s is not None else f"the scenario's duration_s, {end:g} s"
+    for i, f in enumerate(scenario.faults):
+        if f.time_s >= end:
+            raise ConfigError(scenario.source or None, f"faults[{i}].time_s",
+                              f"{f.time_s:g} s is at or after the end of the run ({by}): the fault would never act")
+    return end
+
+
 def scenario_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
 
