@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -230,7 +231,7 @@ class FallbackConfig:
 
     def _validate(self, file, key):
         f = self.slowdown_factors
-        if any(b >= a for a, b in zip(f, f[1:])):
+        if any(b >= a for a, b in itertools.pairwise(f)):
             raise ConfigError(file, f"{key}.slowdown_factors", "must decrease (each factor slower than the last)")
 
 

@@ -113,7 +113,10 @@ def test_can_backend_is_the_sim_backend_at_wire_resolution(lcfg, wire_sim, scena
     b = run_sim(lcfg, scenario, backend="can", duration_s=2.5)
     cols = _non_timing(a.loop.layout)
     ra, rb = a.rows[:, cols], b.rows[:, cols]
-    assert ra.shape == rb.shape == (2500, len(cols))
+    # Both run the whole 2.5 s, or both end in the supervisor's controlled stop at the same cycle
+    # (the drive derated to 30 % cannot hold the arm: no speed fits).
+    assert ra.shape == rb.shape
+    assert len(ra) == 2500 or (a.loop.supervisor_stop is not None and b.loop.supervisor_stop is not None)
     differ = [a.loop.layout.columns[c] for c, same in zip(cols, (
         np.array_equal(ra[:, j], rb[:, j], equal_nan=True) for j in range(len(cols)))) if not same]
     assert differ == []

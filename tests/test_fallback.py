@@ -207,7 +207,7 @@ def test_a_drive_too_weak_to_hold_the_arm_ends_in_a_controlled_stop(paper_plan):
     r = _sim(paper_plan, [FaultSpec(FaultKind.TORQUE_DERATING, time_s=4.0, scale=0.5, joint=2)])
     assert r["outcome"] == "stopped" and "no speed fits" in r["outcome_reason"]
     events = r["supervisor_events"]
-    stop = [e for e in events if e["decision"] == "stop"][0]
+    stop = next(e for e in events if e["decision"] == "stop")
     failed = [e for e in events if e["decision"] in ("switch", "slowdown")][-1]
     assert stop["t_s"] - failed["t_s"] <= 1.0
     assert r["stop_reason"] != "completed"

@@ -2,8 +2,22 @@
 
 import pytest
 
-from rtcore.config import EvidenceSpec, FallbackConfig, Hypothesis, Priority, Signal, SupervisorConfig
-from rtcore.control.supervisor import Decision, Phase, RemedyKind, Supervisor, build_tree, evidence_update
+from rtcore.config import (
+    EvidenceSpec,
+    FallbackConfig,
+    Hypothesis,
+    Priority,
+    Signal,
+    SupervisorConfig,
+)
+from rtcore.control.supervisor import (
+    Decision,
+    Phase,
+    RemedyKind,
+    Supervisor,
+    build_tree,
+    evidence_update,
+)
 from rtcore.fuzzy.numbers import FuzzyProbability
 from rtcore.fuzzy.tree import FaultTree
 

@@ -140,6 +140,11 @@ def print_sim_summary(r: dict) -> None:
                 print(f"    max |e| {name:<19}{fmt_pair(v, 1e3)} mrad")
     for e in r.get("supervisor_events", []):
         print(f"  supervisor {e['t_s']:8.3f} s  {e['decision']:<22} {e['reason']}")
+    if "outcome" in r:
+        slow = f" at {r['slowdown']:.3g} of the planned speed" if r["slowdown"] < 1.0 else ""
+        why = f": {r['outcome_reason']}" if r["outcome_reason"] else ""
+        print(f"  outcome  {r['outcome']}{slow}{why}; max |e| over the last work cycle "
+              f"({r['last_cycle_s']:.3f} s) {fmt_pair(r['max_abs_error_last_cycle_rad'], 1e3)} mrad")
     print("  task      median    p99     max  budget  overruns  [us]")
     for n, s in r["timing"].items():
         print(f"  {n:<9}{_num(s['median_us'], 7, '.1f')}{_num(s['p99_us'], 7, '.1f')}"

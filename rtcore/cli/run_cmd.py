@@ -6,7 +6,8 @@ the fuzzy supervisor and its replanning in a forked worker) on the ``WallClock``
 the joint drives: real ones, ``sim-plant`` on the same bus, or (``--sim-plant``) the
 scenario's simulated drives in this process on a python-can ``virtual`` channel, pumped by
 the controller after each SYNC. Like ``rtcore sim`` this is wiring; the controller itself
-knows no bus.
+knows no bus. One module because the daemon's life below is one sequence: its phases share
+the run's state, its log and its exit codes, and read best in order.
 
 Life of a run:
 
@@ -29,8 +30,12 @@ Life of a run:
      cycle, the arm held by the brakes), then SHUTDOWN, NMT pre-operational. Exit 1, the
      reason logged.
 
-Exit status: 0 stopped on request, 1 safe stop after a fault, 2 usage or config error,
-3 start-up failed (bus unavailable, drives silent or not enabled, arm not at the start).
+   * A fault the supervisor could not accommodate (docs/supervisor.md, the fallback): the same
+     controlled stop, asked for by the supervisor, with its reason. Exit 1.
+
+Exit status: 0 stopped on request, 1 safe stop after a fault or the supervisor's controlled
+stop, 2 usage or config error, 3 start-up failed (bus unavailable, drives silent or not
+enabled, arm not at the start).
 
 As a service (``config/systemd/rtcore.service``, ``Type=notify``; docs/service.md) it speaks
 sd_notify over ``$NOTIFY_SOCKET`` (``rtcore.runtime.notify``; nothing when unset): ``STATUS=``
@@ -572,7 +577,12 @@ def _finish(cfg, hal, loop, monitor, result, log, report, trace) -> int:
     hal.stop()
     rate = cfg.timing.rate_hz
     stats = loop.executive.stats
-    if normal:
+    if normal and loop.supervisor_stop is not None:
+        # The supervisor's last resort: a fault nothing accommodated, the arm brought to rest.
+        code = EXIT_SAFE_STOP
+        how = f"stopped by the supervisor: {loop.supervisor_stop}"
+        event, level = "supervisor_stop", "error"
+    elif normal:
         code = EXIT_OK
         how = f"stopped {monitor.stop_cause or 'on request'}"
         event, level = "stopped", "info"

@@ -14,7 +14,11 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "sim", help="run a scenario in lockstep simulation",
         description="Run a scenario in lockstep (SimClock: no sleeping, as fast as the CPU allows) "
-                    "with the controller on the in-process plant, and report tracking and timing.")
+                    "with the controller on the in-process plant, and report tracking and timing, "
+                    "and how the run ended for the robot (outcome: healthy, accommodated, degraded, "
+                    "stopped, not_accommodated; docs/supervisor.md).",
+        epilog="Exit status: 0 the run completed; 1 it ended in a safe stop or in the supervisor's "
+               "controlled stop (a fault nothing accommodated); 2 usage or config error.")
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
     p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
                    help="shipped scenario name (config/scenarios/NAME.yaml) or a YAML file (default: nominal)")
@@ -93,7 +97,9 @@ def run(args) -> int:
             print(f"  plot: {args.plot}")
         if args.log:
             print(f"  log:  {args.log}")
-    return EXIT_OK if run.result.reason.value in ("completed", "requested") else EXIT_FAILED
+    # The supervisor's controlled stop ends the run "requested", but a fault was not held.
+    ok = run.result.reason.value in ("completed", "requested") and run.loop.supervisor_stop is None
+    return EXIT_OK if ok else EXIT_FAILED
 
 
 def run_logged(run_sim, log_path, *a, **kw):

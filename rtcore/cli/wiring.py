@@ -225,8 +225,10 @@ def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
     """What the fault estimator has learned since its alarm, as the torque the robot needs
     beyond the model along ``path``: -M(q) beta_hat(q, q') (Eq. 27's correction, Eq. 26's
     eta) at each path point, with q' the velocity of the trajectory in force there (the
-    network has learned the fault at that speed). A function s (G,) -> (G, 2), or None
-    without learned weights or a path parameter in the trajectory."""
+    network has learned the fault at that speed), where it asks for more torque than the
+    model's on that trajectory (never less: a drive's limit is not traded for a learned
+    guess). A function s (G,) -> (G, 2), or None without learned weights or a path
+    parameter in the trajectory."""
     from rtcore.control.estimator import NNFaultEstimator, fill_inputs
 
     traj = req.trajectory
@@ -252,7 +254,11 @@ def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
             b2, b3 = est.output_at(x)
             m11, m12, m22 = model.mass_matrix_f(float(q[i, 0]), float(q[i, 1]))
             out[i] = (-(m11 * b2 + m12 * b3), -(m12 * b2 + m22 * b3))
-        return out
+        # Trusted only where it asks for more torque than the model does on the trajectory in
+        # force: a learned correction that would ask for less (a network that has learned a
+        # drive's clamp as a dynamics change) must not let a plan past the drive's limit.
+        tau = np.array([model.inverse_dynamics(r[0:2], r[2:4], r[4:6]) for r in ref])
+        return np.where(out * tau > 0.0, out, 0.0)
 
     return extra
 

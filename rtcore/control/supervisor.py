@@ -17,15 +17,20 @@ is updated by the evidence of the last ``evidence_window_s`` (``evidence_update`
 
 and the importance V(P_Ai, P_A) of Eqs. 37-39 ranks the events: the hypothesis whose
 events rank first is tried first (``priority: auto``), unless the operator forces an
-order. A remedy is judged ``window_s`` after it was applied: it worked if the tracking
-error has been inside the tolerance for the last ``settle_s`` (about one traversal of the
-work cycle, so that a pause at rest does not pass for a cure); else the other remedy is
-applied too (the first is kept: a slower trajectory is always valid, and eta is ~0 when
-the dynamics did not change).
+order. A remedy is judged from when it took effect: sooner when the evidence is clear
+(inside the tolerance for ``early_settle_s`` and not rising: worked; outside for
+``early_fail_s`` and not falling: failed), else ``window_s`` after, when it worked if the
+tracking error has been inside for the last ``settle_s``. A failed remedy is followed by the
+other (the first is kept: a slower trajectory is always valid, and eta is ~0 when the
+dynamics did not change). An accommodated robot that leaves the tolerance for
+``relapse_s`` tries the untried hypothesis, else falls back.
 
 Remedies: DYNAMICS -> reconfiguration, Eq. 27 (the loop applies eta); SATURATION ->
 replanning with the torque really available (the loop asks its replanner, which plans
-off the control thread, and swaps the trajectory in between cycles).
+off the control thread, and swaps the trajectory in between cycles). The fallback, once
+both have failed (``supervisor.fallback``): the work cycle slowed factor by factor (time
+scaling, through the replanner), then a controlled stop with the reason
+(docs/supervisor.md).
 
 Pure logic: no IO, no threads; decisions come back as ``SupervisorEvent`` records.
 """
@@ -171,6 +176,7 @@ class Supervisor:
         self.stop_reason: str | None = None
         self._verdict_text = ""
         self._no_speed_fits = ""          # the planner's reason, once it found no speed fits
+        self._limit_seen: list[float | None] = [None, None]   # per joint, at its last saturation
 
     # -- every cycle ---------------------------------------------------------------------
     def observe(self, t_s: float, tracking_ratio: float, saturated_mask: int, residual_ratio: float,
@@ -191,8 +197,7 @@ class Supervisor:
         elif self._outside_since is None:
             self._outside_since = t_s
             self._inside_since = None
-        if tracking_ratio > self._bucket_peak:
-            self._bucket_peak = tracking_ratio
+        self._bucket_peak = max(self._bucket_peak, tracking_ratio)
         if t_s - self._bucket_t0 >= self.cfg.trend_s:
             last = self._last_peak
             if last is not None:
@@ -251,12 +256,17 @@ class Supervisor:
         return (order[0], order[1]), importance, ranking
 
     def _available_torque(self) -> tuple[float, float]:
-        """Per joint: the limit, or for a joint seen saturated the torque it did deliver then."""
+        """Per joint: the limit, or for a joint seen saturated the torque it did deliver then:
+        in the evidence window, else the last time it was seen saturated (a remedy tried
+        first may have kept the drive off its limit since)."""
         out = []
         for j in range(2):
             lim = self.torque_limit_nm[j]
             seen = [d[j] for d, m in zip(self._delivered, self._sat) if m >> j & 1]
-            out.append(min(lim, self.cfg.available_torque_margin * max(seen)) if seen else lim)
+            if seen:
+                self._limit_seen[j] = max(seen)
+            got = self._limit_seen[j]
+            out.append(min(lim, self.cfg.available_torque_margin * got) if got is not None else lim)
         return out[0], out[1]
 
     def _emit(self, t, decision, hypothesis, reason, **kw) -> SupervisorEvent:
@@ -279,6 +289,7 @@ class Supervisor:
                 elif self.priority is Priority.SATURATION:
                     order = (Hypothesis.SATURATION, Hypothesis.DYNAMICS)
                 self.order = order
+                self._available_torque()       # what saturated drives deliver now, for a later replan
                 true_events = [e for e, v in flags.items() if v]
                 signals, priority = self._reason_text
                 ratio_txt = ", ".join(f"{s} {r:.2f}" for s, r in zip(signals, ratios))

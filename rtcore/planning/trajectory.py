@@ -334,7 +334,7 @@ def time_scaled(traj: Trajectory, k: int, factor: float, ramp_s: float) -> Traje
     end = float(n - 1)
     i0 = traj.index(k)
     ramp_n = max(1, round(ramp_s * rate))
-    steps = int(math.ceil((end - i0) / factor)) + ramp_n + 2
+    steps = math.ceil((end - i0) / factor) + ramp_n + 2
     x = np.minimum(np.arange(steps + 1) / ramp_n, 1.0)
     lam = 1.0 + (factor - 1.0) * x * x * (3.0 - 2.0 * x)
     phi = i0 + np.r_[0.0, np.cumsum(0.5 * (lam[1:] + lam[:-1]))]
@@ -358,7 +358,7 @@ def time_scaled(traj: Trajectory, k: int, factor: float, ramp_s: float) -> Traje
     q, qd, qdd, s = rows(phi, lam, wrap=False)
     if not traj.repeat:
         return Trajectory(rate, q, qd, qdd, s=s, metadata=meta)
-    m = max(2, int(math.ceil((end - ls) / factor - 1e-9)))
+    m = max(2, math.ceil((end - ls) / factor - 1e-9))
     phi_c = ls + np.arange(m + 1) * ((end - ls) / m)
     lam_c = np.full(m + 1, (end - ls) / m)
     cq, cqd, cqdd, cs = rows(phi_c, lam_c, wrap=True)
