@@ -84,6 +84,32 @@ class ControlConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DriveConfig:
+    """One joint drive's start-up configuration over SDO, before NMT start (drivers/can/sdo.py)."""
+
+    pdo_mapping: Literal["set", "check"] = spec(
+        "set", doc="set: write RPDO1/TPDO1 mapping and communication parameters, then read them back; "
+                   "check: read them, refuse a drive mapped otherwise")
+    mode_of_operation: Literal["set", "check"] = spec(
+        "set", doc="set: write 0x6060 = 10 (cyclic synchronous torque) and read 0x6061 back; check: read only")
+    sync_echo: bool = spec(True, doc="RPDO1 carries the SYNC counter echo (object 0x2001); false for a "
+                                     "drive without it (4-byte RPDO1)")
+    heartbeat_producer_ms: int = spec(100, min=1, max=65535, doc="written to the drive's 0x1017")
+    heartbeat_consumer_ms: int = spec(
+        500, min=1, max=65535, doc="the controller's consumer time: no heartbeat this long, the drive is lost")
+    vendor_id: int | None = spec(None, min=0, max=0xFFFFFFFF, doc="expected 0x1018:1 (null: any)")
+    product_code: int | None = spec(None, min=0, max=0xFFFFFFFF, doc="expected 0x1018:2 (null: any)")
+    rated_torque_mnm: int | None = spec(None, min=1, max=0xFFFFFFFF,
+                                        doc="expected 0x6076, mN m (null: use what the drive reports)")
+
+    def _validate(self, file, key):
+        if self.heartbeat_consumer_ms <= self.heartbeat_producer_ms:
+            raise ConfigError(file, f"{key}.heartbeat_consumer_ms" if key else "heartbeat_consumer_ms",
+                              f"{self.heartbeat_consumer_ms} ms must exceed heartbeat_producer_ms "
+                              f"({self.heartbeat_producer_ms} ms)")
+
+
+@dataclasses.dataclass(frozen=True)
 class BusConfig:
     """The CAN bus of the controller daemon (drivers/can/backend.py, rtcore run)."""
 
@@ -94,7 +120,9 @@ class BusConfig:
     stale_tpdo_cycles: int = spec(2, min=0, doc="a drive's TPDO may miss its window this many cycles in a row")
     silent_tpdo_cycles: int = spec(2, min=0, doc="a drive may send no TPDO at all this many cycles in a row")
     tpdo_wait_fraction: float = spec(0.5, gt=0.0, max=0.95, doc="of the period: how long read() waits for TPDOs")
-    heartbeat_timeout_s: float = spec(0.5, gt=0.0, doc="a drive heard no longer than this ago is lost")
+    drives: tuple[DriveConfig, DriveConfig] = spec(
+        (DriveConfig(), DriveConfig()), doc="per drive (joint 2, joint 3): what start-up configures and expects")
+    sdo_timeout_s: float = spec(0.5, gt=0.0, doc="start-up: an SDO request unanswered this long fails")
     startup_timeout_s: float = spec(10.0, gt=0.0, doc="start-up waits this long for every drive's heartbeat")
     enable_timeout_s: float = spec(2.0, gt=0.0, doc="the CiA 402 enable sequence must end within this")
     disable_timeout_s: float = spec(1.0, gt=0.0, doc="stop: read the drives' states back this long at most")

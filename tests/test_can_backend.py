@@ -2,7 +2,7 @@
 
 Lockstep throughout (SimClock, drives pumped in the caller's thread): every conversation is
 deterministic. Oracles: the in-process ``sim`` backend (bit-identical traces once it carries
-the wire's 0.01 N*m torque resolution), hand-written CiA 402 frame sequences, and frame counts
+the wire's torque resolution, per mille of the drives' 30 N*m), hand-written CiA 402 frame sequences, and frame counts
 known from what the test itself sent.
 
 One module because its tests share one set of scripted drives and fixtures (the lockstep
@@ -27,6 +27,7 @@ from rtcore.drivers.can.backend import CanJointIO, create_can_backend
 from rtcore.drivers.can.cia402 import DriveState as S
 from rtcore.drivers.can.protocol import Command as Cw
 from rtcore.drivers.can.protocol import EmcyCode, MessageKind, NmtCommand
+from rtcore.drivers.can.sdo import eds_torque_scale
 from rtcore.drivers.sim import SimJointIO
 from rtcore.sim_plant.drive import DriveSet, DriveSpec, InProcessDrives, in_process_can_backend
 from rtcore.sim_plant.faults import FaultKind, FaultSpec
@@ -65,12 +66,15 @@ def lcfg():
     return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, tasks=tasks))
 
 
+WIRE = eds_torque_scale()
+
+
 def _wire(torque_nm: float, saturate: bool = False) -> float:
-    return p.raw_to_torque(p.torque_to_raw(torque_nm, saturate=saturate))
+    return WIRE.to_nm(WIRE.to_permille(torque_nm, saturate=saturate))
 
 
 class WireResolutionSim(SimJointIO):
-    """The ``sim`` backend with torques rounded as the frames carry them (int16, 0.01 N*m):
+    """The ``sim`` backend with torques rounded as the frames carry them (int16 per mille):
     the target torque as RPDO1 does, the torque actual value as TPDO1 does."""
 
     def __init__(self, plant, torque_limit_nm, cfg=None):
@@ -246,7 +250,8 @@ def _decode(msgs, nodes=(2, 3)):
         d = bytes(m.data)
         rec = {MessageKind.NMT: p.decode_nmt, MessageKind.SYNC: p.decode_sync,
                MessageKind.TPDO1: p.decode_tpdo, MessageKind.RPDO1: p.decode_rpdo,
-               MessageKind.EMCY: p.decode_emcy, MessageKind.HEARTBEAT: p.decode_heartbeat}[c.kind](d)
+               MessageKind.EMCY: p.decode_emcy, MessageKind.HEARTBEAT: p.decode_heartbeat,
+               MessageKind.SDO_REQUEST: bytes, MessageKind.SDO_RESPONSE: bytes}[c.kind](d)
         out.append((c.kind.name, c.node, rec))
     return out
 
@@ -264,7 +269,7 @@ def test_startup_conversation_enables_a_drive_that_powers_up_in_fault(rig):
         if k == "SYNC":
             sync_then_words.append([rec])
         elif k == "RPDO1":
-            sync_then_words[-1].append((n, rec.controlword, rec.torque_nm, rec.sync_counter))
+            sync_then_words[-1].append((n, rec.controlword, rec.torque_permille, rec.sync_counter))
     assert sync_then_words == [
         [1, (2, Cw.SHUTDOWN, 0.0, 1), (3, Cw.FAULT_RESET, 0.0, 1)],
         [2, (2, Cw.SWITCH_ON, 0.0, 2), (3, Cw.SHUTDOWN, 0.0, 2)],
@@ -323,7 +328,7 @@ def _disable_follows_cycle(r, cycle):
               (0x202, 0x203) else None) for m in after[:4]]
     assert kinds == [(0x202, Cw.ENABLE_OPERATION), (0x203, Cw.ENABLE_OPERATION),
                      (0x202, Cw.DISABLE_OPERATION), (0x203, Cw.DISABLE_OPERATION)]
-    assert all(p.decode_rpdo(bytes(m.data)).torque_nm == 0.0 for m in after[2:4])
+    assert all(p.decode_rpdo(bytes(m.data)).torque_permille == 0 for m in after[2:4])
 
 
 @pytest.mark.parametrize("stale,silent", [(0, 2), (2, 2), (5, 2), (5, 4), (15, 0), (15, 2)])
@@ -425,15 +430,15 @@ def _inject_in_window(r, frames_at: dict[int, list]):
 
 
 @pytest.mark.parametrize("what,frame,detail", [
-    ("statusword", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 0, 0x0001, 0.0)[1],
+    ("statusword", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 0, 0x0001, 0)[1],
                                is_extended_id=False),
      "malformed frame sequence: node 3 statusword 0x0001 is no CiA 402 state"),
-    ("position jump", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 10**6, 0x1237, 0.0)[1],
+    ("position jump", can.Message(arbitration_id=0x183, data=p.encode_tpdo(3, 10**6, 0x1237, 0)[1],
                                   is_extended_id=False),
      "malformed frame sequence: node 3 position jumped"),
     ("foreign SYNC", can.Message(arbitration_id=0x080, data=b"\x07", is_extended_id=False),
      "malformed frame sequence: SYNC frame 0x080 not sent by this controller"),
-    ("foreign RPDO", can.Message(arbitration_id=0x202, data=p.encode_rpdo(2, 0x0F, 1.0, 0)[1],
+    ("foreign RPDO", can.Message(arbitration_id=0x202, data=p.encode_rpdo(2, 0x0F, 33, 0)[1],
                                  is_extended_id=False),
      "malformed frame sequence: RPDO1 frame 0x202 not sent by this controller"),
     ("heartbeat state", can.Message(arbitration_id=0x702, data=b"\x33", is_extended_id=False),
@@ -516,10 +521,10 @@ def _check_wire_torques(r, limits, result):
     assert len(rpdos) >= 2 * (result.cycles + 1)
     for cob, rec in rpdos:
         limit = limits[0] if cob == p.rpdo1_id(2) else limits[1]
-        assert math.isfinite(rec.torque_nm) and abs(rec.torque_nm) <= limit
+        assert abs(rec.torque_permille) <= WIRE.to_permille(limit)
     if result.reason is StopReason.SAFE_STOP:
         tail = [rec for cob, rec in rpdos if rec.controlword != Cw.SHUTDOWN][-2:]
-        assert [(t.controlword, t.torque_nm) for t in tail] == [(Cw.DISABLE_OPERATION, 0.0)] * 2
+        assert [(t.controlword, t.torque_permille) for t in tail] == [(Cw.DISABLE_OPERATION, 0)] * 2
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
@@ -565,7 +570,8 @@ def test_random_frames_spread_over_cycles(rig, lcfg, seed):
 
 
 def test_lost_heartbeat_is_a_lost_drive(lcfg, rig):
-    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, heartbeat_timeout_s=0.25))
+    drives = tuple(dataclasses.replace(d, heartbeat_consumer_ms=250) for d in lcfg.bus.drives)
+    cfg = dataclasses.replace(lcfg, bus=dataclasses.replace(lcfg.bus, drives=drives))
     r = rig(cfg=cfg)
     send = r.drive_set.send
     last_heard = [None]
@@ -659,7 +665,7 @@ def test_stop_reads_back_until_the_disable_timeout_when_a_drive_stays_enabled(lc
     def ignore_disabling(d, data):  # node 3 takes every command as "enable operation"
         if d is stuck:
             rec = p.decode_rpdo(data)
-            data = p.encode_rpdo(d.node, Cw.ENABLE_OPERATION, 0.0, rec.sync_counter)[1]
+            data = p.encode_rpdo(d.node, Cw.ENABLE_OPERATION, 0, rec.sync_counter)[1]
         real_on_rpdo(d, data)
 
     r.drive_set._on_rpdo = ignore_disabling
@@ -782,7 +788,7 @@ def test_switched_on_right_after_start_up_is_stale_not_disabled(rig, cycle, stop
             if k != cycle:
                 return default
             return [can.Message(arbitration_id=cob, is_extended_id=False,
-                                data=p.encode_tpdo(cob - 0x180, counts[cob], sw, 0.0)[1])
+                                data=p.encode_tpdo(cob - 0x180, counts[cob], sw, 0)[1])
                     for cob in (p.tpdo1_id(2), p.tpdo1_id(3))]
 
     _inject_in_window(r, Late())

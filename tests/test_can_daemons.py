@@ -28,6 +28,7 @@ from rtcore.drivers.can import protocol as p
 from rtcore.drivers.can.cia402 import DriveState as S
 from rtcore.drivers.can.protocol import Command as Cw
 from rtcore.drivers.can.protocol import EmcyCode, MessageKind, NmtCommand, NmtState
+from rtcore.drivers.can.sdo import eds_torque_scale
 from rtcore.sim_plant.drive import COMMUNICATION_ABORTED, DriveSet, DriveSpec
 from rtcore.sim_plant.faults import FaultKind, FaultSpec
 
@@ -38,6 +39,7 @@ from rtcore.config import load_config
 from tests import strict_json
 
 REPO = Path(__file__).resolve().parents[1]
+WIRE = eds_torque_scale()  # the simulated drives' per mille of 30 N*m
 
 
 def _decode(frame):
@@ -77,7 +79,7 @@ class Drives:
         self.feed(p.encode_sync(None), dt)
 
     def rpdo(self, node, cw, torque=0.0, echo=None):
-        self.feed(p.encode_rpdo(node, cw, torque, self.counter if echo is None else echo))
+        self.feed(p.encode_rpdo(node, cw, WIRE.to_permille(torque), self.counter if echo is None else echo))
 
     def take(self):
         out = [_decode(f) for f in self.out]
@@ -152,7 +154,7 @@ def test_physics_steps_once_per_sync_with_the_last_torque_whatever_the_jitter():
     expect = []
     for k in range(300):
         if k > 0:
-            ref.step(tuple(p.raw_to_torque(p.torque_to_raw(x)) for x in _torque_script(k - 1)))
+            ref.step(tuple(WIRE.to_nm(WIRE.to_permille(x)) for x in _torque_script(k - 1)))
         expect.append(ref.sample().counts)
     assert counts == expect
     assert state == (tuple(ref.q), tuple(ref.qd), ref.t_s)
@@ -169,7 +171,7 @@ def test_the_brakes_hold_a_disabled_arm():
         d.rpdo(n, Cw.DISABLE_OPERATION)
     d.sync()  # the period since the last SYNC was powered only until the disable
     frozen = (tuple(d.plant.q), d.plant.t_s)
-    torques = [rec.torque_nm for kind, n, rec in d.take() if kind == "TPDO1"]
+    torques = [rec.torque_permille for kind, n, rec in d.take() if kind == "TPDO1"]
     for _ in range(20):
         d.sync()
     assert (tuple(d.plant.q), d.plant.t_s) == frozen
@@ -177,13 +179,14 @@ def test_the_brakes_hold_a_disabled_arm():
     assert d.states() == {2: S.SWITCHED_ON, 3: S.SWITCHED_ON}
 
 
-def test_target_beyond_the_rated_torque_faults_with_emcy():
+def test_target_beyond_the_max_torque_faults_with_emcy():
     d = Drives()
     d.enable()
-    d.rpdo(2, Cw.ENABLE_OPERATION, 90.0)  # exactly the rating: applied
+    assert d.ds.nodes[0].max_permille == 3000  # 0x6072: 3000 per mille of 30 N*m
+    d.rpdo(2, Cw.ENABLE_OPERATION, 90.0)  # exactly the limit: applied
     d.sync()
     d.take()
-    d.rpdo(2, Cw.ENABLE_OPERATION, -90.01)
+    d.rpdo(2, Cw.ENABLE_OPERATION, -90.0 - WIRE.nm_per_bit)  # one wire step beyond
     out = d.take()
     assert out == [("EMCY", 2, p.EmcyRecord(EmcyCode.EXCESS_TORQUE, 0x03, bytes(5)))]
     t = d.plant.t_s
@@ -294,7 +297,8 @@ def test_a_derated_drive_saturates_and_says_so():
         d.rpdo(n, Cw.ENABLE_OPERATION, t)
     d.sync()
     tpdo = {n: rec for k, n, rec in d.take() if k == "TPDO1"}
-    assert tpdo[3].torque_nm == pytest.approx(45.0) and tpdo[2].torque_nm == pytest.approx(10.0)
+    assert WIRE.to_nm(tpdo[3].torque_permille) == pytest.approx(45.0, abs=WIRE.nm_per_bit / 2)
+    assert WIRE.to_nm(tpdo[2].torque_permille) == pytest.approx(10.0, abs=WIRE.nm_per_bit / 2)
     assert tpdo[3].statusword & p.Statusword.INTERNAL_LIMIT_ACTIVE
     assert not tpdo[2].statusword & p.Statusword.INTERNAL_LIMIT_ACTIVE
 
@@ -380,7 +384,7 @@ def _daemon_config(tmp_path, **bus) -> Path:
     rt.update(sched_fifo=False, mlockall=False, cpu_dma_latency=False, cpus=[])
     # Two threads of one process share the GIL: the plant's may wait its turn for cycles.
     data["bus"] = {"stale_tpdo_cycles": 10, "silent_tpdo_cycles": 10, "tpdo_wait_fraction": 0.8,
-                   "heartbeat_timeout_s": 2.0, "startup_timeout_s": 5.0, **bus}
+                   "drives": [{"heartbeat_consumer_ms": 2000}] * 2, "startup_timeout_s": 5.0, **bus}
     path = tmp_path / "rtcore.yaml"
     path.write_text(yaml.safe_dump(data))
     return path

@@ -22,15 +22,24 @@ from rtcore.drivers.can import protocol as p
 from rtcore.drivers.can.cia402 import DriveState as S
 from rtcore.drivers.can.cia402 import Event
 from rtcore.drivers.can.protocol import Command, MessageKind, NmtCommand, NmtState
+from rtcore.drivers.can.sdo import eds_torque_scale
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "config" / "rtcore.dbc"
 DB = cantools.database.load_file(DBC_PATH, strict=True)
+SCALE = eds_torque_scale()  # the DBC's torque factor: per mille of the simulated drives' 30 N*m
 PROPERTY = settings(max_examples=300, deadline=None)
 
 
 # --------------------------------------------------------------------------------------------
 # Codec <-> DBC signal dictionaries, per message kind. The DBC signal names are the record
-# field names, so most of this is identity; EMCY's manufacturer bytes are a 40-bit LE integer.
+# field names but the torque, which the DBC decodes to N*m (SCALE) from the codec's per mille;
+# EMCY's manufacturer bytes are a 40-bit LE integer.
+
+
+def _torque_signals(rec) -> dict:
+    sig = rec._asdict()
+    sig["torque_nm"] = SCALE.to_nm(sig.pop("torque_permille"))
+    return sig
 
 
 def _to_signals(kind: MessageKind, data: bytes) -> dict:
@@ -40,9 +49,9 @@ def _to_signals(kind: MessageKind, data: bytes) -> dict:
     if kind is MessageKind.SYNC:
         return {"counter": p.decode_sync(data)}
     if kind is MessageKind.TPDO1:
-        return p.decode_tpdo(data)._asdict()
+        return _torque_signals(p.decode_tpdo(data))
     if kind is MessageKind.RPDO1:
-        return p.decode_rpdo(data)._asdict()
+        return _torque_signals(p.decode_rpdo(data))
     if kind is MessageKind.EMCY:
         rec = p.decode_emcy(data)
         return {
@@ -61,9 +70,9 @@ def _from_signals(kind: MessageKind, node: int, sig: dict) -> tuple[int, bytes]:
     if kind is MessageKind.SYNC:
         return p.encode_sync(sig["counter"])
     if kind is MessageKind.TPDO1:
-        return p.encode_tpdo(node, sig["position_counts"], sig["statusword"], sig["torque_nm"])
+        return p.encode_tpdo(node, sig["position_counts"], sig["statusword"], SCALE.to_permille(sig["torque_nm"]))
     if kind is MessageKind.RPDO1:
-        return p.encode_rpdo(node, sig["controlword"], sig["torque_nm"], sig["sync_counter"])
+        return p.encode_rpdo(node, sig["controlword"], SCALE.to_permille(sig["torque_nm"]), sig["sync_counter"])
     if kind is MessageKind.EMCY:
         manufacturer = sig["manufacturer"].to_bytes(5, "little")
         return p.encode_emcy(node, sig["error_code"], sig["error_register"], manufacturer)
@@ -104,29 +113,30 @@ GOLDEN = [
     (p.encode_nmt(NmtCommand.RESET_NODE, 3), 0x000, "8103", {"command": 0x81, "node": 3}),
     (p.encode_sync(1), 0x080, "01", {"counter": 1}),
     (p.encode_sync(240), 0x080, "F0", {"counter": 240}),
+    # torque: per mille of 30 N*m on the wire, -411 = 0xFE65 (-12.33 N*m), 3000 = 0x0BB8 (90 N*m)
     (
-        p.encode_tpdo(2, -123456, 0x0627, -12.34),
+        p.encode_tpdo(2, -123456, 0x0627, -411),
         0x182,
-        "C01DFEFF27062EFB",
-        {"position_counts": -123456, "statusword": 0x0627, "torque_nm": -12.34},
+        "C01DFEFF270665FE",
+        {"position_counts": -123456, "statusword": 0x0627, "torque_nm": -411 * 0.03},
     ),
     (
-        p.encode_tpdo(3, 1_000_000, 0x1237, 90.0),
+        p.encode_tpdo(3, 1_000_000, 0x1237, 3000),
         0x183,
-        "40420F0037122823",
-        {"position_counts": 1_000_000, "statusword": 0x1237, "torque_nm": 90.0},
+        "40420F003712B80B",
+        {"position_counts": 1_000_000, "statusword": 0x1237, "torque_nm": 3000 * 0.03},
     ),
     (
-        p.encode_rpdo(2, 0x000F, 89.99, 17),
+        p.encode_rpdo(2, 0x000F, 2999, 17),
         0x202,
-        "0F00272311",
-        {"controlword": 0x0F, "torque_nm": 89.99, "sync_counter": 17},
+        "0F00B70B11",
+        {"controlword": 0x0F, "torque_nm": 2999 * 0.03, "sync_counter": 17},
     ),
     (
-        p.encode_rpdo(3, 0x0080, -90.0),
+        p.encode_rpdo(3, 0x0080, -3000),
         0x203,
-        "8000D8DC00",
-        {"controlword": 0x80, "torque_nm": -90.0, "sync_counter": 0},
+        "800048F400",
+        {"controlword": 0x80, "torque_nm": -3000 * 0.03, "sync_counter": 0},
     ),
     (
         p.encode_emcy(2, p.EmcyCode.EXCESS_TORQUE, 0x21, b"\x01\x02\x03\x04\x05"),
@@ -223,73 +233,99 @@ def test_random_payload_decodes_the_same_or_is_rejected_for_a_reason(message, da
     position=st.integers(-(2**31), 2**31 - 1),
     statusword=st.integers(0, 0xFFFF),
     controlword=st.integers(0, 0xFFFF),
-    torque_nm=st.floats(p.TORQUE_MIN_NM, p.TORQUE_MAX_NM),
+    permille=st.integers(p.PERMILLE_MIN, p.PERMILLE_MAX),
+    torque_nm=st.floats(p.PERMILLE_MIN * SCALE.nm_per_bit, p.PERMILLE_MAX * SCALE.nm_per_bit),
     sync_counter=st.integers(0, 240),
 )
 def test_codec_encode_cantools_decode(
-    node, position, statusword, controlword, torque_nm, sync_counter
+    node, position, statusword, controlword, permille, torque_nm, sync_counter
 ):
-    expected_torque = p.raw_to_torque(p.torque_to_raw(torque_nm))
-    cob_id, data = p.encode_tpdo(node, position, statusword, torque_nm)
+    cob_id, data = p.encode_tpdo(node, position, statusword, permille)
     assert DB.decode_message(cob_id, data) == {
         "position_counts": position,
         "statusword": statusword,
-        "torque_nm": expected_torque,
+        "torque_nm": SCALE.to_nm(permille),
     }
-    cob_id, data = p.encode_rpdo(node, controlword, torque_nm, sync_counter)
+    cob_id, data = p.encode_rpdo(node, controlword, permille, sync_counter)
     assert DB.decode_message(cob_id, data) == {
         "controlword": controlword,
-        "torque_nm": expected_torque,
+        "torque_nm": SCALE.to_nm(permille),
         "sync_counter": sync_counter,
     }
-    # and the codec rounds exactly as cantools does
+    # and the edge's conversion rounds exactly as cantools does
     signal = DB.get_message_by_frame_id(cob_id).get_signal_by_name("torque_nm")
-    assert p.torque_to_raw(torque_nm) == signal.conversion.scaled_to_raw(torque_nm)
+    assert SCALE.to_permille(torque_nm) == signal.conversion.scaled_to_raw(torque_nm)
+
+
+def test_rpdo_without_the_sync_echo():
+    # A drive that maps no 0x2001 (bus.drives[i].sync_echo: false): controlword and torque only.
+    assert p.encode_rpdo(2, 0x000F, 100, None) == (0x202, bytes.fromhex("0F006400"))
+    assert p.decode_rpdo(bytes.fromhex("0F006400")) == (0x0F, 100, 0)
+    assert p.classify(0x202, 4) == (MessageKind.RPDO1, 2, MessageKind.RPDO1)
+    assert p.classify(0x202, 3).kind is MessageKind.BAD_LENGTH
 
 
 # --------------------------------------------------------------------------------------------
-# Torque: saturation, rejection, no silent wrap.
+# Torque: per mille of the rated torque at the edge; saturation, rejection, no silent wrap.
 
 
 def test_torque_grid_round_trips_for_every_int16():
     raws = np.arange(-(2**15), 2**15)
-    assert all(p.torque_to_raw(p.raw_to_torque(int(r))) == r for r in raws)
+    assert all(SCALE.to_permille(SCALE.to_nm(int(r))) == r for r in raws)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, np.float64("nan")])
 @pytest.mark.parametrize("saturate", [False, True])
 def test_non_finite_torque_is_rejected_even_when_saturating(bad, saturate):
     with pytest.raises(p.TorqueEncodingError):
-        p.encode_rpdo(2, 0x0F, bad, saturate=saturate)
+        SCALE.to_permille(bad, saturate=saturate)
+
+
+@pytest.mark.parametrize("bad", [1.0, 0x8000, -0x8001, "1"])
+def test_the_codec_takes_per_mille_integers_only(bad):
     with pytest.raises(p.TorqueEncodingError):
-        p.encode_tpdo(2, 0, 0x27, bad, saturate=saturate)
+        p.encode_rpdo(2, 0x0F, bad)
+    with pytest.raises(p.TorqueEncodingError):
+        p.encode_tpdo(2, 0, 0x27, bad)
 
 
 @pytest.mark.parametrize(
-    "torque_nm, raw",
+    "rated_nm, torque_nm, raw",
     [
-        (327.67, 32767),
-        (-327.68, -32768),
-        (0.004, 0),
-        (0.005, 0),
-        (0.015, 2),
-        (-0.015, -2),
-        (90.0, 9000),
-        (-90.0, -9000),
-        (np.float64(12.5), 1250),
+        (30.0, 983.01, 32767),
+        (30.0, -983.04, -32768),
+        (30.0, 0.01, 0),
+        (30.0, 0.02, 1),
+        (30.0, 90.0, 3000),
+        (30.0, -90.0, -3000),
+        (30.0, np.float64(12.5), 417),
+        # ties, where the scale is exact in binary: half to even, as cantools
+        (1000.0, 0.5, 0),
+        (1000.0, 1.5, 2),
+        (1000.0, 2.5, 2),
+        (1000.0, -1.5, -2),
     ],
 )
-def test_torque_in_range_rounds_half_even(torque_nm, raw):
-    assert p.torque_to_raw(torque_nm) == raw
-    assert isinstance(p.torque_to_raw(torque_nm), int)
+def test_torque_in_range_rounds_half_even(rated_nm, torque_nm, raw):
+    scale = p.TorqueScale(rated_nm)
+    assert scale.to_permille(torque_nm) == raw
+    assert isinstance(scale.to_permille(torque_nm), int)
+
+
+def test_torque_scale_from_the_rated_torque_object():
+    assert p.TorqueScale.from_mnm(30000).nm_per_bit == 0.03 == SCALE.nm_per_bit
+    assert p.TorqueScale.from_mnm(1500).to_nm(1000) == 1.5  # 1000 per mille = the rated torque
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError):
+            p.TorqueScale(bad)
 
 
 @pytest.mark.parametrize(
     "torque_nm, saturated",
     [
-        (327.675, 32767),
-        (400.0, 32767),
-        (-327.69, -32768),
+        (983.03, 32767),
+        (2000.0, 32767),
+        (-983.07, -32768),
         (-1e6, -32768),
         (1e300, 32767),
         (-1e300, -32768),
@@ -297,12 +333,10 @@ def test_torque_in_range_rounds_half_even(torque_nm, raw):
 )
 def test_out_of_range_torque_raises_or_saturates_never_wraps(torque_nm, saturated):
     with pytest.raises(p.TorqueEncodingError):
-        p.encode_rpdo(3, 0x0F, torque_nm)
-    _, data = p.encode_rpdo(3, 0x0F, torque_nm, saturate=True)
-    assert p.decode_rpdo(data).torque_nm == p.raw_to_torque(saturated)
-    # the drive side reports what it applied: TPDO1 saturates by default
-    _, data = p.encode_tpdo(3, 0, 0x27, torque_nm)
-    assert p.decode_tpdo(data).torque_nm == p.raw_to_torque(saturated)
+        SCALE.to_permille(torque_nm)
+    assert SCALE.to_permille(torque_nm, saturate=True) == saturated
+    _, data = p.encode_rpdo(3, 0x0F, SCALE.to_permille(torque_nm, saturate=True))
+    assert p.decode_rpdo(data).torque_permille == saturated
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,13 +346,13 @@ def test_out_of_range_torque_raises_or_saturates_never_wraps(torque_nm, saturate
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: p.encode_rpdo(0, 0, 0.0),
-        lambda: p.encode_rpdo(128, 0, 0.0),
-        lambda: p.encode_rpdo(2, 0x10000, 0.0),
-        lambda: p.encode_rpdo(2, -1, 0.0),
-        lambda: p.encode_rpdo(2, 0, 0.0, 241),
-        lambda: p.encode_tpdo(2, 2**31, 0, 0.0),
-        lambda: p.encode_tpdo(2, 0, 0x10000, 0.0),
+        lambda: p.encode_rpdo(0, 0, 0),
+        lambda: p.encode_rpdo(128, 0, 0),
+        lambda: p.encode_rpdo(2, 0x10000, 0),
+        lambda: p.encode_rpdo(2, -1, 0),
+        lambda: p.encode_rpdo(2, 0, 0, 241),
+        lambda: p.encode_tpdo(2, 2**31, 0, 0),
+        lambda: p.encode_tpdo(2, 0, 0x10000, 0),
         lambda: p.encode_sync(0),
         lambda: p.encode_sync(241),
         lambda: p.encode_nmt(0x03, 0),
@@ -339,7 +373,7 @@ def test_encoders_refuse_what_the_wire_cannot_carry(call):
     [
         (p.decode_tpdo, bytes(7)),
         (p.decode_tpdo, bytes(9)),
-        (p.decode_rpdo, bytes(4)),
+        (p.decode_rpdo, bytes(3)),
         (p.decode_rpdo, bytes(8)),
         (p.decode_sync, b"\x00"),
         (p.decode_sync, b"\xf1"),
@@ -372,8 +406,8 @@ def test_classifier_on_every_protocol_id_and_every_length():
         kind, node = _kind_node(m)
         assert kind not in (MessageKind.UNKNOWN, MessageKind.BAD_LENGTH)
         assert node == (0 if kind in (MessageKind.NMT, MessageKind.SYNC) else int(m.name[5]))
-        # The DBC's length, and for SYNC also 0 (no counter): nothing else.
-        accepted = {m.length, 0} if kind is MessageKind.SYNC else {m.length}
+        # The DBC's length, for SYNC also 0 (no counter), for RPDO1 also 4 (no echo): nothing else.
+        accepted = {m.length, {MessageKind.SYNC: 0, MessageKind.RPDO1: 4}.get(kind, m.length)}
         assert set(p.accepted_dlcs(kind)) == accepted and p.accepted_dlcs(kind)[0] == m.length
         for dlc in range(9):
             c = p.classify(m.frame_id, dlc)
@@ -397,7 +431,7 @@ def test_sync_without_counter_golden_bytes():
 
 
 @pytest.mark.parametrize(
-    "cob_id", [0x001, 0x081, 0x181, 0x184, 0x202 + 0x80, 0x582, 0x602, 0x701, 0x704, 0x7FF, 0x100]
+    "cob_id", [0x001, 0x081, 0x181, 0x184, 0x202 + 0x80, 0x581, 0x584, 0x601, 0x604, 0x701, 0x704, 0x7FF, 0x100]
 )
 def test_classifier_unknown_ids(cob_id):
     for dlc in (0, 1, 8):
@@ -770,7 +804,7 @@ WIRE = [
     ("ctrl", "202#0F00E20405"),
     ("ctrl", "203#0F002BFD05"),
 ]
-TORQUE_NM = {2: 12.5, 3: -7.25}
+TORQUE_PERMILLE = {2: 1250, 3: -725}
 
 
 def _wire(msg: can.Message) -> str:
@@ -779,13 +813,13 @@ def _wire(msg: can.Message) -> str:
 
 class WireDrive:
     """Trivial scripted drives for nodes 2 and 3 behind one bus: the state machine, position
-    = ±1000 counts per SYNC, torque actual = the target it was last given, clamped to ±90."""
+    = ±1000 counts per SYNC, torque actual = the target it was last given, clamped to ±3000 per mille."""
 
     def __init__(self, bus: can.BusABC):
         self.bus = bus
         self.state = {n: S.SWITCH_ON_DISABLED for n in p.DEFAULT_NODE_IDS}
         self.previous = {n: 0 for n in p.DEFAULT_NODE_IDS}
-        self.torque_nm = {n: 0.0 for n in p.DEFAULT_NODE_IDS}
+        self.torque_permille = {n: 0 for n in p.DEFAULT_NODE_IDS}
         self.received: list[str] = []
 
     def send(self, frame) -> None:
@@ -810,14 +844,14 @@ class WireDrive:
                 if self.state[n] is S.OPERATION_ENABLED:
                     other |= p.Statusword.VOLTAGE_ENABLED | p.Statusword.DRIVE_FOLLOWS_COMMAND
                 sw = cia402.statusword_for(self.state[n], other)
-                self.send(p.encode_tpdo(n, sign * 1000 * counter, sw, self.torque_nm[n]))
+                self.send(p.encode_tpdo(n, sign * 1000 * counter, sw, self.torque_permille[n]))
         elif c.kind is MessageKind.RPDO1:
             rec = p.decode_rpdo(msg.data)
             n = c.node
             self.state[n] = cia402.next_state(self.state[n], rec.controlword, self.previous[n])
             self.previous[n] = rec.controlword
             enabled = self.state[n] is S.OPERATION_ENABLED
-            self.torque_nm[n] = max(-90.0, min(90.0, rec.torque_nm)) if enabled else 0.0
+            self.torque_permille[n] = max(-3000, min(3000, rec.torque_permille)) if enabled else 0
         else:
             raise AssertionError(f"drive got {c}")
 
@@ -863,11 +897,11 @@ def test_scripted_conversation_on_the_virtual_bus(clean_can_config):
                 tpdo = p.decode_tpdo(msg.data)
                 state = cia402.state_from_statusword(tpdo.statusword)
                 cw = cia402.enabling_controlword(state, last_cw[c.node])
-                torque_nm = TORQUE_NM[c.node] if state is S.OPERATION_ENABLED else 0.0
+                torque = TORQUE_PERMILLE[c.node] if state is S.OPERATION_ENABLED else 0
                 if cycle == 5:
-                    assert tpdo.torque_nm == TORQUE_NM[c.node]  # the drive applied it
+                    assert tpdo.torque_permille == TORQUE_PERMILLE[c.node]  # the drive applied it
                 last_cw[c.node] = cw
-                ctrl_send(p.encode_rpdo(c.node, cw, torque_nm, counter))
+                ctrl_send(p.encode_rpdo(c.node, cw, torque, counter))
 
         # junk on the bus is classified, never decoded into a crash
         drive_bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
@@ -881,3 +915,31 @@ def test_scripted_conversation_on_the_virtual_bus(clean_can_config):
 
     assert drive.received == [w for who, w in WIRE if who == "ctrl"]
     assert ctrl_received == [w for who, w in WIRE if who == "drive"]
+
+
+# --------------------------------------------------------------------------------------------
+# The DBC is generated for the configured nodes (python -m rtcore.tools.can_dbc).
+
+
+def test_shipped_dbc_is_the_generators_output_for_the_shipped_config(tmp_path):
+    from rtcore.tools.can_dbc import main
+
+    path = tmp_path / "rtcore.dbc"
+    assert main(["--out", str(path)]) == 0
+    assert path.read_text() == DBC_PATH.read_text()
+
+
+def test_generated_dbc_for_other_nodes_describes_their_frames(tmp_path):
+    from rtcore.tools.can_dbc import main
+
+    path = tmp_path / "nodes.dbc"
+    assert main(["--nodes", "5,9", "--out", str(path)]) == 0
+    db = cantools.database.load_file(path, strict=True)
+    nodes = (5, 9)
+    for m in db.messages:
+        c = p.classify(m.frame_id, m.length, nodes)
+        assert c.kind not in (MessageKind.UNKNOWN, MessageKind.BAD_LENGTH), m.name
+    assert {m.frame_id for m in db.messages} == {
+        0x000, 0x080, *(base + n for n in nodes for base in (0x080, 0x180, 0x200, 0x700))}
+    _, data = p.encode_tpdo(9, 7, 0x1237, -1000)
+    assert db.decode_message(0x189, data)["torque_nm"] == -30.0  # 1000 per mille = 30 N*m

@@ -19,7 +19,7 @@ from rtcore.drivers.can.protocol import Command as Cw
 from rtcore.drivers.can.protocol import EmcyCode, NmtCommand
 from rtcore.sim_plant.drive import DriveSpec
 
-from tests.test_can_daemons import Drives, PlantThread, _daemon_config, _run_script, _torque_script
+from tests.test_can_daemons import WIRE, Drives, PlantThread, _daemon_config, _run_script, _torque_script
 
 
 @pytest.fixture
@@ -96,7 +96,7 @@ def test_counter_checks_and_rpdo_echo_around_a_sync_without_counter():
     d.rpdo(2, Cw.ENABLE_OPERATION, 1.0, echo=5)  # echoes a counter, the last SYNC had none
     assert d.ds.counters["stale_rpdo"] == 1
     d.rpdo(2, Cw.ENABLE_OPERATION, 1.0)  # echo 0: fresh
-    assert d.ds.nodes[0].target_torque_nm == 1.0
+    assert d.ds.nodes[0].target_torque_nm == WIRE.to_nm(WIRE.to_permille(1.0))
     d.rpdo(3, Cw.ENABLE_OPERATION, 0.0)
     d.sync(counter=9)  # 5 -> (none) -> 9: no gap judged across the change of form
     d.rpdo(2, Cw.ENABLE_OPERATION, 1.0)
@@ -154,7 +154,7 @@ def test_canopen_sync_producer_drives_the_simulated_drives():
             assert [bytes(m.data) for m in frames if m.arbitration_id == 0x080] == [b""]
             assert set(tpdos(frames)) == {2, 3}
             for n in (2, 3):
-                network.send_message(0x200 + n, p.encode_rpdo(n, cw, 0.0, 0)[1])
+                network.send_message(0x200 + n, p.encode_rpdo(n, cw, 0, 0)[1])
             step()
         t0 = drives.plant.t_s
         for k in range(20):
@@ -163,7 +163,7 @@ def test_canopen_sync_producer_drives_the_simulated_drives():
             states = {n: cia402.state_from_statusword(rec.statusword) for n, rec in tpdos(frames).items()}
             assert states == {2: S.OPERATION_ENABLED, 3: S.OPERATION_ENABLED}
             for n in (2, 3):
-                network.send_message(0x200 + n, p.encode_rpdo(n, Cw.ENABLE_OPERATION, 0.0, 0)[1])
+                network.send_message(0x200 + n, p.encode_rpdo(n, Cw.ENABLE_OPERATION, 0, 0)[1])
             assert [m for m in frames if 0x081 <= m.arbitration_id <= 0x0FF] == []  # no EMCY
         assert drives.plant.t_s == pytest.approx(t0 + 20e-3)  # the arm stepped once per SYNC
         network.sync.transmit(7)  # with a counter: the one-byte form, accepted alike

@@ -56,7 +56,7 @@ class EchoDrives:
         for enabled in (False, True):
             sw = cia402.statusword_for(S.OPERATION_ENABLED if enabled else S.SWITCHED_ON)
             self._tpdo[enabled] = [
-                can.Message(arbitration_id=p.tpdo1_id(n), data=p.encode_tpdo(n, 1000 * n, sw, 0.0)[1],
+                can.Message(arbitration_id=p.tpdo1_id(n), data=p.encode_tpdo(n, 1000 * n, sw, 0)[1],
                             is_extended_id=False) for n in nodes]
         for n in nodes:
             self.bus.send(can.Message(arbitration_id=p.heartbeat_id(n), data=b"\x00",
@@ -94,7 +94,7 @@ class EchoBus(can.BusABC):
         self.nodes = nodes
         self.enabled = False
         self._tpdo = {e: [can.Message(arbitration_id=p.tpdo1_id(n), is_extended_id=False, data=p.encode_tpdo(
-            n, 1000 * n, cia402.statusword_for(S.OPERATION_ENABLED if e else S.SWITCHED_ON), 0.0)[1])
+            n, 1000 * n, cia402.statusword_for(S.OPERATION_ENABLED if e else S.SWITCHED_ON), 0)[1])
             for n in nodes] for e in (False, True)}
 
     def send(self, msg, timeout=None):
@@ -118,12 +118,12 @@ def _hal(kind: str, cfg):
         return in_process_can_backend(cfg=cfg, plant=plant, rad_per_count=rad_per_count(cfg, model), torque_limit_nm=limits)
     if kind == "can-mem":
         return CanJointIO(EchoBus(cfg.bus.node_ids), cfg.bus, rate_hz=cfg.timing.rate_hz,
-                          torque_limit_nm=limits, rad_per_count=rad_per_count(cfg, model))
+                          torque_limit_nm=limits, rad_per_count=rad_per_count(cfg, model), configure=False)
     channel = f"bench-{uuid.uuid4().hex}"
     ctrl = can.Bus(interface="virtual", channel=channel)
     peer = EchoDrives(can.Bus(interface="virtual", channel=channel), cfg.bus.node_ids)
     return CanJointIO(ctrl, cfg.bus, rate_hz=cfg.timing.rate_hz, torque_limit_nm=limits,
-                      rad_per_count=rad_per_count(cfg, model), drives=peer)
+                      rad_per_count=rad_per_count(cfg, model), drives=peer, configure=False)
 
 
 def measure(kind: str, cfg, cycles: int) -> dict:

@@ -27,15 +27,19 @@ loop stop safely in the same cycle):
   naming the node: a killed process, a node gone, a cut cable); a drive whose TPDOs keep
   missing their window (late ones count) for more than ``stale_tpdo_cycles`` cycles in a row
   (until then the last values are held and counted as ``missed_tpdo``); no heartbeat for
-  ``heartbeat_timeout_s``; a heartbeat saying the drive left NMT OPERATIONAL.
+  its consumer time (``bus.drives[i].heartbeat_consumer_ms``; start-up writes the producer
+  time to the drive's 0x1017); a heartbeat saying the drive left NMT OPERATIONAL.
 * DISABLED: a drive answers but is not OPERATION_ENABLED (someone disabled it).
 
 Never a crash: unknown ids, wrong lengths, error frames, late and duplicate TPDOs are counted
 in ``counters`` and ignored; send and receive errors of the interface are counted (their
 consequence, missing TPDOs, is the LOST rule above). Torques reach the wire only through
-``JointIO.write`` (finite, within the limits) and the strict encoder.
+``JointIO.write`` (finite, within the limits) and the strict encoder, in per mille of each
+drive's rated torque (0x6076, read at start-up). SDO frames of another client are counted.
 
-Start-up (``start``): wait for every drive's heartbeat (``startup_timeout_s``), NMT START
+Start-up (``start``): wait for every drive's heartbeat (``startup_timeout_s``), configure each
+by SDO (``drivers/can/sdo.py``: identity, mode 10, the PDO mapping of these frames, rated
+torque, encoder and gear factors, heartbeat; a mismatch is a ``DriveConfigError``), NMT START
 them, then run SYNC cycles at the control rate, stepping each drive through the CiA 402 state
 machine (fault reset, shutdown, switch on) until all are SWITCHED_ON, and send ENABLE_OPERATION
 with zero torque (``enable_timeout_s``; ``HalError`` naming the drives that did not make it).
@@ -52,6 +56,7 @@ shutdown share the frame windows, the counters and the per-drive judgements.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -84,12 +89,13 @@ from rtcore.drivers.can.protocol import (
     encode_sync,
     next_sync_counter,
 )
+from rtcore.drivers.can.sdo import DriveSetup, SdoTransport, configure_drive, eds_torque_scale
 
 _SEVERITY = {DriveStatus.ENABLED: 0, DriveStatus.DISABLED: 1, DriveStatus.LOST: 2, DriveStatus.FAULT: 3}
 _EMCY_NAMES = {c.value: c.name.lower().replace("_", " ") for c in EmcyCode}
 COUNTER_NAMES = (
     "rx", "tpdo", "emcy", "heartbeat", "unknown", "bad_length", "bus_errors", "foreign",
-    "malformed", "late_tpdo", "duplicate_tpdo", "missed_tpdo", "tx", "tx_errors", "rx_errors",
+    "malformed", "late_tpdo", "duplicate_tpdo", "missed_tpdo", "tx", "tx_errors", "rx_errors", "sdo",
 )
 
 
@@ -101,13 +107,16 @@ def emcy_text(node: int, code: int, register: int) -> str:
 class CanJointIO(JointIO):
     """The two joint drives over CAN. ``bus`` is an open python-can bus; ``drives`` (optional)
     an in-process drive emulator with ``pump()``, ``idle(dt)``, ``now_s``, ``truth()`` and
-    ``close()`` (``rtcore.sim_plant.drive.InProcessDrives``) for lockstep runs."""
+    ``close()`` (``rtcore.sim_plant.drive.InProcessDrives``) for lockstep runs. ``configure``
+    False: no SDO at start-up, torque in the EDS's scale (peers without an SDO server: the
+    cyclic-path benchmark's echo drives)."""
 
     name = "can"
 
     def __init__(self, bus: can.BusABC, bus_cfg, *, rate_hz: float, torque_limit_nm,
                  rad_per_count, drives=None, owns_bus: bool = True, clock=None,
-                 log: Callable[[str], None] | None = None, description: str = ""):
+                 log: Callable[[str], None] | None = None, description: str = "",
+                 configure: bool = True):
         super().__init__(torque_limit_nm)
         self.bus = bus
         self.cfg = bus_cfg
@@ -117,6 +126,14 @@ class CanJointIO(JointIO):
         self.rad_per_count = (float(rad_per_count[0]), float(rad_per_count[1]))
         self._max_step_counts = tuple(bus_cfg.max_speed_rad_s * self.period_s / r
                                       for r in self.rad_per_count)
+        # Per drive, from start-up's SDO dialogue (configure_drive): the wire's torque scale
+        # (0x6076), whether RPDO1 carries the SYNC echo, the heartbeat consumer time.
+        self.setups: list[DriveSetup] = []
+        self.configure = configure
+        self._scale = [eds_torque_scale()] * 2  # until start-up reads 0x6076
+        self._nm_per_bit = (self._scale[0].nm_per_bit,) * 2
+        self._echo = [d.sync_echo for d in bus_cfg.drives]
+        self._heartbeat_timeout_s = [d.heartbeat_consumer_ms / 1e3 for d in bus_cfg.drives]
         self.drives = drives
         self.owns_bus = owns_bus
         self.log = log or (lambda text: None)
@@ -256,6 +273,8 @@ class CanJointIO(JointIO):
                 self.log(text)
         elif kind is MessageKind.BUS_ERROR:
             c["bus_errors"] += 1
+        elif kind is MessageKind.SDO_REQUEST or kind is MessageKind.SDO_RESPONSE:
+            c["sdo"] += 1  # start-up's answers, or another client's (a tool reading a drive)
         else:  # SYNC, RPDO1, NMT: frames only this controller may send
             c["foreign"] += 1
             self._latch(DriveStatus.FAULT,
@@ -341,7 +360,7 @@ class CanJointIO(JointIO):
                 self._silent[i] += 1
                 s, text = self._judge_missing(i, node, sync_ok)
             heard = self._heard_s[i]
-            if (heard is not None and now - heard > self.cfg.heartbeat_timeout_s
+            if (heard is not None and now - heard > self._heartbeat_timeout_s[i]
                     and (s is None or _SEVERITY[s] < _SEVERITY[DriveStatus.LOST])):
                 s, text = DriveStatus.LOST, f"node {node}: no heartbeat for {now - heard:.2f} s"
             if s is not None:
@@ -361,9 +380,10 @@ class CanJointIO(JointIO):
             q_true = qd_true = None
             stamp_ns = self._sync_ns
         r2, r3 = self.rad_per_count
+        s2, s3 = self._nm_per_bit
         return Measurement(
             seq=self._seq, stamp_ns=stamp_ns, counts=(c2, c3), position_rad=(c2 * r2, c3 * r3),
-            torque_actual_nm=(a.torque_nm, b.torque_nm), status=status,
+            torque_actual_nm=(a.torque_permille * s2, b.torque_permille * s3), status=status,
             true_position_rad=q_true, true_velocity_rad_s=qd_true, detail="; ".join(details),
             sample_periods=self._sample_periods)
 
@@ -430,13 +450,17 @@ class CanJointIO(JointIO):
             # Disable operation (5): SWITCHED_ON, brake applied, torque off.
             cw, t2, t3 = Cw.DISABLE_OPERATION, 0.0, 0.0
         counter = self.sync_counter
-        for node, torque in zip(self.nodes, (t2, t3)):
+        for i, torque in enumerate((t2, t3)):
             try:
-                frame = encode_rpdo(node, cw, torque, counter)
+                permille = self._scale[i].to_permille(torque)
             except TorqueEncodingError:  # unreachable past JointIO.write; never send it anyway
                 self.rejected_commands += 1
-                frame = encode_rpdo(node, cw, 0.0, counter)
-            self._send(frame)
+                permille = 0
+            self._send(self._rpdo(i, cw, permille, counter))
+
+    def _rpdo(self, i: int, controlword: int, permille: int = 0, counter: int = 0) -> tuple[int, bytes]:
+        """RPDO1 to drive ``i``, with the SYNC echo if its mapping has one."""
+        return encode_rpdo(self.nodes[i], controlword, permille, counter if self._echo[i] else None)
 
     # -- start-up and shutdown ----------------------------------------------------------------
     def _start(self) -> None:
@@ -447,6 +471,8 @@ class CanJointIO(JointIO):
                      f"(up to {self.cfg.startup_timeout_s:g} s)")
             self._drain(False)
             self._wait_for_heartbeats()
+            if self.configure:
+                self._configure()
             for node in self.nodes:
                 self._send(encode_nmt(NmtCommand.START, node))
             self.log(f"NMT start nodes {', '.join(map(str, self.nodes))}")
@@ -481,6 +507,23 @@ class CanJointIO(JointIO):
                 if msg is not None:
                     self._on_frame(msg, False)
 
+    def _configure(self) -> None:
+        """Each drive by SDO before NMT START (``configure_drive``); ``DriveConfigError``
+        (a ``HalError``) names the node, object and value that do not match."""
+        transport = SdoTransport(self._send, self._receive, lambda msg: self._on_frame(msg, False),
+                                 timeout_s=self.cfg.sdo_timeout_s,
+                                 pump=self.drives.pump if self.drives is not None else None)
+        self.setups = []
+        for i, node in enumerate(self.nodes):
+            setup = configure_drive(transport.client(node), node, self.cfg.drives[i],
+                                    counts_per_joint_rev=2.0 * math.pi / self.rad_per_count[i],
+                                    torque_limit_nm=self.torque_limit_nm[i])
+            self.log(setup.summary)
+            self.setups.append(setup)
+            self._scale[i] = setup.scale
+            self._heartbeat_timeout_s[i] = setup.heartbeat_consumer_s
+        self._nm_per_bit = (self._scale[0].nm_per_bit, self._scale[1].nm_per_bit)
+
     def _enable(self) -> None:
         timeout = self.cfg.enable_timeout_s
         t0 = self._now()
@@ -513,8 +556,8 @@ class CanJointIO(JointIO):
                     self.log(f"node {node}: {name}")
                     seen[i] = state
             if all(s is DriveState.SWITCHED_ON for s in states):
-                for node in self.nodes:
-                    self._send(encode_rpdo(node, Cw.ENABLE_OPERATION, 0.0, self.sync_counter))
+                for i in range(len(self.nodes)):
+                    self._send(self._rpdo(i, Cw.ENABLE_OPERATION, 0, self.sync_counter))
                 self.startup_cycles = cycles
                 self.log(f"drives enabled after {cycles} SYNC cycles "
                          f"({1e3 * (self._now() - t0):.0f} ms)")
@@ -533,7 +576,7 @@ class CanJointIO(JointIO):
                 else:
                     cw = cia402.enabling_controlword(state, previous[i])
                 previous[i] = cw
-                self._send(encode_rpdo(node, cw, 0.0, self.sync_counter))
+                self._send(self._rpdo(i, cw, 0, self.sync_counter))
             self._pause_until(release)
 
     def _emcy_note(self, node: int) -> str:
@@ -545,8 +588,8 @@ class CanJointIO(JointIO):
     def _stop(self) -> None:
         self.running = False
         try:
-            for node in self.nodes:
-                self._send(encode_rpdo(node, Cw.SHUTDOWN, 0.0, 0))
+            for i in range(len(self.nodes)):
+                self._send(self._rpdo(i, Cw.SHUTDOWN))
             self._drain(False)
             # No deadline to keep any more: wait for the answers to each SYNC, not a late one.
             # A drive applies the SHUTDOWN at a SYNC and may answer that SYNC with its state

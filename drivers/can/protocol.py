@@ -3,7 +3,9 @@
 Pure functions, no IO: every encoder returns ``(arbitration_id, data)`` and every decoder takes
 the data bytes, so a frame can be built, logged and checked without a bus. ``drivers/can/bus.py``
 turns them into python-can messages. ``config/rtcore.dbc`` describes exactly these frames
-(for the default node ids 2 and 3) and ``tests/test_can_protocol.py`` holds the two together.
+(for the default node ids 2 and 3; ``python -m rtcore.tools.can_dbc`` writes it for any) and
+``tests/test_can_protocol.py`` holds the two together. The slow services (SDO, the object
+dictionary ``config/rtcore_drive.eds``) are canopen's: ``drivers/can/sdo.py``.
 
 All multi-byte fields are little-endian (CANopen, CiA 301 §7.1.2: "Intel" byte order).
 Standard 11-bit identifiers only; the COB-IDs are the CiA 301 pre-defined connection set.
@@ -18,20 +20,23 @@ EMCY                  0x080+n      8  0-1: error code u16 (0x603F / 0x1003), 2: 
                                       u8 (0x1001), 3-7: manufacturer-specific (opaque)
 TPDO1  drive -> ctrl  0x180+n      8  0-3: position actual value i32 counts (0x6064),
                                       4-5: statusword u16 (0x6041),
-                                      6-7: torque actual value i16, 0.01 N·m (0x6077)
+                                      6-7: torque actual value i16, per mille of 0x6076 (0x6077)
 RPDO1  ctrl -> drive  0x200+n      5  0-1: controlword u16 (0x6040),
-                                      2-3: target torque i16, 0.01 N·m (0x6071),
-                                      4: sync counter echo u8 (0 = not tied to a SYNC)
+                                      2-3: target torque i16, per mille of 0x6076 (0x6071),
+                                      4: sync counter echo u8 (0x2001; 0 = not tied to a SYNC)
+                                   4  the same without the echo (a drive without 0x2001)
+SDO    ctrl -> drive  0x600+n      8  CiA 301 SDO request (canopen's client; start-up only)
+SDO    drive -> ctrl  0x580+n      8  CiA 301 SDO response (canopen's LocalNode in sim-plant)
 Heartbeat             0x700+n      1  0: NMT state (NmtState; CiA 301 §7.2.8.3.2.2)
 ====================  =========  ===  =====================================================
 
 Choices and why:
 
-* Torque in 0.01 N·m, int16 (range ±327.67 N·m, resolution 0.01 N·m). CiA 402 scales 0x6071 /
-  0x6077 in per-mille of the motor rated torque (0x6076), so range and step depend on that
-  parameter: with a joint-side rated torque near the ±90 N·m limits one step is ~0.09 N·m,
-  and a capture cannot be read without knowing 0x6076. Absolute 0.01 N·m is 9x finer, covers
-  ±90 N·m with 3.6x headroom, and makes the DBC self-describing.
+* Torque in CiA 402 units: per mille of the rated torque (0x6076), int16. The codec carries
+  the wire integer (``torque_permille``); ``TorqueScale`` converts at the edge (the backend
+  and the drive, each with the rated torque the drive reports), so a real drive's target
+  torque means what its profile says. The simulated drives' 0x6076 is 30 N·m at the joint
+  (one step 0.03 N·m; ``config/rtcore.dbc`` decodes the signals to N·m with that factor).
 * SYNC carries the CiA 301 sync counter (overflow value 240, counter 1..240), not a 0-byte
   SYNC: a drive sees a lost SYNC at the next one (the issue asks drives to fault on lost
   SYNC), a capture shows gaps, and RPDO1 echoes the counter so a drive can tell a command
@@ -42,17 +47,22 @@ Choices and why:
   ``decode_sync`` returns ``SYNC_NO_COUNTER`` (0) for it and ``encode_sync(None)`` builds it;
   any other length is BAD_LENGTH (the drives answer it with EMCY 0x8240).
 * Torque that cannot be represented is never wrapped: NaN/inf always raise
-  ``TorqueEncodingError``; finite values beyond ±327.67 N·m raise unless ``saturate=True``.
+  ``TorqueEncodingError``; finite values beyond the int16 range raise unless ``saturate=True``.
   (Limiting to the arm's ±90 N·m is the controller's torque clamp, not the codec's job.)
 * Records are ``NamedTuple`` (immutable, and cheaper to build than a frozen dataclass in the
   per-cycle path). Decoders raise ``FrameError`` (a ValueError) on a bad length or a value the
   standard does not define; ``classify`` never raises, so unknown ids and wrong lengths can be
   counted and ignored before any decoding.
+
+One module because it is one frame layout: the identifiers, the enumerations the frames carry,
+the codec and the classifier are each other's definitions (the DBC generator and the tests
+read them as one).
 """
 
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from enum import IntEnum, IntFlag
 from functools import lru_cache
@@ -66,6 +76,8 @@ SYNC_ID = 0x080
 EMCY_BASE = 0x080
 TPDO1_BASE = 0x180
 RPDO1_BASE = 0x200
+SDO_RESPONSE_BASE = 0x580  # server -> client (the drive answers)
+SDO_REQUEST_BASE = 0x600  # client -> server
 HEARTBEAT_BASE = 0x700
 
 DEFAULT_NODE_IDS: tuple[int, ...] = (2, 3)  # node id = joint number (PUMA joints 2 and 3)
@@ -73,10 +85,18 @@ DEFAULT_NODE_IDS: tuple[int, ...] = (2, 3)  # node id = joint number (PUMA joint
 SYNC_COUNTER_MAX = 240  # CiA 301 0x1019 "synchronous counter overflow value", 2..240
 SYNC_NO_COUNTER = 0  # decode_sync of a SYNC without data (0x1019 = 0: no counter)
 
-TORQUE_NM_PER_BIT = 0.01
 _INT16_MIN, _INT16_MAX = -0x8000, 0x7FFF
-TORQUE_MIN_NM = _INT16_MIN * TORQUE_NM_PER_BIT  # -327.68
-TORQUE_MAX_NM = _INT16_MAX * TORQUE_NM_PER_BIT  # +327.67
+PERMILLE_MIN, PERMILLE_MAX = _INT16_MIN, _INT16_MAX  # 0x6071 / 0x6077 are INTEGER16
+
+
+# The frames above as CiA 301 PDO mappings (0x1600 / 0x1A00 entries: index << 16 | sub-index
+# << 8 | bits), and the CiA 402 mode they carry: what start-up writes or checks on every drive.
+SYNC_ECHO_INDEX = 0x2001  # manufacturer-specific: the SYNC counter an RPDO answers (u8)
+RPDO1_MAPPING = (0x60400010, 0x60710010, 0x20010008)
+RPDO1_MAPPING_NO_ECHO = (0x60400010, 0x60710010)
+TPDO1_MAPPING = (0x60640020, 0x60410010, 0x60770010)
+PDO_TRANSMISSION_SYNC = 1  # 0x1400 / 0x1800 sub-index 2: synchronous, every SYNC
+MODE_CYCLIC_SYNC_TORQUE = 10  # 0x6060 / 0x6061
 
 
 class FrameError(ValueError):
@@ -107,6 +127,16 @@ def rpdo1_id(node: int) -> int:
 def emcy_id(node: int) -> int:
     """COB-ID of the EMCY object (0x1014 default) of ``node``."""
     return EMCY_BASE + _check_node(node)
+
+
+def sdo_request_id(node: int) -> int:
+    """COB-ID of the SDO requests to ``node`` (client -> server, CiA 301 default)."""
+    return SDO_REQUEST_BASE + _check_node(node)
+
+
+def sdo_response_id(node: int) -> int:
+    """COB-ID of the SDO responses of ``node`` (server -> client)."""
+    return SDO_RESPONSE_BASE + _check_node(node)
 
 
 def heartbeat_id(node: int) -> int:
@@ -250,18 +280,19 @@ class NmtRecord(NamedTuple):
 
 
 class TpdoRecord(NamedTuple):
-    """TPDO1 content: position actual value, statusword, torque actual value."""
+    """TPDO1 content: position actual value, statusword, torque actual value (per mille)."""
 
     position_counts: int
     statusword: int
-    torque_nm: float
+    torque_permille: int
 
 
 class RpdoRecord(NamedTuple):
-    """RPDO1 content: controlword, target torque and the SYNC counter it answers (0 = none)."""
+    """RPDO1 content: controlword, target torque (per mille) and the SYNC counter it answers
+    (0 = none, also for the 4-byte RPDO without the echo)."""
 
     controlword: int
-    torque_nm: float
+    torque_permille: int
     sync_counter: int
 
 
@@ -278,6 +309,7 @@ _NMT = struct.Struct("<BB")
 _SYNC = struct.Struct("<B")
 _TPDO1 = struct.Struct("<iHh")
 _RPDO1 = struct.Struct("<HhB")
+_RPDO1_NO_ECHO = struct.Struct("<Hh")
 _EMCY = struct.Struct("<HB5s")
 _HEARTBEAT = struct.Struct("<B")
 
@@ -285,6 +317,8 @@ NMT_DLC = _NMT.size  # 2
 SYNC_DLC = _SYNC.size  # 1, the SYNC rtcore sends; 0 (no counter) is accepted too
 TPDO1_DLC = _TPDO1.size  # 8
 RPDO1_DLC = _RPDO1.size  # 5
+RPDO1_NO_ECHO_DLC = _RPDO1_NO_ECHO.size  # 4
+SDO_DLC = 8
 EMCY_DLC = _EMCY.size  # 8
 HEARTBEAT_DLC = _HEARTBEAT.size  # 1
 
@@ -292,30 +326,59 @@ _NMT_COMMANDS = {c.value: c for c in NmtCommand}
 _NMT_STATES = {s.value: s for s in NmtState}
 
 
-def torque_to_raw(torque_nm: float, *, saturate: bool = False) -> int:
-    """N·m -> int16 in 0.01 N·m, rounded half-to-even (as cantools does).
+class TorqueScale:
+    """N·m <-> the wire's per mille of the rated torque (CiA 402 0x6071 / 0x6077 / 0x6072).
 
-    NaN and ±inf always raise TorqueEncodingError. A finite value beyond ±327.67 N·m raises
-    too, unless ``saturate`` is true, in which case it is clamped to the int16 end.
+    ``rated_torque_nm`` is the drive's 0x6076 (mN·m on the bus) / 1000; one wire step is a
+    thousandth of it. ``to_permille`` rounds half-to-even (as cantools does; ``nm_per_bit`` is
+    the DBC's factor) and never wraps: NaN and ±inf always raise ``TorqueEncodingError``, a
+    finite value beyond int16 too, unless ``saturate`` (then the int16 end).
     """
-    if not math.isfinite(torque_nm):  # NaN or inf: never on the wire
-        raise TorqueEncodingError(f"torque is not finite: {torque_nm!r}")
-    scaled = torque_nm / TORQUE_NM_PER_BIT
-    # Range-check before rounding: a huge finite float must not overflow or wrap anywhere;
-    # float() so a numpy scalar rounds to a Python int that struct accepts.
-    raw = round(float(scaled)) if -1e6 < scaled < 1e6 else (1 << 20 if scaled > 0 else -(1 << 20))
-    if raw > _INT16_MAX or raw < _INT16_MIN:
-        if not saturate:
-            raise TorqueEncodingError(
-                f"torque {torque_nm!r} N·m outside ±{TORQUE_MAX_NM:.2f} N·m (int16, 0.01 N·m)"
-            )
-        raw = _INT16_MAX if raw > 0 else _INT16_MIN
+
+    __slots__ = ("rated_torque_nm", "nm_per_bit")
+
+    def __init__(self, rated_torque_nm: float):
+        if not (math.isfinite(rated_torque_nm) and rated_torque_nm > 0.0):
+            raise ValueError(f"rated torque must be a positive number of N·m, got {rated_torque_nm!r}")
+        self.rated_torque_nm = float(rated_torque_nm)
+        self.nm_per_bit = self.rated_torque_nm / 1000.0
+
+    @classmethod
+    def from_mnm(cls, rated_torque_mnm: int) -> TorqueScale:
+        """From 0x6076 as the bus carries it (UNSIGNED32, mN·m)."""
+        return cls(rated_torque_mnm / 1000.0)
+
+    def to_permille(self, torque_nm: float, *, saturate: bool = False) -> int:
+        if not math.isfinite(torque_nm):  # NaN or inf: never on the wire
+            raise TorqueEncodingError(f"torque is not finite: {torque_nm!r}")
+        scaled = torque_nm / self.nm_per_bit
+        # Range-check before rounding: a huge finite float must not overflow or wrap anywhere;
+        # float() so a numpy scalar rounds to a Python int that struct accepts.
+        raw = round(float(scaled)) if -1e6 < scaled < 1e6 else (1 << 20 if scaled > 0 else -(1 << 20))
+        if raw > _INT16_MAX or raw < _INT16_MIN:
+            if not saturate:
+                raise TorqueEncodingError(
+                    f"torque {torque_nm!r} N·m outside the int16 per mille of {self.rated_torque_nm:g} N·m "
+                    f"(±{_INT16_MAX * self.nm_per_bit:.2f} N·m)")
+            raw = _INT16_MAX if raw > 0 else _INT16_MIN
+        return raw
+
+    def to_nm(self, permille: int) -> float:
+        """Per mille -> N·m (raw * nm_per_bit, the product cantools computes)."""
+        return permille * self.nm_per_bit
+
+    def __repr__(self) -> str:
+        return f"TorqueScale({self.rated_torque_nm!r})"
+
+
+def _check_permille(value: int, what: str) -> int:
+    try:
+        raw = operator.index(value)  # an integer (numpy's too), never a float
+    except TypeError:
+        raise TorqueEncodingError(f"{what} {value!r}: per mille must be an integer") from None
+    if not _INT16_MIN <= raw <= _INT16_MAX:
+        raise TorqueEncodingError(f"{what} {value!r} per mille outside int16")
     return raw
-
-
-def raw_to_torque(raw: int) -> float:
-    """int16 in 0.01 N·m -> N·m (raw * 0.01, the same product cantools computes)."""
-    return raw * TORQUE_NM_PER_BIT
 
 
 def _unpack(s: struct.Struct, data: bytes, what: str) -> tuple:
@@ -368,48 +431,42 @@ def decode_sync(data: bytes) -> int:
     return counter
 
 
-def encode_tpdo(
-    node: int, position_counts: int, statusword: int, torque_nm: float, *, saturate: bool = True
-) -> tuple[int, bytes]:
-    """TPDO1 of a drive. The drive reports what it applied, so torque saturates by default."""
+def encode_tpdo(node: int, position_counts: int, statusword: int, torque_permille: int) -> tuple[int, bytes]:
+    """TPDO1 of a drive; the torque actual value in per mille (``TorqueScale.to_permille``)."""
+    torque_permille = _check_permille(torque_permille, "torque actual value")
     try:
-        data = _TPDO1.pack(position_counts, statusword, torque_to_raw(torque_nm, saturate=saturate))
+        data = _TPDO1.pack(position_counts, statusword, torque_permille)
     except struct.error as exc:  # position beyond int32 or statusword beyond uint16
         raise ValueError(f"TPDO1 field out of range: {exc}") from None
     return tpdo1_id(node), data
 
 
 def decode_tpdo(data: bytes) -> TpdoRecord:
-    position_counts, statusword, torque_raw = _unpack(_TPDO1, data, "TPDO1")
-    return TpdoRecord(position_counts, statusword, torque_raw * TORQUE_NM_PER_BIT)
+    return TpdoRecord(*_unpack(_TPDO1, data, "TPDO1"))
 
 
-def encode_rpdo(
-    node: int,
-    controlword: int,
-    torque_nm: float,
-    sync_counter: int = 0,
-    *,
-    saturate: bool = False,
-) -> tuple[int, bytes]:
-    """RPDO1 to a drive: controlword, target torque (0.01 N·m) and the SYNC counter answered.
-
-    Strict by default: a torque that does not fit raises TorqueEncodingError rather than
-    reaching the drive as something else.
-    """
+def encode_rpdo(node: int, controlword: int, torque_permille: int,
+                sync_counter: int | None = 0) -> tuple[int, bytes]:
+    """RPDO1 to a drive: controlword, target torque (per mille) and the SYNC counter answered;
+    ``sync_counter=None``: the 4-byte RPDO1 of a drive that maps no echo (0x2001)."""
     if not 0 <= controlword <= 0xFFFF:
         raise ValueError(f"controlword must be uint16, got {controlword!r}")
+    torque_permille = _check_permille(torque_permille, "target torque")
+    if sync_counter is None:
+        return rpdo1_id(node), _RPDO1_NO_ECHO.pack(controlword, torque_permille)
     if not 0 <= sync_counter <= SYNC_COUNTER_MAX:
         raise ValueError(f"sync counter echo must be 0..{SYNC_COUNTER_MAX}, got {sync_counter!r}")
-    raw = torque_to_raw(torque_nm, saturate=saturate)
-    return rpdo1_id(node), _RPDO1.pack(controlword, raw, sync_counter)
+    return rpdo1_id(node), _RPDO1.pack(controlword, torque_permille, sync_counter)
 
 
 def decode_rpdo(data: bytes) -> RpdoRecord:
-    controlword, torque_raw, sync_counter = _unpack(_RPDO1, data, "RPDO1")
+    """RPDO1 of 5 bytes (with the SYNC counter echo) or 4 (without: echo 0)."""
+    if len(data) == RPDO1_NO_ECHO_DLC:
+        return RpdoRecord(*_RPDO1_NO_ECHO.unpack(data), 0)
+    controlword, torque_permille, sync_counter = _unpack(_RPDO1, data, "RPDO1")
     if sync_counter > SYNC_COUNTER_MAX:
         raise FrameError(f"RPDO1: sync counter echo {sync_counter} > {SYNC_COUNTER_MAX}")
-    return RpdoRecord(controlword, torque_raw * TORQUE_NM_PER_BIT, sync_counter)
+    return RpdoRecord(controlword, torque_permille, sync_counter)
 
 
 def encode_emcy(
@@ -458,6 +515,8 @@ class MessageKind(IntEnum):
     TPDO1 = 6
     RPDO1 = 7
     HEARTBEAT = 8
+    SDO_REQUEST = 9  # client -> a drive's SDO server
+    SDO_RESPONSE = 10  # a drive's SDO server -> client
 
 
 class Classification(NamedTuple):
@@ -473,9 +532,12 @@ _DLC = {
     MessageKind.TPDO1: TPDO1_DLC,
     MessageKind.RPDO1: RPDO1_DLC,
     MessageKind.HEARTBEAT: HEARTBEAT_DLC,
+    MessageKind.SDO_REQUEST: SDO_DLC,
+    MessageKind.SDO_RESPONSE: SDO_DLC,
 }
-# Message kinds that come in more than one length: SYNC with and without its counter.
-_DLCS = {MessageKind.SYNC: (SYNC_DLC, 0)}
+# Message kinds that come in more than one length: SYNC with and without its counter, RPDO1
+# with and without the counter echo.
+_DLCS = {MessageKind.SYNC: (SYNC_DLC, 0), MessageKind.RPDO1: (RPDO1_DLC, RPDO1_NO_ECHO_DLC)}
 _UNKNOWN = Classification(MessageKind.UNKNOWN, 0, MessageKind.UNKNOWN)
 _BUS_ERROR = Classification(MessageKind.BUS_ERROR, 0, MessageKind.BUS_ERROR)
 
@@ -487,7 +549,8 @@ def expected_dlc(kind: MessageKind) -> int:
 
 
 def accepted_dlcs(kind: MessageKind) -> tuple[int, ...]:
-    """Every data length ``classify`` takes as ``kind``: ``expected_dlc`` first; SYNC also 0."""
+    """Every data length ``classify`` takes as ``kind``: ``expected_dlc`` first; SYNC also 0,
+    RPDO1 also 4 (no echo)."""
     return _DLCS.get(kind, (_DLC[kind],))
 
 
@@ -511,6 +574,8 @@ def _id_table(nodes: tuple[int, ...]) -> dict[int, tuple[Classification, Classif
             (tpdo1_id(n), MessageKind.TPDO1, n),
             (rpdo1_id(n), MessageKind.RPDO1, n),
             (heartbeat_id(n), MessageKind.HEARTBEAT, n),
+            (sdo_request_id(n), MessageKind.SDO_REQUEST, n),
+            (sdo_response_id(n), MessageKind.SDO_RESPONSE, n),
         ]
     return {
         cob_id: (Classification(kind, n, kind), Classification(MessageKind.BAD_LENGTH, n, kind),
@@ -532,7 +597,7 @@ def classify(
 
     Frames with an extended id or the RTR bit are UNKNOWN (the protocol uses neither; CiA 301
     discourages RTR); our ids with another DLC are BAD_LENGTH (``accepted_dlcs``: SYNC is
-    taken with 1 or 0 data bytes).
+    taken with 1 or 0 data bytes, RPDO1 with 5 or 4).
     """
     if is_error_frame:
         return _BUS_ERROR

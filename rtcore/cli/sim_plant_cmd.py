@@ -183,7 +183,8 @@ def _main(args, log: EventLog, notifier: Notifier) -> int:
         arbitration_id, data = frame
         bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
-    drives = DriveSet(plant, nodes, spec, send=send, log=log.bind("drive"))
+    drives = DriveSet(plant, nodes, spec, send=send, log=log.bind("drive"),
+                      counts_per_motor_rev=cfg.control.encoder_counts_per_motor_rev)
     for n in args.fault_at_power_on:
         drives.inject_fault(n, why="at power-on")
     period = 1.0 / cfg.timing.rate_hz

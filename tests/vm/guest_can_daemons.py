@@ -128,7 +128,8 @@ def write_config(case_dir: Path, rate_hz: float = RATE_HZ, gains=None, detection
         data["timing"]["tasks"]["supervise"].update(every=1, optional=False)
     data["bus"] = dict(data.get("bus") or {}, stale_tpdo_cycles=STALE_TPDO_CYCLES,
                        silent_tpdo_cycles=SILENT_TPDO_CYCLES_25HZ, tpdo_wait_fraction=0.8,
-                       heartbeat_timeout_s=2.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
+                       drives=[dict(d, heartbeat_consumer_ms=2000) for d in data["bus"]["drives"]],
+                       sdo_timeout_s=5.0, startup_timeout_s=400.0, enable_timeout_s=20.0,
                        disable_timeout_s=20.0, stop_hold_cycles=50)
     data["bus"].update(bus)
     path = case_dir / "config.yaml"
