@@ -393,7 +393,7 @@ def _daemon_config(tmp_path, **bus) -> Path:
 class PlantThread:
     """sim-plant's serve loop on a virtual channel, in a thread (stop with ``stop()``)."""
 
-    def __init__(self, cfg_path: Path, channel: str, q0=None):
+    def __init__(self, cfg_path: Path, channel: str, q0=None, spec: DriveSpec | None = None):
         cfg = load_config(cfg_path)
         self.plant = build_plant(cfg, load_scenario("nominal"), nominal_model(cfg), q0=q0)
         self.bus = can.Bus(interface="virtual", channel=channel)
@@ -402,7 +402,7 @@ class PlantThread:
         def send(frame):
             self.bus.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
 
-        self.drives = DriveSet(self.plant, cfg.bus.node_ids, DriveSpec(sync_timeout_s=1.0),
+        self.drives = DriveSet(self.plant, cfg.bus.node_ids, spec or DriveSpec(sync_timeout_s=1.0),
                                send=send, log=self.lines.append)
         self.flag: list[str] = []
         self.code = None

@@ -138,14 +138,19 @@ class DriveSetup:
 def _name(od, index: int, sub: int) -> str:
     try:
         obj = od[index]
-        return (obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]).name
+        if isinstance(obj, canopen.objectdictionary.ODVariable):
+            return obj.name
+        return f"{obj.name}, {obj[sub].name.lower()}"
     except KeyError:
         return "not in the EDS"
 
 
 def _where(od, index: int, sub: int) -> str:
-    text = f"0x{index:04X}" + (f":{sub:02X}" if sub else "")
-    return f"{text} ({_name(od, index, sub)})"
+    try:
+        record = not isinstance(od[index], canopen.objectdictionary.ODVariable)
+    except KeyError:
+        record = bool(sub)
+    return f"0x{index:04X}" + (f":{sub:02X}" if record else "") + f" ({_name(od, index, sub)})"
 
 
 class _Dialogue:
@@ -184,9 +189,10 @@ class _Dialogue:
         except KeyError:
             raise self.fail(f"0x{index:04X}:{sub:02X} is not in {DRIVE_EDS.name}") from None
 
-    def expect(self, index: int, sub: int, value: int | None, want: int, what: str = "") -> None:
+    def expect(self, index: int, sub: int, value: int | None, want: int, what: str = "", *,
+               hex_: bool = False) -> None:
         if value != want:
-            show = (lambda v: f"{v:#x}") if want > 9 else str
+            show = (lambda v: f"{v:#x}") if hex_ else str
             got = "absent" if value is None else show(value)
             raise self.fail(f"{_where(self.od, index, sub)} is {got}, expected {show(want)}"
                             + (f" ({what})" if what else ""))
@@ -212,7 +218,7 @@ def _pdo(d: _Dialogue, comm: int, mapping: int, cob_id: int, entries: tuple[int,
     for k, entry in enumerate(entries, 1):
         d.expect(mapping, k, d.read(mapping, k), entry,
                  f"{name}: 0x{entry >> 16:04X} ({_name(d.od, entry >> 16, (entry >> 8) & 0xFF)}), "
-                 f"{entry & 0xFF} bits")
+                 f"{entry & 0xFF} bits", hex_=True)
 
 
 def configure_drive(client: SdoClient, node: int, cfg, *, counts_per_joint_rev: float,
@@ -231,9 +237,9 @@ def configure_drive(client: SdoClient, node: int, cfg, *, counts_per_joint_rev: 
     vendor, product = d.read(0x1018, 1), d.read(0x1018, 2)
     revision = d.read(0x1018, 3, optional=True) or 0
     if cfg.vendor_id is not None:
-        d.expect(0x1018, 1, vendor, cfg.vendor_id, "bus.drives vendor_id")
+        d.expect(0x1018, 1, vendor, cfg.vendor_id, "bus.drives vendor_id", hex_=True)
     if cfg.product_code is not None:
-        d.expect(0x1018, 2, product, cfg.product_code, "bus.drives product_code")
+        d.expect(0x1018, 2, product, cfg.product_code, "bus.drives product_code", hex_=True)
 
     if cfg.mode_of_operation == "set":
         d.write(0x6060, 0, MODE_CYCLIC_SYNC_TORQUE)
