@@ -352,6 +352,25 @@ def test_rtcore_run_exits_3_on_a_drive_it_is_not_configured_for(tmp_path, capsys
 # A master that knows only canopen and the EDS, then rtcore run (virtual bus, one process)
 
 
+def check_master_conversation(seen: dict) -> None:
+    """What tests/vm/guest_canopen_master.py must have seen of sim-plant's drives 2 and 3 (here
+    and in the VM suite)."""
+    assert "error" not in seen, seen.get("error")
+    for j, n in enumerate((2, 3)):
+        r = seen["nodes"][str(n)]
+        assert r["nmt"] == "PRE-OPERATIONAL"
+        assert r["device_type"] == 0x00020192 and r["identity"] == [0, 0x52544344, 0x00010000, n]
+        assert cia402.state_from_statusword(r["statusword"]) is S.SWITCH_ON_DISABLED
+        assert r["mode_display"] == r["mode_display_after_write"] == 10
+        assert r["read_only_abort"] == ABORT_READ_ONLY and r["rated_torque_mnm"] == 30000
+        assert r["tpdo1"] == [0x6064, 0x6041, 0x6077] and r["rpdo1"] == [0x6040, 0x6071, 0x2001]
+        assert r["state_after_start"] == "SWITCH ON DISABLED"
+        assert r["state_enabled"] == "OPERATION ENABLED" and r["state_disabled"] == "SWITCHED ON"
+        assert r["torque_sent"] == r["torque_actual"] == TORQUE_PERMILLE[j]  # applied as sent
+        assert r["position_moving"] != r["position_enabled"]  # the arm moved under its torques
+        assert r["position_sdo_braked"] == r["position_tpdo_braked"]  # braked: SDO = TPDO
+
+
 def test_a_canopen_master_drives_sim_plant_then_rtcore_run_configures_it(tmp_path, capsys):
     channel = f"canopen-{uuid.uuid4().hex}"
     cfg = _daemon_config(tmp_path)
@@ -363,18 +382,7 @@ def test_a_canopen_master_drives_sim_plant_then_rtcore_run_configures_it(tmp_pat
     finally:
         network.disconnect()
         plant.stop()
-    for j, n in enumerate((2, 3)):
-        r = seen["nodes"][str(n)]
-        assert r["device_type"] == 0x00020192 and r["identity"] == [0, 0x52544344, 0x00010000, n]
-        assert cia402.state_from_statusword(r["statusword"]) is S.SWITCH_ON_DISABLED
-        assert r["mode_display"] == r["mode_display_after_write"] == 10
-        assert r["read_only_abort"] == ABORT_READ_ONLY and r["rated_torque_mnm"] == 30000
-        assert r["tpdo1"] == [0x6064, 0x6041, 0x6077] and r["rpdo1"] == [0x6040, 0x6071, 0x2001]
-        assert r["state_after_start"] == "SWITCH ON DISABLED"
-        assert r["state_enabled"] == "OPERATION ENABLED" and r["state_disabled"] == "SWITCHED ON"
-        assert r["torque_sent"] == r["torque_actual"] == TORQUE_PERMILLE[j]  # applied as sent
-        assert r["position_moving"] != r["position_enabled"]  # the arm moved under its torques
-        assert r["position_sdo_braked"] == r["position_tpdo_braked"]  # braked: SDO = TPDO
+    check_master_conversation(seen)
     c = plant.drives.counters
     assert plant.code == 0 and c["sdo"] > 40 and c["emcy_sent"] == 0 and c["stale_rpdo"] == 0
     assert all(d.state is S.READY_TO_SWITCH_ON for d in plant.drives.nodes)

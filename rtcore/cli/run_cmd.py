@@ -12,9 +12,12 @@ the run's state, its log and its exit codes, and read best in order.
 Life of a run:
 
 1. Start-up: open the bus (python-can's conventions; default socketcan on vcan0), wait for
-   every drive's heartbeat, NMT START, the CiA 402 enable sequence (fault reset included),
-   then check that the arm is at the path's start (within the tracking tolerance). Any
-   failure: exit 3, the drives left disabled and pre-operational.
+   every drive's heartbeat, configure each over SDO (``bus.drives``: identity, mode 10, the
+   PDO mapping, rated torque, encoder and gear factors, heartbeat; drivers/can/sdo.py), NMT
+   START, the CiA 402 enable sequence (fault reset included), then check that the arm is at
+   the path's start (within the tracking tolerance). Any failure: exit 3 naming it (a drive
+   not as configured: its node, object and value), the drives left disabled and
+   pre-operational.
 2. Running: one cycle per period, a status line every ``--status-interval`` seconds.
 3. End:
    * SIGINT / SIGTERM (or ``--duration`` elapsed): a controlled stop (IEC 60204-1 stop
@@ -34,8 +37,8 @@ Life of a run:
      controlled stop, asked for by the supervisor, with its reason. Exit 1.
 
 Exit status: 0 stopped on request, 1 safe stop after a fault or the supervisor's controlled
-stop, 2 usage or config error, 3 start-up failed (bus unavailable, drives silent or not
-enabled, arm not at the start).
+stop, 2 usage or config error, 3 start-up failed (bus unavailable, drives silent, not as
+configured or not enabled, arm away).
 
 As a service (``config/systemd/rtcore.service``, ``Type=notify``; docs/service.md) it speaks
 sd_notify over ``$NOTIFY_SOCKET`` (``rtcore.runtime.notify``; nothing when unset): ``STATUS=``
@@ -82,7 +85,8 @@ exit status:
   0  stopped on SIGINT/SIGTERM or after --duration: hold, then drives disabled
   1  safe stop after a fault (the reason is logged): drives disabled
   2  usage or config error
-  3  start-up failed: bus unavailable, no heartbeat, enable timeout, arm not at the path start
+  3  start-up failed: bus unavailable, no heartbeat, a drive not as bus.drives configures it
+     (node, object, value named), enable timeout, arm not at the path start
 
 as a systemd service (config/systemd/rtcore.service, docs/service.md): with $NOTIFY_SOCKET set
 it sends READY=1 after the first cycle, STATUS= every --status-interval, WATCHDOG=1 while

@@ -40,8 +40,9 @@ def add_parser(sub) -> None:
                    help="record every cycle to this MCAP log (see `rtlog`, `rtcore replay`)")
     p.add_argument("--backend", choices=("sim", "can"), default="sim",
                    help="sim: the plant called in-process (default); can: the same plant behind "
-                        "emulated CiA 402 drives on python-can's virtual bus, every SYNC, TPDO and "
-                        "RPDO encoded (torque on the wire in 0.01 N m steps)")
+                        "emulated CiA 402 drives on python-can's virtual bus, configured by SDO, every "
+                        "SYNC, TPDO and RPDO encoded (torque on the wire in per mille of the drives' "
+                        "30 N m: 0.03 N m steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=run)
 

@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulated PUMA 560 joints 2-3 as two CiA 402 cyclic-synchronous-torque drive "
                     "nodes on a CAN bus: at each SYNC the physics moves on by the control periods "
                     "since the last one (--step-on), the drives answer with TPDO1, heartbeat, fault "
-                    "with EMCY. Run `rtcore run` on "
+                    "with EMCY, and SDO from the object dictionary config/rtcore_drive.eds (canopen's "
+                    "LocalNode). Run `rtcore run` on "
                     "the same bus to control it. Exit status: 0 stopped by SIGINT/SIGTERM, "
                     "1 plant failure, 2 usage or config error, 3 bus unavailable.")
     p.add_argument("--config", metavar="FILE", help="rtcore config: rate, encoders, robot, bus node ids "
@@ -66,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault (EMCY 0x8700) when no SYNC comes for this long, s (default 0.05)")
     p.add_argument("--max-missed-syncs", type=number(int, min=0), metavar="N",
                    help="fault when the SYNC counter skips more than N (default 2)")
+    p.add_argument("--mode-at-power-on", type=int, choices=(0, 10), default=10, metavar="{0,10}",
+                   help="0x6060 at power-on: 10 cyclic synchronous torque (default), 0 no mode (a master "
+                        "must set it over SDO)")
+    p.add_argument("--pdo-at-power-on", choices=("rtcore", "cia402"), default="rtcore",
+                   help="PDO mapping at power-on: rtcore's frames (default), or CiA 402's factory "
+                        "default (TPDO1 statusword, RPDO1 controlword) that a master must remap")
     p.add_argument("--fault-at-power-on", type=number(int, min=1, max=127), action="append", default=[], metavar="NODE",
                    help="power NODE up in FAULT (as after an earlier error); repeatable")
     p.add_argument("--status-interval", type=number(float, min=0.0), default=5.0, metavar="S",
@@ -153,7 +160,8 @@ def _main(args, log: EventLog, notifier: Notifier) -> int:
         overrides = {k: v for k, v in (("heartbeat_period_s", args.heartbeat),
                                        ("sync_timeout_s", args.sync_timeout),
                                        ("max_missed_syncs", args.max_missed_syncs)) if v is not None}
-        spec = dataclasses.replace(DriveSpec(), step_on=args.step_on, **overrides)
+        spec = dataclasses.replace(DriveSpec(), step_on=args.step_on, mode_at_power_on=args.mode_at_power_on,
+                                   pdo_at_power_on=args.pdo_at_power_on, **overrides)
         for n in args.fault_at_power_on:
             if n not in nodes:
                 raise ConfigError(None, "--fault-at-power-on", f"node {n} is not one of {nodes}")

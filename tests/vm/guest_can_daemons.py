@@ -17,6 +17,10 @@ link_down   vcan0 set down mid-run for twice the stale-TPDO tolerance (every sen
 canopen_sync  sim-plant alone, driven by canopen's own NMT master and SyncProducer (SYNC
             without counter, 0 data bytes, at 25 Hz); then one 2-byte SYNC, which must still
             be answered with EMCY 0x8240.
+canopen_master  sim-plant alone, driven by tests/vm/guest_canopen_master.py in its own process
+            (canopen only, a RemoteNode / BaseNode402 per drive with config/rtcore_drive.eds):
+            SDO reads, 0x6060 = 10, OPERATION ENABLED, its own RPDO torques at 25 Hz.
+canopen_run  then rtcore run on fresh drives: configured by SDO, the nominal path for 6 s.
 
 Python under TCG imports numpy/scipy in about a minute, so only the ``nominal`` case pays
 that for every process; the fault cases run the same ``main`` functions in processes forked
@@ -429,6 +433,37 @@ def case_canopen_sync() -> dict:
     return result
 
 
+def case_canopen_master() -> dict:
+    """sim-plant alone under a master that knows only canopen and the EDS (a separate process)."""
+    name = "canopen_master"
+    d, logger, plant, _ = start_case(name, fork=True, controller=False)
+    result = {"case": name}
+    master = Proc("master", d / "master.out", d / "master.err",
+                  argv=[sys.executable, str(Path(__file__).with_name("guest_canopen_master.py")),
+                        "--interface", "socketcan", "--channel", CHANNEL,
+                        "--eds", str(REPO / "config" / "rtcore_drive.eds"),
+                        "--period", str(1.0 / RATE_HZ), "--slow", "10"])
+    result["master_exit"] = master.wait(900)
+    if result["master_exit"] is None:
+        result["master_exit"] = master.stop(signal.SIGKILL)
+    lines = [ln for ln in (d / "master.out").read_text(errors="replace").splitlines()
+             if ln.startswith("CANOPEN-MASTER-RESULT ")]
+    result["master"] = json.loads(lines[-1].removeprefix("CANOPEN-MASTER-RESULT ")) if lines else None
+    result["rtcore_exit"] = None
+    result["plant_exit"] = plant.stop(signal.SIGTERM)
+    time.sleep(0.5)
+    result["logger_exit"] = logger.stop(signal.SIGINT)
+    say(f"{name}: master exit {result['master_exit']}, sim-plant exit {result['plant_exit']}")
+    return result
+
+
+def case_canopen_run() -> dict:
+    """rtcore run after the canopen master, on fresh drives: start-up by SDO, then nominal."""
+    name = "canopen_run"
+    d, logger, plant, ctrl = start_case(name, fork=True, rtcore_args=["--duration", "6"])
+    return finish_case(name, d, logger, plant, ctrl, {"case": name}, ctrl_timeout=300.0)
+
+
 # The paper's fault at the rate the VM sustains (25 Hz): the paper's path (each joint a 20 deg
 # bump) at a 2 s period, 50 samples a traversal (its time-optimal 0.6 s would be 15), +10 %
 # link-3 mass at 4 s; the tolerance widened to what a 25 Hz loop holds on it (pre-fault
@@ -469,7 +504,8 @@ CASES = {"nominal": case_nominal, "paper_fault": case_paper_fault, "burst": case
                                                 "gains": DRIVE_LOSS_GAINS,
                                                 "silent_tpdo_cycles": shipped_bus()["silent_tpdo_cycles"]}),
          "link_down": lambda: fault_case("link_down", _link_down),
-         "canopen_sync": case_canopen_sync}
+         "canopen_sync": case_canopen_sync, "canopen_master": case_canopen_master,
+         "canopen_run": case_canopen_run}
 
 
 def main() -> int:

@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 GUEST = Path(__file__).with_name("guest_can_daemons.py")
 DB = cantools.database.load_file(REPO / "config" / "rtcore.dbc", strict=True)
 LIMIT_NM = 90.0
+TORQUE_NM = {2: 300 * 0.03, 3: -200 * 0.03}  # guest_canopen_master.TORQUE_PERMILLE, 30 N m rated
 
 
 @pytest.fixture(scope="module")
@@ -352,3 +353,38 @@ def test_canopen_sync_without_counter_raises_no_emcy(vm):
     bare = sum(1 for i, data in syncs if data == b"")
     assert f"{bare} SYNC ({bare} without counter)" in c.plant_err
     assert "2 EMCY sent" in c.plant_err and "Traceback" not in c.plant_err
+
+
+def test_a_canopen_only_master_drives_sim_plant(vm):
+    """tests/vm/guest_canopen_master.py, its own process on vcan0: what a CiA 402 tool sees of
+    sim-plant's drives (the same checks as the default suite's run on the virtual bus)."""
+    from tests.test_can_canopen import check_master_conversation
+
+    c = Case(vm, "canopen_master")
+    r = c.result
+    assert r["master_exit"] == 0, (r["master"], c._text("master.err")[-3000:])
+    assert r["plant_exit"] == 0 and r["logger_exit"] == 0, c.plant_err[-3000:]
+    check_master_conversation(r["master"])
+    frames = c.frames
+    ids = [m.arbitration_id for m in frames]
+    assert 0x602 in ids and 0x582 in ids and 0x603 in ids and 0x583 in ids  # SDO both ways
+    # its RPDOs decode with the DBC to the per mille it sent, in N m (one wire step: 0.03)
+    sent = {n for n, s in _rpdos(c.decoded()) if abs(s["torque_nm"] - TORQUE_NM[n]) < 0.015}
+    assert sent == {2, 3}
+
+
+def test_rtcore_run_configures_the_drives_by_sdo_then_runs(vm):
+    c = Case(vm, "canopen_run")
+    r, s = c.result, c.summary
+    assert r["rtcore_exit"] in (0, 1), c.err[-3000:]
+    for node in (2, 3):
+        assert f"node {node}: vendor 0x0 product 0x52544344" in c.err
+    frames = c.frames
+    start = next(i for i, m in enumerate(frames) if m.arbitration_id == 0x000)
+    sdo = [i for i, m in enumerate(frames) if m.arbitration_id in (0x602, 0x603, 0x582, 0x583)]
+    assert sdo and max(sdo) < start  # configured before NMT START
+    _check_torques(c.decoded())
+    if _missed_fraction(s) > 0.25:
+        pytest.skip("TCG kept under the loop rate: the run's end is not judged")
+    assert r["rtcore_exit"] == 0 and s["stop_reason"] == "requested", c.err[-3000:]
+    assert s["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
