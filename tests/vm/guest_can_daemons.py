@@ -248,7 +248,7 @@ def start_case(name: str, fork: bool, rtcore_args=(), plant_args=(), config=None
         from rtcore.cli.sim_plant_cmd import main as plant_main
 
         plant = Proc("sim-plant", d / "plant.out", d / "plant.err", fn=lambda: plant_main(plant_argv))
-        if not wait_for(d / "plant.err", "drive nodes", 60, plant):
+        if not wait_for(d / "plant.err", "drive nodes", 300, plant):
             raise RuntimeError(f"{name}: sim-plant did not start")
         if not controller:
             return d, logger, plant, None
@@ -518,6 +518,8 @@ def main() -> int:
     t = time.monotonic()
     import rtcore.cli.main  # noqa: F401  (once here: the forked cases start without re-importing)
     import rtcore.cli.sim_plant_cmd  # noqa: F401
+    import rtcore.cli.wiring  # noqa: F401  (sim-plant's plant, imported in its main: ~50 s under TCG)
+    import rtcore.sim_plant.drive  # noqa: F401  (canopen, the EDS)
 
     report["import_s"] = time.monotonic() - t
     say(f"imports took {report['import_s']:.1f} s")

@@ -368,8 +368,11 @@ def test_a_canopen_only_master_drives_sim_plant(vm):
     frames = c.frames
     ids = [m.arbitration_id for m in frames]
     assert 0x602 in ids and 0x582 in ids and 0x603 in ids and 0x583 in ids  # SDO both ways
-    # its RPDOs decode with the DBC to the per mille it sent, in N m (one wire step: 0.03)
-    sent = {n for n, s in _rpdos(c.decoded()) if abs(s["torque_nm"] - TORQUE_NM[n]) < 0.015}
+    # its RPDOs decode with the DBC to the per mille it sent, in N m (one wire step: 0.03); its
+    # SYNCs have no counter (0 bytes), which the DBC's 1-byte SYNC does not describe
+    sent = {m.arbitration_id - 0x200 for m in frames if m.arbitration_id in (0x202, 0x203)
+            and abs(DB.decode_message(m.arbitration_id, bytes(m.data))["torque_nm"]
+                    - TORQUE_NM[m.arbitration_id - 0x200]) < 0.015}
     assert sent == {2, 3}
 
 
