@@ -51,6 +51,14 @@ CASES = [
      "must run every cycle"),
     ("optional write", _mutate(["timing", "tasks", "write", "optional"], True), "timing.tasks.write",
      "must run every cycle"),
+    ("drive mode", _mutate(["bus", "drives"], [{}, {"mode_of_operation": "sett"}]),
+     "bus.drives[1].mode_of_operation", "'sett' is not one of 'set', 'check'"),
+    ("drive heartbeat", _mutate(["bus", "drives"], [{"heartbeat_consumer_ms": 100}, {}]),
+     "bus.drives[0].heartbeat_consumer_ms", "100 ms must exceed heartbeat_producer_ms (100 ms)"),
+    ("one drive", _mutate(["bus", "drives"], [{}]), "bus.drives", "expected 2 items"),
+    ("drive key", _mutate(["bus", "drives"], [{"mapping": "set"}, {}]), "bus.drives[0].mapping", "unknown key"),
+    ("old heartbeat key", _mutate(["bus", "heartbeat_timeout_s"], 0.5), "bus.heartbeat_timeout_s",
+     "unknown key"),
 ]
 
 
