@@ -400,3 +400,36 @@ def test_a_canopen_master_drives_sim_plant_then_rtcore_run_configures_it(tmp_pat
     report = __import__("json").loads(out.out)
     assert report["stop_reason"] == "requested" and report["bus"]["sdo"] > 0
     assert report["drives_final"] == {"2": "READY_TO_SWITCH_ON", "3": "READY_TO_SWITCH_ON"}
+
+
+# --------------------------------------------------------------------------------------------
+# Frames of a run against its record: cantools and the shipped DBC, independently of the codec
+
+
+def test_frames_of_a_run_decode_to_the_records_torques_within_one_wire_step(rig):
+    import cantools
+    import numpy as np
+
+    from tests.test_can_protocol import DBC_PATH
+
+    db = cantools.database.load_file(DBC_PATH, strict=True)
+    r = rig()
+    cycles = 600
+    result = r.run(cycles)
+    assert result.cycles == cycles
+    rows, layout = r.loop.sink.rows[:cycles], r.loop.layout
+    frames = r.sniffed()
+    step = WIRE.nm_per_bit
+    for j, node in enumerate((2, 3)):
+        sent = [db.decode_message(m.arbitration_id, bytes(m.data)) for m in frames
+                if m.arbitration_id == 0x200 + node]
+        # start-up's commands (zero torque), then one per cycle, then the stop's
+        running = [s["torque_nm"] for s in sent if s["controlword"] == Cw.ENABLE_OPERATION][1:cycles + 1]
+        tau = rows[:, layout.index[f"tau{node}_nm"]]
+        assert len(running) == cycles
+        assert np.max(np.abs(np.asarray(running) - tau)) <= step / 2 + 1e-12  # rounded to the step
+        assert np.max(np.abs(tau)) > 5.0  # real torques, not zeros
+        actual = [db.decode_message(m.arbitration_id, bytes(m.data))["torque_nm"] for m in frames
+                  if m.arbitration_id == 0x180 + node]
+        skip = r.hal.startup_cycles
+        assert np.array_equal(np.asarray(actual[skip:skip + cycles]), rows[:, layout.index[f"tau{node}_actual_nm"]])
