@@ -364,6 +364,7 @@ def check_master_conversation(seen: dict) -> None:
         assert r["mode_display"] == r["mode_display_after_write"] == 10
         assert r["read_only_abort"] == ABORT_READ_ONLY and r["rated_torque_mnm"] == 30000
         assert r["tpdo1"] == [0x6064, 0x6041, 0x6077] and r["rpdo1"] == [0x6040, 0x6071, 0x2001]
+        assert r["op_mode"] == "CYCLIC SYNCHRONOUS TORQUE"
         assert r["state_after_start"] == "SWITCH ON DISABLED"
         assert r["state_enabled"] == "OPERATION ENABLED" and r["state_disabled"] == "SWITCHED ON"
         assert r["torque_sent"] == r["torque_actual"] == TORQUE_PERMILLE[j]  # applied as sent

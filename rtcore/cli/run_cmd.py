@@ -12,12 +12,10 @@ the run's state, its log and its exit codes, and read best in order.
 Life of a run:
 
 1. Start-up: open the bus (python-can's conventions; default socketcan on vcan0), wait for
-   every drive's heartbeat, configure each over SDO (``bus.drives``: identity, mode 10, the
-   PDO mapping, rated torque, encoder and gear factors, heartbeat; drivers/can/sdo.py), NMT
+   every drive's heartbeat, configure each by SDO (``bus.drives``, drivers/can/sdo.py), NMT
    START, the CiA 402 enable sequence (fault reset included), then check that the arm is at
    the path's start (within the tracking tolerance). Any failure: exit 3 naming it (a drive
-   not as configured: its node, object and value), the drives left disabled and
-   pre-operational.
+   not as configured: node, object, value), the drives left disabled and pre-operational.
 2. Running: one cycle per period, a status line every ``--status-interval`` seconds.
 3. End:
    * SIGINT / SIGTERM (or ``--duration`` elapsed): a controlled stop (IEC 60204-1 stop

@@ -67,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault (EMCY 0x8700) when no SYNC comes for this long, s (default 0.05)")
     p.add_argument("--max-missed-syncs", type=number(int, min=0), metavar="N",
                    help="fault when the SYNC counter skips more than N (default 2)")
-    p.add_argument("--mode-at-power-on", type=int, choices=(0, 10), default=10, metavar="{0,10}",
+    p.add_argument("--mode-at-power-on", type=number(int, min=0, max=10), choices=(0, 10), default=10,
+                   metavar="{0,10}",
                    help="0x6060 at power-on: 10 cyclic synchronous torque (default), 0 no mode (a master "
                         "must set it over SDO)")
     p.add_argument("--pdo-at-power-on", choices=("rtcore", "cia402"), default="rtcore",

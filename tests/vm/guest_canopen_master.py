@@ -4,7 +4,7 @@ What a new user with a CiA 402 tool would do to rtcore's simulated drives (no rt
 ``RemoteNode``s (``BaseNode402``) with ``config/rtcore_drive.eds``; SDO reads of the device
 type 0x1000, the identity 0x1018, statusword 0x6041, mode display 0x6061 and position 0x6064;
 a write of 0x6060 = 10 and one to a read-only object (its abort code); the PDO mapping read
-back by SDO; NMT start, canopen's ``SyncProducer``, its own RPDO1 sent periodically; the
+back by SDO; ``BaseNode402.op_mode`` set and read; NMT start, canopen's ``SyncProducer``, its own RPDO1 sent periodically; the
 CiA 402 state machine walked to OPERATION ENABLED through ``BaseNode402.state``; target
 torques by its RPDO, the torque actual value and the position read back (TPDO and SDO);
 disable, stop, pre-operational.
@@ -65,6 +65,8 @@ def converse(network: canopen.Network, eds: str, nodes: tuple[int, ...], period_
         except SdoAbortedError as exc:
             r["read_only_abort"] = exc.code
         node.setup_402_state_machine()  # reads every PDO's parameters by SDO
+        node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"  # checks 0x6502, writes 0x6060, reads 0x6061
+        r["op_mode"] = node.op_mode
         r["tpdo1"] = [v.index for v in node.tpdo[1]]
         r["rpdo1"] = [v.index for v in node.rpdo[1]]
     network.nmt.send_command(0x01)  # NMT start, every node
