@@ -316,6 +316,21 @@ def test_startup_fails_when_a_drive_does_not_answer_sdo(rig):
         r.hal.start()
 
 
+def test_startup_fails_with_one_line_when_the_sdo_request_cannot_be_sent(rig):
+    r = rig()
+
+    def refuse(msg, timeout=None):
+        if msg.arbitration_id in (0x602, 0x603):
+            raise can.CanError("tx queue full")
+        return r.ctrl_bus.__class__.send(r.ctrl_bus, msg, timeout)
+
+    r.ctrl_bus.send = refuse
+    with pytest.raises(DriveConfigError, match=r"^node 2: SDO reading 0x1000 \(Device type\) failed: "
+                                               r"SDO request 0x602 not sent$"):
+        r.hal.start()
+    assert r.hal.counters["tx_errors"] >= 1
+
+
 def test_heartbeat_consumer_time_comes_from_the_config(lcfg, rig):
     r = rig(cfg=_drives_cfg(lcfg, heartbeat_producer_ms=40, heartbeat_consumer_ms=120))
     r.hal.start()

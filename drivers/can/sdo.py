@@ -162,6 +162,11 @@ class _Dialogue:
     def fail(self, text: str) -> DriveConfigError:
         return DriveConfigError(f"node {self.node}: {text}")
 
+    def _lost(self, exc: Exception, doing: str) -> DriveConfigError:
+        if isinstance(exc, SdoCommunicationError) and "No SDO response" in str(exc):
+            return self.fail(f"no SDO answer {doing} within {self.c.RESPONSE_TIMEOUT:g} s")
+        return self.fail(f"SDO {doing} failed: {exc}")  # an unexpected answer, a send error
+
     def read(self, index: int, sub: int = 0, *, optional: bool = False) -> int | None:
         try:
             return self._sdo_var(index, sub).raw
@@ -169,18 +174,16 @@ class _Dialogue:
             if optional and exc.code in (0x06020000, 0x06090011):  # no such object / sub-index
                 return None
             raise self.fail(f"reading {_where(self.od, index, sub)} aborted: {exc}") from None
-        except SdoCommunicationError:
-            raise self.fail(f"no SDO answer reading {_where(self.od, index, sub)} "
-                            f"within {self.c.RESPONSE_TIMEOUT:g} s") from None
+        except (SdoCommunicationError, can.CanError) as exc:
+            raise self._lost(exc, f"reading {_where(self.od, index, sub)}") from None
 
     def write(self, index: int, sub: int, value: int) -> None:
         try:
             self._sdo_var(index, sub).raw = value
         except SdoAbortedError as exc:
             raise self.fail(f"writing {_where(self.od, index, sub)} = {value:#x} aborted: {exc}") from None
-        except SdoCommunicationError:
-            raise self.fail(f"no SDO answer writing {_where(self.od, index, sub)} "
-                            f"within {self.c.RESPONSE_TIMEOUT:g} s") from None
+        except (SdoCommunicationError, can.CanError) as exc:
+            raise self._lost(exc, f"writing {_where(self.od, index, sub)}") from None
 
     def _sdo_var(self, index: int, sub: int):
         try:
