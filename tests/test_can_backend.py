@@ -12,7 +12,6 @@ bus, the wire-resolution sim backend); split, each part would build them again.
 from __future__ import annotations
 
 import dataclasses
-import math
 import random
 import uuid
 

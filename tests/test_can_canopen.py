@@ -19,7 +19,6 @@ import can
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
-from rtcore.drivers.base import HalError
 from rtcore.drivers.can import cia402
 from rtcore.drivers.can import protocol as p
 from rtcore.drivers.can.cia402 import DriveState as S
@@ -28,9 +27,13 @@ from rtcore.drivers.can.sdo import DRIVE_EDS, DriveConfigError, SdoTransport
 from rtcore.sim_plant.drive import DriveSpec
 
 from rtcore.cli.wiring import rad_per_count
-from tests.test_can_backend import Rig, lcfg, rig  # noqa: F401  (fixtures)
+from tests import test_can_backend
 from tests.test_can_daemons import WIRE, Drives, PlantThread, _daemon_config, _run_daemon
 from tests.vm.guest_canopen_master import TORQUE_PERMILLE, converse
+
+# test_can_backend's lockstep rig: the shipped config without optional tasks, controller and
+# in-process drives on one private virtual channel, and a sniffer.
+Rig, lcfg, rig = test_can_backend.Rig, test_can_backend.lcfg, test_can_backend.rig
 
 ABORT_READ_ONLY, ABORT_NO_OBJECT = 0x06010002, 0x06020000
 ABORT_VALUE_RANGE, ABORT_DEVICE_STATE, ABORT_CANNOT_MAP = 0x06090030, 0x08000022, 0x06040041
@@ -286,8 +289,8 @@ def test_a_drive_without_the_sync_echo_gets_4_byte_rpdos(lcfg, rig):
      "node 2: 0x1018:01 (Identity object, vendor-id) is 0x0, expected 0x1234 (bus.drives vendor_id)"),
     ({"rated_torque_mnm": 20000}, 1,
      "node 2: 0x6076 (Motor rated torque) is 30000, expected 20000 (bus.drives rated_torque_mnm)"),
-    ({}, 2, "node 2: 0x608F x 0x6091 (encoder increments 1000/1 motor rev, gear 21563:200) give 107815 "
-            "counts per joint revolution, the controller expects 215630"),
+    ({}, 2, ("node 2: 0x608F x 0x6091 (encoder increments 1000/1 motor rev, gear 21563:200) give 107815 "
+             "counts per joint revolution, the controller expects 215630")),
 ])
 def test_startup_refuses_what_the_controller_is_not_configured_for(lcfg, rig, change, finer, message):
     r = rig(cfg=_drives_cfg(lcfg, **change))

@@ -14,7 +14,6 @@ Exit status: 0 written, 2 bad arguments or config.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from rtcore.drivers.can.protocol import (
@@ -80,16 +79,16 @@ def dbc_text(nodes: tuple[int, int], scales: tuple[TorqueScale, TorqueScale]) ->
                 f"BO_ {heartbeat_id(n)} {up}_HEARTBEAT: {HEARTBEAT_DLC} {name}",
                 ' SG_ nmt_state : 0|8@1+ (1,0) [0|127] "" Controller', ""]
     out += ["",
-            f'CM_ "rtcore CAN layout: CiA 301 services and CiA 402 cyclic synchronous torque for drive '
-            f'nodes {nodes[0]} and {nodes[1]} (joints 2 and 3). Little-endian. Source of truth in code: '
-            'drivers/can/protocol.py; written by python -m rtcore.tools.can_dbc; tests/test_can_protocol.py '
-            'checks this file against it.";',
+            (f'CM_ "rtcore CAN layout: CiA 301 services and CiA 402 cyclic synchronous torque for drive '
+             f'nodes {nodes[0]} and {nodes[1]} (joints 2 and 3). Little-endian. Source of truth in code: '
+             'drivers/can/protocol.py; written by python -m rtcore.tools.can_dbc; tests/test_can_protocol.py '
+             'checks this file against it.";'),
             'CM_ BU_ Controller "rtcore controller: NMT master, SYNC producer, sends RPDO1";']
     out += [f'CM_ BU_ {name} "joint {j} drive, CANopen node {n}";' for j, n, name in zip((2, 3), nodes, names)]
     out += ['CM_ BO_ 0 "NMT node control (CiA 301); node 0 = all nodes";',
-            f'CM_ BO_ {SYNC_ID} "SYNC with sync counter (CiA 301, overflow value 0x1019 = {SYNC_COUNTER_MAX}); '
-            'sent every control cycle. The drives also accept SYNC with 0 data bytes (no counter, 0x1019 = 0, '
-            'as canopen SyncProducer sends it); any other length gets EMCY 0x8240";',
+            (f'CM_ BO_ {SYNC_ID} "SYNC with sync counter (CiA 301, overflow value 0x1019 = {SYNC_COUNTER_MAX}); '
+             'sent every control cycle. The drives also accept SYNC with 0 data bytes (no counter, 0x1019 = 0, '
+             'as canopen SyncProducer sends it); any other length gets EMCY 0x8240";'),
             f'CM_ SG_ {SYNC_ID} counter "1..{SYNC_COUNTER_MAX}, then back to 1; a gap means a lost SYNC";']
     for n, scale in zip(nodes, scales):
         per = (f"per mille of the rated torque 0x6076 ({round(1000 * scale.rated_torque_nm)} mN m) on the "
@@ -106,8 +105,8 @@ def dbc_text(nodes: tuple[int, int], scales: tuple[TorqueScale, TorqueScale]) ->
                 f'CM_ BO_ {r} "RPDO1 of node {n}: sent by the controller once per SYNC";',
                 f'CM_ SG_ {r} controlword "Controlword, object 0x6040 (CiA 402)";',
                 f'CM_ SG_ {r} torque_nm "Target torque, object 0x6071: {per}";',
-                f'CM_ SG_ {r} sync_counter "Counter of the SYNC this command answers (object 0x2001); 0 = not '
-                'tied to a SYNC. A drive configured without it (sync_echo: false) takes 4 bytes";',
+                (f'CM_ SG_ {r} sync_counter "Counter of the SYNC this command answers (object 0x2001); 0 = not '
+                 'tied to a SYNC. A drive configured without it (sync_echo: false) takes 4 bytes";'),
                 f'CM_ BO_ {h} "Heartbeat of node {n} (CiA 301); also the boot-up message (state 0)";']
     out.append("")
     commands = " ".join(f'{c.value} "{c.name.lower()}"' for c in NmtCommand)

@@ -335,7 +335,7 @@ class TorqueScale:
     finite value beyond int16 too, unless ``saturate`` (then the int16 end).
     """
 
-    __slots__ = ("rated_torque_nm", "nm_per_bit")
+    __slots__ = ("nm_per_bit", "rated_torque_nm")
 
     def __init__(self, rated_torque_nm: float):
         if not (math.isfinite(rated_torque_nm) and rated_torque_nm > 0.0):

@@ -516,10 +516,11 @@ def main() -> int:
               "stale_tpdo_cycles": STALE_TPDO_CYCLES, "drive_loss_rate_hz": DRIVE_LOSS_RATE_HZ,
               "drive_loss_silent_tpdo_cycles": shipped_bus()["silent_tpdo_cycles"], "cases": {}}
     t = time.monotonic()
+    import rtcore.sim_plant.drive  # noqa: F401  (canopen, the EDS)
+
     import rtcore.cli.main  # noqa: F401  (once here: the forked cases start without re-importing)
     import rtcore.cli.sim_plant_cmd  # noqa: F401
     import rtcore.cli.wiring  # noqa: F401  (sim-plant's plant, imported in its main: ~50 s under TCG)
-    import rtcore.sim_plant.drive  # noqa: F401  (canopen, the EDS)
 
     report["import_s"] = time.monotonic() - t
     say(f"imports took {report['import_s']:.1f} s")
