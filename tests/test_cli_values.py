@@ -72,10 +72,10 @@ NUMERIC = [(c, o, t) for c, o, t in OPTIONS if isinstance(t, number)]
 def test_every_typed_option_is_validated_by_rtcore_cli_args():
     # A number is a `number`; other typed values are paths (an output) or existing files. A bare int or float, or a
     # converter of the command's own, would let through what the config refuses.
-    from rtcore.cli.args import existing_file, node_ids
+    from rtcore.cli.args import existing_file, live_address, node_ids
 
     other = [(c, o, t) for c, o, t in OPTIONS
-             if t is not None and not isinstance(t, number) and t not in (str, Path, existing_file, node_ids)]
+             if t is not None and not isinstance(t, number) and t not in (str, Path, existing_file, node_ids, live_address)]
     assert not other, f"options parsed without the shared validation: {other}"
     assert len(NUMERIC) >= 14
 

@@ -1,8 +1,8 @@
 """The MCAP recorder: what `rtcore sim --log` writes, read back with decoders that are not ours.
 
-Oracles: the official ``mcap`` reader (indexed), ``json`` + ``jsonschema`` for the JSON
-channels, the ``mcap_ros2`` decoder for sensor_msgs/JointState, and the in-memory trace of
-the same run (TraceBuffer) for the values.
+Oracles: the official ``mcap`` reader (indexed), ``mcap_ros2``'s own CDR decoder and encoder
+for every channel's ROS 2 message (Foxglove's TypeScript decoders: tests/test_foxglove_node.py),
+and the in-memory trace of the same run (TraceBuffer) for the values.
 """
 
 import json
@@ -18,11 +18,13 @@ from rtcore.cli.wiring import load_scenario, run_sim
 from rtcore.log.reader import read_log
 from rtcore.log.recorder import McapRecorder, RecorderError
 from rtcore.log.schemas import (
+    LOCKSTEP_EPOCH_NS,
     META_CONFIG,
     META_LAYOUT,
     META_RUN,
     META_SOFTWARE,
     META_SUMMARY,
+    ROS2_FIELD_NAME,
     TOPIC_CAN,
     TOPIC_CYCLE,
     TOPIC_EVENTS,
@@ -32,8 +34,6 @@ from rtcore.log.schemas import (
 from rtcore.log.writer import LogConfig
 from rtcore.records import RecordLayout
 from tests import strict_json
-
-jsonschema = pytest.importorskip("jsonschema")
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +63,15 @@ def test_official_reader_reads_every_channel_and_counts_match(logged_run):
     assert TOPIC_CAN not in topics                      # no bus, no CAN channel
     cycles = run.result.cycles
     assert len(msgs[TOPIC_CYCLE]) == cycles == len(run.rows) == 2000
-    assert len(msgs[TOPIC_JOINT_STATES]) == cycles
+    assert len(msgs[TOPIC_JOINT_STATES]) == cycles // 10     # LogConfig.joint_states_hz 100 of 1000
     seqs = [m.sequence for _, _, m in msgs[TOPIC_CYCLE]]
-    assert seqs == list(range(cycles))                  # gap-free
+    assert seqs == list(range(1, cycles + 1))           # gap-free (the writer counts from 1)
     assert len(msgs[TOPIC_TIMING]) == 2                 # one per second of loop time
-    kinds = [strict_json.loads(m.data)["kind"] for _, _, m in msgs[TOPIC_EVENTS]]
+    kinds = [_decode(s, m).kind for s, _, m in msgs[TOPIC_EVENTS]]
     assert kinds[-1] == "run_end"
+    # Log times: the fixed lockstep epoch (2020-01-01) plus loop time, one period apart.
+    times = [m.log_time for _, _, m in msgs[TOPIC_CYCLE]]
+    assert times == [LOCKSTEP_EPOCH_NS + k * 1_000_000 for k in range(cycles)]
     assert {META_SOFTWARE, META_CONFIG, META_LAYOUT, META_RUN, META_SUMMARY} <= set(metadata)
     assert json.loads(metadata[META_LAYOUT]["columns"]) == list(run.loop.layout.columns)
     assert "config.yaml" in attachments and "scenario.yaml" in attachments
@@ -76,32 +79,48 @@ def test_official_reader_reads_every_channel_and_counts_match(logged_run):
     assert s["records"] == cycles and s["missing_records"] == 0 and s["dropped_rows"] == 0
 
 
+def _decode(schema, message):
+    return DecoderFactory().decoder_for("cdr", schema)(message.data)
+
+
+def _decode(schema, message):
+    return DecoderFactory().decoder_for("cdr", schema)(message.data)
+
+
 def test_each_schema_decodes_with_independent_decoders(logged_run):
+    from mcap_ros2._dynamic import serialize_dynamic
+
     run, path = logged_run
     _, msgs, _, _ = _read_all(path)
-    for topic in (TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_TIMING):
-        schema = msgs[topic][0][0]
-        assert schema.encoding == "jsonschema"
-        validator = jsonschema.Draft202012Validator(json.loads(schema.data))
-        for _, channel, message in msgs[topic]:
-            assert channel.message_encoding == "json"
-            validator.validate(strict_json.loads(message.data))
-    # The cycle channel carries every column of the trace, exactly (NaN as null).
+    for topic in (TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_TIMING, TOPIC_JOINT_STATES):
+        schema, channel, _ = msgs[topic][0]
+        assert (schema.encoding, channel.message_encoding) == ("ros2msg", "cdr")
+        for s_, _, message in msgs[topic]:
+            _decode(s_, message)
+    # The cycle channel carries every column of the trace bit for bit, under ROS 2 field names.
     layout = run.loop.layout
-    decoded = np.array([[np.nan if (v := strict_json.loads(m.data)[c]) is None else v for c in layout.columns]
-                        for _, _, m in msgs[TOPIC_CYCLE]])
+    fields = [c.lower() for c in layout.columns]
+    assert all(ROS2_FIELD_NAME.match(f) for f in fields) and "e2_rad_s" in fields
+    decoded = np.array([[getattr(_decode(s_, m), f) for f in fields] for s_, _, m in msgs[TOPIC_CYCLE]])
     np.testing.assert_array_equal(decoded, run.rows)
+    # ...and mcap_ros2's encoder of the same values gives the same bytes.
+    schema = msgs[TOPIC_CYCLE][0][0]
+    encode = serialize_dynamic(schema.name, schema.data.decode())[schema.name]
+    for k in (0, 999, len(run.rows) - 1):
+        m = _decode(schema, msgs[TOPIC_CYCLE][k][2])
+        assert encode(m) == msgs[TOPIC_CYCLE][k][2].data
     # JointState through mcap_ros2's own CDR decoder.
     factory = DecoderFactory()
     schema, channel, _ = msgs[TOPIC_JOINT_STATES][0]
     assert (schema.name, schema.encoding, channel.message_encoding) == \
         ("sensor_msgs/msg/JointState", "ros2msg", "cdr")
     decode = factory.decoder_for("cdr", schema)
-    for i, (_, _, m) in enumerate(msgs[TOPIC_JOINT_STATES]):
+    for j, (_, _, m) in enumerate(msgs[TOPIC_JOINT_STATES]):
         js = decode(m.data)
+        i = 10 * j                                      # every 10th cycle (by seq)
         row = run.rows[i]
         assert list(js.name) == ["joint2", "joint3"]
-        assert js.header.stamp.sec * 10**9 + js.header.stamp.nanosec == int(layout.col(run.rows, "stamp_ns")[i])
+        assert js.header.stamp.sec * 10**9 + js.header.stamp.nanosec == m.log_time == LOCKSTEP_EPOCH_NS + i * 10**6
         assert list(js.position) == [row[layout.index["q2_meas_rad"]], row[layout.index["q3_meas_rad"]]]
         assert list(js.velocity) == [row[layout.index["qd2_est_rad_s"]], row[layout.index["qd3_est_rad_s"]]]
         assert list(js.effort) == [row[layout.index["tau2_actual_nm"]], row[layout.index["tau3_actual_nm"]]]
@@ -141,42 +160,87 @@ def test_events_and_frames_land_on_their_channels(tmp_path):
         rec.put(_row(layout, k))
     rec.close(stop={"reason": "completed"})
     _, msgs, _, _ = _read_all(path)
-    evs = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_EVENTS]]
-    sup = [e for e in evs if e["kind"] == "supervisor"]
-    assert sup == [{"kind": "supervisor", "decision": "RECONFIGURE", "reason": "residual over threshold",
-                    "cycle": 20, "stamp_ns": 19_000_000, "t_s": 0.02}]
-    frames = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_CAN]]
-    assert frames[0] == {"stamp_ns": 20_000_000, "cycle": 20, "id": 0x181, "extended": False, "dlc": 3,
-                         "data": "010203", "direction": "rx"}
-    assert frames[1]["direction"] == "tx" and frames[1]["data"] == "00" * 8
-    validator = jsonschema.Draft202012Validator(json.loads(msgs[TOPIC_CAN][0][0].data))
-    for f in frames:
-        validator.validate(f)
+    evs = [_decode(sc, m) for sc, _, m in msgs[TOPIC_EVENTS]]
+    sup = [e for e in evs if e.kind == "supervisor"]
+    assert len(sup) == 1
+    e = sup[0]
+    assert (e.cycle, e.stamp_ns, e.t_s, e.reason) == (20, 19_000_000, 0.02, "residual over threshold")
+    assert json.loads(e.fields_json) == {"decision": "RECONFIGURE"}
+    # No mark_start: a lossless recorder's epoch is the lockstep one; the event takes the log
+    # time of the cycle it follows (19).
+    i_sup = [x.kind for x in evs].index("supervisor")
+    assert msgs[TOPIC_EVENTS][i_sup][2].log_time == LOCKSTEP_EPOCH_NS + 19_000_000
+    frames = [_decode(sc, m) for sc, _, m in msgs[TOPIC_CAN]]
+    f0, f1 = frames
+    assert (f0.stamp_ns, f0.cycle, f0.id, f0.extended, f0.dlc, bytes(f0.data[:3]), f0.rx) == \
+        (20_000_000, 20, 0x181, False, 3, bytes([1, 2, 3]), True)
+    assert (f1.id, f1.rx, bytes(f1.data)) == (0x201, False, bytes(8))
+    # A frame's log time: its stamp on the run's time base (the stamps here are loop time).
+    assert [m.log_time for _, _, m in msgs[TOPIC_CAN]] == [LOCKSTEP_EPOCH_NS + 20_000_000] * 2
+    assert (f0.header.stamp.sec, f0.header.stamp.nanosec) == divmod(LOCKSTEP_EPOCH_NS + 20_000_000, 10**9)
 
 
-def test_the_row_encoder_gives_json_dumps_bytes():
-    # Oracle: json.dumps of the row as a dict (NaN and +-inf as None, integer columns as int).
+def test_fixed_cdr_encoders_give_mcap_ros2_bytes():
+    # Oracle: mcap_ros2's own CDR encoder of the same values, for random rows with the edge
+    # values (NaN, +-inf, -0.0, denormals, negative counts) and every fixed-size message.
     import math
 
-    from rtcore.log.schemas import cycle_json_encoder, is_integer_column
+    from mcap_ros2._dynamic import serialize_dynamic
 
-    cols = RecordLayout(("read", "detect", "record")).columns + ("odd%name", 'quote"d')
-    ints = [is_integer_column(c) for c in cols]
+    from rtcore.log import schemas as S
+    from rtcore.log.ring import FRAME_DTYPE
+
+    layout = RecordLayout(("read", "estimate", "detect", "supervise", "control", "write", "record"))
+    cc = S.CycleCdr(layout.columns)
     rng = np.random.default_rng(7)
-    specials = [0.0, -0.0, 1e300, -5e-324, 0.1, 2.0 ** 53, -7.0, math.nan, math.inf, -math.inf]
-    encode = cycle_json_encoder(cols, ints)
-    for _ in range(300):
-        row = [float(rng.choice(specials)) if rng.random() < 0.3 else
-               (float(rng.integers(-2**40, 2**40)) if i else float(rng.normal() * 10.0 ** rng.integers(-12, 12)))
-               for i in ints]
-        oracle = json.dumps({c: None if not math.isfinite(v) else (int(v) if i else v)
-                             for c, v, i in zip(cols, row, ints)}).encode()
-        assert encode(row) == oracle
+    specials = [0.0, -0.0, 1e300, -5e-324, math.nan, math.inf, -math.inf]
+    n = 200
+    rows = rng.normal(size=(n, layout.width)) * 10.0 ** rng.integers(-12, 12, size=(n, layout.width))
+    mask = rng.random((n, layout.width)) < 0.2
+    rows[mask] = rng.choice(specials, size=mask.sum())
+    for c, _, t in cc.fields:
+        if t != "float64":
+            lo, hi = {"uint8": (0, 255), "int32": (-(2**31), 2**31 - 1), "uint32": (0, 2**32 - 1)}.get(t, (0, 2**53))
+            rows[:, layout.index[c]] = rng.integers(lo, hi, size=n, endpoint=True)
+    log_ns = S.LOCKSTEP_EPOCH_NS + rng.integers(0, 10**12, size=n)
+    joints = rng.random(n) < 0.5
+    cycles, js = cc.encode(rows, log_ns, joints)
+    enc = serialize_dynamic(S.CYCLE_TYPE, cc.msgdef)[S.CYCLE_TYPE]
+    enc_js = serialize_dynamic(S.JOINT_STATE_TYPE, S.JOINT_STATE_MSGDEF)[S.JOINT_STATE_TYPE]
+    ix = layout.index
+    jit = iter(js)
+    for k in range(n):
+        head = S._header(log_ns[k])
+        vals = {f: (int(rows[k, i]) if t != "float64" else float(rows[k, i])) for i, (_, f, t) in enumerate(cc.fields)}
+        assert enc({"header": head, **vals}) == cycles[k], k
+        if joints[k]:
+            r = rows[k]
+            assert enc_js({"header": head, "name": list(S.JOINT_NAMES),
+                           "position": [r[ix["q2_meas_rad"]], r[ix["q3_meas_rad"]]],
+                           "velocity": [r[ix["qd2_est_rad_s"]], r[ix["qd3_est_rad_s"]]],
+                           "effort": [r[ix["tau2_actual_nm"]], r[ix["tau3_actual_nm"]]]}) == next(jit), k
+    np.testing.assert_array_equal(cc.decode(cycles), rows)
+    fr = np.zeros(50, FRAME_DTYPE)
+    fr["id"] = rng.integers(0, 2**29, 50)
+    fr["dlc"] = rng.integers(0, 9, 50)
+    fr["flags"] = rng.integers(0, 16, 50)
+    fr["data"] = rng.integers(0, 2**63, 50)
+    fr["stamp_ns"] = rng.integers(-2**40, 2**40, 50)
+    fr["after_row"] = rng.integers(0, 2**40, 50)
+    msgs = S.encode_frames(fr, log_ns[:50])
+    enc_can = serialize_dynamic(S.CAN_TYPE, S.CAN_MSGDEF)[S.CAN_TYPE]
+    for k, f in enumerate(fr):
+        flags = int(f["flags"])
+        assert enc_can({"header": S._header(log_ns[k]), "stamp_ns": int(f["stamp_ns"]), "cycle": int(f["after_row"]),
+                        "id": int(f["id"]), "extended": bool(flags & 2), "rx": bool(flags & 1),
+                        "error": bool(flags & 4), "remote": bool(flags & 8), "dlc": int(f["dlc"]),
+                        "data": list(int(f["data"]).to_bytes(8, "little"))}) == msgs[k], k
 
 
-def test_a_non_finite_row_is_written_as_strict_json(tmp_path):
+def test_a_non_finite_row_goes_bit_for_bit(tmp_path):
     # The cycle with a non-finite torque (the one that stops safely) records tau_cmd as it was:
-    # +-inf and NaN must reach the log as null, in float and in integer columns alike.
+    # +-inf and NaN reach the log as such in float columns; an integer column holds the loop's
+    # integers, and a non-finite value there is 0.
     layout = RecordLayout(("read", "record"))
     path = tmp_path / "inf.mcap"
     rec = _recorder(path, layout, lossless=True).start()
@@ -188,12 +252,12 @@ def test_a_non_finite_row_is_written_as_strict_json(tmp_path):
             r[ix["E2_rad_s"]], r[ix["mode"]] = float("nan"), float("inf")
         rec.put(tuple(r))
     rec.close(stop={"reason": "safe_stop"})
-    _, msgs, _, _ = _read_all(path)
-    rows = [strict_json.loads(m.data) for _, _, m in msgs[TOPIC_CYCLE]]
-    assert [r["seq"] for r in rows] == list(range(5))
+    rows = read_log(path).rows
+    assert rows[:, ix["seq"]].tolist() == list(range(5))
     bad = rows[3]
-    assert (bad["tau2_cmd_nm"], bad["tau3_cmd_nm"], bad["E2_rad_s"], bad["mode"]) == (None, None, None, None)
-    assert rows[2]["tau2_cmd_nm"] == 0.0 and rows[2]["mode"] == 0
+    assert bad[ix["tau2_cmd_nm"]] == float("inf") and bad[ix["tau3_cmd_nm"]] == float("-inf")
+    assert np.isnan(bad[ix["E2_rad_s"]]) and bad[ix["mode"]] == 0
+    assert rows[2, ix["tau2_cmd_nm"]] == 0.0
 
 
 def test_a_full_ring_drops_counts_and_the_sequence_shows_the_gap(tmp_path):

@@ -25,7 +25,7 @@ from tests import strict_json
 @pytest.fixture(scope="module")
 def log(tmp_path_factory, cfg):
     path = tmp_path_factory.mktemp("rtlog") / "run.mcap"
-    run = run_sim(cfg, load_scenario("nominal"), duration_s=3.0, log_path=path)
+    run = run_sim(cfg, load_scenario("nominal"), duration_s=5.0, log_path=path)
     return run, path
 
 
@@ -40,7 +40,7 @@ def _chunks_of(path):
     topics = {cid: c.topic for cid, c in summary.channels.items()}
     with open(path, "rb") as fh:
         chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
-    assert len(chunks) == len(summary.chunk_indexes) >= 10
+    assert len(chunks) == len(summary.chunk_indexes) >= 8
     out = []
     for idx, ch in zip(summary.chunk_indexes, chunks):
         msgs = [_key(topics, r) for r in breakup_chunk(ch) if isinstance(r, Message)]
@@ -141,15 +141,15 @@ def test_info_reads_the_index_not_the_messages(log, monkeypatch, capsys):
     monkeypatch.setattr(rtlog_info, "scan", no_scan)
     monkeypatch.setattr(log_reader, "read_log", no_scan)
     info = log_info(path)
-    assert info["indexed"] and info["cycles"] == info["records"] == len(run.rows) == 3000
+    assert info["indexed"] and info["cycles"] == info["records"] == len(run.rows) == 5000
     assert info["sequence_gaps"] == 0 and info["missing_records"] == 0
-    assert info["duration_s"] == pytest.approx(3.0)
+    assert info["duration_s"] == pytest.approx(5.0)
     assert info["rate_hz"] == pytest.approx(1000.0)
     assert set(info["timing"]["tasks"]) == set(run.loop.layout.task_names)
     assert info["stop"]["reason"] == "completed"
     assert rtlog_main(["info", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "/rtcore/cycle" in out and "3000" in out
+    assert "/rtcore/cycle" in out and "5000" in out
     assert rtlog_main(["jitter", str(path), "--json"]) == 0
     j = strict_json.loads(capsys.readouterr().out)
     assert j["source"] == "summary"
@@ -164,7 +164,7 @@ def test_info_on_a_cut_off_file_scans_it(log, tmp_path):
     bad.write_bytes(data[: len(data) // 2])
     info = log_info(bad)
     assert not info["indexed"] and info["truncated_at"] is not None
-    assert 0 < info["records"] < 3000 and info["sequence_gaps"] == 0
+    assert 0 < info["records"] < 5000 and info["sequence_gaps"] == 0
 
 
 def test_export_csv_gives_the_rows_back(log, tmp_path):
@@ -181,9 +181,9 @@ def test_export_csv_gives_the_rows_back(log, tmp_path):
     assert rtlog_main(["export", str(path), "--channel", "/joint_states", "--out", str(js)]) == 0
     with open(js) as fh:
         jrows = list(csv.DictReader(fh))
-    assert len(jrows) == 3000
+    assert len(jrows) == 500                     # LogConfig.joint_states_hz: 100 Hz of 1 kHz
     i = run.loop.layout.index
-    assert float(jrows[100]["position.joint3"]) == run.rows[100, i["q3_meas_rad"]]
+    assert float(jrows[10]["position.joint3"]) == run.rows[100, i["q3_meas_rad"]]
 
 
 def test_export_parquet_without_pyarrow_says_how_to_install(log, tmp_path, capsys):

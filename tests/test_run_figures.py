@@ -335,10 +335,12 @@ def test_agreement_with_overruns_skips_and_a_thinned_task(tmp_path, cfg):
     assert not math.isnan(sup["median_us"])
     # The writer's per-second /rtcore/timing windows fold the same attribution: they add up.
     from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
 
     with open(path, "rb") as fh:
-        windows = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/rtcore/timing"])]
-    assert len(windows) == 1 or sum(w["cycles"] for w in windows) == len(run.rows)
+        windows = [m for _, _, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/rtcore/timing"])]
+    assert len(windows) == 1 or sum(w.cycles for w in windows) == len(run.rows)
     for n in stats.tasks:
-        assert sum(w["overruns"][n] for w in windows) == stats.tasks[n].overruns, n
-    assert sum(w["overrun_cycles"] for w in windows) == sim["overrun_cycles"] > 0
+        assert sum(t.overruns for w in windows for t in w.tasks if t.name == n) == stats.tasks[n].overruns, n
+    assert sum(w.overrun_cycles for w in windows) == sim["overrun_cycles"] > 0

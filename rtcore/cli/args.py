@@ -103,6 +103,18 @@ def node_ids(text: str) -> tuple[int, int]:
     return ids
 
 
+def live_address(text: str) -> tuple[str, int]:
+    """An argparse type: ``[HOST:]PORT`` of the live view (``--live``): loopback (127.0.0.1)
+    unless a host is given; port 0 takes any free one."""
+    host, sep, port = text.rpartition(":")
+    host = (host.strip("[]") if sep else "") or "127.0.0.1"
+    p = _PORT(port)
+    return host, p
+
+
+_PORT = number(int, min=0, max=65535)
+
+
 # The values options take most often.
 SECONDS = number(float, gt=0.0)
 CONTROL_RATE_HZ = number(float, min=1.0, max=20000.0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import gc
+import json
 import math
 import os
 import subprocess
@@ -317,7 +318,8 @@ def _progress_process(duration_s: float) -> subprocess.Popen | None:
 def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = "sim",
               recording: str | None = "trace", log_path=None, baseline: str | None = "auto",
               on_setup: Callable[[RealtimeSession], None] | None = None,
-              progress: bool = True, on_loop=None, lockstep: bool = True) -> BenchResult:
+              progress: bool = True, on_loop=None, lockstep: bool = True,
+              live: tuple[str, int] | None = None, live_client: bool = False) -> BenchResult:
     """Run the controller on the WallClock for ``duration_s`` and measure a baseline beside it.
 
     ``recording``: "mcap" (the MCAP recorder writing ``log_path`` from its writer process,
@@ -326,9 +328,13 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     the first cycle (to print its items); ``on_loop`` is ``run_sim``'s. ``lockstep``: run
     the same cycles back to back before and after (``lockstep_reference``; sim backend only).
     The reference is the scenario's, as ``rtcore sim`` runs it (the planned trajectory of a
-    ``reference: planned`` scenario, with its gains).
+    ``reference: planned`` scenario, with its gains). ``live``: serve the run on the Foxglove
+    WebSocket protocol (with "mcap" recording); ``live_client``: and connect a client to it
+    for the whole run, subscribed to every channel, in a process of its own
+    (``python -m rtcore.log.live``): what a connected viewer costs the loop.
     """
     from rtcore.cli.wiring import planned_trajectory, run_sim
+    from rtcore.log.recorder import recorder_of
 
     reference = planned_trajectory(cfg, scenario)
     traj, kp, kv = reference
@@ -371,22 +377,34 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                 prog.wait()
 
     decisions = DecisionCycles()
+    client: list[subprocess.Popen] = []
 
     def install(loop):
         decisions.install(loop)
         if on_loop is not None:
             on_loop(loop)
+        rec = recorder_of(loop.sink)
+        if live_client and rec is not None and rec.live is not None:
+            # Started before the real-time set-up, so that it inherits neither SCHED_FIFO nor the CPU.
+            client.append(subprocess.Popen(
+                [sys.executable, "-m", "rtcore.log.live", f"{rec.live[0]}:{rec.live_port}", str(duration_s + 5.0)],
+                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
 
     try:
         run = run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s, backend=backend, clock=clock,
                       make_sink=TraceBuffer if recording == "trace" else None,
                       log_path=log_path if recording == "mcap" else None, around_run=around_run,
-                      on_loop=install)
+                      on_loop=install, live=live if recording == "mcap" else None)
         decisions.finish()
         base = base_proc.finish(timeout_s=duration_s + 30.0) if base_proc is not None else None
     finally:
         if base_proc is not None:
             base_proc.kill()
+        client_got = None
+        for proc in client:
+            proc.terminate()
+            out, _ = proc.communicate(timeout=10.0)
+            client_got = json.loads(out.strip().splitlines()[-1]) if out.strip() else {"error": "no output"}
     reference_after = cpu_reference_us()
     stats = run.loop.executive.stats
     alarm_s, t_fault = run.loop.alarm_time_s, scenario.first_fault_s
@@ -394,6 +412,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
                                        "TraceBuffer (in memory)" if recording is not None else "off")
                     if lockstep else None)
     sink = run.loop.sink
+    sink_recorder = recorder_of(sink)
     if recording == "mcap":
         rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",
                "dropped": int(sink.dropped_rows), "log_bytes": Path(log_path).stat().st_size}
@@ -402,6 +421,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     else:
         rec = {"recorder": "off", "dropped": 0}
     rec.update(on=recording is not None, rows=stats.cycles - rec["dropped"] if recording else 0)
+    if recording == "mcap" and live is not None:
+        rec["live"] = {**(sink_recorder.live_stats() or {}), "client": client_got}
     report = {
         "date": started.isoformat(timespec="seconds"),
         "machine": machine_info(),

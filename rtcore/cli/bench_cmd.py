@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 from rtcore import jsonout
-from rtcore.cli.args import number
+from rtcore.cli.args import live_address, number
 from rtcore.config import RealtimeConfig, load_config
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -92,6 +92,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-log", action="store_true", help="recording off")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="keep the MCAP log here (default: a temporary file, deleted)")
+    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT",
+                   help="serve the run over the Foxglove WebSocket protocol as rtcore run --live does "
+                        "(needs recording; 0: any free port)")
+    p.add_argument("--live-client", action="store_true",
+                   help="with --live: connect a client subscribed to every channel for the whole run (a "
+                        "process of its own): the wake-up and compute figures with a viewer connected")
     p.add_argument("--baseline", choices=("auto", "cyclictest", "python", "none"), default="auto",
                    help="auto: cyclictest when installed, else the idle Python loop (default: auto)")
     p.add_argument("--spin-us", type=number(float, min=0.0), metavar="US",
@@ -169,6 +175,10 @@ def run(args) -> int:
         if 2 * args.segment_s > args.duration:
             return _fail(f"--compare-recording: --duration {args.duration:g} s holds no block of two "
                          f"--segment-s {args.segment_s:g} s segments")
+    if args.live is not None and (args.no_log or args.compare_recording):
+        return _fail("--live serves the recorder's channels: not with --no-log or --compare-recording")
+    if args.live_client and args.live is None:
+        return _fail("--live-client connects to --live: give --live [HOST:]PORT (0: any free port)")
     recording, log_path, temporary = _recording(args)
     what = {None: "off", "trace": "TraceBuffer (in memory: rtcore/log/ is not installed)",
             "mcap": f"MCAP recorder -> {log_path}{' (temporary)' if temporary else ''}"}[recording]
@@ -184,7 +194,8 @@ def run(args) -> int:
     try:
         result = run_bench(cfg, scenario, duration_s=args.duration, backend=args.backend,
                            recording=recording, log_path=log_path, baseline=args.baseline,
-                           on_setup=show_setup, lockstep=not args.no_lockstep)
+                           on_setup=show_setup, lockstep=not args.no_lockstep, live=args.live,
+                           live_client=args.live_client)
     except HalError as exc:
         return _fail(f"--backend {args.backend}: {exc}")
     except (RuntimeError, OSError) as exc:      # the recorder's errors name its file

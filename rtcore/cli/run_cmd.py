@@ -64,7 +64,7 @@ import sys
 import time
 
 from rtcore import jsonout
-from rtcore.cli.args import CONTROL_RATE_HZ, SECONDS, number
+from rtcore.cli.args import CONTROL_RATE_HZ, SECONDS, live_address, number
 from rtcore.cli.eventlog import EventLog, add_log_format_argument
 from rtcore.config import ConfigError, load_config
 from rtcore.runtime.notify import Notifier
@@ -115,6 +115,10 @@ def add_parser(sub) -> None:
                    help="seconds between status lines (0: none; default 1)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle and every CAN frame to this MCAP log (writer in its own process)")
+    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT",
+                   help="serve the log's channels over the Foxglove WebSocket protocol while it runs "
+                        "(loopback unless HOST is given; 0: any free port), from the recorder's writer "
+                        "process: the Foxglove app connects to the running controller (docs/logging.md)")
     p.add_argument("--sim-plant", action="store_true",
                    help="run the scenario's simulated drives (its faults included) in this process on a "
                         "private python-can virtual channel, pumped after each SYNC: the daemon without "
@@ -450,12 +454,15 @@ def _run(args, log, service: Service) -> int:
     try:
         ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj,
                                model=model, kp=kp, kv=kv, sink=monitor, log_path=args.log, backend="can",
-                               on_warning=log.bind("overrun", "warning"))
+                               on_warning=log.bind("overrun", "warning"), live=args.live)
     except RecorderError as exc:
         service.status(f"start-up failed: {exc}")
         log(f"error: {exc}; exit {EXIT_USAGE}", event="startup_failed", level="error", exit_status=EXIT_USAGE)
         return EXIT_USAGE
     loop, executive = ctl.loop, ctl.executive
+    if args.live is not None:
+        address = f"ws://{args.live[0]}:{ctl.recorder.live_port}"
+        log(f"live view on {address} (Foxglove: Open connection, Foxglove WebSocket)", event="live", address=address)
     monitor.loop = loop
     stop.executive = executive
     service.install(executive)

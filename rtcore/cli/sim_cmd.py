@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from rtcore.cli.args import SECONDS
+from rtcore.cli.args import SECONDS, live_address
 from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from rtcore.cli.report import print_json, print_sim_summary, sim_report
 from rtcore.config import load_config
@@ -38,6 +38,10 @@ def add_parser(sub) -> None:
                    help="detect faults but never reconfigure (to see what the fault does)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle to this MCAP log (see `rtlog`, `rtcore replay`)")
+    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT",
+                   help="with --wall-clock: serve the log's channels over the Foxglove WebSocket protocol "
+                        "while it runs (loopback unless HOST is given; 0: any free port), from the "
+                        "recorder's writer process (docs/logging.md)")
     p.add_argument("--backend", choices=("sim", "can"), default="sim",
                    help="sim: the plant called in-process (default); can: the same plant behind "
                         "emulated CiA 402 drives on python-can's virtual bus, every SYNC, TPDO and "
@@ -59,13 +63,17 @@ def run(args) -> int:
     else:
         traj, kp, kv = planned_trajectory(cfg, scenario)
     clock = None
+    if args.live is not None and not args.wall_clock:
+        print("rtcore sim: --live needs --wall-clock (a lockstep run is over before a viewer connects)",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.wall_clock:
         from rtcore.runtime.clock import WallClock
 
         clock = WallClock.from_timing(cfg.timing)
     run = run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
                       kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
-                      backend=args.backend, clock=clock)
+                      backend=args.backend, clock=clock, live=args.live, on_loop=announce_live)
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)
@@ -100,6 +108,16 @@ def run(args) -> int:
     # The supervisor's controlled stop ends the run "requested", but a fault was not held.
     ok = run.result.reason.value in ("completed", "requested") and run.loop.supervisor_stop is None
     return EXIT_OK if ok else EXIT_FAILED
+
+
+def announce_live(loop) -> None:
+    """One line on stderr with the live view's address, once the recorder serves it."""
+    from rtcore.log.recorder import recorder_of
+
+    rec = recorder_of(loop.sink)
+    if rec is not None and rec.live is not None:
+        print(f"rtcore: live view on ws://{rec.live[0]}:{rec.live_port} (Foxglove: Open connection, "
+              "Foxglove WebSocket)", file=sys.stderr, flush=True)
 
 
 def run_logged(run_sim, log_path, *a, **kw):

@@ -321,6 +321,11 @@ class Controller:
         self.start()
         try:
             with (self.loop.hal if start_hal else contextlib.nullcontext()), around_run():
+                if self.recorder is not None:
+                    # The log's time base: loop time 0 in Unix ns, taken just before the first release.
+                    from rtcore.log.writer import run_epoch_ns
+
+                    self.recorder.mark_start(run_epoch_ns(self.executive.clock.is_lockstep))
                 result = self.executive.run(max_cycles=max_cycles)
         finally:
             self.close(result)
@@ -331,14 +336,16 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
                      trajectory: Trajectory, model: PumaArm | None = None, kp=None, kv=None,
                      accommodation: bool = True, priority: str | None = None, sink=None,
                      log_path=None, backend: str = "", log_extra: dict | None = None,
-                     on_warning=None) -> Controller:
+                     on_warning=None, live: tuple[str, int] | None = None) -> Controller:
     """The whole controller for a run, the one way every entry point builds it (``rtcore sim``,
     ``replay``, ``run``, ``bench``): they differ only in ``hal``, ``clock`` and ``sink``.
 
     ``scenario`` gives the supervisor's replanning its path; ``priority`` overrides the
     supervisor's hypothesis order. ``log_path``: record every cycle, and a CAN backend's frames,
     to this MCAP file (lossless under a lockstep clock); ``log_extra`` goes into its run
-    metadata. ``on_warning``: the executive's overrun warnings (the daemon logs them)."""
+    metadata. ``live``: (host, port) to serve the same channels on over the Foxglove WebSocket
+    protocol from the recorder's writer process (with or without ``log_path``).
+    ``on_warning``: the executive's overrun warnings (the daemon logs them)."""
     model = model if model is not None else nominal_model(cfg)
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
     loop = ControlLoop(cfg, model, hal, trajectory, rad_per_count(cfg, model), kp=kp, kv=kv,
@@ -346,10 +353,10 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
     loop.sink = sink
     executive = loop.make_executive(clock, on_warning=on_warning)
     recorder = None
-    if log_path is not None:
+    if log_path is not None or live is not None:
         from rtcore.log.recorder import start_run_log
 
-        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=log_extra)
+        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=log_extra, live=live)
         if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
             hal.frame_sink = recorder
     return Controller(loop, executive, replanner, recorder)
@@ -375,7 +382,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
             accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
             around_run=contextlib.nullcontext, log_path=None, priority: str | None = None,
-            on_loop=None) -> SimRun:
+            on_loop=None, live: tuple[str, int] | None = None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
 
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
@@ -385,6 +392,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     this MCAP file (rtcore.log; lossless under a lockstep clock). ``priority``
     overrides the supervisor's hypothesis order (auto | dynamics | saturation).
     ``on_loop(loop)`` is called once the loop and its executive are built, before the run.
+    ``live``: serve the channels live (``build_controller``).
     """
     model = nominal_model(cfg)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
@@ -396,7 +404,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     trace = make_sink(RecordLayout(ControlLoop.TASK_ORDER), cycles) if make_sink is not None else None
     ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,
                            accommodation=accommodation, priority=priority, sink=trace,
-                           log_path=log_path, backend=backend)
+                           log_path=log_path, backend=backend, live=live)
     if on_loop is not None:
         on_loop(ctl.loop)
     t0 = time.perf_counter()

@@ -23,6 +23,10 @@ from rtcore.log.schemas import (
     META_SUMMARY,
     TOPIC_CYCLE,
     TOPIC_EVENTS,
+    CycleCdr,
+    decode_event,
+    field_name,
+    ros2_decoder,
 )
 from rtcore.records import RecordLayout
 
@@ -274,33 +278,70 @@ class LogData:
         return json.loads(s) if s else None
 
 
+def decode_cycles(schema, datas, columns) -> np.ndarray:
+    """/rtcore/cycle messages as rows of the record ``columns``: rtcore_msgs/msg/Cycle (CDR,
+    the layout's fixed encoding, or any Cycle definition through mcap_ros2 by field name) or
+    the JSON rows of logs written before it (NaN for a column a message lacks)."""
+    datas = list(datas)
+    columns = list(columns)
+    if not datas:
+        return np.empty((0, len(columns)))
+    if schema is not None and schema.encoding == "ros2msg":
+        cc = CycleCdr(columns)
+        if schema.data.decode(errors="replace") == cc.msgdef:
+            return cc.decode(datas)
+        decode = ros2_decoder(schema.name, schema.data.decode())
+        fields = [field_name(c) for c in columns]
+        out = np.full((len(datas), len(columns)), np.nan)
+        for i, d in enumerate(datas):
+            m = decode(d)
+            out[i] = [getattr(m, f, math.nan) for f in fields]
+        return out
+    rows = []
+    for d in datas:
+        obj = json.loads(d)
+        rows.append([math.nan if obj.get(c) is None else obj[c] for c in columns])
+    return np.array(rows, dtype=np.float64).reshape(len(rows), len(columns))
+
+
+def decode_events(schema, datas) -> list[dict]:
+    """/rtcore/events messages as the event dicts the recorder was given (CDR or older JSON)."""
+    if schema is not None and schema.encoding == "ros2msg":
+        return [decode_event(d, schema.data.decode()) for d in datas]
+    return [json.loads(d) for d in datas]
+
+
+def message_columns(schema, first_data: bytes) -> list[str] | None:
+    """The record columns a log's first cycle message names, for a log without rtcore.layout:
+    the JSON keys, or the Cycle definition's fields (lower-case) as they are."""
+    if schema is not None and schema.encoding == "ros2msg":
+        fields = [line.split()[1] for line in schema.data.decode().split("=" * 80)[0].splitlines()
+                  if line.strip() and not line.startswith("#") and len(line.split()) > 1]
+        return [f for f in fields if f != "header"]
+    return list(json.loads(first_data))
+
+
 def read_log(path, *, progress=None) -> LogData:
     """All ``/rtcore/cycle`` rows of a log (tolerant of a cut-off file), plus metadata and events."""
     path = Path(path)
-    chunks: list[list] = []
-    events: list[dict] = []
-    state = {"cols": None}
+    cycles: list[bytes] = []
+    events: list[bytes] = []
+    schemas = {}
 
-    def on_message(ch, msg, _schema):
-        if ch.topic == TOPIC_CYCLE:
-            d = json.loads(msg.data)
-            if state["cols"] is None:
-                state["cols"] = list(d)
-            chunks.append([math.nan if d.get(c) is None else d[c] for c in state["cols"]])
-        elif ch.topic == TOPIC_EVENTS:
-            events.append(json.loads(msg.data))
+    def on_message(ch, msg, schema):
+        schemas[ch.topic] = schema
+        (cycles if ch.topic == TOPIC_CYCLE else events).append(msg.data)
 
     res = scan(path, topics=(TOPIC_CYCLE, TOPIC_EVENTS), on_message=on_message, progress=progress)
     layout_meta = res.metadata.get(META_LAYOUT)
-    if layout_meta is None and state["cols"] is None:
+    if layout_meta is None and not cycles:
         raise LogError(f"{path}: no rtcore records (no {META_LAYOUT} metadata and no {TOPIC_CYCLE} messages)")
-    cols = json.loads(layout_meta["columns"]) if layout_meta else state["cols"]
+    cols = json.loads(layout_meta["columns"]) if layout_meta else message_columns(schemas.get(TOPIC_CYCLE), cycles[0])
     tasks = json.loads(layout_meta["task_names"]) if layout_meta else \
         [c[:-3] for c in cols if c.endswith("_us") and c not in ("wake_latency_us", "compute_us")]
-    if state["cols"] is not None and state["cols"] != cols:
-        order = [state["cols"].index(c) if c in state["cols"] else None for c in cols]
-        chunks = [[r[i] if i is not None else math.nan for i in order] for r in chunks]
-    rows = np.array(chunks, dtype=np.float64).reshape(len(chunks), len(cols))
-    return LogData(path, rows, LoggedLayout(cols, tasks), res.metadata, events, res)
-
-
+    try:
+        rows = decode_cycles(schemas.get(TOPIC_CYCLE), cycles, cols)
+        evs = decode_events(schemas.get(TOPIC_EVENTS), events)
+    except (ValueError, TypeError, KeyError, IndexError, EOFError, struct.error) as exc:
+        raise LogError(f"{path}: a {TOPIC_CYCLE} or {TOPIC_EVENTS} message does not decode: {exc}") from None
+    return LogData(path, rows, LoggedLayout(cols, tasks), res.metadata, evs, res)

@@ -21,6 +21,12 @@ from rtcore.log.metadata import run_metadata
 from rtcore.log.ring import (
     _CLOSED,
     _DROPPED,
+    _EPOCH,
+    _EPOCH_SET,
+    _LIVE_CLIENTS,
+    _LIVE_DROPPED,
+    _LIVE_PORT,
+    _LIVE_SENT,
     _READY,
     FRAME_DTYPE,
     FRAME_ERROR,
@@ -30,7 +36,7 @@ from rtcore.log.ring import (
     ShmRing,
 )
 from rtcore.log.summary import SummarySpec, end_of_run
-from rtcore.log.writer import LogConfig, WriterSpec
+from rtcore.log.writer import EXIT_LIVE_FAILED, LogConfig, WriterSpec, run_epoch_ns
 from rtcore.records import RecordLayout
 
 
@@ -49,13 +55,18 @@ class McapRecorder:
 
     ``layout``: the loop's RecordLayout; ``metadata``: {record name: {key: str}} written at
     the start (see ``run_metadata``); ``attachments``: [(name, media_type, bytes)];
-    ``lossless``: wait for ring space instead of dropping (lockstep runs only).
-    Use as ``start()`` ... ``put`` / ``event`` / ``put_frame`` ... ``close(stop=...)``.
+    ``lossless``: wait for ring space instead of dropping (lockstep runs only);
+    ``live``: (host, port) to serve the channels on over the Foxglove WebSocket protocol, from
+    the writer process (rtcore.log.live); ``path`` None: the live view only, no file.
+    Use as ``start()`` ... ``mark_start(epoch_ns)`` ... ``put`` / ``event`` / ``put_frame`` ...
+    ``close(stop=...)``.
     """
 
     def __init__(self, path, layout: RecordLayout, *, log: LogConfig = LogConfig(), lossless: bool = False,
-                 metadata: dict | None = None, attachments=(), scenario_faults=(), rate_hz: float = 1000.0):
-        self.path = Path(path)
+                 metadata: dict | None = None, attachments=(), scenario_faults=(), rate_hz: float = 1000.0,
+                 live: tuple[str, int] | None = None):
+        self.path = Path(path) if path is not None else None
+        self.live = tuple(live) if live is not None else None
         self.layout = layout
         self.log = log
         self.lossless = lossless
@@ -74,13 +85,16 @@ class McapRecorder:
         self.waits = 0
         self.writer_exitcode: int | None = None
         self.writer_error = ""
+        self.live_port: int | None = None        # the port bound (after start)
+        self._live_stats: dict | None = None
 
     # lifecycle --------------------------------------------------------------------------
     def start(self, timeout_s: float = 30.0) -> McapRecorder:
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            with open(self.path, "wb"):
-                pass
+            if self.path is not None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                with open(self.path, "wb"):
+                    pass
         except OSError as exc:
             raise RecorderError(f"{self.path}: cannot write the log: {exc.strerror}") from None
         lg = self.log
@@ -89,9 +103,12 @@ class McapRecorder:
                                         ("text", f"S{lg.event_bytes}")]),
                               lg.ring_events)
         self.frames = ShmRing(FRAME_DTYPE, lg.ring_frames)
-        spec = WriterSpec(str(self.path), tuple(self.layout.columns), tuple(self.layout.task_names),
-                          self.rows.spec(), self.events.spec(), self.frames.spec(), dataclasses.asdict(lg),
-                          self.metadata, self.attachments, self.scenario_faults, self.rate_hz)
+        # Until the run's own (mark_start): a lossless (lockstep) log takes the fixed epoch.
+        self.mark_start(run_epoch_ns(self.lossless))
+        spec = WriterSpec(str(self.path) if self.path is not None else None, tuple(self.layout.columns),
+                          tuple(self.layout.task_names), self.rows.spec(), self.events.spec(), self.frames.spec(),
+                          dataclasses.asdict(lg), self.metadata, self.attachments, self.scenario_faults,
+                          self.rate_hz, self.live)
         # A plain interpreter running only the writer (not multiprocessing's spawn, which
         # re-imports the caller's __main__): nothing of the control process is shared but the rings.
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
@@ -107,6 +124,9 @@ class McapRecorder:
                 code = self._proc.returncode
                 self._proc = None
                 self._cleanup()
+                if code == EXIT_LIVE_FAILED:
+                    raise RecorderError(f"--live {self.live[0]}:{self.live[1]}: cannot listen there "
+                                        "(in use, or not an address of this machine)")
                 raise RecorderError(f"{self.path}: the MCAP writer process failed to start (exit code {code})")
             if time.monotonic() > deadline:
                 self._proc.kill()
@@ -115,7 +135,27 @@ class McapRecorder:
                 self._cleanup()
                 raise RecorderError(f"{self.path}: the MCAP writer process did not start in {timeout_s:g} s")
             time.sleep(0.005)
+        if self.live is not None:
+            self.live_port = int(self.rows.ctl[_LIVE_PORT])
         return self
+
+    def live_stats(self) -> dict | None:
+        """The live view's {address, clients (connected so far), sent, dropped} messages, as the
+        writer last reported it (final after ``close``); None without a live view."""
+        if self.live is None:
+            return None
+        if self.rows is not None:
+            c = self.rows.ctl
+            self._live_stats = {"address": f"{self.live[0]}:{self.live_port}", "clients": int(c[_LIVE_CLIENTS]),
+                                "sent": int(c[_LIVE_SENT]), "dropped": int(c[_LIVE_DROPPED])}
+        return self._live_stats
+
+    def mark_start(self, epoch_ns: int) -> None:
+        """The run's time base: Unix ns of loop time 0 (rtcore.log.writer.run_epoch_ns), given
+        before the first ``put``; the writer stamps every message from it."""
+        if self.rows is not None:
+            self.rows.ctl[_EPOCH] = int(epoch_ns)
+            self.rows.ctl[_EPOCH_SET] = 1
 
     def __enter__(self) -> McapRecorder:
         return self.start()
@@ -137,6 +177,7 @@ class McapRecorder:
             self._proc.wait()
             self.writer_error = f"the writer did not finish within {timeout_s:g} s"
         self.writer_exitcode = self._proc.returncode
+        self.live_stats()
         self.dropped_rows = self.rows.ctl[_DROPPED]
         self.dropped_events = self.events.ctl[_DROPPED]
         self.dropped_frames = self.frames.ctl[_DROPPED]
@@ -228,9 +269,10 @@ class McapRecorder:
 
 
 def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfig = LogConfig(),
-                  extra: dict | None = None) -> McapRecorder:
-    """Start recording ``loop`` (a ControlLoop with its executive made) to ``path``: the recorder
-    becomes (or joins) the loop's sink; lossless when the executive's clock is lockstep."""
+                  extra: dict | None = None, live: tuple[str, int] | None = None) -> McapRecorder:
+    """Start recording ``loop`` (a ControlLoop with its executive made) to ``path`` (None: no
+    file) and serving it on ``live``: the recorder becomes (or joins) the loop's sink; lossless
+    when the executive's clock is lockstep."""
     lossless = bool(loop.executive is not None and loop.executive.clock.is_lockstep)
     sup = getattr(loop, "supervisor", None)
     traj = loop.trajectory
@@ -245,7 +287,7 @@ def start_run_log(path, cfg, scenario, loop, *, backend: str = "", log: LogConfi
                                              kv=loop.controller.kv, backend=backend, lossless=lossless,
                                              extra=extra)
     rec = McapRecorder(path, loop.layout, log=log, lossless=lossless, metadata=meta, attachments=attachments,
-                       scenario_faults=faults, rate_hz=cfg.timing.rate_hz).start()
+                       scenario_faults=faults, rate_hz=cfg.timing.rate_hz, live=live).start()
     loop.sink = rec.tee(loop.sink) if loop.sink is not None else rec
     return rec
 
@@ -276,3 +318,10 @@ class SinkTee:
 
 
 
+
+
+def recorder_of(sink) -> McapRecorder | None:
+    """The McapRecorder a loop's sink is, or holds (a SinkTee); None if it has none."""
+    if isinstance(sink, McapRecorder):
+        return sink
+    return getattr(sink, "recorder", None)

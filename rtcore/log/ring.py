@@ -12,9 +12,10 @@ import numpy as np
 from rtcore.records import row_writer
 
 # -- shared-memory rings --------------------------------------------------------------------
-_CTL_WORDS = 8          # int64: write count, read count, dropped, closed, ready, spare...
-_W, _R, _DROPPED, _CLOSED, _READY = range(5)
-_CTL_BYTES = 64
+_CTL_WORDS = 16         # int64: write count, read count, dropped, closed, ready, epoch (set, value), then
+#                         the live view's port, clients, messages sent and dropped (the writer's report)
+_W, _R, _DROPPED, _CLOSED, _READY, _EPOCH_SET, _EPOCH, _LIVE_PORT, _LIVE_CLIENTS, _LIVE_SENT, _LIVE_DROPPED = range(11)
+_CTL_BYTES = 8 * _CTL_WORDS
 
 FRAME_DTYPE = np.dtype([("after_row", "<i8"), ("stamp_ns", "<i8"), ("id", "<u4"),
                         ("dlc", "u1"), ("flags", "u1"), ("data", "<u8")])

@@ -2,7 +2,8 @@
 
     rtlog info LOG              channels, counts, duration, gaps, faults, delays, timing
     rtlog plot LOG --out PNG    the paper's figures from a log (or --signals COL,...)
-    rtlog export LOG            one channel as CSV (or parquet, with pyarrow)
+    rtlog export LOG            one channel as CSV (or parquet, with pyarrow); the CAN channel as a
+                                candump log, ASC or BLF (--format candump|asc|blf)
     rtlog jitter LOG [--out PNG] wake-up latency and per-task time percentiles, overruns
     rtlog doctor LOG            structure check; names the damage
     rtlog recover LOG OUT       rebuild a readable, indexed file from a cut-off one
@@ -10,19 +11,21 @@
 ``info`` and ``jitter`` read the summary section and the ``rtcore.summary`` metadata
 record written at close (constant time whatever the length of the run); on a file
 without them (cut off by a crash) they fall back to a streaming scan and say so.
-A missing, empty or non-MCAP file is one line on stderr and exit status 2.
+A missing, empty or non-MCAP file is one line on stderr and exit status 2. Output cut
+short by its reader (``rtlog info | head``) ends quietly, exit status 0.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 import time
 from pathlib import Path
 
 from rtcore.tools.rtlog.doctor import doctor, recover
-from rtcore.tools.rtlog.export import export_table
+from rtcore.tools.rtlog.export import CAN_FORMATS, export_can, export_table
 from rtcore.tools.rtlog.figures import (
     _scenario_fault_time,
     jitter_data,
@@ -40,6 +43,7 @@ from rtcore.log.reader import (
 from rtcore.log.schemas import (
     LOG_CHANNEL_DOCS,
     META_SCENARIO,
+    TOPIC_CAN,
     TOPIC_CYCLE,
 )
 
@@ -94,13 +98,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--signals", metavar="COL,...",
                    help="plot these record columns instead (e.g. beta_hat2_rad_s2,beta_hat3_rad_s2,E2_rad_s,alarm_mask)")
     s.set_defaults(func=_cmd_plot)
-    s = sub.add_parser("export", help="one channel as CSV or parquet",
+    s = sub.add_parser("export", help="one channel as CSV or parquet; CAN frames as candump, ASC or BLF",
                        description="Write one channel as a table: /rtcore/cycle one column per record column; "
-                                   "other JSON channels flattened; /joint_states decoded.")
+                                   "/joint_states by joint; the other channels flattened. --format candump|asc|blf "
+                                   f"writes the {TOPIC_CAN} frames through python-can's writers (candump: "
+                                   "`candump -l` format, which canplayer and python -m can.player replay), each "
+                                   "frame at its own time (Unix s).")
     s.add_argument("log", metavar="LOG")
-    s.add_argument("--format", choices=("csv", "parquet"), default="csv")
-    s.add_argument("--channel", default=TOPIC_CYCLE, metavar="TOPIC", help=f"default {TOPIC_CYCLE}")
-    s.add_argument("--out", metavar="FILE", help="default: LOG with .csv / .parquet ('-': stdout, csv only)")
+    s.add_argument("--format", choices=("csv", "parquet", *CAN_FORMATS), default="csv")
+    s.add_argument("--channel", metavar="TOPIC",
+                   help=f"default {TOPIC_CYCLE} ({TOPIC_CAN} for candump, asc, blf, the only channel they take)")
+    s.add_argument("--can-channel", metavar="NAME",
+                   help="candump: the interface name written on each frame (default: the run's bus.channel, else can0)")
+    s.add_argument("--out", metavar="FILE", help="default: LOG with the format's suffix ('-': stdout, csv and candump)")
     s.set_defaults(func=_cmd_export)
     s = sub.add_parser("jitter", help="wake-up latency and per-task time percentiles, overruns",
                        description="Percentiles of the wake-up latency and of each task's time (from the "
@@ -166,7 +176,21 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    out = args.out or str(Path(args.log).with_suffix("." + args.format))
+    suffix = {"candump": "log"}.get(args.format, args.format)
+    out = args.out or str(Path(args.log).with_suffix("." + suffix))
+    if args.format in CAN_FORMATS:
+        if args.channel not in (None, TOPIC_CAN):
+            raise LogError(f"--format {args.format} exports {TOPIC_CAN} only, not {args.channel}")
+        if out == "-" and args.format != "candump":
+            raise LogError(f"{args.format} cannot go to stdout; give --out FILE")
+        prog = Progress("reading")
+        n = export_can(args.log, args.format, sys.stdout if out == "-" else out,
+                       channel_name=args.can_channel, progress=prog)
+        prog.done()
+        if out != "-":
+            print(f"{out}: {n} CAN frames ({args.format})")
+        return EXIT_OK
+    args.channel = args.channel or TOPIC_CYCLE
     if args.format == "parquet":
         try:
             import pyarrow
@@ -265,6 +289,11 @@ def main(argv=None) -> int:
         return args
     try:
         return args.func(args)
+    except BrokenPipeError:
+        # The reader went away (`rtlog info | head`): what it wanted it has; nothing to say.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
     except LogError as exc:
         print(f"rtlog: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -264,11 +264,13 @@ def recover(src, dst, *, progress=None) -> dict:
                 kept += 1
         if META_SUMMARY not in names:
             md = dict(metadata)
-            cyc = [m.data for m in messages if channels.get(m.channel_id) is not None and
-                   channels[m.channel_id].topic == TOPIC_CYCLE]
-            evs = [m.data for m in messages if channels.get(m.channel_id) is not None and
-                   channels[m.channel_id].topic == TOPIC_EVENTS]
-            run = _summary_from_rows(cyc, md, evs)
+
+            def channel_data(topic):
+                ids = {cid for cid, c in channels.items() if c.topic == topic}
+                schema = next((schemas.get(channels[cid].schema_id) for cid in ids), None)
+                return schema, [m.data for m in messages if m.channel_id in ids]
+
+            run = _summary_from_rows(channel_data(TOPIC_CYCLE), md, channel_data(TOPIC_EVENTS))
             if run is not None:
                 run["recovered_from"] = str(src)
                 run["truncated_at"] = size if truncated is not None else None

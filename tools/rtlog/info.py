@@ -5,13 +5,12 @@ streaming scan on a file without them.
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
-import numpy as np
-
 from rtcore.log.reader import (
+    decode_cycles,
+    decode_events,
     iter_raw_records,
     scan,
 )
@@ -86,23 +85,21 @@ def log_info(path, *, progress=None) -> dict:
         run = json.loads(metadata[META_SUMMARY]["json"]) if META_SUMMARY in metadata else None
     else:
         counts: dict = {}
-        metadata_rows = []
+        kept = {TOPIC_CYCLE: [None, []], TOPIC_EVENTS: [None, []]}
         state = {"summary": None, "start": None, "end": None}
 
-        def on_message(ch, msg, _schema):
+        def on_message(ch, msg, schema):
             counts[ch.id] = counts.get(ch.id, 0) + 1
             state["start"] = msg.log_time if state["start"] is None else min(state["start"], msg.log_time)
             state["end"] = msg.log_time if state["end"] is None else max(state["end"], msg.log_time)
-            if ch.topic == TOPIC_CYCLE:
-                metadata_rows.append(msg.data)
-            elif ch.topic == TOPIC_EVENTS:
-                event_messages.append(msg.data)
+            if ch.topic in kept:
+                kept[ch.topic][0] = schema
+                kept[ch.topic][1].append(msg.data)
 
-        event_messages: list = []
         res = scan(path, on_message=on_message, progress=progress)
         metadata = res.metadata
         channels, schemas = res.channels, res.schemas
-        run = _summary_from_rows(metadata_rows, metadata, event_messages)
+        run = _summary_from_rows(kept[TOPIC_CYCLE], metadata, kept[TOPIC_EVENTS])
         out.update(indexed=False, library=res.header.library if res.header else "",
                    profile=res.header.profile if res.header else "",
                    messages=sum(counts.values()), chunks=res.complete_chunks,
@@ -164,27 +161,23 @@ def _strip_hist(d: dict) -> dict:
     return {k: v for k, v in d.items() if k != "histogram"}
 
 
-def _summary_from_rows(cycle_messages, metadata, event_messages=()) -> dict | None:
-    """rtcore.summary recomputed from decoded /rtcore/cycle messages (when the writer never
-    wrote it), and the /rtcore/events messages (supervisor decisions, run_end), against the
-    spec the log records: the writer's own computation, on what the file still holds."""
+def _summary_from_rows(cycle, metadata, event=None) -> dict | None:
+    """rtcore.summary recomputed from the /rtcore/cycle messages (when the writer never wrote
+    it) and the /rtcore/events messages (supervisor decisions, run_end), against the spec the
+    log records: the writer's own computation, on what the file still holds. ``cycle``,
+    ``event``: (schema, [message data]) of each channel."""
     lm = metadata.get(META_LAYOUT)
-    if lm is None or not cycle_messages:
+    if lm is None or not cycle or not cycle[1]:
         return None
     cols = json.loads(lm["columns"])
     tasks = json.loads(lm["task_names"])
     rate = float(metadata.get(META_RUN, {}).get("rate_hz", 1000.0))
     spec = SummarySpec.from_metadata(metadata, tasks, period_s=1.0 / rate)
     rs = RunSummary(cols, tasks, spec.faults, 1.0 / rate, lockstep=spec.lockstep, spec=spec)
-    for i in range(0, len(cycle_messages), 8192):
-        rows = np.array([[math.nan if (v := d.get(c)) is None else v for c in cols]
-                         for d in map(json.loads, cycle_messages[i:i + 8192])], dtype=np.float64)
-        rs.add_rows(rows)
-    for data in event_messages:
-        try:
-            ev = json.loads(data)
-        except ValueError:
-            continue
+    schema, datas = cycle
+    for i in range(0, len(datas), 8192):
+        rs.add_rows(decode_cycles(schema, datas[i:i + 8192], cols))
+    for ev in decode_events(*event) if event else ():
         if ev.get("source") != "record":        # transitions derived from the rows: counted there
             rs.add_event(ev)
     return rs.result(recomputed=True)
