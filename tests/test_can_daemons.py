@@ -536,17 +536,23 @@ def test_rtcore_run_log_records_every_cycle_and_the_bus(tmp_path, channel, capsy
     cfg = _daemon_config(tmp_path)
     log_path = tmp_path / "run.mcap"
     plant = PlantThread(cfg, channel)
+    before_ns = time.time_ns()
     try:
         code = _run_daemon(cfg, channel, "--duration", "0.5", "--hold-cycles", "10", "--log", str(log_path))
     finally:
         plant.stop()
+    after_ns = time.time_ns()
     out = capsys.readouterr()
     report = strict_json.loads(out.out)
     assert code == 0 and report["log"] == str(log_path), out.err
     counts = {}
+    times = []
     with open(log_path, "rb") as fh:
-        for _, channel_, _ in make_reader(fh).iter_messages():
+        for _, channel_, message in make_reader(fh).iter_messages():
             counts[channel_.topic] = counts.get(channel_.topic, 0) + 1
+            times.append(message.log_time)
+    # Log times are Unix time: the run's start on the wall clock plus loop time, inside the run.
+    assert before_ns <= min(times) <= max(times) <= after_ns
     assert counts["/rtcore/cycle"] == report["cycles"] == 50 + report["hold_cycles"]
     # Every cycle: SYNC and two RPDOs out, two TPDOs in, at the least.
     assert counts["/rtcore/can"] >= 5 * report["cycles"]

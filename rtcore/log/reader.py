@@ -9,7 +9,6 @@ import json
 import math
 import os
 import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,34 +113,44 @@ def parse_record(rec: RawRecord):
     return cls.read(stream, rec.length) if cls is Message else cls.read(stream)
 
 
+_COMPRESSIONS = ("", "zstd", "lz4")          # MCAP's chunk compressions
+
+
 def chunk_records(chunk, *, partial: bool = False):
     """(records, complete) inside a chunk: Schema, Channel and Message objects.
 
-    ``partial``: the chunk's data is cut off; decode what the zstd or lz4 stream gives and
-    keep every complete record. MCAP's compressions: zstd, lz4 (frame format) and none. A complete chunk's CRC is checked (ValueError on mismatch)."""
+    A complete chunk is decompressed and its CRC checked by the mcap library's own
+    ``get_chunk_data_stream`` (ValueError on a mismatch, a failed decompression or a
+    compression MCAP does not define). ``partial``: the chunk's data is cut off; decode what
+    the zstd or lz4 stream gives (their streaming decompressors: the library has none) and
+    keep every complete record."""
     from mcap.data_stream import ReadDataStream
+    from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
-    if chunk.compression == "zstd":
+    if chunk.compression not in _COMPRESSIONS:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if not partial:
         import zstandard
 
-        if partial:
-            data = zstandard.ZstdDecompressor().decompressobj().decompress(chunk.data)
-        else:
-            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        try:
+            stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+        except CRCValidationError:
+            raise ValueError("chunk CRC mismatch") from None
+        except (McapError, RuntimeError, zstandard.ZstdError) as exc:   # RuntimeError: lz4's
+            raise ValueError(f"{chunk.compression} chunk does not decompress: {exc}") from None
+        data = stream.read(n)
+    elif chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompressobj().decompress(chunk.data)
     elif chunk.compression == "lz4":
         import lz4.frame
 
-        if partial:
-            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data)
-        else:
-            data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data)
     else:
-        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
-    if not partial and chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValueError("chunk CRC mismatch")
+        data = chunk.data
     out = []
     off, n = 0, len(data)
     while off + 9 <= n:

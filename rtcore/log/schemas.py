@@ -141,12 +141,32 @@ float64[] effort
 """ + HEADER_MSGDEF
 
 
+# Fields of the Cycle message past the record's columns, for the viewers' plots (the paper's
+# Figs. 4-6: the error against its tolerance band, the torque against its limit): derived by
+# the writer from the row and the run's config; readers of the record ignore them.
+DERIVED_FIELDS = (
+    ("e2_rad", "joint 2 tracking error q_ref - q (q: the true angle where the record has it, else the encoder's)"),
+    ("e3_rad", "joint 3 tracking error q_ref - q"),
+    ("tolerance2_rad", "joint 2 prescribed tracking tolerance (control.tolerance_rad)"),
+    ("tolerance3_rad", "joint 3 prescribed tracking tolerance"),
+    ("tau2_limit_nm", "joint 2 torque limit of Eq. 7 (control.torque_limit_nm)"),
+    ("tau3_limit_nm", "joint 3 torque limit of Eq. 7"),
+)
+_DERIVED_FROM = ("q2_ref_rad", "q3_ref_rad", "q2_true_rad", "q3_true_rad", "q2_meas_rad", "q3_meas_rad")
+
+
+def has_derived_fields(columns) -> bool:
+    return all(c in columns for c in _DERIVED_FROM)
+
+
 def cycle_msgdef(columns, *, integer_types: bool = True) -> str:
     """``rtcore_msgs/msg/Cycle`` for a record layout: a header (stamp: the cycle's log time),
-    then one field per record column."""
+    one field per record column, then the ``DERIVED_FIELDS`` (when the layout has their inputs)."""
     lines = ["# One control cycle of rtcore (the per-cycle record, docs/logging.md).",
              "std_msgs/Header header  # stamp: log time (Unix ns of the run's start + t_s)"]
     lines += [f"{t} {f}  # {describe(c)}" for c, f, t in cycle_fields(columns, integer_types=integer_types)]
+    if has_derived_fields(columns):
+        lines += [f"float64 {f}  # derived: {d}" for f, d in DERIVED_FIELDS]
     return "\n".join(lines) + "\n" + HEADER_MSGDEF
 
 
@@ -294,17 +314,25 @@ class CycleCdr:
     JOINT_COLUMNS = (("q2_meas_rad", "q3_meas_rad"), ("qd2_est_rad_s", "qd3_est_rad_s"),
                      ("tau2_actual_nm", "tau3_actual_nm"))
 
-    def __init__(self, columns, *, joint_states: bool = True, integer_types: bool = True):
+    def __init__(self, columns, *, joint_states: bool = True, integer_types: bool = True,
+                 tolerance_rad=(math.nan, math.nan), torque_limit_nm=(math.nan, math.nan)):
         self.columns = tuple(columns)
         self.fields = cycle_fields(self.columns, integer_types=integer_types)
         self.msgdef = cycle_msgdef(self.columns, integer_types=integer_types)
-        self.cdr = FixedCdr((*_HEADER_ITEMS, *((f, t) for _, f, t in self.fields)))
+        ix = {c: i for i, c in enumerate(self.columns)}
+        self._derive = [ix[c] for c in _DERIVED_FROM] if has_derived_fields(self.columns) else None
+        self._constants = np.array([*tolerance_rad, *torque_limit_nm], dtype=np.float64)
+        derived = [(f, "float64") for f, _ in DERIVED_FIELDS] if self._derive is not None else []
+        self.cdr = FixedCdr((*_HEADER_ITEMS, *((f, t) for _, f, t in self.fields), *derived))
         w = len(self.columns)
         self._ints = np.array([i for i, (_, _, t) in enumerate(self.fields) if t != "float64"], dtype=np.intp)
-        # Staging columns: the row's values, then the integer columns as int64, then sec, nanosec.
-        int_col = {int(i): w + j for j, i in enumerate(self._ints)}
+        # Staging columns: the row's values, the derived fields, the integer columns as int64,
+        # then the stamp's sec and nanosec.
+        self._w = w + len(derived)
+        int_col = {int(i): self._w + j for j, i in enumerate(self._ints)}
         src = {f: int_col.get(i, i) for i, (_, f, _) in enumerate(self.fields)}
-        src.update({s: w + len(self._ints) + j for j, s in enumerate(_STAMP_SOURCES)})
+        src.update({f: w + j for j, (f, _) in enumerate(derived)})
+        src.update({s: self._w + len(self._ints) + j for j, s in enumerate(_STAMP_SOURCES)})
         self._pack = self.cdr.packer(src)
         self._pack_joints = None
         ix = {c: i for i, c in enumerate(self.columns)}
@@ -319,9 +347,14 @@ class CycleCdr:
         """(cycle messages, joint-state messages of the rows ``joint_rows`` selects (a boolean
         mask; None: every row) or None without joint states)."""
         n, w = rows.shape
-        staging = np.empty((n, w + len(self._ints) + 2), np.float64)
+        staging = np.empty((n, self._w + len(self._ints) + 2), np.float64)
         staging[:, :w] = rows
-        ints = staging[:, w:].view(np.int64)
+        if self._derive is not None:
+            r2, r3, t2, t3, m2, m3 = (rows[:, i] for i in self._derive)
+            staging[:, w] = r2 - np.where(np.isfinite(t2), t2, m2)
+            staging[:, w + 1] = r3 - np.where(np.isfinite(t3), t3, m3)
+            staging[:, w + 2:self._w] = self._constants
+        ints = staging[:, self._w:].view(np.int64)
         vals = rows[:, self._ints]
         ints[:, :len(self._ints)] = np.where(np.isfinite(vals), vals, 0.0)
         ints[:, len(self._ints):] = stamp_columns(log_ns)

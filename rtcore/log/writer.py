@@ -7,6 +7,7 @@ Python work stalls the loop.
 from __future__ import annotations
 
 import json
+import math
 import pickle
 import sys
 import time
@@ -102,6 +103,18 @@ def run_epoch_ns(lockstep: bool) -> int:
     return LOCKSTEP_EPOCH_NS if lockstep else time.time_ns()
 
 
+def _control_config(metadata: dict) -> dict:
+    """The ``control`` section of the run's resolved config (rtcore.config metadata), or {}."""
+    import yaml
+
+    from rtcore.log.schemas import META_CONFIG
+
+    try:
+        return (yaml.safe_load(metadata.get(META_CONFIG, {}).get("yaml") or "") or {}).get("control") or {}
+    except yaml.YAMLError:
+        return {}
+
+
 def _ros2_schema(foxglove, name: str, msgdef: str):
     return foxglove.Schema(name=name, encoding="ros2msg", data=msgdef.encode())
 
@@ -139,7 +152,10 @@ class LogWriter:
             self.mcap = foxglove.open_mcap(str(path), allow_overwrite=True, context=self._ctx, writer_options=MCAPWriteOptions(
                 compression=MCAPCompression.Zstd, chunk_size=log.chunk_bytes, compression_threads=0, profile="ros2"))
         self.live = live
-        self._cycle = CycleCdr(self.columns, joint_states=log.joint_states)
+        ctl = _control_config(metadata or {})
+        self._cycle = CycleCdr(self.columns, joint_states=log.joint_states,
+                               tolerance_rad=ctl.get("tolerance_rad") or (math.nan, math.nan),
+                               torque_limit_nm=ctl.get("torque_limit_nm") or (math.nan, math.nan))
 
         def channel(topic, type_name, msgdef):
             ch = foxglove.Channel(topic, schema=_ros2_schema(foxglove, type_name, msgdef), message_encoding="cdr",

@@ -7,6 +7,7 @@ import { readFile } from "node:fs/promises";
 import { McapIndexedReader } from "@mcap/core";
 import { parse as parseMessageDefinition } from "@foxglove/rosmsg";
 import { MessageReader } from "@foxglove/rosmsg2-serialization";
+import { plain } from "./plain.mjs";
 import zstd from "@foxglove/wasm-zstd";
 import lz4 from "@foxglove/wasm-lz4";
 
@@ -24,14 +25,6 @@ const decompressHandlers = {
 };
 const reader = await McapIndexedReader.Initialize({ readable, decompressHandlers });
 
-function plain(v) {
-  if (typeof v === "bigint") return Number(v);
-  if (ArrayBuffer.isView(v)) return Array.from(v, plain);
-  if (Array.isArray(v)) return v.map(plain);
-  if (v !== null && typeof v === "object") return Object.fromEntries(Object.entries(v).map(([k, x]) => [k, plain(x)]));
-  if (typeof v === "number" && !Number.isFinite(v)) return String(v);
-  return v;
-}
 
 const out = { topics: {}, errors: [] };
 const readers = new Map();

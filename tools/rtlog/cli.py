@@ -278,9 +278,11 @@ def _cmd_recover(args) -> int:
         cut = f", source cut off at byte {r['truncated_at']}" if r["truncated_at"] is not None else ""
         print(f"{r['output']}: {r['messages']} messages from {r['complete_chunks']} complete chunk(s)"
               f" + {r['salvaged_messages']} salvaged from a cut-off chunk{cut}"
-              + (f"; {r['bad_chunks']} damaged chunk(s) skipped" if r["bad_chunks"] else ""))
-    # Whole chunks that could not be read are messages lost, not a cut-off tail: not a success.
-    return EXIT_DAMAGED if r["bad_chunks"] else EXIT_OK
+              + (f"; {r['bad_chunks']} damaged chunk(s) skipped" if r["bad_chunks"] else "")
+              + (f"; {r['unreadable_bytes']} bytes from byte {r['truncated_at_record']} are no MCAP records"
+                 if r["unreadable_bytes"] else ""))
+    # Whole chunks, or bytes, that could not be read are data lost, not a cut-off tail: not a success.
+    return EXIT_DAMAGED if r["bad_chunks"] or r["unreadable_bytes"] else EXIT_OK
 
 
 def main(argv=None) -> int:

@@ -195,7 +195,8 @@ def recover(src, dst, *, progress=None) -> dict:
     attachments: list = []
     messages: list[Message] = []
     header = None
-    stats = {"complete_chunks": 0, "bad_chunks": 0, "salvaged_messages": 0, "loose_messages": 0}
+    stats = {"complete_chunks": 0, "bad_chunks": 0, "salvaged_messages": 0, "loose_messages": 0,
+             "unreadable_bytes": 0}
     truncated = None
 
     def take(objs, salvaged=False):
@@ -214,6 +215,9 @@ def recover(src, dst, *, progress=None) -> dict:
             progress(rec.offset, size)
         if rec.body is None:
             truncated = rec
+            if rec.opcode not in _OPCODE_NAMES:
+                # Not a record cut off by the end of the file but bytes that are none: damage.
+                stats["unreadable_bytes"] = size - rec.offset
             if rec.opcode == 0x06:
                 ch = partial_chunk(rec, src)
                 if ch is not None:
@@ -226,6 +230,7 @@ def recover(src, dst, *, progress=None) -> dict:
             obj = parse_record(rec)
         except Exception:  # noqa: BLE001
             truncated = rec
+            stats["unreadable_bytes"] = size - rec.offset
             break
         if isinstance(obj, Chunk):
             try:
@@ -278,6 +283,7 @@ def recover(src, dst, *, progress=None) -> dict:
         w.finish()
     return {"source": str(src), "output": str(dst), "messages": kept, **stats,
             "truncated_at": size if truncated is not None else None,
+            "truncated_at_record": truncated.offset if truncated is not None else None,
             "channels": len(channels), "metadata": [m[0] for m in metadata]}
 
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from rtcore.log.reader import (
+    LogError,
     decode_cycles,
     decode_events,
     iter_raw_records,
@@ -97,6 +98,12 @@ def log_info(path, *, progress=None) -> dict:
                 kept[ch.topic][1].append(msg.data)
 
         res = scan(path, on_message=on_message, progress=progress)
+        if not counts and res.header is None and not res.channels and not res.metadata:
+            raise LogError(f"{path}: no MCAP record could be read (cut off or damaged at byte {res.truncated_at or 8}; "
+                           "`rtlog doctor` names the damage)")
+        if not counts and res.truncated_at is not None:
+            raise LogError(f"{path}: cut off at byte {res.truncated_at} before any complete message "
+                           "(nothing to summarise; `rtlog doctor` names the damage)")
         metadata = res.metadata
         channels, schemas = res.channels, res.schemas
         run = _summary_from_rows(kept[TOPIC_CYCLE], metadata, kept[TOPIC_EVENTS])
