@@ -115,10 +115,8 @@ def add_parser(sub) -> None:
                    help="seconds between status lines (0: none; default 1)")
     p.add_argument("--log", metavar="FILE.mcap",
                    help="record every cycle and every CAN frame to this MCAP log (writer in its own process)")
-    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT",
-                   help="serve the log's channels over the Foxglove WebSocket protocol while it runs "
-                        "(loopback unless HOST is given; 0: any free port), from the recorder's writer "
-                        "process: the Foxglove app connects to the running controller (docs/logging.md)")
+    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT", help="serve the log's channels to the "
+                   "Foxglove app (Foxglove WebSocket; loopback unless HOST; 0: a free port; docs/logging.md)")
     p.add_argument("--sim-plant", action="store_true",
                    help="run the scenario's simulated drives (its faults included) in this process on a "
                         "private python-can virtual channel, pumped after each SYNC: the daemon without "
@@ -461,8 +459,7 @@ def _run(args, log, service: Service) -> int:
         return EXIT_USAGE
     loop, executive = ctl.loop, ctl.executive
     if args.live is not None:
-        address = f"ws://{args.live[0]}:{ctl.recorder.live_port}"
-        log(f"live view on {address} (Foxglove: Open connection, Foxglove WebSocket)", event="live", address=address)
+        log(f"live view on ws://{args.live[0]}:{ctl.recorder.live_port}", event="live", port=ctl.recorder.live_port)
     monitor.loop = loop
     stop.executive = executive
     service.install(executive)

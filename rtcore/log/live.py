@@ -138,12 +138,14 @@ class LiveServer:
         self._sel.close()
 
     def stats(self) -> dict:
-        """{address, clients (ever connected), sent, dropped}: messages sent and dropped in total."""
+        """{address, clients (ever connected), sent, dropped, queued}: messages sent, dropped
+        and still queued, over every client (published = sent + dropped + queued)."""
         with self._lock:
-            t = dict(self._totals)
+            t = dict(self._totals, queued=0)
             for c in self._clients.values():
                 t["sent"] += c.sent
                 t["dropped"] += c.dropped
+                t["queued"] += len(c.out)
         return {"address": f"{self.host}:{self.port}", **t}
 
     # -- the writer's side ---------------------------------------------------------------------
