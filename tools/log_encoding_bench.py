@@ -7,7 +7,8 @@ message per row in each candidate encoding, written into an MCAP file with zstd 
 the recorder's size (the same compression for all), and timed:
 
 ``ros2_cdr``          rtcore_msgs/msg/Cycle as the writer encodes it (rtcore.log.schemas.CycleCdr:
-                      integer columns as integers, a batch at a time through numpy)
+                      integer columns as integers, a batch at a time through numpy), the record's
+                      columns only (without the derived display fields, which the others lack)
 ``ros2_cdr_float64``  the same with every column float64
 ``protobuf_fixed``    protobuf with every field present in a fixed-width wire type (double,
                       fixed64/sfixed64): the only protobuf layout that encodes a batch at a time
@@ -118,7 +119,7 @@ def measure(seconds: float = 10.0) -> dict:
         return msgs, cpu / n * 1e6
 
     for name, integer_types in (("ros2_cdr", True), ("ros2_cdr_float64", False)):
-        cdr = CycleCdr(cols, joint_states=False, integer_types=integer_types)
+        cdr = CycleCdr(cols, joint_states=False, integer_types=integer_types, derived=False)
         msgs, us = timed(lambda a, b, cdr=cdr: cdr.encode(rows[a:b], log_ns[a:b])[0])
         out["encodings"][name] = {"message_bytes": len(msgs[0]), "bytes_per_cycle": _mcap_bytes(msgs) / n,
                                   "encode_us_per_row": us}

@@ -103,9 +103,10 @@ _DESCRIPTIONS = {
     "beta_hat3_rad_s2": "joint 3 network output beta_hat (Eq. 20); Eq. 27 applies it as eta once "
                         "reconfigured (mode bit 0) [rad/s^2]",
     "alarm_mask": "bits 0-1: joint 2, 3 |Edet_j| >= delta_j (once armed); bit 2: fault declared (latched)",
-    "mode": "supervisor mode: 0 nominal, 1 reconfigured (Eq. 27), 2 replanned, 3 both, 8 safe stop",
+    "mode": "supervisor mode: bit 0 reconfigured (Eq. 27), bit 1 replanned, bit 2 work cycle slowed (fallback); "
+            "8 safe stop",
     "decision": "the supervisor's last decision: 0 none, 1 trigger, 2 apply reconfiguration, "
-                "3 apply replanning, 4 switch, 5 accommodated, 6 failed",
+                "3 apply replanning, 4 switch, 5 accommodated, 6 failed, 7 slowdown, 8 stop",
     "overrun_mask": "bit i: task i over budget", "skipped_mask": "bit i: task i skipped",
     "compute_us": "sum of this cycle's task times before record",
 }
@@ -143,14 +144,17 @@ float64[] effort
 
 # Fields of the Cycle message past the record's columns, for the viewers' plots (the paper's
 # Figs. 4-6: the error against its tolerance band, the torque against its limit): derived by
-# the writer from the row and the run's config; readers of the record ignore them.
+# the writer from the row and the run's config; readers of the record ignore them. Display
+# values, so the error is whole microradians (int32: its noise costs 2 bytes a cycle in the
+# file, a float64's 7.5) and the limits float32.
 DERIVED_FIELDS = (
-    ("e2_rad", "joint 2 tracking error q_ref - q (q: the true angle where the record has it, else the encoder's)"),
-    ("e3_rad", "joint 3 tracking error q_ref - q"),
-    ("tolerance2_rad", "joint 2 prescribed tracking tolerance (control.tolerance_rad)"),
-    ("tolerance3_rad", "joint 3 prescribed tracking tolerance"),
-    ("tau2_limit_nm", "joint 2 torque limit of Eq. 7 (control.torque_limit_nm)"),
-    ("tau3_limit_nm", "joint 3 torque limit of Eq. 7"),
+    ("e2_urad", "int32", ("joint 2 tracking error q_ref - q, 1 urad steps (q: the true angle where the "
+                          "record has it, else the encoder's)")),
+    ("e3_urad", "int32", "joint 3 tracking error q_ref - q, 1 urad steps"),
+    ("tolerance2_urad", "int32", "joint 2 prescribed tracking tolerance (control.tolerance_rad)"),
+    ("tolerance3_urad", "int32", "joint 3 prescribed tracking tolerance"),
+    ("tau2_limit_nm", "float32", "joint 2 torque limit of Eq. 7 (control.torque_limit_nm)"),
+    ("tau3_limit_nm", "float32", "joint 3 torque limit of Eq. 7"),
 )
 _DERIVED_FROM = ("q2_ref_rad", "q3_ref_rad", "q2_true_rad", "q3_true_rad", "q2_meas_rad", "q3_meas_rad")
 
@@ -159,14 +163,14 @@ def has_derived_fields(columns) -> bool:
     return all(c in columns for c in _DERIVED_FROM)
 
 
-def cycle_msgdef(columns, *, integer_types: bool = True) -> str:
+def cycle_msgdef(columns, *, integer_types: bool = True, derived: bool = True) -> str:
     """``rtcore_msgs/msg/Cycle`` for a record layout: a header (stamp: the cycle's log time),
     one field per record column, then the ``DERIVED_FIELDS`` (when the layout has their inputs)."""
     lines = ["# One control cycle of rtcore (the per-cycle record, docs/logging.md).",
              "std_msgs/Header header  # stamp: log time (Unix ns of the run's start + t_s)"]
     lines += [f"{t} {f}  # {describe(c)}" for c, f, t in cycle_fields(columns, integer_types=integer_types)]
-    if has_derived_fields(columns):
-        lines += [f"float64 {f}  # derived: {d}" for f, d in DERIVED_FIELDS]
+    if derived and has_derived_fields(columns):
+        lines += [f"{t} {f}  # derived: {d}" for f, t, d in DERIVED_FIELDS]
     return "\n".join(lines) + "\n" + HEADER_MSGDEF
 
 
@@ -314,15 +318,17 @@ class CycleCdr:
     JOINT_COLUMNS = (("q2_meas_rad", "q3_meas_rad"), ("qd2_est_rad_s", "qd3_est_rad_s"),
                      ("tau2_actual_nm", "tau3_actual_nm"))
 
-    def __init__(self, columns, *, joint_states: bool = True, integer_types: bool = True,
+    def __init__(self, columns, *, joint_states: bool = True, integer_types: bool = True, derived: bool = True,
                  tolerance_rad=(math.nan, math.nan), torque_limit_nm=(math.nan, math.nan)):
         self.columns = tuple(columns)
         self.fields = cycle_fields(self.columns, integer_types=integer_types)
-        self.msgdef = cycle_msgdef(self.columns, integer_types=integer_types)
+        self.msgdef = cycle_msgdef(self.columns, integer_types=integer_types, derived=derived)
         ix = {c: i for i, c in enumerate(self.columns)}
-        self._derive = [ix[c] for c in _DERIVED_FROM] if has_derived_fields(self.columns) else None
-        self._constants = np.array([*tolerance_rad, *torque_limit_nm], dtype=np.float64)
-        derived = [(f, "float64") for f, _ in DERIVED_FIELDS] if self._derive is not None else []
+        self._derive = [ix[c] for c in _DERIVED_FROM] if derived and has_derived_fields(self.columns) else None
+        tol = np.nan_to_num(np.asarray(tolerance_rad, dtype=np.float64) * 1e6)
+        self._tolerance_urad = np.rint(tol).astype(np.int64)
+        self._limits_f32 = np.asarray(torque_limit_nm, dtype=np.float32).view(np.uint32).astype(np.int64)
+        derived = [(f, t) for f, t, _ in DERIVED_FIELDS] if self._derive is not None else []
         self.cdr = FixedCdr((*_HEADER_ITEMS, *((f, t) for _, f, t in self.fields), *derived))
         w = len(self.columns)
         self._ints = np.array([i for i, (_, _, t) in enumerate(self.fields) if t != "float64"], dtype=np.intp)
@@ -351,9 +357,12 @@ class CycleCdr:
         staging[:, :w] = rows
         if self._derive is not None:
             r2, r3, t2, t3, m2, m3 = (rows[:, i] for i in self._derive)
-            staging[:, w] = r2 - np.where(np.isfinite(t2), t2, m2)
-            staging[:, w + 1] = r3 - np.where(np.isfinite(t3), t3, m3)
-            staging[:, w + 2:self._w] = self._constants
+            d = staging[:, w:self._w].view(np.int64)
+            e = np.stack([r2 - np.where(np.isfinite(t2), t2, m2), r3 - np.where(np.isfinite(t3), t3, m3)], axis=1)
+            d[:, :2] = np.rint(np.nan_to_num(e * 1e6, nan=0.0, posinf=2**31 - 1, neginf=-(2**31))).clip(-(2**31), 2**31 - 1)
+            d[:, 2:4] = self._tolerance_urad
+            # A float32's bits in the low 4 bytes of its 8-byte staging column (FixedCdr.packer).
+            d[:, 4:] = self._limits_f32
         ints = staging[:, self._w:].view(np.int64)
         vals = rows[:, self._ints]
         ints[:, :len(self._ints)] = np.where(np.isfinite(vals), vals, 0.0)
