@@ -191,7 +191,7 @@ def test_fixed_cdr_encoders_give_mcap_ros2_bytes():
     from rtcore.log.ring import FRAME_DTYPE
 
     layout = RecordLayout(("read", "estimate", "detect", "supervise", "control", "write", "record"))
-    cc = S.CycleCdr(layout.columns)
+    cc = S.CycleCdr(layout.columns, tolerance_rad=(0.005, 0.0025), torque_limit_nm=(90.0, 80.5))
     rng = np.random.default_rng(7)
     specials = [0.0, -0.0, 1e300, -5e-324, math.nan, math.inf, -math.inf]
     n = 200
@@ -204,15 +204,26 @@ def test_fixed_cdr_encoders_give_mcap_ros2_bytes():
             rows[:, layout.index[c]] = rng.integers(lo, hi, size=n, endpoint=True)
     log_ns = S.LOCKSTEP_EPOCH_NS + rng.integers(0, 10**12, size=n)
     joints = rng.random(n) < 0.5
+    ix = layout.index
     cycles, js = cc.encode(rows, log_ns, joints)
     enc = serialize_dynamic(S.CYCLE_TYPE, cc.msgdef)[S.CYCLE_TYPE]
     enc_js = serialize_dynamic(S.JOINT_STATE_TYPE, S.JOINT_STATE_MSGDEF)[S.JOINT_STATE_TYPE]
-    ix = layout.index
     jit = iter(js)
+    def urad(e):          # the derived error: whole microradians, int32 (NaN 0, beyond it clipped)
+        if math.isnan(e):
+            return 0
+        return 2**31 - 1 if e * 1e6 >= 2**31 - 1 else -(2**31) if e * 1e6 <= -(2**31) else round(e * 1e6)
+
     for k in range(n):
         head = S._header(log_ns[k])
         vals = {f: (int(rows[k, i]) if t != "float64" else float(rows[k, i])) for i, (_, f, t) in enumerate(cc.fields)}
-        assert enc({"header": head, **vals}) == cycles[k], k
+        r = rows[k]
+        q = {j: r[ix[f"q{j}_true_rad"]] if math.isfinite(r[ix[f"q{j}_true_rad"]]) else r[ix[f"q{j}_meas_rad"]]
+             for j in (2, 3)}
+        with np.errstate(invalid="ignore", over="ignore"):
+            derived = {"e2_urad": urad(r[ix["q2_ref_rad"]] - q[2]), "e3_urad": urad(r[ix["q3_ref_rad"]] - q[3]),
+                       "tolerance2_urad": 5000, "tolerance3_urad": 2500, "tau2_limit_nm": 90.0, "tau3_limit_nm": 80.5}
+        assert enc({"header": head, **vals, **derived}) == cycles[k], k
         if joints[k]:
             r = rows[k]
             assert enc_js({"header": head, "name": list(S.JOINT_NAMES),
