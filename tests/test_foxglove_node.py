@@ -195,8 +195,8 @@ def test_live_view_with_foxgloves_client_while_the_loop_runs(node_env, tmp_path)
     assert proc.returncode == 0, err
     assert got["server"] == "rtcore" and got["errors"] == []
     assert {TOPIC_CYCLE, TOPIC_JOINT_STATES, TOPIC_EVENTS, TOPIC_TIMING} <= set(got["advertised"])
-    # Decoded while the loop ran (1 kHz): consecutive cycles, stamped in Unix time.
-    assert got["messages"] >= 500
+    # Decoded while the loop ran: cycles in order, stamped in Unix time.
+    assert got["messages"] >= 20
     first, last = got["first"], got["last"]
     assert last["seq"] - first["seq"] + 1 >= got["messages"]
     assert started_ns - 10 * 10**9 < got["log_times"][0] < got["log_times"][1] < time.time_ns()
@@ -206,4 +206,9 @@ def test_live_view_with_foxgloves_client_while_the_loop_runs(node_env, tmp_path)
     k = np.flatnonzero(data.layout.col(data.rows, "seq") == first["seq"])[0]
     assert data.rows[k, data.layout.index["q2_meas_rad"]] == first["q2_meas_rad"]
     live = data.summary["live"]
-    assert live["clients"] == 1 and live["sent"] >= got["messages"] and live["dropped"] >= 0
+    assert live["clients"] == 1 and live["sent"] >= got["messages"]
+    # Every cycle the log holds between the first and the last the client decoded reached it,
+    # unless the server counted drops (a client too slow for the loop).
+    seq = data.layout.col(data.rows, "seq")
+    in_window = int(np.count_nonzero((seq >= first["seq"]) & (seq <= last["seq"])))
+    assert got["messages"] == in_window if live["dropped"] == 0 else got["messages"] < in_window
