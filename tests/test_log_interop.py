@@ -141,6 +141,18 @@ def test_a_reader_that_goes_away_ends_rtlog_quietly(run_log):
     assert shell.returncode == 0 and shell.stderr == "" and len(shell.stdout.splitlines()) == 2
 
 
+def test_a_candump_to_a_closed_pipe_ends_quietly(can_log):
+    path, frames = can_log
+    shell = subprocess.run(f"set -o pipefail; '{sys.executable}' -m rtcore.tools.rtlog.cli export '{path}' --format candump "
+                           "--out - | head -n 2", check=False, shell=True, executable="/bin/bash", capture_output=True,
+                           text=True, cwd=REPO)
+    assert shell.returncode == 0 and shell.stderr == "" and len(shell.stdout.splitlines()) == 2
+    # ...and to a pipe that stays open, every frame.
+    whole = subprocess.run([sys.executable, "-m", "rtcore.tools.rtlog.cli", "export", str(path), "--format", "candump",
+                            "--out", "-"], check=False, capture_output=True, text=True, cwd=REPO)
+    assert whole.returncode == 0 and len(whole.stdout.splitlines()) == len(frames)
+
+
 @pytest.fixture(scope="module")
 def can_log(tmp_path_factory, cfg):
     path = tmp_path_factory.mktemp("can") / "can.mcap"

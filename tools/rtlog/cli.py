@@ -184,8 +184,9 @@ def _cmd_export(args) -> int:
         if out == "-" and args.format != "candump":
             raise LogError(f"{args.format} cannot go to stdout; give --out FILE")
         prog = Progress("reading")
-        n = export_can(args.log, args.format, sys.stdout if out == "-" else out,
-                       channel_name=args.can_channel, progress=prog)
+        # python-can's writer closes its file when done: to stdout, it gets one of its own.
+        target = open(os.dup(sys.stdout.fileno()), "w") if out == "-" else out  # noqa: SIM115
+        n = export_can(args.log, args.format, target, channel_name=args.can_channel, progress=prog)
         prog.done()
         if out != "-":
             print(f"{out}: {n} CAN frames ({args.format})")
@@ -294,7 +295,7 @@ def main(argv=None) -> int:
     except BrokenPipeError:
         # The reader went away (`rtlog info | head`): what it wanted it has; nothing to say.
         devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
+        os.dup2(devnull, 1)                 # what is still buffered for stdout goes nowhere
         return EXIT_OK
     except LogError as exc:
         print(f"rtlog: {exc}", file=sys.stderr)
