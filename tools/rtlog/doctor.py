@@ -195,7 +195,8 @@ def recover(src, dst, *, progress=None) -> dict:
     attachments: list = []
     messages: list[Message] = []
     header = None
-    stats = {"complete_chunks": 0, "bad_chunks": 0, "salvaged_messages": 0, "loose_messages": 0}
+    stats = {"complete_chunks": 0, "bad_chunks": 0, "salvaged_messages": 0, "loose_messages": 0,
+             "unreadable_bytes": 0}
     truncated = None
 
     def take(objs, salvaged=False):
@@ -214,6 +215,9 @@ def recover(src, dst, *, progress=None) -> dict:
             progress(rec.offset, size)
         if rec.body is None:
             truncated = rec
+            if rec.opcode not in _OPCODE_NAMES:
+                # Not a record cut off by the end of the file but bytes that are none: damage.
+                stats["unreadable_bytes"] = size - rec.offset
             if rec.opcode == 0x06:
                 ch = partial_chunk(rec, src)
                 if ch is not None:
@@ -226,6 +230,7 @@ def recover(src, dst, *, progress=None) -> dict:
             obj = parse_record(rec)
         except Exception:  # noqa: BLE001
             truncated = rec
+            stats["unreadable_bytes"] = size - rec.offset
             break
         if isinstance(obj, Chunk):
             try:
@@ -264,11 +269,13 @@ def recover(src, dst, *, progress=None) -> dict:
                 kept += 1
         if META_SUMMARY not in names:
             md = dict(metadata)
-            cyc = [m.data for m in messages if channels.get(m.channel_id) is not None and
-                   channels[m.channel_id].topic == TOPIC_CYCLE]
-            evs = [m.data for m in messages if channels.get(m.channel_id) is not None and
-                   channels[m.channel_id].topic == TOPIC_EVENTS]
-            run = _summary_from_rows(cyc, md, evs)
+
+            def channel_data(topic):
+                ids = {cid for cid, c in channels.items() if c.topic == topic}
+                schema = next((schemas.get(channels[cid].schema_id) for cid in ids), None)
+                return schema, [m.data for m in messages if m.channel_id in ids]
+
+            run = _summary_from_rows(channel_data(TOPIC_CYCLE), md, channel_data(TOPIC_EVENTS))
             if run is not None:
                 run["recovered_from"] = str(src)
                 run["truncated_at"] = size if truncated is not None else None
@@ -276,6 +283,7 @@ def recover(src, dst, *, progress=None) -> dict:
         w.finish()
     return {"source": str(src), "output": str(dst), "messages": kept, **stats,
             "truncated_at": size if truncated is not None else None,
+            "truncated_at_record": truncated.offset if truncated is not None else None,
             "channels": len(channels), "metadata": [m[0] for m in metadata]}
 
 
