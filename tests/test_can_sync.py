@@ -19,7 +19,14 @@ from rtcore.drivers.can.protocol import Command as Cw
 from rtcore.drivers.can.protocol import EmcyCode, NmtCommand
 from rtcore.sim_plant.drive import DriveSpec
 
-from tests.test_can_daemons import WIRE, Drives, PlantThread, _daemon_config, _run_script, _torque_script
+from tests.test_can_daemons import (
+    WIRE,
+    Drives,
+    PlantThread,
+    _daemon_config,
+    _run_script,
+    _torque_script,
+)
 
 
 @pytest.fixture

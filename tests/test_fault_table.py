@@ -4,11 +4,11 @@
 import dataclasses
 
 import pytest
+from rtcore.sim_plant.faults import FaultKind, FaultSpec
+from rtcore.tools import fault_table
 
 from rtcore.cli.wiring import load_scenario, nominal_model
 from rtcore.config import load_config
-from rtcore.sim_plant.faults import FaultKind, FaultSpec
-from rtcore.tools import fault_table
 
 
 @pytest.fixture(scope="module")
