@@ -144,6 +144,11 @@ class ArmConstants(NamedTuple):
     cn3: float
 
 
+# The base parameters pi of tau = Y(q, q', q'') pi (rtcore.control.identification.regressor):
+# the constants, in their order.
+BASE_PARAMETERS = ArmConstants._fields
+
+
 def blend(base: ArmConstants, others, weights) -> ArmConstants:
     """(1 - sum w) ``base`` + sum_i w_i ``others[i]``: the constants of the arm whose parameters
     are the base's plus the weighted changes (see ``ArmConstants``). Weights 0 and 1 give
@@ -267,7 +272,31 @@ class PumaArm:
 
     def __reduce__(self):
         # The hot-path closures do not pickle; the parameters rebuild them.
+        if self._base_given:
+            return (PumaArm.from_base_parameters, (self.params, tuple(self.constants)))
         return (PumaArm, (self.params,))
+
+    _base_given = False
+
+    @classmethod
+    def from_base_parameters(cls, params: RobotParams, base) -> PumaArm:
+        """The arm whose dynamics are the base parameters ``base`` (``BASE_PARAMETERS``' order,
+        an identified model's), with ``params`` kept for what the dynamics do not hold (gear
+        ratios: the encoders' resolution)."""
+        base = tuple(float(v) for v in base)
+        if len(base) != len(BASE_PARAMETERS):
+            raise ValueError(f"{len(base)} base parameters, expected {len(BASE_PARAMETERS)}")
+        arm = cls(params)
+        arm.constants, arm._base_given = ArmConstants(*base), True
+        arm.dynamics_f, arm.accel_f = hot_path(arm.constants)
+        return arm
+
+    def base_parameters(self) -> tuple[float, ...]:
+        """The base parameters pi of tau = Y(q, q', q'') pi (``BASE_PARAMETERS``' order; the
+        regressor is ``rtcore.control.identification.regressor``): the 15 combinations of
+        masses, centres of mass, inertias, armatures and friction that the dynamics of
+        joints 2-3 depend on."""
+        return tuple(self.constants)
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None) -> PumaArm:
