@@ -194,6 +194,35 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
+class MomentumObserverConfig:
+    """The generalized momentum observer (rtcore.control.momentum_observer), a second residual."""
+
+    enabled: bool = spec(False, doc="compute the observer's residual every cycle")
+    order: int = spec(2, min=1, max=2, doc="1: K/(s+K); 2: K^2/(s+K)^2 of the external torque")
+    gain_1_s: float = spec(30.0, gt=0.0, doc="observer gain K, 1/s")
+    ambiguous_speed_rad_s: float = spec(0.02, min=0.0, doc="below this |q'| the Coulomb sign is unknown")
+    arm_after_s: float = spec(0.5, min=0.0, doc="judged from here (the observer's start-up transient)")
+    threshold_nm: tuple[float, float] = spec((2.0, 2.0), gt=0.0, doc="delta per joint, if the threshold file has none")
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """Commissioning: the healthy robot's base parameters from a trial (rtcore.control.identification)."""
+
+    enabled: bool = spec(False, doc="the controller uses the commissioned model instead of the nominal one")
+    model_file: str = spec("identified.yaml", doc="written by `rtcore commission`, relative to the config "
+                           "(rtcore run reads it; simulated scenarios commission their own robot)")
+    excitation_period_s: float = spec(4.0, gt=0.0, doc="period of the multi-sine excitation")
+    excitation_periods: int = spec(2, min=1, doc="periods run")
+    excitation_amplitude_rad: tuple[tuple[float, float, float], tuple[float, float, float]] = spec(
+        ((0.3, -0.1, 0.05), (0.3, 0.12, -0.04)),
+        doc="per joint, the amplitudes of (1 - cos l w t) for l = (1, 2, 4) on joint 2, (1, 3, 5) on joint 3")
+    window_s: float = spec(0.08, gt=0.0, doc="zero-phase Savitzky-Golay window of the fit's samples")
+    min_speed_rad_s: float = spec(0.1, min=0.0, doc="slower samples leave that joint's equation (Coulomb)")
+    prior_rel_std: float = spec(0.1, gt=0.0, doc="the nominal model as prior: relative std of each parameter")
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """The ``planner:`` section of config/rtcore.yaml."""
 
@@ -236,6 +265,7 @@ class Signal(enum.Enum):
     TRACKING_ERROR = "tracking_error"
     SATURATION = "saturation"
     RESIDUAL = "residual"
+    MOMENTUM_RESIDUAL = "momentum_residual"     # the momentum observer's excess over its delta
 
 
 @dataclass(frozen=True)
@@ -309,6 +339,8 @@ class RtcoreConfig:
     supervisor: SupervisorConfig = dataclasses.field(default_factory=SupervisorConfig)
     fault_tree: Any = None            # the fuzzy fault tree of Sec. V (rtcore fault-tree format)
     planner: PlannerConfig = PlannerConfig()
+    momentum_observer: MomentumObserverConfig = MomentumObserverConfig()
+    identification: IdentificationConfig = IdentificationConfig()
     source: str = ""
 
     def _validate(self, file, key):
@@ -354,4 +386,9 @@ def load_config(path: str | Path | None = None, *, require_thresholds: bool = Tr
             raise ConfigError(tpath, "threshold_rad_s", "missing required key")
         thr = _convert(tuple[float, float], tdata["threshold_rad_s"], {"gt": 0.0}, tpath, "threshold_rad_s")
         cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=thr))
+        if "momentum_threshold_nm" in tdata:
+            mthr = _convert(tuple[float, float], tdata["momentum_threshold_nm"], {"gt": 0.0}, tpath,
+                            "momentum_threshold_nm")
+            cfg = dataclasses.replace(cfg, momentum_observer=dataclasses.replace(cfg.momentum_observer,
+                                                                                 threshold_nm=mthr))
     return cfg

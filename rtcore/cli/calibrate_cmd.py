@@ -36,8 +36,9 @@ def add_parser(sub) -> None:
         "calibrate", help="choose the fault-detection threshold from healthy runs",
         description=__doc__.split("\n\n", 1)[1], formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
-    p.add_argument("--scenario", default="paper-fault", metavar="NAME|FILE",
-                   help="scenario whose healthy version is run (default: paper-fault)")
+    p.add_argument("--scenario", action="append", metavar="NAME|FILE",
+                   help="scenario whose healthy version is run (default: paper-fault); given more than "
+                        "once, each runs --runs times and delta covers them all")
     p.add_argument("--runs", type=COUNT, default=20, help="healthy runs (default: 20)")
     p.add_argument("--model-error", type=number(float, min=0.0, max=0.5), default=0.05, metavar="FRAC",
                    help="healthy model error drawn within +-FRAC (default: 0.05)")
@@ -81,35 +82,50 @@ def max_residual(run) -> np.ndarray:
 
 def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000, duration_s=None,
               progress=None) -> dict:
+    """``scenario``: one Scenario or a list of them (each run ``runs`` times, seeds from
+    ``seed`` on for each). With the momentum observer enabled its delta is calibrated from the
+    same runs (max excess over its own arming time)."""
     from rtcore.cli.wiring import planned_trajectory, run_sim
 
-    if duration_s is None:
-        duration_s = scenario.duration_s      # the whole run: the healthy robots have no fault
-    maxima = []
-    for i, sc in enumerate(healthy_variants(scenario, runs, model_error, seed)):
-        # A threshold this large never trips, so every run sees the healthy residual only.
-        est = dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9))
-        trajectory, kp, kv = planned_trajectory(cfg, sc)
-        run = run_sim(dataclasses.replace(cfg, estimator=est), sc, trajectory=trajectory,
-                      duration_s=duration_s, kp=kp, kv=kv)
-        maxima.append(max_residual(run).tolist())
-        if progress:
-            progress(i + 1, runs)
+    scenarios = list(scenario) if isinstance(scenario, (list, tuple)) else [scenario]
+    maxima, momentum = [], []
+    # Thresholds this large never trip, so every run sees the healthy residuals only.
+    quiet = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9)),
+                                momentum_observer=dataclasses.replace(cfg.momentum_observer, threshold_nm=(1e9, 1e9)))
+    total = runs * len(scenarios)
+    for base in scenarios:
+        for sc in healthy_variants(base, runs, model_error, seed):
+            trajectory, kp, kv = planned_trajectory(quiet, sc)
+            run = run_sim(quiet, sc, trajectory=trajectory, kp=kp, kv=kv,
+                          duration_s=duration_s if duration_s is not None else sc.duration_s)
+            maxima.append(max_residual(run).tolist())
+            if run.loop.momentum_observer is not None:
+                momentum.append(list(run.loop.momentum_observer.max_excess_nm))
+            if progress:
+                progress(len(maxima), total)
     worst = np.max(np.array(maxima), axis=0)
-    return {
+    out = {
         "threshold_rad_s": (margin * worst).tolist(),
         "max_abs_residual_rad_s": worst.tolist(),
         "per_run_max_abs_residual_rad_s": maxima,
         "runs": runs, "model_error": model_error, "margin": margin, "seed": seed,
-        "duration_s": duration_s, "scenario": scenario.name,
+        "duration_s": duration_s if duration_s is not None or len(scenarios) > 1 else scenarios[0].duration_s,
+        "scenario": ", ".join(s.name for s in scenarios),
+        "identified_model": cfg.identification.enabled,
     }
+    if momentum:
+        mworst = np.max(np.array(momentum), axis=0)
+        out["momentum_threshold_nm"] = (margin * mworst).tolist()
+        out["momentum_max_excess_nm"] = mworst.tolist()
+        out["per_run_momentum_max_excess_nm"] = momentum
+    return out
 
 
 def run(args) -> int:
     from rtcore.cli.wiring import load_scenario
 
     cfg = load_config(args.config, require_thresholds=False)
-    scenario = load_scenario(args.scenario)
+    scenario = [load_scenario(s) for s in (args.scenario or ["paper-fault"])]
 
     def progress(i, n):
         print(f"\rcalibrate: healthy run {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
@@ -118,13 +134,14 @@ def run(args) -> int:
         result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
                            seed=args.seed, duration_s=args.duration, progress=progress)
     except ValueError as exc:
-        print(f"rtcore calibrate: {scenario.name}: {exc}", file=sys.stderr)
+        print(f"rtcore calibrate: {', '.join(s.name for s in scenario)}: {exc}", file=sys.stderr)
         return 2
     result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
     result["date"] = datetime.date.today().isoformat()
     if args.out:
-        doc = {"threshold_rad_s": result["threshold_rad_s"],
-               "provenance": {k: v for k, v in result.items() if k != "threshold_rad_s"}}
+        tops = ("threshold_rad_s", "momentum_threshold_nm")
+        doc = {k: result[k] for k in tops if k in result}
+        doc["provenance"] = {k: v for k, v in result.items() if k not in tops}
         Path(args.out).write_text("# Written by `rtcore calibrate`; do not edit by hand.\n"
                                   + yaml.safe_dump(doc, sort_keys=False))
         result["out"] = args.out
@@ -135,4 +152,7 @@ def run(args) -> int:
         print(f"healthy max |E| over {args.runs} runs: ({m[0]:.4g}, {m[1]:.4g}) rad/s")
         print(f"threshold delta = {args.margin:g} x max = ({d[0]:.4g}, {d[1]:.4g}) rad/s"
               + (f"  -> {args.out}" if args.out else ""))
+        if "momentum_threshold_nm" in result:
+            d = result["momentum_threshold_nm"]
+            print(f"momentum observer delta = ({d[0]:.4g}, {d[1]:.4g}) N m")
     return 0

@@ -94,6 +94,66 @@ def nominal_model(cfg: RtcoreConfig) -> PumaArm:
     return PumaArm.from_yaml(cfg.resolve(cfg.control.robot))
 
 
+_COMMISSIONED: dict = {}
+
+
+def commission(cfg: RtcoreConfig, scenario: Scenario, *, use_cache: bool = True):
+    """Commissioning (issue 25): the scenario's healthy robot runs the excitation trial
+    (``identification.excitation_*``) under computed torque on the nominal model, with no
+    estimator, observer or supervisor; its encoder angles and applied torques give the
+    robot's base parameters (``rtcore.control.identification.identify``, the nominal model
+    as prior). Returns (the identified PumaArm, the Identification, the trial's duration s).
+    Memoised per process on the robot (plant, sensors, seed, start) and the config."""
+    from rtcore.control.identification import excitation_trajectory, identify, trial_samples
+    from rtcore.sim_plant.model import BASE_PARAMETERS  # noqa: F401  (the order of pi)
+
+    ic = cfg.identification
+    key = (repr(scenario.plant), repr(scenario.sensors), scenario.seed, scenario.path.start_rad,
+           repr(ic), repr(cfg.control), cfg.timing.rate_hz)
+    if use_cache and key in _COMMISSIONED:
+        return _COMMISSIONED[key]
+    nominal = nominal_model(cfg)
+    plain = dataclasses.replace(
+        cfg, estimator=dataclasses.replace(cfg.estimator, enabled=False),
+        momentum_observer=dataclasses.replace(cfg.momentum_observer, enabled=False),
+        supervisor=dataclasses.replace(cfg.supervisor, enabled=False))
+    healthy = dataclasses.replace(scenario, faults=(), reference="nominal")
+    traj = excitation_trajectory(scenario.path.start_rad, cfg.timing.rate_hz, ic.excitation_period_s,
+                                 ic.excitation_periods, ic.excitation_amplitude_rad)
+    duration_s = traj.samples / cfg.timing.rate_hz
+    run = run_sim(plain, healthy, trajectory=traj, duration_s=duration_s, model=nominal, accommodation=False)
+    layout, rows = run.loop.layout, run.rows
+    samples = trial_samples(layout.pair(rows, "q", "meas_rad"), layout.pair(rows, "tau", "actual_nm"),
+                            1.0 / cfg.timing.rate_hz, window_s=ic.window_s, min_speed_rad_s=ic.min_speed_rad_s)
+    fit = identify(samples, nominal.base_parameters(), prior_rel_std=ic.prior_rel_std)
+    out = (PumaArm.from_base_parameters(nominal.params, fit.pi), fit, duration_s)
+    if use_cache:
+        _COMMISSIONED[key] = out
+    return out
+
+
+def controller_model(cfg: RtcoreConfig, scenario: Scenario) -> PumaArm:
+    """The model the controller (and so the estimator and observer) believes in for a simulated
+    scenario: the commissioned robot's when ``identification.enabled``, else the nominal one."""
+    if cfg.identification.enabled:
+        return commission(cfg, scenario)[0]
+    return nominal_model(cfg)
+
+
+def load_identified_model(cfg: RtcoreConfig) -> PumaArm:
+    """The model ``rtcore commission --out`` saved (``identification.model_file``)."""
+    from rtcore.sim_plant.model import BASE_PARAMETERS
+
+    path = cfg.resolve(cfg.identification.model_file)
+    if not path.exists():
+        raise ConfigError(path, "", "no commissioned model: run `rtcore commission --out` first "
+                          "(or identification.enabled: false)")
+    data = load_yaml(path).get("base_parameters")
+    if not isinstance(data, dict) or set(data) != set(BASE_PARAMETERS):
+        raise ConfigError(path, "base_parameters", f"expected the keys {', '.join(BASE_PARAMETERS)}")
+    return PumaArm.from_base_parameters(nominal_model(cfg).params, [float(data[n]) for n in BASE_PARAMETERS])
+
+
 def rad_per_count(cfg: RtcoreConfig, model: PumaArm) -> tuple[float, float]:
     cpr = cfg.control.encoder_counts_per_motor_rev
     return tuple(2.0 * math.pi / (cpr * abs(lk.gear_ratio)) for lk in model.params.links)
@@ -131,7 +191,7 @@ def plan_scenario(cfg: RtcoreConfig, scenario: Scenario, *, verify: bool = False
 
     healthy = dataclasses.replace(scenario, faults=(), reference="nominal")
     plain = dataclasses.replace(cfg, supervisor=dataclasses.replace(cfg.supervisor, enabled=False))
-    model = nominal_model(cfg)
+    model = controller_model(cfg, healthy)
 
     def run_trial(trajectory, kp, kv, duration_s):
         return run_sim(plain, healthy, trajectory=trajectory, kp=kp, kv=kv, duration_s=duration_s,
@@ -339,7 +399,8 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
     supervisor's hypothesis order. ``log_path``: record every cycle, and a CAN backend's frames,
     to this MCAP file (lossless under a lockstep clock); ``log_extra`` goes into its run
     metadata. ``on_warning``: the executive's overrun warnings (the daemon logs them)."""
-    model = model if model is not None else nominal_model(cfg)
+    if model is None:
+        model = load_identified_model(cfg) if cfg.identification.enabled else nominal_model(cfg)
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
     loop = ControlLoop(cfg, model, hal, trajectory, rad_per_count(cfg, model), kp=kp, kv=kv,
                        accommodation=accommodation, supervisor=supervisor, replanner=replanner)
@@ -375,7 +436,7 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
             accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
             around_run=contextlib.nullcontext, log_path=None, priority: str | None = None,
-            on_loop=None) -> SimRun:
+            on_loop=None, model: PumaArm | None = None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
 
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
@@ -385,13 +446,15 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     this MCAP file (rtcore.log; lossless under a lockstep clock). ``priority``
     overrides the supervisor's hypothesis order (auto | dynamics | saturation).
     ``on_loop(loop)`` is called once the loop and its executive are built, before the run.
+    ``model``: the controller's model (default ``controller_model``: commissioned or nominal).
     """
-    model = nominal_model(cfg)
+    nominal = nominal_model(cfg)
+    model = model if model is not None else controller_model(cfg, scenario)
     traj = trajectory if trajectory is not None else nominal_trajectory(cfg, scenario)
     q0 = (traj.q[0, 0], traj.q[0, 1])
-    plant = build_plant(cfg, scenario, model, q0=q0)
+    plant = build_plant(cfg, scenario, nominal, q0=q0)
     clock = clock if clock is not None else SimClock()
-    hal = plant_backend(cfg, plant, model, backend, clock)
+    hal = plant_backend(cfg, plant, nominal, backend, clock)
     cycles = round((duration_s if duration_s is not None else scenario.duration_s) * cfg.timing.rate_hz)
     trace = make_sink(RecordLayout(ControlLoop.TASK_ORDER), cycles) if make_sink is not None else None
     ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,

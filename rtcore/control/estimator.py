@@ -327,6 +327,13 @@ class NNFaultEstimator:
                 self.alarm_time_s = t_s
         return EstimatorOutput(self.residual, self.beta_hat, mask, state, self.alarm_time_s)
 
+    def declare_fault(self, t_s: float) -> None:
+        """Another residual (the momentum observer) declared a fault: latch the alarm here too,
+        so that the network learns the fault at ``fault_learning_rate`` for Eq. 27."""
+        if self.state is not ALARM:
+            self.state = ALARM
+            self.alarm_time_s = t_s
+
     @property
     def theta_norm(self) -> float:
         return float(np.linalg.norm(self.theta))

@@ -137,3 +137,23 @@ def identify(samples: TrialSamples, prior, *, prior_rel_std: float, prior_abs_st
         weights = tuple(max(float(np.sqrt(np.mean((t - r @ pi) ** 2))), 1e-9) for r, t in zip(rows, taus))
     rank = int(np.linalg.matrix_rank(np.vstack(rows)))
     return Identification(pi, prior, weights, (len(taus[0]), len(taus[1])), rank)
+
+
+def excitation_trajectory(start_rad, rate_hz: float, period_s: float, periods: int, amplitude_rad):
+    """The commissioning trial's reference: from rest at ``start_rad``, per joint
+    q_j = start_j + sum_l A_jl (1 - cos(l w t)), w = 2 pi / period_s, harmonics l = (1, 2, 4)
+    on joint 2 and (1, 3, 5) on joint 3 (distinct, so the joints' columns decorrelate); it
+    ends at rest where it began. ``amplitude_rad``: ((A_21, A_22, A_24), (A_31, A_33, A_35))."""
+    from rtcore.planning.trajectory import Trajectory
+
+    t = np.arange(round(periods * period_s * rate_hz) + 1) / rate_hz
+    w = 2.0 * np.pi / period_s
+    q, qd, qdd = (np.zeros((len(t), 2)) for _ in range(3))
+    for j, harmonics in enumerate(((1, 2, 4), (1, 3, 5))):
+        q[:, j] = start_rad[j]
+        for a, h in zip(amplitude_rad[j], harmonics):
+            q[:, j] += a * (1.0 - np.cos(h * w * t))
+            qd[:, j] += a * h * w * np.sin(h * w * t)
+            qdd[:, j] += a * (h * w) ** 2 * np.cos(h * w * t)
+    return Trajectory(rate_hz, q, qd, qdd, metadata={"kind": "excitation", "period_s": period_s,
+                                                     "periods": periods})

@@ -20,6 +20,7 @@ import operator
 from rtcore.config import RtcoreConfig
 from rtcore.control.controller import ComputedTorqueController
 from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator, fill_inputs
+from rtcore.control.momentum_observer import MomentumObserver
 from rtcore.control.state_filter import JointStateFilter
 from rtcore.control.supervisor import RemedyKind
 from rtcore.planning.trajectory import Trajectory, stop_trajectory
@@ -119,6 +120,8 @@ class ControlLoop:
         self.accommodation = accommodation
         self.fault_estimator = (NNFaultEstimator(cfg.estimator, self.period_s)
                                 if cfg.estimator.enabled else None)
+        self.momentum_observer = (MomentumObserver(cfg.momentum_observer, self.period_s, model)
+                                  if cfg.momentum_observer.enabled else None)
         self.detection = Detection.LEARNING
         self.alarm_time_s: float | None = None
         self.reconfigured_at_s: float | None = None
@@ -199,10 +202,24 @@ class ControlLoop:
     def _detect(self, k: int) -> None:
         if self.holding:
             return          # a controlled stop is no fault: nothing is judged while the arm stops
+        if self.momentum_observer is not None:
+            self._observe_momentum(k)
         if self.fault_estimator is not None:
             self._estimate_fault(k)
         if self.supervisor is not None:
             self._gather_evidence(k)
+
+    def _observe_momentum(self, k: int) -> None:
+        """The momentum observer's residual; its first crossing declares the fault to the NN
+        estimator too (one alarm for the loop, and Eq. 27's network learns from then on)."""
+        obs = self.momentum_observer
+        t_s = k * self.period_s
+        first = obs.alarm_time_s is None
+        obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods)
+        if first and obs.alarm_time_s is not None:
+            self._event("momentum_alarm", t_s=t_s, excess_nm=list(obs.excess_nm), threshold_nm=list(obs.threshold_nm))
+            if self.fault_estimator is not None and self.fault_estimator.state is not LEARNING:
+                self.fault_estimator.declare_fault(t_s)
 
     def _estimate_fault(self, k: int) -> None:
         est = self.fault_estimator
@@ -346,7 +363,12 @@ class ControlLoop:
         e = self.residual_detect
         d = self.threshold
         resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
-        self.supervisor.observe(k * self.period_s, track, sat, resid, self.detection is ALARM, act)
+        obs = self.momentum_observer
+        if obs is None:
+            self.supervisor.observe(k * self.period_s, track, sat, resid, self.detection is ALARM, act)
+        else:
+            self.supervisor.observe(k * self.period_s, track, sat, resid, self.detection is ALARM, act,
+                                    obs.ratio(), obs.alarm_time_s is not None)
 
     def _control(self, k: int) -> None:
         cmd = self.controller.update(self.q, self.qd, self.ref, self.eta)

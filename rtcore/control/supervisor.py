@@ -77,7 +77,7 @@ class Decision(enum.IntEnum):
     STOP = 8              # a controlled stop (last resort)
 
 
-_SIGNAL_INDEX = {Signal.TRACKING_ERROR: 0, Signal.SATURATION: 1, Signal.RESIDUAL: 2}
+_SIGNAL_INDEX = {Signal.TRACKING_ERROR: 0, Signal.SATURATION: 1, Signal.RESIDUAL: 2, Signal.MOMENTUM_RESIDUAL: 3}
 _JUDGED = (Phase.TRYING_FIRST, Phase.TRYING_SECOND, Phase.SLOWING)
 _HOLDING = (Phase.ACCOMMODATED, Phase.DEGRADED)
 
@@ -138,10 +138,14 @@ class Supervisor:
         self._evidence_plan = tuple((position[ev], priors[ev].corners, _SIGNAL_INDEX[es.signal], es.full_at)
                                     for ev, es in cfg.evidence.items())
         self._hypothesis_of = dict(cfg.hypotheses)
-        self._reason_text = (tuple(s.value for s in _SIGNAL_INDEX), self.priority.value)
+        # The trigger's reason names the signals the evidence uses (the momentum observer's only
+        # when an event takes it).
+        used = {es.signal for es in cfg.evidence.values()}
+        self._reason_text = (tuple(s.value for s in _SIGNAL_INDEX
+                                   if s is not Signal.MOMENTUM_RESIDUAL or s in used), self.priority.value)
         # What the priors alone say (every signal just at its trigger, ratio 1, leaves the
         # corners as they are); computing it here also runs the trigger's code once, at start-up.
-        self.prior_order, self.prior_importance, self.prior_ranking = self._rank((1.0, 1.0, 1.0))
+        self.prior_order, self.prior_importance, self.prior_ranking = self._rank((1.0, 1.0, 1.0, 1.0))
         # decide() runs at the supervisor's rate on every cycle's evidence: the event -> signal
         # mapping resolved once (an enum-keyed dict costs a Python-level __hash__ per lookup).
         self._no_evidence = dict.fromkeys(tree.names, False)   # an event with no evidence is not observed
@@ -151,10 +155,12 @@ class Supervisor:
         n = self._n_window
         self._track = [0.0] * n
         self._resid = [0.0] * n
+        self._momentum = [0.0] * n
         self._sat = [0] * n
         self._delivered = [[0.0, 0.0] for _ in range(n)]
         self._i = 0
         self._alarm = False
+        self._momentum_alarm = False
         self._inside_since: float | None = 0.0
         self._outside_since: float | None = None
         # The error's trend (rising, falling) in constant memory: its peak over the bucket of
@@ -180,16 +186,20 @@ class Supervisor:
 
     # -- every cycle ---------------------------------------------------------------------
     def observe(self, t_s: float, tracking_ratio: float, saturated_mask: int, residual_ratio: float,
-                alarm: bool, tau_actual_nm) -> None:
-        """One cycle's evidence; ``saturated_mask`` bit j: joint j's drive did not deliver."""
+                alarm: bool, tau_actual_nm, momentum_ratio: float = 0.0, momentum_alarm: bool = False) -> None:
+        """One cycle's evidence; ``saturated_mask`` bit j: joint j's drive did not deliver;
+        ``momentum_ratio``, ``momentum_alarm``: the momentum observer's (max_j excess_j / delta_j,
+        its latched crossing), for an event whose evidence is ``momentum_residual``."""
         i = self._i
         self._track[i] = tracking_ratio
         self._resid[i] = residual_ratio
+        self._momentum[i] = momentum_ratio
         self._sat[i] = saturated_mask
         d = self._delivered[i]
         d[0], d[1] = abs(tau_actual_nm[0]), abs(tau_actual_nm[1])
         self._i = (i + 1) % self._n_window
         self._alarm = self._alarm or alarm
+        self._momentum_alarm = self._momentum_alarm or momentum_alarm
         if tracking_ratio < 1.0:
             if self._inside_since is None:
                 self._inside_since = t_s
@@ -211,7 +221,7 @@ class Supervisor:
         """Crisp truth of each event on the recent evidence (signals in ``_SIGNAL_INDEX`` order)."""
         truth = (max(self._track) >= self.cfg.tracking_trigger,
                  self._saturation_ratio() >= 1.0,
-                 self._alarm)
+                 self._alarm, self._momentum_alarm)
         flags = self._no_evidence.copy()
         for ev, i in self._event_signal:
             flags[ev] = truth[i]
@@ -222,9 +232,9 @@ class Supervisor:
         n = self._n_window
         return (n - self._sat.count(0)) / n / self.cfg.saturation_trigger
 
-    def _ratios(self) -> tuple[float, float, float]:
+    def _ratios(self) -> tuple[float, float, float, float]:
         """The window's evidence ratio of each signal, in ``_SIGNAL_INDEX`` order."""
-        return max(self._track), self._saturation_ratio(), max(self._resid)
+        return max(self._track), self._saturation_ratio(), max(self._resid), max(self._momentum)
 
     def _importance_ranking(self, corners) -> tuple[dict, list]:
         """Importance (Eqs. 37-38) and its ranking (Eq. 39) from every event's corners, both
@@ -232,7 +242,7 @@ class Supervisor:
         importance = dict(zip(self._names, self._kernel.importance(corners)))
         return importance, rank(importance)
 
-    def _rank(self, ratios: tuple[float, float, float]) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
+    def _rank(self, ratios: tuple[float, float, float, float]) -> tuple[tuple[Hypothesis, Hypothesis], dict, list]:
         """The hypotheses' order on the evidence ``ratios`` (``_ratios``), with the importance
         values and the ranking it follows from."""
         corners = list(self._prior_corners)

@@ -1,0 +1,130 @@
+"""Generalized momentum observer: the field's standard fault residual (De Luca & Mattone
+2005; Haddadin et al. 2017), beside the paper's NN estimator.
+
+From what the controller knows (the encoder angles q, its velocity estimate q', the
+torques the drives applied, its model M, n), per sample k:
+
+    p_k   = M(q_k) q'_k                                            generalized momentum
+    p^_k  = p^_(k-1) + n dt (tau - n(q, q') + r1)_(k-1) + (M_k - M_(k-1)) (q'_k + q'_(k-1)) / 2
+    r1_k  = K (p_k - p^_k)                                         first order: K / (s + K) tau_ext
+    r2_k  = r2_(k-1) + (1 - exp(-K n dt)) (r1_k - r2_(k-1))        second order: K^2 / (s + K)^2 tau_ext
+
+(M' q' over the period as the change of M times the mean velocity: p' = tau - n + M' q',
+with n = C q' + g + f the model's bias; n the sample's span in periods.) r estimates the
+external (unmodelled) joint torque, N m; the second order is the critically damped case
+(K1 = 2K, K2 = K^2) of the second-order observer, which filters the encoder noise twice.
+
+Coulomb friction switches with the sign of the true velocity, which the estimate cannot
+give near zero: a joint whose |q'| is below ``ambiguous_speed_rad_s``, or whose estimate
+changed sign, has the midpoint of its two Coulomb levels in n, and the half-difference as
+an uncertainty u_j. The threshold knows it (issue 25 item 3): u passes through the same
+filter as r (b = K / (s + K) u, twice for the second order), and the statistic judged is
+
+    excess_j = |r_j| - b_j,   over threshold when excess_j >= delta_j.
+
+Preallocated floats only; a step allocates nothing but its tuple results.
+"""
+
+from __future__ import annotations
+
+import math
+
+from rtcore.config import MomentumObserverConfig
+
+
+class MomentumObserver:
+    """One ``step`` per control cycle; ``alarm_time_s`` latches the first crossing once armed."""
+
+    def __init__(self, cfg: MomentumObserverConfig, dt_s: float, model):
+        self.cfg = cfg
+        self.dt = dt_s
+        self.model = model
+        (cp2, cn2), (cp3, cn3) = model.coulomb_torques()
+        self._mid = (0.5 * (cp2 + cn2), 0.5 * (cp3 + cn3))
+        self._half = (0.5 * (cp2 - cn2), 0.5 * (cp3 - cn3))
+        self._gain = cfg.gain_1_s
+        self._second = cfg.order == 2
+        self._amb_speed = cfg.ambiguous_speed_rad_s
+        self.threshold_nm = tuple(cfg.threshold_nm)
+        self.reset()
+
+    def reset(self) -> None:
+        self._p_hat = None
+        self._prev = None          # (m11, m12, m22, n2, n3, qd2, qd3, u2, u3) of the last sample
+        self._r1 = [0.0, 0.0]
+        self._r2 = [0.0, 0.0]
+        self._b1 = [0.0, 0.0]
+        self._b2 = [0.0, 0.0]
+        self.residual_nm = (0.0, 0.0)
+        self.excess_nm = (0.0, 0.0)
+        self.max_excess_nm = [0.0, 0.0]     # over the armed part of the run (rtcore calibrate)
+        self.alarm_time_s: float | None = None
+        self.first_over_mask = 0
+
+    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1) -> int:
+        """Advance to sample k: ``q``, ``qd`` at k, ``tau_applied_nm`` the torque the drives
+        applied since the last sample. Returns the over-threshold mask (bit j: joint j),
+        0 before ``arm_after_s``."""
+        q2, q3 = q
+        v2, v3 = qd
+        amb = self._amb_speed
+        prev = self._prev
+        a2 = abs(v2) < amb or (prev is not None and (v2 > 0.0) != (prev[5] > 0.0))
+        a3 = abs(v3) < amb or (prev is not None and (v3 > 0.0) != (prev[6] > 0.0))
+        # Coulomb by the estimate's sign, or (ambiguous) none here and its midpoint added below.
+        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, 0.0 if a2 else v2, 0.0 if a3 else v3)
+        u2 = u3 = 0.0
+        if a2:
+            n2 += self._mid[0]
+            u2 = self._half[0]
+        if a3:
+            n3 += self._mid[1]
+            u3 = self._half[1]
+        p2 = m11 * v2 + m12 * v3
+        p3 = m12 * v2 + m22 * v3
+        r1, r2, b1, b2 = self._r1, self._r2, self._b1, self._b2
+        if prev is None:
+            self._p_hat = [p2, p3]
+        else:
+            pm11, pm12, pm22, pn2, pn3, pv2, pv3, pu2, pu3 = prev
+            h = periods * self.dt
+            t2, t3 = tau_applied_nm
+            w2, w3 = 0.5 * (v2 + pv2), 0.5 * (v3 + pv3)
+            d11, d12, d22 = m11 - pm11, m12 - pm12, m22 - pm22
+            ph = self._p_hat
+            ph[0] += h * (t2 - pn2 + r1[0]) + d11 * w2 + d12 * w3
+            ph[1] += h * (t3 - pn3 + r1[1]) + d12 * w2 + d22 * w3
+            K = self._gain
+            r1[0], r1[1] = K * (p2 - ph[0]), K * (p3 - ph[1])
+            c = 1.0 - math.exp(-K * h)
+            b1[0] += c * (pu2 - b1[0])
+            b1[1] += c * (pu3 - b1[1])
+            if self._second:
+                r2[0] += c * (r1[0] - r2[0])
+                r2[1] += c * (r1[1] - r2[1])
+                b2[0] += c * (b1[0] - b2[0])
+                b2[1] += c * (b1[1] - b2[1])
+        self._prev = (m11, m12, m22, n2, n3, v2, v3, u2, u3)
+        r, b = (r2, b2) if self._second else (r1, b1)
+        e2, e3 = abs(r[0]) - b[0], abs(r[1]) - b[1]
+        self.residual_nm = (r[0], r[1])
+        self.excess_nm = (e2, e3)
+        if t_s < self.cfg.arm_after_s:
+            return 0
+        mx = self.max_excess_nm
+        if e2 > mx[0]:
+            mx[0] = e2
+        if e3 > mx[1]:
+            mx[1] = e3
+        d2, d3 = self.threshold_nm
+        mask = (e2 >= d2) | ((e3 >= d3) << 1)
+        if mask and self.alarm_time_s is None:
+            self.alarm_time_s = t_s
+            self.first_over_mask = mask
+        return mask
+
+    def ratio(self) -> float:
+        """max_j excess_j / delta_j of the last step (the supervisor's evidence)."""
+        e2, e3 = self.excess_nm
+        d2, d3 = self.threshold_nm
+        return max(e2 / d2, e3 / d3)
