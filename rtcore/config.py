@@ -200,7 +200,8 @@ class MomentumObserverConfig:
     enabled: bool = spec(False, doc="compute the observer's residual every cycle")
     order: int = spec(2, min=1, max=2, doc="1: K/(s+K); 2: K^2/(s+K)^2 of the external torque")
     gain_1_s: float = spec(30.0, gt=0.0, doc="observer gain K, 1/s")
-    ambiguous_speed_rad_s: float = spec(0.02, min=0.0, doc="below this |q'| the Coulomb sign is unknown")
+    ambiguous_speed_rad_s: float = spec(1e-3, min=0.0, doc="a reference slower than this leaves the Coulomb sign unknown")
+    ambiguous_samples: int = spec(2, min=0, doc="... and so do this many samples after the reference reverses")
     arm_after_s: float = spec(0.5, min=0.0, doc="judged from here (the observer's start-up transient)")
     threshold_nm: tuple[float, float] = spec((2.0, 2.0), gt=0.0, doc="delta per joint, if the threshold file has none")
 

@@ -95,6 +95,7 @@ def sim_report(run) -> dict:
     out.update(run_figures(cfg, run.scenario, run.loop, rows, run.result))
     out.update(run_outcome(cfg, run.loop, rows, run.result))
     out["accommodation"] = run.loop.accommodation
+    out["residuals"] = residual_crossings(run.loop, run.scenario.first_fault_s)
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
         # What the cycle that swapped the new trajectory in cost (the estimate task swaps it).
@@ -115,6 +116,25 @@ def sim_report(run) -> dict:
     out["between_cycles_us"] = stats.between_cycles_us.summary().as_dict()   # the sim backend's plant
     out["wall_time_s"] = run.wall_s
     out["realtime_factor"] = out["duration_s"] / run.wall_s if run.wall_s > 0 else None
+    return out
+
+
+def residual_crossings(loop, fault_s: float | None) -> dict:
+    """Each residual's first crossing of its threshold, side by side: the NN estimator's
+    statistic (once armed) and the momentum observer's excess (once armed), with the delay
+    after the first fault (negative: before it, a false alarm)."""
+    def entry(t_s):
+        return {"first_crossing_s": t_s,
+                "delay_s": None if t_s is None or fault_s is None else t_s - fault_s}
+
+    out = {}
+    if loop.fault_estimator is not None:
+        out["nn_estimator"] = entry(loop.nn_crossing_s)
+    obs = loop.momentum_observer
+    if obs is not None:
+        out["momentum_observer"] = dict(entry(obs.alarm_time_s), order=obs.cfg.order,
+                                        threshold_nm=list(obs.threshold_nm),
+                                        max_excess_nm=list(obs.max_excess_nm))
     return out
 
 

@@ -123,6 +123,7 @@ class ControlLoop:
         self.momentum_observer = (MomentumObserver(cfg.momentum_observer, self.period_s, model)
                                   if cfg.momentum_observer.enabled else None)
         self.detection = Detection.LEARNING
+        self.nn_crossing_s: float | None = None     # the NN statistic's first crossing of delta, armed
         self.alarm_time_s: float | None = None
         self.reconfigured_at_s: float | None = None
         # The supervisor chooses the remedy (Sec. V); without one, every alarm is answered
@@ -215,7 +216,8 @@ class ControlLoop:
         obs = self.momentum_observer
         t_s = k * self.period_s
         first = obs.alarm_time_s is None
-        obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods)
+        r = self.ref
+        obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods, (r[2], r[3]))
         if first and obs.alarm_time_s is not None:
             self._event("momentum_alarm", t_s=t_s, excess_nm=list(obs.excess_nm), threshold_nm=list(obs.threshold_nm))
             if self.fault_estimator is not None and self.fault_estimator.state is not LEARNING:
@@ -235,6 +237,8 @@ class ControlLoop:
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
         state = out.state
         over = out.over_threshold_mask if state is not LEARNING else 0
+        if over and self.nn_crossing_s is None:
+            self.nn_crossing_s = k * self.period_s
         self.alarm_mask = over | ((state is ALARM) << 2)
         self.detection = state
         if state is ALARM:

@@ -14,11 +14,18 @@ with n = C q' + g + f the model's bias; n the sample's span in periods.) r estim
 external (unmodelled) joint torque, N m; the second order is the critically damped case
 (K1 = 2K, K2 = K^2) of the second-order observer, which filters the encoder noise twice.
 
-Coulomb friction switches with the sign of the true velocity, which the estimate cannot
-give near zero: a joint whose |q'| is below ``ambiguous_speed_rad_s``, or whose estimate
-changed sign, has the midpoint of its two Coulomb levels in n, and the half-difference as
-an uncertainty u_j. The threshold knows it (issue 25 item 3): u passes through the same
-filter as r (b = K / (s + K) u, twice for the second order), and the statistic judged is
+Coulomb friction switches with the sign of the true velocity. The estimate's sign is no
+guide near zero (its error is 0.005-0.008 rad/s rms on the 1000-count encoders), the
+reference's is: the controller compensates the friction by the reference's sign, so when
+the reference reverses the flipped compensation pushes the arm through zero within a
+sample (measured: the true and reference signs disagree for 1 sample at each crossing of
+the shipped paths). So n takes the Coulomb sign from the reference velocity, except where
+it is ambiguous: for ``ambiguous_samples`` samples from a reference crossing, and while the
+reference is slower than ``ambiguous_speed_rad_s`` (at rest the friction is anywhere between
+its two levels). There n has the midpoint of the two Coulomb levels and u_j their
+half-difference as an uncertainty. The threshold knows it (issue 25 item 3): u passes
+through the same filter as r (b = K / (s + K) u, twice for the second order), and the
+statistic judged is
 
     excess_j = |r_j| - b_j,   over threshold when excess_j >= delta_j.
 
@@ -45,12 +52,15 @@ class MomentumObserver:
         self._gain = cfg.gain_1_s
         self._second = cfg.order == 2
         self._amb_speed = cfg.ambiguous_speed_rad_s
+        self._amb_samples = cfg.ambiguous_samples
         self.threshold_nm = tuple(cfg.threshold_nm)
         self.reset()
 
     def reset(self) -> None:
         self._p_hat = None
         self._prev = None          # (m11, m12, m22, n2, n3, qd2, qd3, u2, u3) of the last sample
+        self._vs_prev = (0.0, 0.0)
+        self._since = [0, 0]       # samples since each joint's reference velocity changed sign
         self._r1 = [0.0, 0.0]
         self._r2 = [0.0, 0.0]
         self._b1 = [0.0, 0.0]
@@ -61,18 +71,32 @@ class MomentumObserver:
         self.alarm_time_s: float | None = None
         self.first_over_mask = 0
 
-    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1) -> int:
+    def _ambiguous(self, vs2: float, vs3: float, periods: int) -> tuple[bool, bool]:
+        """Whether each joint's Coulomb sign is unknown at this sample (module docstring)."""
+        since, last = self._since, self._vs_prev
+        amb = self._amb_speed
+        out = []
+        for j, v in enumerate((vs2, vs3)):
+            if (v > 0.0) != (last[j] > 0.0) or (v < 0.0) != (last[j] < 0.0):
+                since[j] = 0
+            else:
+                since[j] += periods
+            out.append(abs(v) < amb or since[j] <= self._amb_samples)
+        self._vs_prev = (vs2, vs3)
+        return out[0], out[1]
+
+    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1, vs=None) -> int:
         """Advance to sample k: ``q``, ``qd`` at k, ``tau_applied_nm`` the torque the drives
-        applied since the last sample. Returns the over-threshold mask (bit j: joint j),
-        0 before ``arm_after_s``."""
+        applied since the last sample, ``vs`` the reference velocity at k (the Coulomb
+        sign; None: q'). Returns the over-threshold mask (bit j: joint j), 0 before
+        ``arm_after_s``."""
         q2, q3 = q
         v2, v3 = qd
-        amb = self._amb_speed
+        vs2, vs3 = qd if vs is None else vs
         prev = self._prev
-        a2 = abs(v2) < amb or (prev is not None and (v2 > 0.0) != (prev[5] > 0.0))
-        a3 = abs(v3) < amb or (prev is not None and (v3 > 0.0) != (prev[6] > 0.0))
-        # Coulomb by the estimate's sign, or (ambiguous) none here and its midpoint added below.
-        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, 0.0 if a2 else v2, 0.0 if a3 else v3)
+        a2, a3 = self._ambiguous(vs2, vs3, periods)
+        # Coulomb by the reference's sign, or (ambiguous) none here and its midpoint added below.
+        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, 0.0 if a2 else vs2, 0.0 if a3 else vs3)
         u2 = u3 = 0.0
         if a2:
             n2 += self._mid[0]
