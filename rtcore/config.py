@@ -177,6 +177,11 @@ class EstimatorConfig:
     init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
     arm_after_s: float = spec(3.0, min=0.0, doc="learn the healthy robot this long before detecting")
     threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
+    baseline_band_rad_s: float = spec(0.06, gt=0.0, doc="the per-row baselines judge a sample only while "
+                                      "the estimated velocity is this close to the reference's")
+    plain_threshold_rad_s: tuple[float, float] | None = spec(
+        None, gt=0.0, doc="delta where no per-row baseline is judged (a path that does not repeat, a "
+        "replanned one); None: threshold_rad_s")
     threshold_file: str = spec("", doc="YAML written by `rtcore calibrate`, relative to the config")
     debounce_cycles: int = spec(1, min=1, doc="samples over threshold in a row before an alarm")
 
@@ -200,10 +205,19 @@ class MomentumObserverConfig:
     enabled: bool = spec(False, doc="compute the observer's residual every cycle")
     order: int = spec(2, min=1, max=2, doc="1: K/(s+K); 2: K^2/(s+K)^2 of the external torque")
     gain_1_s: float = spec(30.0, gt=0.0, doc="observer gain K, 1/s")
-    ambiguous_speed_rad_s: float = spec(1e-3, min=0.0, doc="a reference slower than this leaves the Coulomb sign unknown")
+    ambiguous_speed_rad_s: float = spec(0.015, min=0.0, doc="a reference slower than this leaves the Coulomb "
+                                        "sign unknown (the arm's velocity is within ~0.015 rad/s of it)")
+    phase_baseline: bool = spec(True, doc="on a repeating path, judge r less its healthy mean at each row")
+    baseline_s: float = spec(1.5, gt=0.0, doc="the per-row mean is averaged this long from arm_after_s")
+    baseline_bound_fraction: float = spec(0.5, min=0.0, max=1.0, doc="share of the Coulomb bound the "
+                                          "baselined statistic subtracts (docs/estimator.md: how it was chosen)")
     ambiguous_samples: int = spec(2, min=0, doc="... and so do this many samples after the reference reverses")
+    confident_speed_rad_s: float = spec(0.04, gt=0.0, doc="an estimate this fast against the reference's "
+                                        "sign gives the sign (the velocity estimate's error stays below it)")
     arm_after_s: float = spec(0.5, min=0.0, doc="judged from here (the observer's start-up transient)")
     threshold_nm: tuple[float, float] = spec((2.0, 2.0), gt=0.0, doc="delta per joint, if the threshold file has none")
+    baseline_threshold_nm: tuple[float, float] = spec((1.0, 1.0), gt=0.0, doc="delta of the baselined statistic, "
+                                                      "if the threshold file has none")
 
 
 @dataclass(frozen=True)
@@ -387,9 +401,14 @@ def load_config(path: str | Path | None = None, *, require_thresholds: bool = Tr
             raise ConfigError(tpath, "threshold_rad_s", "missing required key")
         thr = _convert(tuple[float, float], tdata["threshold_rad_s"], {"gt": 0.0}, tpath, "threshold_rad_s")
         cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=thr))
-        if "momentum_threshold_nm" in tdata:
-            mthr = _convert(tuple[float, float], tdata["momentum_threshold_nm"], {"gt": 0.0}, tpath,
-                            "momentum_threshold_nm")
-            cfg = dataclasses.replace(cfg, momentum_observer=dataclasses.replace(cfg.momentum_observer,
-                                                                                 threshold_nm=mthr))
+        if "plain_threshold_rad_s" in tdata:
+            plain = _convert(tuple[float, float], tdata["plain_threshold_rad_s"], {"gt": 0.0}, tpath,
+                             "plain_threshold_rad_s")
+            cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, plain_threshold_rad_s=plain))
+        for key, name in (("momentum_threshold_nm", "threshold_nm"),
+                          ("momentum_baseline_threshold_nm", "baseline_threshold_nm")):
+            if key in tdata:
+                mthr = _convert(tuple[float, float], tdata[key], {"gt": 0.0}, tpath, key)
+                cfg = dataclasses.replace(cfg, momentum_observer=dataclasses.replace(cfg.momentum_observer,
+                                                                                     **{name: mthr}))
     return cfg

@@ -79,3 +79,48 @@ def test_identify_predicts_other_motions_from_a_quantised_trial():
     Yt = regressor(qt, rng.uniform(-1, 1, (500, 2)), rng.uniform(-5, 5, (500, 2)))
     assert np.abs(Yt @ (true_pi * 1.2 - true_pi)).max() > 14.0
     assert np.abs(Yt @ (fit.pi - true_pi)).max() < 0.3
+
+
+def test_commissioning_the_scenario_robot_gets_closer_than_the_nominal_model(tmp_path):
+    """The scenario's robot (5 % more joint-2 friction, 3 % heavier forearm) commissioned by its
+    excitation trial: over the excited range the identified model's torque is within a tenth
+    of the nominal model's error on joint 2 (the friction), and no worse on joint 3."""
+    from rtcore.cli import wiring
+    from rtcore.config import load_config
+
+    cfg = load_config(None)
+    sc = wiring.load_scenario("nominal")
+    arm, fit, trial_s = wiring.commission(cfg, sc, use_cache=False)
+    assert trial_s == pytest.approx(8.0, abs=0.01) and fit.trial_rank == len(BASE_PARAMETERS)
+    true_pi = np.array(wiring.build_plant(cfg, sc, wiring.nominal_model(cfg)).arm.base_parameters())
+    rng = np.random.default_rng(1)
+    qt = np.stack([rng.uniform(-0.1, 0.7, 500), rng.uniform(0.0, 0.8, 500)], 1)
+    Yt = regressor(qt, rng.uniform(0.2, 1.5, (500, 2)) * rng.choice([-1, 1], (500, 2)),
+                   rng.uniform(-10, 10, (500, 2)))
+    nominal_err = np.abs(Yt @ (np.array(wiring.nominal_model(cfg).base_parameters()) - true_pi)).max(axis=0)
+    ident_err = np.abs(Yt @ (np.array(arm.base_parameters()) - true_pi)).max(axis=0)
+    assert ident_err[0] < 0.1 * nominal_err[0]
+    assert ident_err[1] < 1.2 * nominal_err[1]
+
+
+def test_rtcore_commission_writes_the_model_rtcore_run_reads(tmp_path, monkeypatch):
+    import dataclasses
+
+    import yaml
+    from rtcore.cli import main as cli
+    from rtcore.cli import wiring
+    from rtcore.config import load_config
+
+    out = tmp_path / "identified.yaml"
+    assert cli.main(["commission", "--scenario", "nominal", "--out", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    assert set(doc["base_parameters"]) == set(BASE_PARAMETERS)
+    assert doc["provenance"]["scenario"] == "nominal" and doc["provenance"]["trial_s"] == pytest.approx(8.0, abs=0.01)
+    cfg = load_config(None)
+    cfg = dataclasses.replace(cfg, identification=dataclasses.replace(cfg.identification, model_file=str(out)))
+    arm = wiring.load_identified_model(cfg)
+    assert arm.base_parameters() == pytest.approx([doc["base_parameters"][n] for n in BASE_PARAMETERS])
+    missing = dataclasses.replace(cfg, identification=dataclasses.replace(cfg.identification,
+                                                                          model_file=str(tmp_path / "none.yaml")))
+    with pytest.raises(Exception, match="rtcore commission --out"):
+        wiring.load_identified_model(missing)

@@ -88,10 +88,12 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
     from rtcore.cli.wiring import planned_trajectory, run_sim
 
     scenarios = list(scenario) if isinstance(scenario, (list, tuple)) else [scenario]
-    maxima, momentum = [], []
+    maxima, momentum, baselined = [], [], []
     # Thresholds this large never trip, so every run sees the healthy residuals only.
-    quiet = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9)),
-                                momentum_observer=dataclasses.replace(cfg.momentum_observer, threshold_nm=(1e9, 1e9)))
+    quiet = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9),
+                                                                                plain_threshold_rad_s=(1e9, 1e9)),
+                                momentum_observer=dataclasses.replace(cfg.momentum_observer, threshold_nm=(1e9, 1e9),
+                                                                      baseline_threshold_nm=(1e9, 1e9)))
     total = runs * len(scenarios)
     for base in scenarios:
         for sc in healthy_variants(base, runs, model_error, seed):
@@ -99,26 +101,57 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
             run = run_sim(quiet, sc, trajectory=trajectory, kp=kp, kv=kv,
                           duration_s=duration_s if duration_s is not None else sc.duration_s)
             maxima.append(max_residual(run).tolist())
-            if run.loop.momentum_observer is not None:
-                momentum.append(list(run.loop.momentum_observer.max_excess_nm))
+            baselined.append(run.loop.fault_estimator._base_n is not None)
+            obs = run.loop.momentum_observer
+            if obs is not None:
+                momentum.append(list(obs.max_excess_nm) + list(obs.max_baselined_excess_nm))
             if progress:
                 progress(len(maxima), total)
-    worst = np.max(np.array(maxima), axis=0)
+    # The NN statistic where a per-row baseline was judged (a repeating path) and where none
+    # was (the plain statistic: threshold_rad_s too when no run had a baseline).
+    per_run = np.array(maxima)
+    kept = np.array(baselined)
+    worst = per_run[kept].max(axis=0) if kept.any() else per_run.max(axis=0)
     out = {
         "threshold_rad_s": (margin * worst).tolist(),
         "max_abs_residual_rad_s": worst.tolist(),
         "per_run_max_abs_residual_rad_s": maxima,
+        "per_run_baselined": baselined,
         "runs": runs, "model_error": model_error, "margin": margin, "seed": seed,
         "duration_s": duration_s if duration_s is not None or len(scenarios) > 1 else scenarios[0].duration_s,
         "scenario": ", ".join(s.name for s in scenarios),
         "identified_model": cfg.identification.enabled,
     }
+    if (~kept).any():
+        plain = per_run[~kept].max(axis=0)
+        out["plain_threshold_rad_s"] = (margin * plain).tolist()
+        out["max_abs_plain_residual_rad_s"] = plain.tolist()
     if momentum:
-        mworst = np.max(np.array(momentum), axis=0)
-        out["momentum_threshold_nm"] = (margin * mworst).tolist()
-        out["momentum_max_excess_nm"] = mworst.tolist()
-        out["per_run_momentum_max_excess_nm"] = momentum
+        # The plain statistic over every run; the baselined one over the runs that judged it
+        # (a path that does not repeat has none: its delta is then the plain one's).
+        m = np.array(momentum)
+        plain = m[:, :2].max(axis=0)
+        base = m[:, 2:].max(axis=0)
+        out["momentum_threshold_nm"] = (margin * plain).tolist()
+        out["momentum_baseline_threshold_nm"] = (margin * np.where(base > 0.0, base, plain)).tolist()
+        out["momentum_max_excess_nm"] = plain.tolist()
+        out["momentum_max_baselined_excess_nm"] = base.tolist()
+        out["per_run_momentum_max_excess_nm"] = m[:, :2].tolist()
     return out
+
+
+def with_thresholds(cfg, result: dict):
+    """``cfg`` with the thresholds of a ``calibrate`` result in force (as load_config puts a
+    written threshold file's)."""
+    plain = result.get("plain_threshold_rad_s")
+    cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(
+        cfg.estimator, threshold_rad_s=tuple(result["threshold_rad_s"]),
+        plain_threshold_rad_s=tuple(plain) if plain is not None else cfg.estimator.plain_threshold_rad_s))
+    if "momentum_threshold_nm" in result:
+        cfg = dataclasses.replace(cfg, momentum_observer=dataclasses.replace(
+            cfg.momentum_observer, threshold_nm=tuple(result["momentum_threshold_nm"]),
+            baseline_threshold_nm=tuple(result["momentum_baseline_threshold_nm"])))
+    return cfg
 
 
 def run(args) -> int:
@@ -139,7 +172,7 @@ def run(args) -> int:
     result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
     result["date"] = datetime.date.today().isoformat()
     if args.out:
-        tops = ("threshold_rad_s", "momentum_threshold_nm")
+        tops = ("threshold_rad_s", "plain_threshold_rad_s", "momentum_threshold_nm", "momentum_baseline_threshold_nm")
         doc = {k: result[k] for k in tops if k in result}
         doc["provenance"] = {k: v for k, v in result.items() if k not in tops}
         Path(args.out).write_text("# Written by `rtcore calibrate`; do not edit by hand.\n"

@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("rtcore.cli.demo_cmd", "the main job on its embedded default (what `make demo` runs)"),
     "plan": ("rtcore.cli.plan_cmd", "time-optimal planning to a prescribed tolerance (Cahill's Steps 1-4)"),
     "calibrate": ("rtcore.cli.calibrate_cmd", "choose the fault-detection threshold from healthy runs"),
-    "commission": ("rtcore.cli.commission_cmd", "identify the robot's own dynamics from a trial run (issue 25)"),
+    "commission": ("rtcore.cli.commission_cmd", "identify the robot's own dynamics from a trial run"),
     "fault-tree": ("rtcore.cli.fault_tree_cmd",
                    "evaluate a fuzzy fault tree: top event, importance and ranking of its events"),
     "replay": ("rtcore.cli.replay_cmd", "replay a log's measurements through the controller and compare commands"),

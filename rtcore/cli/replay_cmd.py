@@ -194,6 +194,9 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
             cfg = load_config(config)
             kp = kv = None
         model = wiring.nominal_model(cfg)
+        base = data.meta_json(META_RUN, "controller_model_base_parameters")
+        if base is not None:      # the run's own model (a commissioned robot's)
+            model = type(model).from_base_parameters(model.params, base)
         return _replay(data, cfg, model, kp, kv, log_path=log_path, config=config, speed=speed,
                        tolerance_nm=tolerance_nm, out_log=out_log)
 

@@ -410,7 +410,9 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
     if log_path is not None:
         from rtcore.log.recorder import start_run_log
 
-        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=log_extra)
+        # The controller's model (nominal or commissioned): what a replay must believe in too.
+        extra = {"controller_model_base_parameters": list(model.base_parameters()), **(log_extra or {})}
+        recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=extra)
         if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
             hal.frame_sink = recorder
     return Controller(loop, executive, replanner, recorder)

@@ -121,6 +121,7 @@ class NNFaultEstimator:
         self._a = math.exp(-cfg.filter_pole * dt_s)
         self._c = (1.0 - self._a) / cfg.filter_pole
         self._delta = cfg.threshold_rad_s
+        self._delta_plain = cfg.threshold_rad_s if cfg.plain_threshold_rad_s is None else cfg.plain_threshold_rad_s
         tf = cfg.detection_filter_s
         self._lp = math.exp(-dt_s / tf) if tf > 0.0 else 0.0
         g_mon = cfg.learning_rate if cfg.monitor_learning_rate is None else cfg.monitor_learning_rate
@@ -244,7 +245,7 @@ class NNFaultEstimator:
 
     # -- one cycle ----------------------------------------------------------------------
     def step(self, qd_rad_s, raw_inputs, accel_model_prev_rad_s2, t_s: float, row: int = -1,
-             periods: int = 1) -> EstimatorOutput:
+             periods: int = 1, on_reference: bool = True) -> EstimatorOutput:
         """Advance the filter from the last sample to sample k (``periods`` periods), then adapt.
 
         qd_rad_s                 q'_k, the controller's velocity estimate, (2,)
@@ -254,6 +255,10 @@ class NNFaultEstimator:
                                  acceleration, (2,); ignored on the first call
         row                      the reference's table row (Trajectory.lookup), for the
                                  per-row residual baseline; -1: none
+        on_reference             the arm moves with the reference (the loop's velocity band):
+                                 a row's healthy mean holds only there, so a sample off it
+                                 is not judged on the baselined statistic (a saturated drive,
+                                 a stall leave the arm behind its rows)
         periods                  sampling periods since the last step: more than 1 after a
                                  missed deadline, when the drives held the torque that long.
                                  Eq. 24's filter then spans them (b held: a^n and
@@ -308,17 +313,18 @@ class NNFaultEstimator:
                     base_n[row] = n + 1
                     if n == 0 and row >= self._base_first:
                         self._base_covered += 1
-            elif n > 0:
+            elif n > 0 and on_reference:
                 d2 -= self._base_sum2[row] / n
                 d3 -= self._base_sum3[row] / n
             else:
-                judged = False              # no healthy mean here (_baseline_complete)
+                judged = False              # no healthy mean here (_baseline_complete), or off it
         f2, f3 = self.residual_lp
         if judged:
             lp = self._lp                   # per sample, not per period (docstring)
             f2, f3 = lp * f2 + (1.0 - lp) * d2, lp * f3 + (1.0 - lp) * d3
             self.residual_lp = (f2, f3)
-        d2, d3 = self._delta
+        # The plain statistic (no healthy mean here) has its own delta.
+        d2, d3 = self._delta if base_n is not None else self._delta_plain
         mask = (abs(f2) >= d2) | ((abs(f3) >= d3) << 1)
         if state is ARMED and judged:       # an unjudged sample moves neither statistic nor streak
             self._streak = self._streak + 1 if mask else 0
@@ -326,6 +332,11 @@ class NNFaultEstimator:
                 self.state = state = ALARM
                 self.alarm_time_s = t_s
         return EstimatorOutput(self.residual, self.beta_hat, mask, state, self.alarm_time_s)
+
+    @property
+    def delta_now(self) -> tuple[float, float]:
+        """The delta the statistic is held against now (baselined or plain)."""
+        return self._delta if self._base_n is not None else self._delta_plain
 
     def declare_fault(self, t_s: float) -> None:
         """Another residual (the momentum observer) declared a fault: latch the alarm here too,

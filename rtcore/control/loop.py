@@ -147,14 +147,15 @@ class ControlLoop:
         self._hold_until = 0
         self.tolerance = cfg.control.tolerance_rad
         self.threshold = cfg.estimator.threshold_rad_s
+        self._band = cfg.estimator.baseline_band_rad_s
         self._tau_sent_prev = _ZERO2
         self._clamped_prev = (False, False)
         self.supervisor_events = []
         self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
         self._inputs, self._sign_width = cfg.estimator.inputs, cfg.estimator.sign_width_rad_s
-        if self.fault_estimator is not None:
-            self.fault_estimator.set_work_cycle(trajectory.samples if trajectory.repeat else None,
-                                                trajectory.loop_start + 1)
+        for residual in (self.fault_estimator, self.momentum_observer):
+            if residual is not None:
+                residual.set_work_cycle(trajectory.samples if trajectory.repeat else None, trajectory.loop_start + 1)
 
     # -- tasks --------------------------------------------------------------------------
     def _read(self, k: int) -> None:
@@ -217,11 +218,18 @@ class ControlLoop:
         t_s = k * self.period_s
         first = obs.alarm_time_s is None
         r = self.ref
-        obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods, (r[2], r[3]))
+        obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods, (r[2], r[3]),
+                 self.ref_index if self._on_reference() else -1)
         if first and obs.alarm_time_s is not None:
             self._event("momentum_alarm", t_s=t_s, excess_nm=list(obs.excess_nm), threshold_nm=list(obs.threshold_nm))
             if self.fault_estimator is not None and self.fault_estimator.state is not LEARNING:
                 self.fault_estimator.declare_fault(t_s)
+
+    def _on_reference(self) -> bool:
+        """The arm's estimated velocity is within ``estimator.baseline_band_rad_s`` of the
+        reference's: where the per-row baselines were learned, so they hold."""
+        r, qd, band = self.ref, self.qd, self._band
+        return abs(qd[0] - r[2]) <= band and abs(qd[1] - r[3]) <= band
 
     def _estimate_fault(self, k: int) -> None:
         est = self.fault_estimator
@@ -231,7 +239,7 @@ class ControlLoop:
         fill_inputs(x, self._inputs, self.q, self.qd, self.ref, tau_act, self._sign_width)
         # Since the last sample the drives applied tau_act from the state the controller saw then.
         out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
-                       self.ref_index, m.sample_periods)
+                       self.ref_index, m.sample_periods, self._on_reference())
         self.residual = out.residual_rad_s
         self.residual_detect = est.residual_lp
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
@@ -309,9 +317,14 @@ class ControlLoop:
         if self.supervisor is not None:
             self.supervisor.remedy_in_force(k * self.period_s)
         self.state_filter.forget_reference()
-        if self.fault_estimator is not None:
-            self.fault_estimator.set_work_cycle(None)
+        self._drop_baselines()
         self._update_mode()
+
+    def _drop_baselines(self) -> None:
+        """The reference was replaced: its rows are not the work cycle's the baselines learned."""
+        for residual in (self.fault_estimator, self.momentum_observer):
+            if residual is not None:
+                residual.set_work_cycle(None)
 
     def _event(self, kind: str, **fields) -> None:
         """An event for the sink's log, when the sink keeps one (the recorder, the daemon's)."""
@@ -336,8 +349,7 @@ class ControlLoop:
         # Its row 0 is the state estimated at the last sample, a period ago: this cycle is row 1.
         self.trajectory, self.traj_k0 = stop, k - 1
         self.state_filter.forget_reference()
-        if self.fault_estimator is not None:
-            self.fault_estimator.set_work_cycle(None)
+        self._drop_baselines()
         self.replan_pending = False       # a plan in flight would swap the stop away
         self.holding = True
         self.hold_from_k = k
@@ -365,7 +377,7 @@ class ControlLoop:
         sat = ((cl[0] or abs(sent[0] - act[0]) > sat_tol)
                | ((cl[1] or abs(sent[1] - act[1]) > sat_tol) << 1))
         e = self.residual_detect
-        d = self.threshold
+        d = self.threshold if self.fault_estimator is None else self.fault_estimator.delta_now
         resid = max(abs(e[0]) / d[0], abs(e[1]) / d[1]) if e[0] == e[0] else 0.0
         obs = self.momentum_observer
         if obs is None:

@@ -19,15 +19,27 @@ guide near zero (its error is 0.005-0.008 rad/s rms on the 1000-count encoders),
 reference's is: the controller compensates the friction by the reference's sign, so when
 the reference reverses the flipped compensation pushes the arm through zero within a
 sample (measured: the true and reference signs disagree for 1 sample at each crossing of
-the shipped paths). So n takes the Coulomb sign from the reference velocity, except where
-it is ambiguous: for ``ambiguous_samples`` samples from a reference crossing, and while the
-reference is slower than ``ambiguous_speed_rad_s`` (at rest the friction is anywhere between
-its two levels). There n has the midpoint of the two Coulomb levels and u_j their
+the shipped paths). So n takes the Coulomb sign from the reference velocity where the
+estimate agrees with it, and from the estimate where that clearly moves the other way (a
+saturated drive leaves the reference behind); it is ambiguous for ``ambiguous_samples``
+samples from a reference crossing, while the reference is slower than
+``ambiguous_speed_rad_s`` (at rest the friction is anywhere between its two levels), and
+where the two disagree within the estimate's noise. There n has the midpoint of the two Coulomb levels and u_j their
 half-difference as an uncertainty. The threshold knows it (issue 25 item 3): u passes
 through the same filter as r (b = K / (s + K) u, twice for the second order), and the
 statistic judged is
 
     excess_j = |r_j| - b_j,   over threshold when excess_j >= delta_j.
+
+On a repeating path (``set_work_cycle``, ``phase_baseline``) the healthy residual repeats with
+the path too (what the identified model still misses, the quantisation's pattern): its mean
+at each row of the work cycle is averaged over ``baseline_s`` from ``arm_after_s``, and from
+then on the statistic is |r_j - mean_j(row)| - f b_j against ``baseline_threshold_nm``, with
+f = ``baseline_bound_fraction`` (the mean holds the friction switch as the healthy robot makes
+it, at the same row each traversal to within a sample, so less of it is unknown; rows
+the baseline did not see are judged on the plain statistic). Elsewhere, and after the
+reference is replaced (a replan, a stop), |r_j| - b_j against ``threshold_nm``. Both are
+calibrated by ``rtcore calibrate`` (``max_excess_nm``, ``max_baselined_excess_nm``).
 
 Preallocated floats only; a step allocates nothing but its tuple results.
 """
@@ -53,8 +65,26 @@ class MomentumObserver:
         self._second = cfg.order == 2
         self._amb_speed = cfg.ambiguous_speed_rad_s
         self._amb_samples = cfg.ambiguous_samples
+        self._conf_speed = cfg.confident_speed_rad_s
+        self._base_bound = cfg.baseline_bound_fraction
         self.threshold_nm = tuple(cfg.threshold_nm)
+        self.baseline_threshold_nm = tuple(cfg.baseline_threshold_nm)
+        self._base = None
         self.reset()
+
+    def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
+        """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
+        (None: it does not repeat, or it was replaced): the per-row baseline is learned over
+        them, or dropped (a baseline still learning then never arms)."""
+        if rows is None or not self.cfg.phase_baseline:
+            self._base = None
+            self.baselined = False
+            return
+        # Lists of floats: the step reads one row a cycle (numpy scalar indexing costs more).
+        self._base = ([0.0] * rows, [0.0] * rows, [0] * rows)
+        self._base_first = first_repeating_row
+        self._base_end_s = self.cfg.arm_after_s + self.cfg.baseline_s
+        self.baselined = False
 
     def reset(self) -> None:
         self._p_hat = None
@@ -67,36 +97,49 @@ class MomentumObserver:
         self._b2 = [0.0, 0.0]
         self.residual_nm = (0.0, 0.0)
         self.excess_nm = (0.0, 0.0)
-        self.max_excess_nm = [0.0, 0.0]     # over the armed part of the run (rtcore calibrate)
+        self.max_excess_nm = [0.0, 0.0]     # plain statistic, from arm_after_s (rtcore calibrate)
+        self.max_baselined_excess_nm = [0.0, 0.0]   # baselined statistic, once it is judged
+        self.baselined = False              # judging the baselined statistic now
+        self.baselined_at_s: float | None = None
+        self._delta_last = self.threshold_nm
         self.alarm_time_s: float | None = None
         self.first_over_mask = 0
 
-    def _ambiguous(self, vs2: float, vs3: float, periods: int) -> tuple[bool, bool]:
-        """Whether each joint's Coulomb sign is unknown at this sample (module docstring)."""
+    def _coulomb_signs(self, vs2: float, vs3: float, v2: float, v3: float, periods: int):
+        """Each joint's Coulomb sign at this sample, 0.0 where it is unknown (module docstring):
+        the reference's where the estimate agrees; the estimate's where it clearly disagrees
+        (|q'| >= ``confident_speed_rad_s``: the arm is not following, as when a drive
+        saturates); unknown near a reference reversal, below ``ambiguous_speed_rad_s``, and
+        where the two disagree within the estimate's noise."""
         since, last = self._since, self._vs_prev
-        amb = self._amb_speed
+        amb, conf = self._amb_speed, self._conf_speed
         out = []
-        for j, v in enumerate((vs2, vs3)):
+        for j, (v, e) in enumerate(((vs2, v2), (vs3, v3))):
             if (v > 0.0) != (last[j] > 0.0) or (v < 0.0) != (last[j] < 0.0):
                 since[j] = 0
             else:
                 since[j] += periods
-            out.append(abs(v) < amb or since[j] <= self._amb_samples)
+            if (v > 0.0) != (e > 0.0):
+                out.append(e if abs(e) >= conf else 0.0)
+            else:
+                out.append(0.0 if abs(v) < amb or since[j] <= self._amb_samples else v)
         self._vs_prev = (vs2, vs3)
         return out[0], out[1]
 
-    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1, vs=None) -> int:
+    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1, vs=None, row: int = -1) -> int:
         """Advance to sample k: ``q``, ``qd`` at k, ``tau_applied_nm`` the torque the drives
         applied since the last sample, ``vs`` the reference velocity at k (the Coulomb
-        sign; None: q'). Returns the over-threshold mask (bit j: joint j), 0 before
-        ``arm_after_s``."""
+        sign; None: q'), ``row`` the reference's table row (the per-row baseline; -1: none).
+        Returns the over-threshold mask (bit j: joint j), 0 before ``arm_after_s`` and while
+        the baseline is learned."""
         q2, q3 = q
         v2, v3 = qd
         vs2, vs3 = qd if vs is None else vs
         prev = self._prev
-        a2, a3 = self._ambiguous(vs2, vs3, periods)
-        # Coulomb by the reference's sign, or (ambiguous) none here and its midpoint added below.
-        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, 0.0 if a2 else vs2, 0.0 if a3 else vs3)
+        c2, c3 = self._coulomb_signs(vs2, vs3, v2, v3, periods)
+        a2, a3 = c2 == 0.0, c3 == 0.0
+        # Coulomb by that sign, or (unknown) none here and its midpoint added below.
+        m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, c2, c3)
         u2 = u3 = 0.0
         if a2:
             n2 += self._mid[0]
@@ -130,25 +173,59 @@ class MomentumObserver:
                 b2[1] += c * (b1[1] - b2[1])
         self._prev = (m11, m12, m22, n2, n3, v2, v3, u2, u3)
         r, b = (r2, b2) if self._second else (r1, b1)
-        e2, e3 = abs(r[0]) - b[0], abs(r[1]) - b[1]
-        self.residual_nm = (r[0], r[1])
+        x2, x3 = r[0], r[1]
+        e2, e3 = abs(x2) - b[0], abs(x3) - b[1]
+        self.residual_nm = (x2, x3)
         self.excess_nm = (e2, e3)
         if t_s < self.cfg.arm_after_s:
             return 0
-        mx = self.max_excess_nm
-        if e2 > mx[0]:
-            mx[0] = e2
-        if e3 > mx[1]:
-            mx[1] = e3
+        _raise_to(self.max_excess_nm, e2, e3)
         d2, d3 = self.threshold_nm
+        base = self._base
+        if base is not None and 0 <= row < len(base[2]):
+            s2, s3, n = base
+            if not self.baselined:
+                if t_s < self._base_end_s or not self._covered():
+                    s2[row] += x2
+                    s3[row] += x3
+                    n[row] += 1
+                    return 0        # learning the healthy mean: not judged
+                self.baselined = True
+                self.baselined_at_s = t_s
+            c = n[row]
+            if c:
+                kb = self._base_bound
+                e2 = abs(x2 - s2[row] / c) - kb * b[0]
+                e3 = abs(x3 - s3[row] / c) - kb * b[1]
+                self.excess_nm = (e2, e3)
+                _raise_to(self.max_baselined_excess_nm, e2, e3)
+                d2, d3 = self.baseline_threshold_nm
+        elif base is None:
+            self.baselined = False
+        self._delta_last = (d2, d3)
         mask = (e2 >= d2) | ((e3 >= d3) << 1)
         if mask and self.alarm_time_s is None:
             self.alarm_time_s = t_s
             self.first_over_mask = mask
         return mask
 
+    def _covered(self) -> bool:
+        """Every repeating row has a healthy mean, but for 1 % of them (rows a missed deadline
+        skipped; they are judged on the plain statistic)."""
+        n = self._base[2]
+        missing = n[self._base_first:].count(0)
+        return missing <= 0.01 * (len(n) - self._base_first)
+
     def ratio(self) -> float:
         """max_j excess_j / delta_j of the last step (the supervisor's evidence)."""
         e2, e3 = self.excess_nm
-        d2, d3 = self.threshold_nm
+        d2, d3 = self._delta_last
         return max(e2 / d2, e3 / d3)
+
+
+def _raise_to(mx: list, e2: float, e3: float) -> None:
+    """A running per-joint maximum, in place."""
+    if e2 > mx[0]:
+        mx[0] = e2
+    if e3 > mx[1]:
+        mx[1] = e3
