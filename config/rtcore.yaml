@@ -30,7 +30,6 @@ estimator:                       # NN fault estimator, Sec. IV; docs/estimator.m
   phase_baseline: true           # detect on E less its healthy mean at each row of the work cycle ...
   baseline_from_s: 1.5           # ... averaged from here (network held still) until armed
   detection_filter_s: 0.01       # ... through a 10 ms low-pass
-  baseline_band_rad_s: 0.06      # ... judged only while |q' - q_r'| <= this (the arm on its rows)
   threshold_file: thresholds.yaml   # delta per joint, written by `rtcore calibrate`
   threshold_rad_s: [0.02, 0.02]  # used only without a threshold_file
   debounce_cycles: 1
@@ -53,28 +52,24 @@ supervisor:                      # the fuzzy supervisor of Sec. V (rtcore/contro
     slowdown_factors: [0.8, 0.6, 0.4, 0.25]   # time scaling of the work cycle, tried in turn
     ramp_s: 0.2                  # the speed moves to a new factor over this long
     stop_within_s: 3.0           # controlled stop if nothing holds the error inside by then
-  hypotheses: {X3: dynamics, X4: dynamics, X2: saturation}
+  hypotheses: {X3: dynamics, X2: saturation}
   evidence:
     X1: {signal: tracking_error, full_at: 2.0}
     X2: {signal: saturation, full_at: 3.0}
     X3: {signal: residual, full_at: 3.0}
-    X4: {signal: momentum_residual, full_at: 3.0}
 
-# The paper's fuzzy fault tree (Eq. 28) with a second dynamics event, X4, the momentum
-# observer's residual beside the NN estimator's X3 (same set: the same rare dynamics change
-# seen by another residual); X1-X3 are the sets of config/fault_tree.yaml, which explains
-# them (`rtcore fault-tree config/rtcore.yaml` reads this section too).
+# The paper's fuzzy fault tree (Eq. 28); the same sets as config/fault_tree.yaml, which
+# explains them (`rtcore fault-tree config/rtcore.yaml` reads this section too).
 fault_tree:
   label: accommodation signal
-  top: "X3 | X4 | (X1 & X2)"
+  top: "X3 | (X1 & X2)"
   events:
     X1: {label: path-tracking error, probability: [0.15, 0.20, 0.25, 0.30]}
     X2: {label: actuator saturation, probability: [0.05, 0.06, 0.07, 0.10]}
     X3: {label: robot dynamics error or other fault, probability: [0.012, 0.014, 0.016, 0.018]}
-    X4: {label: external torque (momentum observer), probability: [0.012, 0.014, 0.016, 0.018]}
 
 momentum_observer:               # the field's standard residual beside the paper's (rtcore/control/momentum_observer.py)
-  enabled: true
+  enabled: false                 # config/anypath.yaml turns it on
   order: 2                       # K^2 / (s + K)^2 of the external torque (docs/estimator.md: 1 vs 2 measured)
   gain_1_s: 30.0
   ambiguous_speed_rad_s: 0.015   # the Coulomb sign is unknown below this reference speed ...
@@ -88,7 +83,7 @@ momentum_observer:               # the field's standard residual beside the pape
   baseline_threshold_nm: [1.0, 1.0]
 
 identification:                  # commissioning: the robot's own model (rtcore commission; rtcore/control/identification.py)
-  enabled: true                  # the controller, the estimator and the observer use it
+  enabled: false                 # config/anypath.yaml turns it on
   model_file: identified.yaml    # rtcore run reads it; simulated scenarios commission their own robot
   excitation_period_s: 4.0
   excitation_periods: 2

@@ -177,8 +177,11 @@ class EstimatorConfig:
     init_gain: float = spec(1.0, gt=0.0, doc="std of the hidden weights times sqrt(inputs)")
     arm_after_s: float = spec(3.0, min=0.0, doc="learn the healthy robot this long before detecting")
     threshold_rad_s: tuple[float, float] = spec((0.05, 0.05), gt=0.0, doc="delta per joint, if no threshold_file")
-    baseline_band_rad_s: float = spec(0.06, gt=0.0, doc="the per-row baselines judge a sample only while "
-                                      "the estimated velocity is this close to the reference's")
+    baseline_band_rad_s: float | None = spec(None, gt=0.0, doc="the per-row baselines judge a sample only "
+                                             "while the estimated velocity is this close to the reference's "
+                                             "(None: always)")
+    judge_without_baseline: bool = spec(True, doc="judge the statistic where no per-row baseline is "
+                                        "(false: there only the momentum observer detects)")
     plain_threshold_rad_s: tuple[float, float] | None = spec(
         None, gt=0.0, doc="delta where no per-row baseline is judged (a path that does not repeat, a "
         "replanned one); None: threshold_rad_s")

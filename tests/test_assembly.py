@@ -66,10 +66,12 @@ def test_sim_replay_run_and_bench_build_the_whole_controller_through_the_assembl
                  "--status-interval", "0"]) == 0
     assert main(["bench", "--duration", "0.3", "--no-log", "--baseline", "none", "--json"]) == 0
     capsys.readouterr()
-    # One ControlLoop per controller, each built by the assembly, each the whole controller.
+    # One ControlLoop per controller, each built by the assembly, each the whole controller
+    # but for the commissioning trials (rtcore.cli.wiring.commission: no estimator, no supervisor).
     assert len(built) >= 4 and len(inits) == len(built)
     assert [c.loop for c in built] == inits
-    assert all(_whole(c) for c in built)
+    runs = [c for c in built if c.loop.trajectory.metadata.get("kind") != "excitation"]
+    assert len(runs) >= 4 and all(_whole(c) for c in runs)
 
 
 def test_the_daemon_reports_what_the_simulation_reports(tmp_path, capsys):

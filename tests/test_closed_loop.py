@@ -15,6 +15,13 @@ from rtcore.cli.report import sim_report
 from rtcore.cli.wiring import load_scenario, run_sim
 from rtcore.control.loop import ControlLoop
 
+@pytest.fixture(scope="module")
+def cfg(cfg):
+    """The controller on the nominal model (identification off): these hold Eq. 5 against a
+    plant that is the model (``ideal``) or differs from it as the scenario says."""
+    return dataclasses.replace(cfg, identification=dataclasses.replace(cfg.identification, enabled=False))
+
+
 SIM_FIELDS = {"scenario", "rate_hz", "cycles", "duration_s", "tolerance_rad", "max_abs_error_rad",
               "rms_error_rad", "max_abs_torque_nm", "clamped_cycles", "timing"}
 

@@ -154,3 +154,26 @@ def test_numbers_are_read_as_people_write_them(tmp_path):
     p.write_text(text.replace("  rate_hz: 1000\n", "  rate_hz: 013\n", 1))
     with pytest.raises(ConfigError, match="rate_hz"):
         load_config(p)
+
+
+def test_the_anypath_config_is_the_shipped_one_but_for_issue_25s_keys():
+    """config/anypath.yaml turns issue 25's detection on; everything else is config/rtcore.yaml."""
+    from rtcore.config import CONFIG_DIR, load_yaml
+
+    shipped, anypath = load_yaml(CONFIG_DIR / "rtcore.yaml"), load_yaml(CONFIG_DIR / "anypath.yaml")
+    differ = {"momentum_observer", "identification", "fault_tree"}
+    for section in set(shipped) | set(anypath):
+        if section in differ:
+            continue
+        a, b = dict(shipped.get(section) or {}), dict(anypath.get(section) or {})
+        if section == "estimator":
+            for key in ("threshold_file", "baseline_band_rad_s", "judge_without_baseline"):
+                a.pop(key, None), b.pop(key, None)
+        if section == "supervisor":
+            for key in ("hypotheses", "evidence"):
+                a.pop(key), b.pop(key)
+        assert a == b, section
+    assert anypath["momentum_observer"]["enabled"] and anypath["identification"]["enabled"]
+    assert not shipped["momentum_observer"]["enabled"] and not shipped["identification"]["enabled"]
+    assert {k: v for k, v in anypath["momentum_observer"].items() if k != "enabled"} == \
+        {k: v for k, v in shipped["momentum_observer"].items() if k != "enabled"}

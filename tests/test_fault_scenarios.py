@@ -5,6 +5,7 @@ trajectory is memoised per process, so the module plans each robot once.
 """
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,3 +184,37 @@ def test_missed_deadlines_on_the_bus_move_the_arm_by_the_periods_that_passed(cfg
         assert late.loop.alarm_time_s is None
     else:
         assert sc.faults[0].time_s <= late.loop.alarm_time_s <= sc.faults[0].time_s + 0.1
+
+SCENARIOS = Path(__file__).parent / "data" / "scenarios"
+
+
+@pytest.fixture(scope="module")
+def anypath():
+    """config/anypath.yaml: the commissioned model and the momentum observer on (issue 25)."""
+    from rtcore.config import CONFIG_DIR, load_config
+
+    return load_config(CONFIG_DIR / "anypath.yaml")
+
+
+@pytest.mark.parametrize("name,within_s", [("nominal-once", 0.04), ("waypoints-once", 0.25),
+                                           (str(SCENARIOS / "other-waypoints-once.yaml"), 0.04)])
+def test_a_path_run_once_raises_no_false_alarm_and_the_observer_finds_the_fault(anypath, name, within_s):
+    """No per-row baseline on a path that does not repeat: the commissioned model and the
+    momentum observer hold detection there (issue 25; docs/estimator.md, any path). The
+    bounds are the 50-robot campaign's worst cases rounded up (docs/results.md)."""
+    sc = load_scenario(name)
+    healthy = _report(anypath, sc)
+    assert healthy["false_alarms"] == 0 and healthy["residuals"]["momentum_observer"]["first_crossing_s"] is None
+    fault = FaultSpec(FaultKind.LINK_MASS, time_s=4.0, scale=1.10, link=3)
+    r = _report(anypath, dataclasses.replace(sc, faults=(fault,)), duration_s=5.0, accommodation=False)
+    assert r["detected"] and r["false_alarms"] == 0
+    assert r["residuals"]["momentum_observer"]["delay_s"] < within_s, r["residuals"]
+
+
+def test_after_a_replan_a_second_fault_is_detected(anypath):
+    """derating (replanned) then +10 % link-3 mass at 6 s: the replan dropped the per-row
+    baselines, the observer's plain statistic finds the second fault."""
+    r = _report(anypath, load_scenario(str(SCENARIOS / "derating-then-mass.yaml")))
+    assert r["replanned_at_s"] is not None and r["replanned_at_s"] < 6.0
+    mo = r["residuals"]["momentum_observer"]["first_crossing_s"]
+    assert mo is not None and 6.0 < mo < 6.1

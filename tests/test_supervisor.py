@@ -244,7 +244,7 @@ def reference_rank(sup, ratios):
 
     from rtcore.fuzzy.tree import importance, rank
 
-    by_signal = dict(zip((Signal.TRACKING_ERROR, Signal.SATURATION, Signal.RESIDUAL), ratios))
+    by_signal = dict(zip((Signal.TRACKING_ERROR, Signal.SATURATION, Signal.RESIDUAL, Signal.MOMENTUM_RESIDUAL), ratios))
     raised = {}
     for ev, es in sup.cfg.evidence.items():
         prior, ratio = sup.tree.probabilities[ev], by_signal[es.signal]

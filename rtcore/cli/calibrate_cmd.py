@@ -122,7 +122,7 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
         "scenario": ", ".join(s.name for s in scenarios),
         "identified_model": cfg.identification.enabled,
     }
-    if (~kept).any():
+    if (~kept).any() and per_run[~kept].min() > 0.0:    # 0: the plain statistic is not judged
         plain = per_run[~kept].max(axis=0)
         out["plain_threshold_rad_s"] = (margin * plain).tolist()
         out["max_abs_plain_residual_rad_s"] = plain.tolist()

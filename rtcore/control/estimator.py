@@ -122,6 +122,7 @@ class NNFaultEstimator:
         self._c = (1.0 - self._a) / cfg.filter_pole
         self._delta = cfg.threshold_rad_s
         self._delta_plain = cfg.threshold_rad_s if cfg.plain_threshold_rad_s is None else cfg.plain_threshold_rad_s
+        self._judge_plain = cfg.judge_without_baseline
         tf = cfg.detection_filter_s
         self._lp = math.exp(-dt_s / tf) if tf > 0.0 else 0.0
         g_mon = cfg.learning_rate if cfg.monitor_learning_rate is None else cfg.monitor_learning_rate
@@ -318,6 +319,8 @@ class NNFaultEstimator:
                 d3 -= self._base_sum3[row] / n
             else:
                 judged = False              # no healthy mean here (_baseline_complete), or off it
+        if base_n is None and not self._judge_plain:
+            judged = False                  # no baseline here: the plain statistic is not judged
         f2, f3 = self.residual_lp
         if judged:
             lp = self._lp                   # per sample, not per period (docstring)

@@ -219,7 +219,7 @@ class ControlLoop:
         first = obs.alarm_time_s is None
         r = self.ref
         obs.step(self.q, self.qd, self.meas.torque_actual_nm, t_s, self.meas.sample_periods, (r[2], r[3]),
-                 self.ref_index if self._on_reference() else -1)
+                 self.ref_index, self._on_reference())
         if first and obs.alarm_time_s is not None:
             self._event("momentum_alarm", t_s=t_s, excess_nm=list(obs.excess_nm), threshold_nm=list(obs.threshold_nm))
             if self.fault_estimator is not None and self.fault_estimator.state is not LEARNING:
@@ -227,9 +227,10 @@ class ControlLoop:
 
     def _on_reference(self) -> bool:
         """The arm's estimated velocity is within ``estimator.baseline_band_rad_s`` of the
-        reference's: where the per-row baselines were learned, so they hold."""
+        reference's (always, without a band): where the per-row baselines were learned, so
+        they hold."""
         r, qd, band = self.ref, self.qd, self._band
-        return abs(qd[0] - r[2]) <= band and abs(qd[1] - r[3]) <= band
+        return band is None or (abs(qd[0] - r[2]) <= band and abs(qd[1] - r[3]) <= band)
 
     def _estimate_fault(self, k: int) -> None:
         est = self.fault_estimator

@@ -105,12 +105,14 @@ class MomentumObserver:
         self.alarm_time_s: float | None = None
         self.first_over_mask = 0
 
-    def _coulomb_signs(self, vs2: float, vs3: float, v2: float, v3: float, periods: int):
+    def _coulomb_signs(self, vs2: float, vs3: float, v2: float, v3: float, periods: int, on_reference: bool):
         """Each joint's Coulomb sign at this sample, 0.0 where it is unknown (module docstring):
         the reference's where the estimate agrees; the estimate's where it clearly disagrees
         (|q'| >= ``confident_speed_rad_s``: the arm is not following, as when a drive
-        saturates); unknown near a reference reversal, below ``ambiguous_speed_rad_s``, and
-        where the two disagree within the estimate's noise."""
+        saturates); unknown near a reference reversal, below ``ambiguous_speed_rad_s``, and,
+        where the two disagree, the arm is off the reference, or the estimate is slower than
+        ``ambiguous_speed_rad_s`` too, wherever the estimate is slower than
+        ``confident_speed_rad_s``."""
         since, last = self._since, self._vs_prev
         amb, conf = self._amb_speed, self._conf_speed
         out = []
@@ -119,24 +121,28 @@ class MomentumObserver:
                 since[j] = 0
             else:
                 since[j] += periods
-            if (v > 0.0) != (e > 0.0):
+            if (v > 0.0) != (e > 0.0) or not on_reference or abs(e) < amb:
+                # Not following the reference, or not clearly (the estimate near rest, as for an
+                # arm that a derated drive leaves stuck in its friction).
                 out.append(e if abs(e) >= conf else 0.0)
             else:
                 out.append(0.0 if abs(v) < amb or since[j] <= self._amb_samples else v)
         self._vs_prev = (vs2, vs3)
         return out[0], out[1]
 
-    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1, vs=None, row: int = -1) -> int:
+    def step(self, q, qd, tau_applied_nm, t_s: float, periods: int = 1, vs=None, row: int = -1,
+             on_reference: bool = True) -> int:
         """Advance to sample k: ``q``, ``qd`` at k, ``tau_applied_nm`` the torque the drives
         applied since the last sample, ``vs`` the reference velocity at k (the Coulomb
-        sign; None: q'), ``row`` the reference's table row (the per-row baseline; -1: none).
+        sign; None: q'), ``row`` the reference's table row (the per-row baseline; -1: none),
+        ``on_reference`` whether the arm follows the reference (the loop's velocity band).
         Returns the over-threshold mask (bit j: joint j), 0 before ``arm_after_s`` and while
         the baseline is learned."""
         q2, q3 = q
         v2, v3 = qd
         vs2, vs3 = qd if vs is None else vs
         prev = self._prev
-        c2, c3 = self._coulomb_signs(vs2, vs3, v2, v3, periods)
+        c2, c3 = self._coulomb_signs(vs2, vs3, v2, v3, periods, on_reference)
         a2, a3 = c2 == 0.0, c3 == 0.0
         # Coulomb by that sign, or (unknown) none here and its midpoint added below.
         m11, m12, m22, n2, n3 = self.model.dynamics_f(q2, q3, v2, v3, c2, c3)
@@ -182,7 +188,7 @@ class MomentumObserver:
         _raise_to(self.max_excess_nm, e2, e3)
         d2, d3 = self.threshold_nm
         base = self._base
-        if base is not None and 0 <= row < len(base[2]):
+        if base is not None and on_reference and 0 <= row < len(base[2]):
             s2, s3, n = base
             if not self.baselined:
                 if t_s < self._base_end_s or not self._covered():
