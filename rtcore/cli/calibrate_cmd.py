@@ -9,11 +9,14 @@ simulation of the robotic system". The procedure, repeatable from the command:
    friction, per joint; relative to the scenario's own robot, which already differs from
    the model), from a seeded generator; each such robot is commissioned as
    the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot);
-3. record max |detection statistic_j| per joint once the estimator is armed;
+3. record max |detection statistic_j| per joint once the estimator is armed (runs with a
+   per-row baseline for threshold_rad_s, the others for plain_threshold_rad_s) and, with
+   the momentum observer enabled, its max excess (plain and baselined);
 4. delta_j = margin * max over the runs.
 
-The result goes to a YAML file that the controller config names in
-``estimator.threshold_file``, with its provenance (command, runs, maxima).
+Several --scenario: each is run --runs times and the deltas cover them all. The result goes
+to a YAML file that the controller config names in ``estimator.threshold_file``, with its
+provenance (command, runs, maxima).
 """
 
 from __future__ import annotations
