@@ -137,7 +137,18 @@ bus:                             # the CAN bus of `rtcore run` (drivers/can/back
   stale_tpdo_cycles: 2           # a drive's TPDO may miss its window (late or missing) 2 cycles in a row; the 3rd: safe stop
   silent_tpdo_cycles: 2          # no TPDO at all, not even late, 2 cycles in a row; the 3rd: drive lost, safe stop
   tpdo_wait_fraction: 0.5        # read() waits up to half a period for the TPDOs after SYNC
-  heartbeat_timeout_s: 0.5       # CiA 301 consumer heartbeat time (the drives beat every 0.1 s)
+  sdo_timeout_s: 0.5             # start-up: an SDO request unanswered this long fails (exit 3)
+  drives:                        # joint 2, joint 3: configured over SDO before NMT start (docs/can.md)
+    - &drive
+      pdo_mapping: set           # set: write RPDO1/TPDO1 as rtcore frames them; check: refuse another mapping
+      mode_of_operation: set     # set: 0x6060 = 10 (cyclic synchronous torque); check: 0x6061 must be 10
+      sync_echo: true            # RPDO1 maps the SYNC counter echo 0x2001 (false: a drive without it)
+      heartbeat_producer_ms: 100 # written to the drive's 0x1017
+      heartbeat_consumer_ms: 500 # no heartbeat for this long: the drive is lost
+      vendor_id: null            # expected identity 0x1018:1 / :2 (null: any)
+      product_code: null
+      rated_torque_mnm: null     # expected 0x6076 (null: the drive's, used to scale torque)
+    - *drive
   startup_timeout_s: 10.0        # start-up waits this long for every drive's heartbeat
   enable_timeout_s: 2.0          # the CiA 402 enable sequence must end within this
   disable_timeout_s: 1.0         # stop: SYNC and read the states back until no drive is enabled
