@@ -68,6 +68,30 @@ fault_tree:
     X2: {label: actuator saturation, probability: [0.05, 0.06, 0.07, 0.10]}
     X3: {label: robot dynamics error or other fault, probability: [0.012, 0.014, 0.016, 0.018]}
 
+momentum_observer:               # the field's standard residual beside the paper's (rtcore/control/momentum_observer.py)
+  enabled: false                 # config/anypath.yaml turns it on
+  order: 2                       # K^2 / (s + K)^2 of the external torque (docs/estimator.md: 1 vs 2 measured)
+  gain_1_s: 30.0
+  ambiguous_speed_rad_s: 0.015   # the Coulomb sign is unknown below this reference speed ...
+  ambiguous_samples: 2           # ... and for 2 samples after the reference reverses
+  confident_speed_rad_s: 0.04    # an estimate this fast against the reference's sign gives the sign
+  arm_after_s: 0.5
+  phase_baseline: true           # on a repeating path: r less its healthy mean at each row ...
+  baseline_s: 1.5                # ... averaged over 1.5 s from arm_after_s
+  baseline_bound_fraction: 0.5
+  threshold_nm: [2.0, 2.0]       # used only without momentum thresholds in estimator.threshold_file
+  baseline_threshold_nm: [1.0, 1.0]
+
+identification:                  # commissioning: the robot's own model (rtcore commission; rtcore/control/identification.py)
+  enabled: false                 # config/anypath.yaml turns it on
+  model_file: identified.yaml    # rtcore run reads it; simulated scenarios commission their own robot
+  excitation_period_s: 4.0
+  excitation_periods: 2
+  excitation_amplitude_rad: [[0.3, -0.1, 0.05], [0.3, 0.12, -0.04]]
+  window_s: 0.08
+  min_speed_rad_s: 0.1
+  prior_rel_std: 0.1
+
 timing:
   rate_hz: 1000
   cycle_budget_us: 600           # optional tasks are skipped once a cycle has used this
