@@ -179,6 +179,7 @@ def test_can_export_reads_back_with_python_can_and_decodes_with_the_dbc(can_log,
     want = sorted(frames, key=lambda f: f[0])
     db = cantools.database.load_file(str(REPO / "config" / "rtcore.dbc"))
     t0 = want[0][0] / 1e9
+    sdo = 0
     for g, (t_ns, can_id, data, rx) in zip(got, want):
         assert (g.arbitration_id, bytes(g.data)) == (can_id, data)
         if fmt == "candump":             # absolute Unix time, microseconds
@@ -186,7 +187,11 @@ def test_can_export_reads_back_with_python_can_and_decodes_with_the_dbc(can_log,
             assert g.channel == "can0"
         else:                            # ASC and BLF: relative to the first frame (ASC: ms)
             assert g.timestamp - got[0].timestamp == pytest.approx(t_ns / 1e9 - t0, abs=1e-3)
-        db.decode_message(g.arbitration_id, g.data)       # every frame is one of the DBC's
+        if 0x580 <= g.arbitration_id < 0x680:
+            sdo += 1                     # start-up SDO (CiA 301): not in the cyclic DBC
+        else:
+            db.decode_message(g.arbitration_id, g.data)   # every other frame is one of the DBC's
+    assert sdo < len(got) / 10
     assert want[0][0] >= LOCKSTEP_EPOCH_NS
 
 
