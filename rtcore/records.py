@@ -170,7 +170,8 @@ def row_writer(width: int):
 
 
 class TraceBuffer:
-    """Preallocated (cycles, width) rows for a bounded run; put() never allocates."""
+    """Preallocated (cycles, width) rows for a run of known, short length; put() never
+    allocates. A run of any length records into a ``BoundedTrace``."""
 
     def __init__(self, layout: RecordLayout, capacity: int):
         self.layout = layout
@@ -190,3 +191,126 @@ class TraceBuffer:
 
     def view(self) -> np.ndarray:
         return self.rows[: self.count]
+
+
+# Rows a BoundedTrace keeps at most: 65.5 s of every cycle at 1 kHz, 26.7 MB of float64 rows.
+TRACE_KEEP_ROWS = 1 << 16
+TRACE_PENDING_ROWS = 4096       # rows put and not yet folded, at most
+# Rows a fold step takes in a wall-clock run's slack: ~0.3 ms of a run's figures (rtcore.cli.report's
+# RunFolds) on the 2-core development machine; a lockstep run folds the whole ring at once (0.7 us a row).
+WALL_CLOCK_STEP_ROWS = 64
+
+
+class BoundedTrace:
+    """The record sink of a run of any length, in constant memory: every row goes through
+    ``folds`` (objects with ``add_rows(rows)``: the figures computed as the run goes), and at
+    most ``keep_rows`` rows are kept for the figures drawn from the trace. Up to ``keep_rows``
+    cycles every row is kept; past that the kept rows are thinned to every 2nd, then every
+    4th, ... row put (``every``), so the kept trace spans the whole run uniformly.
+
+    ``put(row)`` (the record task) only copies the row into a ring of ``TRACE_PENDING_ROWS``;
+    ``fold_step()`` folds ``step_rows`` of them once that many are pending: the executive
+    calls it in the slack between cycles (``Executive(slack=...)``). A ring found full by
+    ``put`` is folded there (``forced_folds`` counts it); ``view``, ``flush`` fold the rest.
+    ``count``: rows put; ``view()``: the kept rows, shape (kept, width), in order.
+    """
+
+    def __init__(self, layout: RecordLayout, capacity: int | None = None, *, keep_rows: int | None = None,
+                 pending_rows: int = TRACE_PENDING_ROWS, step_rows: int | None = None, folds=()):
+        # ``capacity`` (the run's planned cycles, as TraceBuffer takes it) only sizes a short run's arrays.
+        keep_rows = TRACE_KEEP_ROWS if keep_rows is None else keep_rows
+        if capacity is not None:
+            keep_rows = min(keep_rows, max(2, capacity))
+            pending_rows = min(pending_rows, max(1, capacity))
+        keep_rows = max(2, keep_rows + keep_rows % 2)
+        self.layout = layout
+        self.folds = list(folds)
+        self.step_rows = min(step_rows or pending_rows, pending_rows)
+        self.dropped = 0               # TraceBuffer's field: a BoundedTrace drops no row
+        self.forced_folds = 0
+        self._every = 1                # the kept rows are those with index % every == 0
+        self._kept = np.full((keep_rows, layout.width), np.nan)
+        self._n_kept = 0
+        self._ring = np.full((pending_rows, layout.width), np.nan)
+        self._written = 0              # rows put (ring slot: index % pending_rows)
+        self._folded = 0               # rows folded
+        self._write = row_writer(layout.width)
+        self._buf = memoryview(self._ring).cast("B")
+        self._row_bytes = 8 * layout.width
+
+    @property
+    def count(self) -> int:
+        return self._written
+
+    @property
+    def keep_rows(self) -> int:
+        return len(self._kept)
+
+    @property
+    def every(self) -> int:
+        """The kept rows are those whose index (of all rows put) is a multiple of this."""
+        self.flush()
+        return self._every
+
+    @property
+    def complete(self) -> bool:
+        """Whether every row put is kept."""
+        return self.every == 1
+
+    def put(self, row: tuple) -> None:
+        w = self._written
+        if w - self._folded == len(self._ring):
+            self.forced_folds += 1
+            self._fold(self.step_rows)
+        self._write(self._buf, (w % len(self._ring)) * self._row_bytes, *row)
+        self._written = w + 1
+
+    def fold_step(self) -> bool:
+        """Fold ``step_rows`` rows if that many are pending; whether it did."""
+        if self._written - self._folded < self.step_rows:
+            return False
+        self._fold(self.step_rows)
+        return True
+
+    def flush(self) -> None:
+        """Fold every pending row."""
+        while self._written > self._folded:
+            self._fold(self._written - self._folded)
+
+    def _fold(self, n: int) -> None:
+        """Fold up to ``n`` pending rows (those contiguous in the ring) and keep what the thinning keeps."""
+        first, size = self._folded, len(self._ring)
+        n = min(n, self._written - first, size - first % size)
+        rows = self._ring[first % size:first % size + n]
+        for fold in self.folds:
+            fold.add_rows(rows)
+        while True:
+            take = rows[(-first) % self._every::self._every]
+            if self._n_kept + len(take) <= len(self._kept):
+                break
+            # Full: keep every other kept row (those with index % (2 * every) == 0).
+            half = self._kept[0:self._n_kept:2]
+            self._kept[:len(half)] = half
+            self._n_kept = len(half)
+            self._every *= 2
+        self._kept[self._n_kept:self._n_kept + len(take)] = take
+        self._n_kept += len(take)
+        self._folded = first + n
+
+    def view(self) -> np.ndarray:
+        """The kept rows (after folding any rows still pending)."""
+        self.flush()
+        return self._kept[: self._n_kept]
+
+    def row_at(self, index: int) -> np.ndarray | None:
+        """Row ``index`` (of all rows put) if it is kept, else None."""
+        self.flush()
+        if not 0 <= index < self._written or index % self._every:
+            return None
+        return self._kept[index // self._every]
+
+    def describe(self) -> dict:
+        """What the trace kept, for a report: ``cycles`` put, ``kept_cycles``, ``every_nth_cycle``."""
+        self.flush()
+        return {"cycles": self._written, "kept_cycles": self._n_kept, "every_nth_cycle": self._every,
+                "complete": self.complete, "keep_rows": self.keep_rows}

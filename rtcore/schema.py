@@ -121,6 +121,8 @@ def load_yaml(path: str | Path) -> dict:
         raise ConfigError(path, "", "file not found") from None
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"not UTF-8 text (byte {exc.start}): not a YAML file") from None
     try:
         data = parse_yaml(text)
     except yaml.YAMLError as exc:

@@ -518,3 +518,43 @@ def test_a_batch_the_slack_never_reached_is_folded_when_the_next_fills_and_timed
     assert st.accounting_us.lo == 300.0 and st.accounting_us.hi == 900.0
     assert st.deadline_misses >= 1 and st.cycles == 1040
     assert st.tasks["read"].time_us.n == sum(st.tasks["read"].time_us.counts) == st.cycles
+
+
+def test_slack_work_runs_where_it_fits_twice_and_is_timed_when_it_worked():
+    clock = FakeClock()
+    worked = []
+
+    def slack():
+        # Work (450 us) after even cycles' ends only; an idle call costs nothing and says so.
+        if s.ran and s.ran[-1][0] % 2 == 0:
+            worked.append(s.ran[-1][0])
+            clock.advance(450 * US)
+            return True
+        return False
+
+    s = Script(clock)
+    # Cycle k's task takes 100 us, or 600 us when k % 4 == 2: then 400 us remain, less than
+    # min(2 x 450, P / 2) = 500 us, and the slack work waits.
+    ex = Executive([s.task("read", lambda k: 600 * US if k % 4 == 2 else 100 * US)], P, clock,
+                   OverrunPolicy(900.0, 10, 1.0), slack=slack)
+    s.ex = ex
+    res = ex.run(max_cycles=9)
+    assert res.reason is StopReason.COMPLETED
+    assert worked == [0, 4]
+    assert ex.stats.accounting_us.hi == 450.0 and ex.stats.deadline_misses == 0
+
+
+def test_slack_work_raising_stops_safely_and_says_where():
+    clock = FakeClock()
+    s = Script(clock)
+
+    def slack():
+        if len(s.ran) == 2:
+            raise ValueError("fold failed")
+        return False
+
+    ex = Executive([s.task("read", 10 * US)], P, clock, OverrunPolicy(600.0, 10, 1.0), slack=slack)
+    s.ex = ex
+    res = ex.run(max_cycles=10)
+    assert res.reason is StopReason.TASK_ERROR and res.last_cycle == 1
+    assert "after cycle 1: slack raised ValueError: fold failed" in res.detail

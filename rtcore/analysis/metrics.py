@@ -16,22 +16,131 @@ def tracking_error(rows: np.ndarray, layout: RecordLayout) -> np.ndarray:
     return layout.pair(rows, "q", "ref_rad") - q
 
 
+class TrackingFigures:
+    """The tracking and torque figures of ``rtcore sim --json`` (``summary``), folded from record
+    rows batch by batch in constant memory (``add_rows``; ``columns``: the record's column
+    names). Every figure is a running maximum or count, except the RMS error, whose sum of
+    squares is added batch by batch (the same batches give the same bits; another split
+    agrees to rounding).
+
+    The tracking error is taken from the true angle where the record has one (simulation),
+    else from the encoder's, as ``tracking_error``: both are folded until a row has a true
+    angle. ``work_cycle(cycles)`` also keeps the largest |e| per joint over each whole work
+    cycle, windows of ``cycles`` rows from ``origin_k`` (k = round(t_s / period_s));
+    ``last_work_cycle_max_rad`` is the last whole one's (None before one has passed).
+    """
+
+    def __init__(self, columns, tolerance_rad, period_s: float = 1e-3):
+        ix = {c: i for i, c in enumerate(columns)}
+        self._ref = [ix["q2_ref_rad"], ix["q3_ref_rad"]]
+        self._src = {"true": [ix["q2_true_rad"], ix["q3_true_rad"]],
+                     "meas": [ix["q2_meas_rad"], ix["q3_meas_rad"]]}
+        self._tau = [ix["tau2_nm"], ix["tau3_nm"]]
+        self._clamp, self._t = ix["clamp_mask"], ix["t_s"]
+        self.tol = np.asarray(tolerance_rad, float)
+        self.period_s = float(period_s)
+        self.cycles = 0
+        self._true_seen = False
+        self._err = {s: _ErrorFold() for s in self._src}
+        self._tau_max = None
+        self._clamped = np.zeros(2, np.int64)
+        self._clamped_cycles = 0
+        self._window = None                   # (cycles, origin_k) of the work cycle, or None
+        self._window_k = None                 # the index of the window being filled
+        self._window_max = {s: None for s in self._src}
+        self.last_work_cycle_max = {s: None for s in self._src}
+
+    def work_cycle(self, cycles: int, origin_k: int = 0) -> TrackingFigures:
+        self._window = (max(1, int(cycles)), int(origin_k))
+        return self
+
+    def add_rows(self, rows: np.ndarray) -> TrackingFigures:
+        if len(rows) == 0:
+            return self
+        self.cycles += len(rows)
+        ref = rows[:, self._ref]
+        k = np.rint(rows[:, self._t] / self.period_s).astype(np.int64) if self._window is not None else None
+        for src, cols in self._src.items():
+            if src == "meas" and self._true_seen:
+                continue          # the true angle counts from now on: the encoder's is not needed
+            q = rows[:, cols]
+            if src == "true" and not self._true_seen and not np.isnan(q).all():
+                self._true_seen = True
+            e = ref - q
+            self._err[src].add(e, self.tol)
+            if k is not None:
+                self._add_windows(src, k, np.abs(e))
+        tau = np.abs(rows[:, self._tau]).max(axis=0)
+        self._tau_max = tau if self._tau_max is None else np.maximum(self._tau_max, tau)
+        clamp = rows[:, self._clamp].astype(int)
+        self._clamped_cycles += int((clamp != 0).sum())
+        self._clamped += ((clamp & 1).sum(), ((clamp >> 1) & 1).sum())
+        return self
+
+    def _add_windows(self, src: str, k: np.ndarray, abs_e: np.ndarray) -> None:
+        size, origin = self._window
+        w = (k - origin) // size
+        for win in np.unique(w[w >= 0]).tolist():
+            sel = w == win
+            m = abs_e[sel].max(axis=0)
+            cur = self._window_max[src]
+            if cur is not None and cur[0] == win:
+                m = np.maximum(cur[1], m)
+            self._window_max[src] = (win, m)
+            if (k[sel] == origin + (win + 1) * size - 1).any():      # its last cycle: whole
+                self.last_work_cycle_max[src] = m
+
+    @property
+    def error_source(self) -> str:
+        """Which angle the tracking error is taken from: ``true`` where any row had one."""
+        return "true" if self._true_seen else "meas"
+
+    @property
+    def last_work_cycle_max_rad(self) -> list[float] | None:
+        """max |e| per joint over the last whole work cycle (``work_cycle``); None if none passed."""
+        v = self.last_work_cycle_max[self.error_source]
+        return v.tolist() if v is not None else None
+
+    def result(self) -> dict:
+        e = self._err[self.error_source]
+        if self.cycles == 0:
+            nan2 = [float("nan")] * 2
+            return {"max_abs_error_rad": nan2, "rms_error_rad": nan2, "within_tolerance": True,
+                    "cycles_outside_tolerance": 0, "max_abs_torque_nm": nan2, "clamped_cycles": 0,
+                    "clamped_cycles_per_joint": [0, 0]}
+        return {
+            "max_abs_error_rad": e.max_abs.tolist(),
+            "rms_error_rad": np.sqrt(e.sum_sq / e.n).tolist(),
+            "within_tolerance": e.outside == 0 and not np.isnan(e.max_abs).any(),
+            "cycles_outside_tolerance": e.outside,
+            "max_abs_torque_nm": self._tau_max.tolist(),
+            "clamped_cycles": self._clamped_cycles,
+            "clamped_cycles_per_joint": [int(x) for x in self._clamped],
+        }
+
+
+class _ErrorFold:
+    __slots__ = ("max_abs", "n", "outside", "sum_sq")
+
+    def __init__(self):
+        self.max_abs = None
+        self.sum_sq = np.zeros(2)
+        self.n = 0
+        self.outside = 0
+
+    def add(self, e: np.ndarray, tol: np.ndarray) -> None:
+        abs_e = np.abs(e)
+        m = abs_e.max(axis=0)
+        self.max_abs = m if self.max_abs is None else np.maximum(self.max_abs, m)
+        self.sum_sq = self.sum_sq + (e ** 2).sum(axis=0)
+        self.n += len(e)
+        self.outside += int((abs_e > tol).any(axis=1).sum())
+
+
 def summary(rows: np.ndarray, layout: RecordLayout, tolerance_rad) -> dict:
-    """The per-run figures of ``rtcore sim --json`` (errors in rad, torques in N*m)."""
-    e = tracking_error(rows, layout)
-    tau = layout.pair(rows, "tau", "nm")
-    clamp = layout.col(rows, "clamp_mask").astype(int)
-    tol = np.asarray(tolerance_rad, float)
-    abs_e = np.abs(e)
-    return {
-        "max_abs_error_rad": abs_e.max(axis=0).tolist(),
-        "rms_error_rad": np.sqrt((e ** 2).mean(axis=0)).tolist(),
-        "within_tolerance": bool((abs_e <= tol).all()),
-        "cycles_outside_tolerance": int((abs_e > tol).any(axis=1).sum()),
-        "max_abs_torque_nm": np.abs(tau).max(axis=0).tolist(),
-        "clamped_cycles": int((clamp != 0).sum()),
-        "clamped_cycles_per_joint": [int((clamp & 1).sum()), int(((clamp >> 1) & 1).sum())],
-    }
+    """The per-run figures of ``rtcore sim --json`` (errors in rad, torques in N*m):
+    ``TrackingFigures`` over the whole trace in one batch."""
+    return TrackingFigures(layout.columns, tolerance_rad).add_rows(rows).result()
 
 
 def accommodation_delay_s(t_s: np.ndarray, abs_error: np.ndarray, tolerance_rad, fault_time_s: float,

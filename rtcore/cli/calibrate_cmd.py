@@ -68,19 +68,48 @@ def healthy_variants(scenario, runs: int, model_error: float, seed: int):
                                   name=f"{scenario.name}-healthy-{i}")
 
 
-def max_residual(run) -> np.ndarray:
+class ArmedResidualMax:
     """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
-    armed part of a run, shape (2,)."""
-    layout, rows = run.loop.layout, run.rows
-    est = run.loop.fault_estimator
-    armed_at = est.armed_at_s if est is not None else None
-    if armed_at is None:
-        raise ValueError(f"the fault estimator never armed in the {layout.col(rows, 't_s')[-1]:.3f}-s "
-                         f"run (it arms after estimator.arm_after_s, once its per-row baseline covers "
-                         f"the work cycle): give a longer --duration")
-    # From the sample it armed at (arm_after_s, or later when the baseline had rows to cover).
-    armed = layout.col(rows, "t_s") >= armed_at
-    return np.abs(layout.pair(rows, "Edet", "rad_s")[armed]).max(axis=0)
+    armed part of a run, shape (2,), folded as the run goes (a ``BoundedTrace``'s fold): the
+    rows from the sample the estimator armed at on (arm_after_s, or later when the baseline
+    had rows to cover). A row is folded after it was put, so the estimator has armed by then
+    if it armed at or before that row."""
+
+    def __init__(self, loop):
+        self.loop = loop
+        self._t = loop.layout.index["t_s"]
+        self._e = [loop.layout.index["Edet2_rad_s"], loop.layout.index["Edet3_rad_s"]]
+        self.max_abs = None
+        self.last_t_s = 0.0
+
+    def add_rows(self, rows) -> None:
+        self.last_t_s = float(rows[-1, self._t])
+        est = self.loop.fault_estimator
+        armed_at = est.armed_at_s if est is not None else None
+        if armed_at is None:
+            return
+        armed = rows[:, self._t] >= armed_at
+        if armed.any():
+            m = np.abs(rows[armed][:, self._e]).max(axis=0)
+            self.max_abs = m if self.max_abs is None else np.maximum(self.max_abs, m)
+
+    def result(self) -> np.ndarray:
+        if self.max_abs is None:
+            raise ValueError(f"the fault estimator never armed in the {self.last_t_s:.3f}-s "
+                             f"run (it arms after estimator.arm_after_s, once its per-row baseline covers "
+                             f"the work cycle): give a longer --duration")
+        return self.max_abs
+
+
+def max_residual(run) -> np.ndarray:
+    """``ArmedResidualMax`` of a run (its trace's fold, or its rows folded now)."""
+    for fold in getattr(run.trace, "folds", ()):
+        if isinstance(fold, ArmedResidualMax):
+            run.trace.flush()
+            return fold.result()
+    fold = ArmedResidualMax(run.loop)
+    fold.add_rows(run.rows)
+    return fold.result()
 
 
 def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000, duration_s=None,
@@ -102,7 +131,8 @@ def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000
         for sc in healthy_variants(base, runs, model_error, seed):
             trajectory, kp, kv = planned_trajectory(quiet, sc)
             run = run_sim(quiet, sc, trajectory=trajectory, kp=kp, kv=kv,
-                          duration_s=duration_s if duration_s is not None else sc.duration_s)
+                          duration_s=duration_s if duration_s is not None else sc.duration_s,
+                          on_loop=lambda loop: loop.sink.folds.append(ArmedResidualMax(loop)))
             maxima.append(max_residual(run).tolist())
             baselined.append(run.loop.fault_estimator._base_n is not None)
             obs = run.loop.momentum_observer

@@ -162,18 +162,90 @@ def _first_diff(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
     return int(idx[0]) if len(idx) else None
 
 
-def _run_figures(rows, layout, cfg) -> dict:
-    from rtcore.analysis import metrics
+class _RunFigures:
+    """What ``replay`` reports of each side's run (``recorded``, ``replayed``), folded from rows:
+    the largest torques and the clamped cycles (``metrics.TrackingFigures``), the first alarm
+    and the first mode change."""
 
-    m = metrics.summary(rows, layout, cfg.control.tolerance_rad)
-    alarm = layout.col(rows, "alarm_mask")
-    mode = layout.col(rows, "mode")
-    t = layout.col(rows, "t_s")
-    first_alarm = np.flatnonzero(np.nan_to_num(alarm) != 0)
-    first_mode = np.flatnonzero(np.nan_to_num(mode) != 0)
-    return {"max_abs_torque_nm": m["max_abs_torque_nm"], "clamped_cycles": m["clamped_cycles"],
-            "first_alarm_t_s": float(t[first_alarm[0]]) if len(first_alarm) else None,
-            "first_mode_change_t_s": float(t[first_mode[0]]) if len(first_mode) else None}
+    def __init__(self, layout, cfg):
+        from rtcore.analysis.metrics import TrackingFigures
+
+        self.tracking = TrackingFigures(layout.columns, cfg.control.tolerance_rad)
+        self._i = (layout.index["alarm_mask"], layout.index["mode"], layout.index["t_s"])
+        self.first_alarm_t_s = self.first_mode_change_t_s = None
+
+    def add_rows(self, rows) -> _RunFigures:
+        self.tracking.add_rows(rows)
+        ia, im, it = self._i
+        if self.first_alarm_t_s is None and len(i := np.flatnonzero(np.nan_to_num(rows[:, ia]) != 0)):
+            self.first_alarm_t_s = float(rows[i[0], it])
+        if self.first_mode_change_t_s is None and len(i := np.flatnonzero(np.nan_to_num(rows[:, im]) != 0)):
+            self.first_mode_change_t_s = float(rows[i[0], it])
+        return self
+
+    def result(self) -> dict:
+        m = self.tracking.result()
+        return {"max_abs_torque_nm": m["max_abs_torque_nm"], "clamped_cycles": m["clamped_cycles"],
+                "first_alarm_t_s": self.first_alarm_t_s, "first_mode_change_t_s": self.first_mode_change_t_s}
+
+
+class _Comparison:
+    """The replayed rows against the recorded ones, folded as the replay goes (a
+    ``BoundedTrace``'s fold): row i of the replay ran at cycle k = t_s * rate and is compared
+    with recorded row k (replayed rows past the recording are not)."""
+
+    def __init__(self, layout, rec_rows, rec_layout, rate_hz: float, tolerance_nm: float, cfg):
+        self.lay, self.rec_rows, self.rec_layout = layout, rec_rows, rec_layout
+        self.rate_hz, self.tolerance_nm = rate_hz, tolerance_nm
+        self.cycles = 0
+        self.max_diff = np.full(2, np.nan)
+        self.sum_sq = np.zeros(2)
+        self.n_sq = np.zeros(2, np.int64)
+        self.first = None                      # (recorded seq, recorded t_s) of the first divergence
+        self.differing: dict[str, int] = {}
+        self.columns = [c for c in COMPARED_COLUMNS if c in layout.index and c in rec_layout.index]
+        self.replayed = _RunFigures(layout, cfg)
+
+    def add_rows(self, rows) -> _Comparison:
+        lay, rec_layout = self.lay, self.rec_layout
+        at = np.rint(lay.col(rows, "t_s") * self.rate_hz).astype(np.int64)
+        keep = at < len(self.rec_rows)
+        rows, at = rows[keep], at[keep]
+        if len(rows) == 0:
+            return self
+        self.cycles += len(rows)
+        self.replayed.add_rows(rows)
+        rec = self.rec_rows[at]
+        tau_new, tau_old = lay.pair(rows, "tau", "nm"), rec_layout.pair(rec, "tau", "nm")
+        diff = np.abs(tau_new - tau_old)
+        self.max_diff = np.fmax(self.max_diff, np.fmax.reduce(diff, axis=0))
+        ok = ~np.isnan(diff)
+        self.sum_sq += (np.where(ok, diff, 0.0) ** 2).sum(axis=0)
+        self.n_sq += ok.sum(axis=0)
+        seq = rec_layout.col(rec, "seq")
+        if self.first is None and (i := _first_diff(tau_new, tau_old, self.tolerance_nm)) is not None:
+            self.first = (int(seq[i]), float(rec_layout.col(rec, "t_s")[i]))
+        for c in self.columns:
+            if c not in self.differing and (i := _first_diff(lay.col(rows, c), rec_layout.col(rec, c), 0.0)) is not None:
+                self.differing[c] = int(seq[i])
+        return self
+
+    def result(self) -> dict:
+        m = self.cycles
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(self.sum_sq / self.n_sq)
+        first_seq, first_t = self.first if self.first is not None else (None, None)
+        return {
+            "cycles": m,
+            "max_abs_torque_diff_nm": float(np.fmax.reduce(self.max_diff)) if m else 0.0,
+            "max_abs_torque_diff_per_joint_nm": self.max_diff.tolist() if m else [0.0, 0.0],
+            "rms_torque_diff_nm": rms.tolist() if m else [0.0, 0.0],
+            "tolerance_nm": self.tolerance_nm,
+            "first_divergence_cycle": first_seq,
+            "first_divergence_t_s": first_t,
+            "identical": self.first is None and not self.differing,
+            "first_difference_by_column": {c: self.differing[c] for c in self.columns if c in self.differing},
+        }
 
 
 def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: float = 0.0, out_log=None,
@@ -207,7 +279,7 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     from rtcore.drivers.base import create_backend
     from rtcore.drivers.mcap_replay import reference_rows
     from rtcore.log.schemas import META_RUN
-    from rtcore.records import RecordLayout, TraceBuffer
+    from rtcore.records import BoundedTrace, RecordLayout
 
     rec_rows, rec_layout = data.rows, data.layout
     n = len(rec_rows)
@@ -224,7 +296,10 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
                          torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
     clock = WallClock.from_timing(cfg.timing) if speed else SimClock()
-    trace = TraceBuffer(RecordLayout(ControlLoop.TASK_ORDER), n + 1)
+    layout = RecordLayout(ControlLoop.TASK_ORDER)
+    comparison = _Comparison(layout, rec_rows, rec_layout, rate, tolerance_nm, cfg)
+    # The replayed rows are folded into the comparison as the replay goes; none is kept (no figure).
+    trace = BoundedTrace(layout, n + 1, keep_rows=2, folds=[comparison])
     ctl = wiring.build_controller(
         cfg, _recorded_scenario(data), hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,
         accommodation=accommodation, priority=data.meta_json(META_RUN, "supervisor_priority"), sink=trace,
@@ -241,24 +316,9 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     t0 = time.perf_counter()
     result = ctl.run()
     wall = time.perf_counter() - t0
-    lay = loop.layout
-    rows = trace.view()
-    # Row i of the replay ran at cycle k = t_s * rate: compare it with recorded row k.
-    at = np.rint(lay.col(rows, "t_s") * rate).astype(np.int64)
-    rows, at = rows[at < n], at[at < n]
-    m = len(rows)
-    rec = rec_rows[at]
-    tau_new = lay.pair(rows, "tau", "nm")
-    tau_old = rec_layout.pair(rec, "tau", "nm")
-    diff = np.abs(tau_new - tau_old)
-    first = _first_diff(tau_new, tau_old, tolerance_nm)
-    seq = rec_layout.col(rec, "seq")
-    differing = {}
-    for c in COMPARED_COLUMNS:
-        if c in lay.index and c in rec_layout.index:
-            i = _first_diff(lay.col(rows, c), rec_layout.col(rec, c), 0.0)
-            if i is not None:
-                differing[c] = int(seq[i])
+    trace.flush()
+    compared = comparison.result()
+    m = compared["cycles"]
     stats = executive.stats
     report = {
         "log": str(log_path),
@@ -266,16 +326,9 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
         "what_if": config is not None,
         "cycles": m,
         "recorded_cycles": n,
-        "max_abs_torque_diff_nm": float(np.nanmax(diff)) if m else 0.0,
-        "max_abs_torque_diff_per_joint_nm": np.nanmax(diff, axis=0).tolist() if m else [0.0, 0.0],
-        "rms_torque_diff_nm": np.sqrt(np.nanmean(diff ** 2, axis=0)).tolist() if m else [0.0, 0.0],
-        "tolerance_nm": tolerance_nm,
-        "first_divergence_cycle": int(seq[first]) if first is not None else None,
-        "first_divergence_t_s": float(rec_layout.col(rec, "t_s")[first]) if first is not None else None,
-        "identical": first is None and not differing,
-        "first_difference_by_column": differing,
-        "recorded": _run_figures(rec_rows, rec_layout, cfg),
-        "replayed": _run_figures(rows, lay, cfg),
+        **{k: v for k, v in compared.items() if k != "cycles"},
+        "recorded": _RunFigures(rec_layout, cfg).add_rows(rec_rows).result(),
+        "replayed": comparison.replayed.result(),
         "sequence_gaps": int(np.count_nonzero(np.diff(rec_layout.col(rec_rows, "seq")) != 1)),
         "stop_reason": result.reason.value,
         "stop_detail": result.detail,

@@ -14,21 +14,76 @@ def fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
     return "(" + ", ".join(fmt.format(x * scale) for x in v) + ")"
 
 
-def run_figures(cfg, scenario, loop, rows, result=None) -> dict:
-    """Detection, remedies, accommodation, the supervisor's decisions and the timing table of a
-    run, from its rows: ``rtcore.log.summary.RunFigures``, the fold the log writer's summary
-    (and so ``rtlog info``) makes of the same rows, against the same ``SummarySpec``."""
-    from rtcore.log.summary import RunFigures, SummarySpec, end_of_run
+class RunFolds:
+    """The figures of a run, folded from its rows as it goes (a ``BoundedTrace``'s fold, or one
+    batch of a whole trace): the tracking and torque figures (``rtcore.analysis.metrics.
+    TrackingFigures``, with the largest error of each whole work cycle) and detection,
+    remedies, accommodation and the timing table (``rtcore.log.summary.RunFigures``: the fold
+    the log writer's summary, and so ``rtlog info``, makes of the same rows against the same
+    ``SummarySpec``)."""
 
-    fig = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
-    fig.add_rows(rows)
-    sup = getattr(loop, "supervisor", None)
-    for e in (sup.events if sup is not None else ()):
-        fig.add_supervisor_event({"t_s": e.t_s, "decision": e.decision.name,
-                                  "hypothesis": e.hypothesis.value if e.hypothesis else None,
-                                  "reason": e.reason, "importance": e.importance, "ranking": e.ranking})
-    fig.finish(end_of_run(loop, result))
-    return fig.result()
+    def __init__(self, cfg, scenario, loop):
+        from rtcore.analysis.metrics import TrackingFigures
+        from rtcore.log.summary import RunFigures, SummarySpec
+
+        period_s = 1.0 / cfg.timing.rate_hz
+        self.tracking = TrackingFigures(loop.layout.columns, cfg.control.tolerance_rad, period_s)
+        traj = getattr(loop, "trajectory", None)
+        if traj is not None and traj.cycle_s > 0:
+            # The trajectory the run starts on repeats from its row loop_start.
+            self.tracking.work_cycle(round(traj.cycle_s / period_s), loop.traj_k0 + traj.loop_start)
+        self.figures = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
+        self._result = None
+
+    def add_rows(self, rows) -> RunFolds:
+        self.tracking.add_rows(rows)
+        self.figures.add_rows(rows)
+        return self
+
+    def run_figures(self, loop, result=None) -> dict:
+        """Detection, remedies, accommodation, the supervisor's decisions and the timing table,
+        once the run has ended (its supervisor events and end added once)."""
+        from rtcore.log.summary import end_of_run
+
+        if self._result is None:
+            sup = getattr(loop, "supervisor", None)
+            for e in (sup.events if sup is not None else ()):
+                self.figures.add_supervisor_event({
+                    "t_s": e.t_s, "decision": e.decision.name,
+                    "hypothesis": e.hypothesis.value if e.hypothesis else None, "reason": e.reason,
+                    "importance": e.importance, "ranking": e.ranking})
+            self.figures.finish(end_of_run(loop, result))
+            self._result = self.figures.result()
+        return self._result
+
+
+def watch_run(trace, cfg, scenario, loop) -> RunFolds | None:
+    """Fold ``trace``'s rows (a ``BoundedTrace``) into a run's figures as the run goes."""
+    if trace is None or not hasattr(trace, "folds"):
+        return None
+    folds = RunFolds(cfg, scenario, loop)
+    trace.folds.append(folds)
+    return folds
+
+
+def run_folds(run) -> RunFolds:
+    """The folded figures of ``run`` (a ``SimRun``): its trace's, or its whole trace folded now."""
+    for fold in getattr(run.trace, "folds", ()):
+        if isinstance(fold, RunFolds):
+            run.trace.flush()
+            return fold
+    return RunFolds(run.cfg, run.scenario, run.loop).add_rows(run.trace.view())
+
+
+def trace_note(run) -> str:
+    """One line on what a run's trace kept ('' when it kept every cycle)."""
+    d = getattr(run.trace, "describe", None)
+    if d is None or run.trace.complete:
+        return ""
+    d = d()
+    return (f"the run's {d['cycles']} cycles are more than the {d['keep_rows']} a trace keeps: its plot "
+            f"shows every {d['every_nth_cycle']}th cycle ({d['kept_cycles']} kept); every figure "
+            f"is of all the cycles")
 
 
 def run_outcome(cfg, loop, rows, result) -> dict:
@@ -72,37 +127,39 @@ def run_outcome(cfg, loop, rows, result) -> dict:
 
 
 def sim_report(run) -> dict:
-    from rtcore.analysis import metrics
-
-    cfg, rows, layout = run.cfg, run.rows, run.loop.layout
+    cfg, layout = run.cfg, run.loop.layout
+    folds = run_folds(run)
+    cycles = folds.tracking.cycles
     out = {
         "scenario": run.scenario.name,
         "rate_hz": cfg.timing.rate_hz,
-        "cycles": len(rows),
-        "duration_s": len(rows) / cfg.timing.rate_hz,
+        "cycles": cycles,
+        "duration_s": cycles / cfg.timing.rate_hz,
         "stop_reason": run.result.reason.value,
         "stop_detail": run.result.detail,
         "tolerance_rad": list(cfg.control.tolerance_rad),
         "kp": list(run.loop.controller.kp),
         "kv": list(run.loop.controller.kv),
     }
-    out.update(metrics.summary(rows, layout, cfg.control.tolerance_rad))
+    out.update(folds.tracking.result())
     stats = run.loop.executive.stats
     # Detection (the alarm bit's first onset at or after the fault; before it, a false alarm;
     # without a fault every alarm is a false one), the remedies (mode bits), the accommodation
     # delay (back inside the tolerance for at least one work cycle before the run ends), the
     # supervisor's decisions and each task's time over the cycles it ran and its overruns.
-    out.update(run_figures(cfg, run.scenario, run.loop, rows, run.result))
-    out.update(run_outcome(cfg, run.loop, rows, run.result))
+    out.update(folds.run_figures(run.loop, run.result))
+    out.update(run_outcome(cfg, run.loop, run.rows, run.result))
     out["accommodation"] = run.loop.accommodation
     out["residuals"] = residual_crossings(run.loop, run.scenario.first_fault_s)
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
-        # What the cycle that swapped the new trajectory in cost (the estimate task swaps it).
+        # What the cycle that swapped the new trajectory in cost (the estimate task swaps it),
+        # if the trace kept that cycle.
         k = round(run.loop.replanned_at_s * cfg.timing.rate_hz)
-        if 0 <= k < len(rows):
-            out["swap_cycle_task_us"] = {n: float(rows[k, layout.index[f"{n}_us"]])
-                                         for n in run.loop.TASK_ORDER}
+        row = run.trace.row_at(k) if hasattr(run.trace, "row_at") else (
+            run.rows[k] if 0 <= k < len(run.rows) else None)
+        if row is not None:
+            out["swap_cycle_task_us"] = {n: float(row[layout.index[f"{n}_us"]]) for n in run.loop.TASK_ORDER}
     if sup is not None:
         out["priority"] = sup.priority.value
         out["hypothesis_order"] = [h.value for h in sup.order] if sup.order else None
@@ -116,6 +173,8 @@ def sim_report(run) -> dict:
     out["between_cycles_us"] = stats.between_cycles_us.summary().as_dict()   # the sim backend's plant
     out["wall_time_s"] = run.wall_s
     out["realtime_factor"] = out["duration_s"] / run.wall_s if run.wall_s > 0 else None
+    if hasattr(run.trace, "describe"):
+        out["trace"] = run.trace.describe()
     return out
 
 

@@ -355,7 +355,9 @@ def _usage(log, service, text: str) -> int:
 
 
 def _run(args, log, service: Service) -> int:
+    from rtcore.cli.report import sim_report, trace_note, watch_run
     from rtcore.cli.wiring import (
+        SimRun,
         build_controller,
         build_plant,
         load_scenario,
@@ -368,7 +370,7 @@ def _run(args, log, service: Service) -> int:
     from rtcore.drivers.base import HalError, create_backend
     from rtcore.drivers.can.bus import BusUnavailableError
     from rtcore.planning.trajectory import Trajectory
-    from rtcore.records import RecordLayout, TraceBuffer
+    from rtcore.records import BoundedTrace, RecordLayout
     from rtcore.runtime.clock import WallClock
 
     if not faulthandler.is_enabled():
@@ -442,7 +444,7 @@ def _run(args, log, service: Service) -> int:
     stop = StopControl()
     cycles = round(args.duration * rate) if args.duration else None
     layout = RecordLayout(ControlLoop.TASK_ORDER)
-    trace = TraceBuffer(layout, cycles) if cycles else None
+    trace = BoundedTrace(layout, cycles) if cycles else None     # constant memory for any --duration
     status_cycles = max(round(args.status_interval * rate), 1) if args.status_interval > 0 else 0
     monitor_cls = RunMonitor
     if stall_at:
@@ -454,7 +456,7 @@ def _run(args, log, service: Service) -> int:
     try:
         ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj,
                                model=model, kp=kp, kv=kv, sink=monitor, log_path=args.log, backend="can",
-                               on_warning=log.bind("overrun", "warning"), live=args.live)
+                               on_warning=log.bind("overrun", "warning"), live=args.live, trace=trace)
     except RecorderError as exc:
         service.status(f"start-up failed: {exc}")
         log(f"error: {exc}; exit {EXIT_USAGE}", event="startup_failed", level="error", exit_status=EXIT_USAGE)
@@ -463,6 +465,7 @@ def _run(args, log, service: Service) -> int:
     if args.live is not None:
         log(f"live view on ws://{args.live[0]}:{ctl.recorder.live_port}", event="live", port=ctl.recorder.live_port)
     monitor.loop = loop
+    watch_run(trace, cfg, scenario, loop)
     stop.executive = executive
     service.install(executive)
     if service.enabled:
@@ -537,11 +540,11 @@ def _run(args, log, service: Service) -> int:
     if args.log:
         report["log"] = args.log
     if trace is not None and trace.count:
-        from rtcore.cli.report import sim_report
-        from rtcore.cli.wiring import SimRun
-
-        sim = sim_report(SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t_run))
+        sim_run = SimRun(cfg, scenario, loop, trace, result, time.perf_counter() - t_run)
+        sim = sim_report(sim_run)
         report = {**sim, **report}
+        if note := trace_note(sim_run):
+            log(note, event="trace", **trace.describe())
     if drives is not None:
         h = drives.pump_us
         period_us = 1e6 / rate

@@ -6,7 +6,7 @@ import sys
 
 from rtcore.cli.args import SECONDS, live_address
 from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
-from rtcore.cli.report import print_json, print_sim_summary, sim_report
+from rtcore.cli.report import print_json, print_sim_summary, sim_report, trace_note
 from rtcore.config import load_config
 
 
@@ -78,6 +78,9 @@ def run(args) -> int:
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)
+    note = trace_note(run)
+    if note:
+        print(f"rtcore sim: {note}", file=sys.stderr)
     if args.log:
         report["log"] = args.log
     if args.plot:
@@ -91,11 +94,12 @@ def run(args) -> int:
             with_acc, without = (other, run) if args.no_accommodation else (run, other)
             t_f = scenario.first_fault_s
             fault_figure(with_acc.rows, without.rows, run.loop.layout, cfg.control.tolerance_rad, t_f,
-                         args.plot, title=f"rtcore sim --scenario {scenario.name} (cf. the paper's Figs. 4-6)",
-                         window_s=(max(0.0, t_f - 1.0), len(run.rows) / cfg.timing.rate_hz))
+                         args.plot, title=_titled(f"rtcore sim --scenario {scenario.name} (cf. the paper's "
+                                                  f"Figs. 4-6)", run),
+                         window_s=(max(0.0, t_f - 1.0), report["duration_s"]))
         else:
             tracking_figure(run.rows, run.loop.layout, cfg.control.tolerance_rad, args.plot,
-                            title=f"rtcore sim --scenario {scenario.name}",
+                            title=_titled(f"rtcore sim --scenario {scenario.name}", run),
                             torque_limit_nm=cfg.control.torque_limit_nm)
         report["plot"] = args.plot
     if args.json:
@@ -119,6 +123,14 @@ def announce_live(loop) -> None:
     if rec is not None and rec.live is not None:
         print(f"rtcore: live view on ws://{rec.live[0]}:{rec.live_port} (Foxglove: Open connection, "
               "Foxglove WebSocket)", file=sys.stderr, flush=True)
+
+
+def _titled(title: str, run) -> str:
+    """A plot's title, saying which cycles it shows when the trace kept not all of them."""
+    d = run.trace.describe()
+    if d["complete"]:
+        return title
+    return f"{title}\nevery {d['every_nth_cycle']}th of {d['cycles']} cycles shown"
 
 
 def run_logged(run_sim, log_path, *a, **kw):

@@ -20,7 +20,7 @@ from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, pars
 from rtcore.control.loop import ControlLoop
 from rtcore.drivers.base import create_backend
 from rtcore.planning.trajectory import PathSpec, Trajectory
-from rtcore.records import RecordLayout, TraceBuffer
+from rtcore.records import WALL_CLOCK_STEP_ROWS, BoundedTrace, RecordLayout
 from rtcore.runtime.clock import Clock, SimClock
 from rtcore.runtime.executive import Executive, RunResult
 from rtcore.sim_plant.faults import FaultSpec
@@ -396,7 +396,8 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
                      trajectory: Trajectory, model: PumaArm | None = None, kp=None, kv=None,
                      accommodation: bool = True, priority: str | None = None, sink=None,
                      log_path=None, backend: str = "", log_extra: dict | None = None,
-                     on_warning=None, live: tuple[str, int] | None = None) -> Controller:
+                     on_warning=None, live: tuple[str, int] | None = None,
+                     trace: BoundedTrace | None = None) -> Controller:
     """The whole controller for a run, the one way every entry point builds it (``rtcore sim``,
     ``replay``, ``run``, ``bench``): they differ only in ``hal``, ``clock`` and ``sink``.
 
@@ -405,7 +406,9 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
     to this MCAP file (lossless under a lockstep clock); ``log_extra`` goes into its run
     metadata. ``live``: (host, port) to serve the same channels on over the Foxglove WebSocket
     protocol from the recorder's writer process (with or without ``log_path``).
-    ``on_warning``: the executive's overrun warnings (the daemon logs them)."""
+    ``on_warning``: the executive's overrun warnings (the daemon logs them).
+    ``trace``: a ``BoundedTrace`` the sink puts rows into (``sink`` itself if it is one),
+    folded in the executive's slack, a few rows at a time under a wall clock."""
     if model is None:
         model = load_identified_model(cfg) if cfg.identification.enabled else nominal_model(cfg)
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
@@ -413,6 +416,12 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
                        accommodation=accommodation, supervisor=supervisor, replanner=replanner)
     loop.sink = sink
     executive = loop.make_executive(clock, on_warning=on_warning)
+    if trace is None and isinstance(sink, BoundedTrace):
+        trace = sink
+    if trace is not None:
+        if not clock.is_lockstep:
+            trace.step_rows = min(trace.step_rows, WALL_CLOCK_STEP_ROWS)
+        executive.slack = trace.fold_step
     recorder = None
     if log_path is not None or live is not None:
         from rtcore.log.recorder import start_run_log
@@ -427,23 +436,26 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
 
 @dataclass
 class SimRun:
-    """What a lockstep run leaves: the trace, the executive's statistics, the outcome."""
+    """What a lockstep run leaves: the trace (a ``BoundedTrace``, its figures folded as the run
+    went; or a ``TraceBuffer``), the executive's statistics, the outcome."""
 
     cfg: RtcoreConfig
     scenario: Scenario
     loop: ControlLoop
-    trace: TraceBuffer
+    trace: BoundedTrace
     result: RunResult
     wall_s: float
 
     @property
     def rows(self) -> np.ndarray:
+        """The trace's rows: every cycle's, unless the run was longer than a trace keeps
+        (``trace.complete``)."""
         return self.trace.view()
 
 
 def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | None = None,
             duration_s: float | None = None, backend: str = "sim", kp=None, kv=None,
-            accommodation: bool = True, clock: Clock | None = None, make_sink=TraceBuffer,
+            accommodation: bool = True, clock: Clock | None = None, make_sink=BoundedTrace,
             around_run=contextlib.nullcontext, log_path=None, priority: str | None = None,
             on_loop=None, live: tuple[str, int] | None = None, model: PumaArm | None = None) -> SimRun:
     """Run ``scenario`` in lockstep (SimClock) on the given backend and return the trace.
@@ -451,7 +463,8 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     ``clock`` (default SimClock) and ``around_run`` (a context-manager factory entered
     just around ``executive.run``, after the HAL started: rtcore bench's real-time set-up)
     serve wall-clock runs; ``make_sink(layout, cycles)`` builds the record sink (None: no
-    recording; the run's ``trace`` is then None). ``log_path``: also record every cycle to
+    recording; the run's ``trace`` is then None): by default a ``BoundedTrace``, in constant
+    memory for any duration, with the report's figures folded as the run goes. ``log_path``: also record every cycle to
     this MCAP file (rtcore.log; lossless under a lockstep clock). ``priority``
     overrides the supervisor's hypothesis order (auto | dynamics | saturation).
     ``on_loop(loop)`` is called once the loop and its executive are built, before the run.
@@ -470,6 +483,9 @@ def run_sim(cfg: RtcoreConfig, scenario: Scenario, *, trajectory: Trajectory | N
     ctl = build_controller(cfg, scenario, hal, clock, trajectory=traj, model=model, kp=kp, kv=kv,
                            accommodation=accommodation, priority=priority, sink=trace,
                            log_path=log_path, backend=backend, live=live)
+    from rtcore.cli.report import watch_run
+
+    watch_run(trace, cfg, scenario, ctl.loop)
     if on_loop is not None:
         on_loop(ctl.loop)
     t0 = time.perf_counter()

@@ -232,14 +232,20 @@ def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=N
                 if ch is not None:
                     try:
                         salvaged = chunk_records(ch, partial=True)[0]
-                    except (ValueError, EOFError, struct.error):
+                    except Exception:  # noqa: BLE001  (any decoding failure of the cut-off chunk)
                         salvaged = []          # the cut-off chunk gives nothing back
                     for obj in salvaged:
                         handle(obj)
             break
-        obj = parse_record(rec)
-        if isinstance(obj, Chunk):
-            for o in chunk_records(obj)[0]:
+        try:
+            obj = parse_record(rec)
+            inner = chunk_records(obj)[0] if isinstance(obj, Chunk) else None
+        except Exception as exc:  # noqa: BLE001  (whatever mcap's parsers or a decompressor raise on bad bytes)
+            raise LogError(f"{path}: damaged record (opcode 0x{rec.opcode:02x}) at byte {rec.offset}: "
+                           f"{type(exc).__name__}: {exc} (rtlog doctor names the damage, rtlog recover "
+                           f"keeps the rest)") from None
+        if inner is not None:
+            for o in inner:
                 handle(o)
             res.complete_chunks += 1
         elif isinstance(obj, Metadata):
@@ -336,8 +342,11 @@ def read_log(path, *, progress=None) -> LogData:
     cycles: list[bytes] = []
     events: list[bytes] = []
     schemas = {}
+    state: dict = {}
 
     def on_message(ch, msg, schema):
+        if ch.topic == TOPIC_CYCLE and state.setdefault("channel", ch.id) != ch.id:
+            return              # another channel on the topic (another program's): not the record
         schemas[ch.topic] = schema
         (cycles if ch.topic == TOPIC_CYCLE else events).append(msg.data)
 
@@ -351,6 +360,7 @@ def read_log(path, *, progress=None) -> LogData:
     try:
         rows = decode_cycles(schemas.get(TOPIC_CYCLE), cycles, cols)
         evs = decode_events(schemas.get(TOPIC_EVENTS), events)
-    except (ValueError, TypeError, KeyError, IndexError, EOFError, struct.error) as exc:
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, EOFError, struct.error) as exc:
+        # AttributeError: a JSON message that is not an object (no .get)
         raise LogError(f"{path}: a {TOPIC_CYCLE} or {TOPIC_EVENTS} message does not decode: {exc}") from None
     return LogData(path, rows, LoggedLayout(cols, tasks), res.metadata, evs, res)

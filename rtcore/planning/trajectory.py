@@ -268,12 +268,17 @@ class Trajectory:
                 data = np.loadtxt(fh, delimiter=",", ndmin=2)
         except FileNotFoundError:
             raise ConfigError(path, "", "file not found") from None
-        except (ValueError, json.JSONDecodeError) as exc:
+        except OSError as exc:
+            raise ConfigError(path, "", f"cannot read: {exc.strerror}") from None
+        except (ValueError, json.JSONDecodeError) as exc:   # UnicodeDecodeError too
             raise ConfigError(path, "", f"malformed trajectory file: {exc}") from None
         if data.shape[1] != len(COLUMNS) or len(data) < 2 or not np.all(np.isfinite(data)):
             raise ConfigError(path, "", "expected >= 2 finite rows of 7 columns")
-        rate = float(meta.get("rate_hz", 0))
-        if rate <= 0 or not math.isclose(data[1, 0] - data[0, 0], 1.0 / rate, rel_tol=1e-6):
+        rate = meta.get("rate_hz", 0) if isinstance(meta, dict) else None
+        if not isinstance(meta, dict) or isinstance(rate, bool) or not isinstance(rate, (int, float)):
+            raise ConfigError(path, "rate_hz", "the first line's metadata must be a JSON object with a number rate_hz")
+        rate = float(rate)
+        if not math.isfinite(rate) or rate <= 0 or not math.isclose(data[1, 0] - data[0, 0], 1.0 / rate, rel_tol=1e-6):
             raise ConfigError(path, "rate_hz", "metadata rate_hz does not match the t_s column")
         return cls(rate, data[:, 1:3], data[:, 3:5], data[:, 5:7], repeat=bool(meta.get("repeat", False)),
                    metadata=meta)

@@ -41,6 +41,12 @@ goes on: a HAL that simulates its hardware in this thread lets the arm move ther
 compute; it delays the next wake-up if it runs past the release, and the wake-up latency
 shows that. If it raises, the executive stops as for a task that raises.
 
+``slack`` (optional): work that may wait for slack, e.g. folding a ``BoundedTrace``'s rows
+into the run's figures (``fold_step``): called after the fold step, where its last call that
+did work fits twice before the next release (or half a period remains; always under a
+lockstep clock); it returns whether it did work, and only then is its time measured (in
+``accounting_us``). If it raises, the executive stops as for a task that raises.
+
 ``watchdog`` (optional, a service manager's watchdog: rtcore run's sd_notify): called in
 the slack after a completed cycle (after ``between_cycles``, before the fold) whenever the
 loop goes on: after the first cycle, then after the first cycle that ends
@@ -111,9 +117,13 @@ def _hook_failed(hook, name: str, last_k: int):
     try:
         hook()
     except Exception as exc:  # noqa: BLE001  as a task that raises
-        why = "".join(traceback.format_exception_only(exc)).strip()
-        return (StopReason.TASK_ERROR, f"after cycle {last_k}: {name} raised {why}")
+        return _hook_raised(exc, name, last_k)
     return None
+
+
+def _hook_raised(exc: Exception, name: str, last_k: int) -> tuple:
+    why = "".join(traceback.format_exception_only(exc)).strip()
+    return (StopReason.TASK_ERROR, f"after cycle {last_k}: {name} raised {why}")
 
 
 @dataclass
@@ -170,6 +180,7 @@ class Executive:
                  on_safe_stop: Callable[[str], None] | None = None,
                  on_warning: Callable[[str], None] | None = None,
                  between_cycles: Callable[[], None] | None = None,
+                 slack: Callable[[], bool] | None = None,
                  watchdog: Callable[[], None] | None = None, watchdog_interval_ns: int = 0):
         names = [t.name for t in tasks]
         if len(set(names)) != len(names):
@@ -186,6 +197,7 @@ class Executive:
         self.on_safe_stop = on_safe_stop
         self.on_warning = on_warning
         self.between_cycles = between_cycles
+        self.slack = slack
         self.watchdog = watchdog                    # read when run() starts
         self.watchdog_interval_ns = int(watchdog_interval_ns)
         self.stats = ExecutiveStats({t.name: TaskStats(t.name, t.budget_us) for t in tasks})
@@ -235,6 +247,7 @@ class Executive:
         stats = self.stats
         between, between_add = self.between_cycles, stats.between_cycles_us.add_ns
         watchdog, watchdog_ns = self.watchdog, self.watchdog_interval_ns
+        slack, slack_ns = self.slack, 0
         watchdog_due = -(1 << 62)     # the first completed cycle feeds it
         accounting_add = stats.accounting_us.add_ns
         cycle_budget_ns = self.policy.cycle_budget_us * 1000.0
@@ -290,6 +303,17 @@ class Executive:
                         fold_ns = timer() - a0
                         accounting_add(fold_ns)
                         fold_slack_ns = min(2 * fold_ns, period // 2)
+                    if slack is not None and (lockstep or start + k * period - clock.now_ns() >= slack_ns):
+                        a0 = timer()
+                        try:
+                            worked = slack()
+                        except Exception as exc:  # noqa: BLE001  as a task that raises
+                            self._stop = _hook_raised(exc, "slack", last_k)
+                            break
+                        if worked:
+                            slack_used = timer() - a0
+                            accounting_add(slack_used)
+                            slack_ns = min(2 * slack_used, period // 2)
                 release = start + k * period
                 wake = clock.sleep_until(release)
                 latency = wake - release

@@ -1,0 +1,83 @@
+"""Soaks (issue 23, slow): memory does not grow with a run's length, and the log of a long run
+is complete and indexed.
+
+``rtcore sim --duration 3600 --log`` (lockstep, every cycle recorded losslessly) and ``rtcore
+run --sim-plant --duration 600 --log`` (the daemon on the wall clock, the in-process CAN
+drives), each against a 60-s run of the same command: peak RSS (``rtcore.tools.peak_rss``,
+the largest process of the run's tree) within 50 MB. The figures are printed (``-s``) for
+docs/results.md. Nice'd: they take ~15 min together on the 2-core development machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from rtcore.tools.peak_rss import measure
+
+pytestmark = pytest.mark.slow
+
+RSS_GROWTH_MB = 50.0
+
+
+def _bin(name: str) -> str:
+    return os.path.join(os.path.dirname(sys.executable), name)
+
+
+def _run(tmp_path, label: str, argv: list[str]) -> tuple[dict, dict]:
+    out = tmp_path / f"{label}.json"
+    err = tmp_path / f"{label}.err"
+    with open(out, "w") as fo, open(err, "w") as fe:
+        r = measure(["nice", "-n", "10", *argv], stdout=fo, stderr=fe)
+    report = json.loads(out.read_text()) if out.stat().st_size else {}
+    print(f"{' '.join(argv)}: exit {r['exit_status']}, {r['wall_s']:.0f} s wall, peak RSS "
+          f"{r['peak_rss_mb']:.1f} MB (main {r['main_peak_rss_mb']:.1f} MB)")
+    assert r["exit_status"] == 0, err.read_text()[-2000:]
+    return r, report
+
+
+def _log_complete(path) -> dict:
+    """rtlog doctor (exit 0: the file is whole and indexed) and rtlog info of a log."""
+    doctor = subprocess.run([_bin("rtlog"), "doctor", str(path), "--json"], capture_output=True, text=True,
+                            check=False)
+    assert doctor.returncode == 0, doctor.stdout[-2000:]
+    info = json.loads(subprocess.run([_bin("rtlog"), "info", str(path), "--json"], capture_output=True,
+                                     text=True, check=True).stdout)
+    return {"doctor": json.loads(doctor.stdout), "info": info}
+
+
+def _soak(tmp_path, name: str, argv: list[str], long_s: int) -> tuple[dict, dict]:
+    """``argv`` for 60 s, then for ``long_s``, each recording a log: the long run's report and
+    its log's ``rtlog info`` (its peak RSS held against the 60-s run's)."""
+    runs = {}
+    for seconds in (60, long_s):
+        log = tmp_path / f"{name}{seconds}.mcap"
+        runs[seconds] = _run(tmp_path, f"{name}{seconds}", [_bin("rtcore"), *argv, "--duration", str(seconds),
+                                                            "--log", str(log), "--json"])
+    (short, _), (long, report) = runs[60], runs[long_s]
+    growth = long["peak_rss_mb"] - short["peak_rss_mb"]
+    print(f"{name}: peak RSS 60 s {short['peak_rss_mb']:.1f} MB, {long_s} s {long['peak_rss_mb']:.1f} MB "
+          f"(+{growth:.1f} MB)")
+    assert growth < RSS_GROWTH_MB
+    return report, _log_complete(tmp_path / f"{name}{long_s}.mcap")["info"]
+
+
+def test_sim_for_an_hour_in_the_memory_of_a_minute(tmp_path):
+    report, info = _soak(tmp_path, "sim", ["sim"], 3600)
+    assert report["cycles"] == 3_600_000 and report["stop_reason"] == "completed"
+    assert report["trace"]["complete"] is False and report["trace"]["kept_cycles"] <= report["trace"]["keep_rows"]
+    assert info["indexed"] and info["records"] == 3_600_000 and info["missing_records"] == 0
+    assert info["dropped"]["dropped_rows"] == 0
+
+
+def test_the_daemon_for_ten_minutes_in_the_memory_of_one(tmp_path):
+    report, info = _soak(tmp_path, "run", ["run", "--sim-plant", "--scenario", "nominal", "--status-interval", "0"],
+                         600)
+    assert report["stop_reason"] == "requested" and report["trace"]["cycles"] >= 600_000
+    print(f"run: deadline misses {report['executive']['deadline_misses']}; log {info['records']} records, "
+          f"{info['missing_records']} missing, dropped {info['dropped']['dropped_rows']}")
+    # A wall-clock run's ring may drop rows under load; the log says so, and holds the rest.
+    assert info["indexed"] and info["records"] + info["dropped"]["dropped_rows"] >= 600_000
