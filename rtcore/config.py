@@ -31,7 +31,7 @@ from rtcore.schema import (  # noqa: F401  (re-exported)
 @dataclasses.dataclass(frozen=True)
 class TaskBudget:
     budget_us: float = spec(gt=0.0, doc="time budget of the task per run, us")
-    every: int = spec(1, min=1, doc="run every N cycles")
+    every: int = spec(1, min=1, max=1_000_000, doc="run every N cycles")
     optional: bool = spec(False, doc="may be skipped in an overrunning cycle")
 
 

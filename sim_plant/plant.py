@@ -41,7 +41,7 @@ class PlantSpec:
     torque_limit_nm: tuple[float, float] = spec((90.0, 90.0), gt=0.0, doc="drive limits, Eq. 7")
     substeps: int = spec(1, min=1, max=1000, doc="RK4 steps per control period")
     switch_substeps: int = spec(8, min=1, max=1000, doc="RK4 steps for a period in which a velocity changes sign")
-    max_step_s: float = spec(1e-3, gt=0.0, doc="largest RK4 step, whatever the control rate (a 25 Hz loop: 40 steps)")
+    max_step_s: float = spec(1e-3, min=1e-6, doc="largest RK4 step, whatever the control rate (a 25 Hz loop: 40 steps)")
 
 
 # Built every cycle: slotted, not frozen (a frozen dataclass costs ~2 us more to build,

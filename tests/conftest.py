@@ -16,3 +16,19 @@ def cfg():
     from rtcore.config import load_config
 
     return load_config()
+
+
+@pytest.fixture
+def drive_writes(monkeypatch):
+    """Every torque the simulated plant's HAL passes to its drives (tests/fuzzing.py)."""
+    from tests.fuzzing import spy_drive_writes
+
+    return spy_drive_writes(monkeypatch)
+
+
+@pytest.fixture(scope="session")
+def fuzz_logs(tmp_path_factory):
+    """Logs to damage: rtcore's and the mcap library's copies in every compression (tests/fuzzing.py)."""
+    from tests.fuzzing import make_logs
+
+    return make_logs(tmp_path_factory.mktemp("logs"))

@@ -8,169 +8,34 @@ drive (the HAL's ``_write`` on the simulated plant, the RPDOs on the CAN wire).
 
 The examples are derandomised (the same ones every run, well inside a minute in all);
 ``RTCORE_FUZZ=N`` runs N times as many, freshly random, to search further. Inputs a search
-found failing are kept below as ``@example``s.
+found failing are kept as regression cases in tests/test_fuzz_found.py.
 """
 
 from __future__ import annotations
 
-import contextlib
-import copy
 import dataclasses
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 import uuid
-from pathlib import Path
 
 import can
 import pytest
-import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
-from rtcore.config import CONFIG_DIR
-
-SCALE = int(os.environ.get("RTCORE_FUZZ", "0") or 0)
-
-
-def fuzz(examples: int):
-    """Hypothesis settings of a fuzz case: ``examples`` derandomised, or RTCORE_FUZZ x as many random."""
-    return settings(max_examples=examples * max(SCALE, 1), deadline=None, derandomize=SCALE == 0,
-                    database=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                          HealthCheck.too_slow, HealthCheck.data_too_large])
-
-
-class Hang(Exception):
-    pass
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float):
-    """Fail (``Hang``) a call that runs longer than ``seconds``."""
-    def on_alarm(signum, frame):
-        raise Hang(f"still running after {seconds:g} s")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
-
-
-def call(main, argv, capsys, limit_s: float = 30.0) -> tuple[int, str, str]:
-    """``main(argv)`` in process: its exit status, stdout and stderr, checked against the rules
-    every command keeps on any input."""
-    capsys.readouterr()
-    with time_limit(limit_s):
-        try:
-            code = main([str(a) for a in argv])
-        except SystemExit as exc:           # argparse's --help
-            code = exc.code or 0
-    out, err = capsys.readouterr()
-    assert isinstance(code, int), (argv, code)
-    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
-    if code == 2:
-        assert len(lines) == 1, (argv, err)
-    elif code != 0:
-        assert len(lines) <= 1, (argv, err)
-    return code, out, err
-
-
-# -- hostile values ---------------------------------------------------------------------------
-HOSTILE = [None, True, False, 0, -1, 1, 2, 3, 7, 2 ** 63, -(2 ** 63), 10 ** 12, 0.5, -0.0, 1e-300, 1e308,
-           -1e308, math.nan, math.inf, -math.inf, "", "abc", "1e6", "1_000", "nan", "\x00", "ü" * 3,
-           [], [1], [0, 0], [1, 2, 3], [math.nan, 1.0], ["a", "b"], [[1, 2]], {}, {"x": 1}]
-# Command-line words: every kind of number, and none.
-WORDS = ["nan", "inf", "-inf", "-1", "0", "1", "0.001", "1e-9", "1e308", "1e309", "2.5", "7", "1_000",
-         "1e3", "0x10", "", "abc", "-", "--", "--json", " ", "ü", "\x7f", "20000", "20001", "127", "128"]
-
-
-def _paths(node, prefix=()):
-    """Every path to a node of a nested dict/list (the root excluded)."""
-    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
-    for k, v in items:
-        yield (*prefix, k)
-        yield from _paths(v, (*prefix, k))
-
-
-def _mutate(data, plain: dict, *, keep=()) -> dict:
-    """1-3 of: a node set to a hostile value, a key deleted, an unknown key added."""
-    plain = copy.deepcopy(plain)
-    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        paths = [p for p in _paths(plain) if p[0] not in keep]
-        if not paths:
-            break
-        path = data.draw(st.sampled_from(paths), label="path")
-        parent = plain
-        for k in path[:-1]:
-            parent = parent[k]
-        op = data.draw(st.sampled_from(["set", "set", "delete", "add"]), label="op")
-        if op == "set":
-            parent[path[-1]] = data.draw(st.sampled_from(HOSTILE), label="value")
-        elif op == "delete" and isinstance(parent, dict):
-            del parent[path[-1]]
-        elif op == "delete":
-            parent.pop(path[-1])
-        elif isinstance(parent, dict):
-            parent[data.draw(st.sampled_from(["bogus", "x", "1", "duration", "path"]), label="key")] = 1
-    return plain
-
-
-def _text(data, plain) -> str:
-    """The YAML of ``plain``, sometimes with characters flipped or cut off."""
-    text = yaml.safe_dump(plain, sort_keys=False, allow_unicode=True)
-    if data.draw(st.booleans(), label="garble"):
-        chars = list(text)
-        for _ in range(data.draw(st.integers(1, 4), label="flips")):
-            i = data.draw(st.integers(0, len(chars) - 1), label="at")
-            chars[i] = data.draw(st.sampled_from(list(":-[]{}'\"#&*!|>%@`\t\n ,?0.e")), label="char")
-        text = "".join(chars)
-    if data.draw(st.booleans(), label="cut"):
-        text = text[: data.draw(st.integers(0, len(text)), label="cut_at")]
-    return text
-
-
-def _shipped_config() -> dict:
-    plain = yaml.safe_load((CONFIG_DIR / "rtcore.yaml").read_text())
-    # The files it names, absolute: the mutated copy lives elsewhere.
-    plain["control"]["robot"] = str(CONFIG_DIR / plain["control"]["robot"])
-    plain["estimator"]["threshold_file"] = str(CONFIG_DIR / plain["estimator"]["threshold_file"])
-    return plain
-
-
-@pytest.fixture
-def drive_writes(monkeypatch):
-    """Every torque the simulated plant's HAL passes to its drives (``SimJointIO._write``)."""
-    from rtcore.drivers.sim import SimJointIO
-
-    seen = []
-    write = SimJointIO._write
-
-    def spy(self, command):
-        seen.append((command.torque_nm, self.torque_limit_nm))
-        return write(self, command)
-
-    monkeypatch.setattr(SimJointIO, "_write", spy)
-    return seen
-
-
-def _check_run(code: int, out: str, writes) -> None:
-    """A run that started: it did not end because a task raised; the drives got finite torques
-    within the HAL's limits."""
-    if code in (0, 1) and out.lstrip().startswith("{"):
-        report = json.loads(out)
-        assert report["stop_reason"] != "task_error", report["stop_detail"]
-    for (t2, t3), (l2, l3) in writes:
-        assert math.isfinite(t2) and math.isfinite(t3) and abs(t2) <= l2 and abs(t3) <= l3
-
-
-# -- config and scenario files ----------------------------------------------------------------
-CONFIG = _shipped_config()
+from tests.fuzzing import (
+    CONFIG,
+    SCENARIOS,
+    WORDS,
+    call,
+    check_run,
+    fuzz,
+    garbled,
+    mutate,
+    time_limit,
+)
 
 
 @fuzz(80)
@@ -179,19 +44,11 @@ def test_mutated_config_files(data, tmp_path_factory, capsys, drive_writes):
     from rtcore.cli.main import main
 
     path = tmp_path_factory.mktemp("cfg") / "rtcore.yaml"
-    path.write_text(_text(data, _mutate(data, CONFIG)))
+    path.write_text(garbled(data, mutate(data, CONFIG)))
     drive_writes.clear()
     code, out, _ = call(main, ["sim", "--config", path, "--duration", "0.005", "--json"], capsys)
     assert code in (0, 1, 2)
-    _check_run(code, out, drive_writes)
-
-
-SCENARIOS = {n: yaml.safe_load((CONFIG_DIR / "scenarios" / f"{n}.yaml").read_text())
-             for n in ("nominal", "waypoints", "derating", "paper-fault", "ideal")}
-for _plain in SCENARIOS.values():
-    _plain["reference"] = "nominal"        # no planning per example (its own fuzz would be slow)
-    for _f in _plain.get("faults") or ():
-        _f["time_s"] = 0.01                # inside the short run
+    check_run(code, out, drive_writes)
 
 
 @fuzz(80)
@@ -200,12 +57,12 @@ def test_mutated_scenario_files(data, name, backend, tmp_path_factory, capsys, d
     from rtcore.cli.main import main
 
     path = tmp_path_factory.mktemp("sc") / "scenario.yaml"
-    path.write_text(_text(data, _mutate(data, SCENARIOS[name], keep=("reference",))))
+    path.write_text(garbled(data, mutate(data, SCENARIOS[name], keep=("reference",))))
     drive_writes.clear()
     code, out, _ = call(main, ["sim", "--scenario", path, "--duration", "0.03", "--backend", backend,
                                "--json"], capsys)
     assert code in (0, 1, 2)
-    _check_run(code, out, drive_writes)
+    check_run(code, out, drive_writes)
 
 
 # -- command lines ----------------------------------------------------------------------------
@@ -301,67 +158,6 @@ def test_random_sim_command_lines_run_or_are_refused_in_one_line(data, junk_file
 
 
 # -- MCAP logs ----------------------------------------------------------------------------------
-def _transcode(src: Path, dst: Path, compression: str, foreign: bool) -> None:
-    """``src`` rewritten by the mcap library in ``compression`` chunks: every schema, channel,
-    message, metadata record and attachment; with ``foreign``, channels of another program too
-    (JSON on a topic of its own, raw bytes under a schema rtcore does not know, and a second
-    channel on rtcore's cycle topic whose messages are not rows)."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
-    with open(src, "rb") as fi, open(dst, "wb") as fo:
-        reader = make_reader(fi)
-        w = Writer(fo, compression=CompressionType[compression.upper()], chunk_size=8192)
-        w.start(profile="", library="test_fuzz")
-        schemas, channels = {}, {}
-        for schema, channel, msg in reader.iter_messages(log_time_order=False):
-            if schema is not None and schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas.get(channel.schema_id, 0), channel.metadata)
-            w.add_message(channels[channel.id], log_time=msg.log_time, publish_time=msg.publish_time,
-                          data=msg.data, sequence=msg.sequence)
-        if foreign:
-            sj = w.register_schema("other.Thing", "jsonschema", b'{"type": "object"}')
-            sb = w.register_schema("other.Blob", "protobuf", b"\x0a\x03abc")
-            cj = w.register_channel("/other/json", "json", sj)
-            cb = w.register_channel("/other/blob", "protobuf", sb)
-            cc = w.register_channel("/rtcore/cycle", "json", sj)
-            for i in range(50):
-                w.add_message(cj, log_time=i * 10**6, publish_time=i * 10**6, data=b'{"i": %d}' % i)
-                w.add_message(cb, log_time=i * 10**6, publish_time=i * 10**6, data=bytes([i] * i))
-                w.add_message(cc, log_time=i * 10**6, publish_time=i * 10**6,
-                              data=[b'{"seq": "x"}', b"[1, 2]", b'{"t_s": null}', b"not json"][i % 4])
-        for rec in reader.iter_metadata():
-            w.add_metadata(rec.name, rec.metadata)
-        for att in reader.iter_attachments():
-            w.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
-        w.finish()
-
-
-@pytest.fixture(scope="module")
-def logs(tmp_path_factory):
-    """A short paper-fault log as rtcore writes it (zstd), and the mcap library's copies of it
-    in each compression, with and without foreign channels: {(compression, foreign): bytes}."""
-    from rtcore.cli.main import main
-
-    class Logs(dict):
-        def __repr__(self):            # not the bytes, in a failure's report
-            return f"<logs {sorted(self)}>"
-
-    tmp = tmp_path_factory.mktemp("logs")
-    base = tmp / "base.mcap"
-    assert main(["sim", "--scenario", "paper-fault", "--duration", "0.3", "--log", str(base)]) == 0
-    out = Logs({("rtcore", False): base.read_bytes()})
-    for compression in ("zstd", "lz4", "none"):
-        for foreign in (False, True):
-            dst = tmp / f"{compression}-{foreign}.mcap"
-            _transcode(base, dst, compression, foreign)
-            out[(compression, foreign)] = dst.read_bytes()
-    return out
-
-
 def _damage(data, raw: bytes) -> bytes:
     """Bytes flipped, a range cut out or the file cut off (at least one of them)."""
     b = bytearray(raw)
@@ -390,14 +186,14 @@ RTLOG_COMMANDS = ["info", "info --json", "doctor", "doctor --json", "recover", "
 @given(data=st.data(),
        kind=st.sampled_from([("rtcore", False)] + [(c, f) for c in ("zstd", "lz4", "none") for f in (False, True)]),
        command=st.sampled_from(RTLOG_COMMANDS))
-def test_damaged_logs_into_rtlog_and_replay(data, kind, command, logs, tmp_path_factory, capsys):
+def test_damaged_logs_into_rtlog_and_replay(data, kind, command, fuzz_logs, tmp_path_factory, capsys):
     from rtcore.tools.rtlog.cli import main as rtlog_main
 
     from rtcore.cli.main import main as rtcore_main
 
     tmp = tmp_path_factory.mktemp("log")
     path = tmp / "in.mcap"
-    path.write_bytes(_damage(data, logs[kind]))
+    path.write_bytes(_damage(data, fuzz_logs[kind]))
     word, *flags = command.split()
     if word == "replay":
         code, out, _ = call(rtcore_main, ["replay", path, "--json"], capsys)
@@ -420,7 +216,7 @@ def test_damaged_logs_into_rtlog_and_replay(data, kind, command, logs, tmp_path_
 
 @pytest.mark.parametrize("kind", [("rtcore", False), ("zstd", True), ("lz4", False), ("lz4", True),
                                   ("none", False), ("none", True)])
-def test_undamaged_copies_are_healthy_and_replay_identically(kind, logs, tmp_path, capsys):
+def test_undamaged_copies_are_healthy_and_replay_identically(kind, fuzz_logs, tmp_path, capsys):
     """The fuzz's starting points are sound: every copy is a healthy log, and replays exactly
     (the foreign channels ignored)."""
     from rtcore.tools.rtlog.cli import main as rtlog_main
@@ -428,7 +224,7 @@ def test_undamaged_copies_are_healthy_and_replay_identically(kind, logs, tmp_pat
     from rtcore.cli.main import main as rtcore_main
 
     path = tmp_path / "in.mcap"
-    path.write_bytes(logs[kind])
+    path.write_bytes(fuzz_logs[kind])
     assert call(rtlog_main, ["doctor", path], capsys)[0] == 0
     code, out, _ = call(rtcore_main, ["replay", path, "--json"], capsys)
     r = json.loads(out)
@@ -560,9 +356,9 @@ def _cli(*argv, module="rtcore.cli.main") -> subprocess.CompletedProcess:
                           timeout=120)
 
 
-def test_refusals_as_processes(tmp_path, logs):
+def test_refusals_as_processes(tmp_path, fuzz_logs):
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(logs[("lz4", True)][:100])
+    cut.write_bytes(fuzz_logs[("lz4", True)][:100])
     bad = tmp_path / "bad.yaml"
     bad.write_text("timing: {rate_hz: .nan}\n")
     junk = tmp_path / "junk.mcap"
@@ -579,3 +375,5 @@ def test_refusals_as_processes(tmp_path, logs):
         assert "Traceback" not in proc.stderr
         if want == 2:
             assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+

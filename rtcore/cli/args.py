@@ -15,6 +15,8 @@ import math
 import sys
 from pathlib import Path
 
+import yaml
+
 from rtcore.schema import ConfigError, _convert, parse_yaml
 
 
@@ -69,7 +71,10 @@ class number:  # noqa: N801  (an argparse type, named as int and float are)
             probe = None
         if probe is not None and not math.isfinite(probe):
             raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-        value = parse_yaml(text) if text.strip() else text
+        try:
+            value = parse_yaml(text) if text.strip() else text
+        except yaml.YAMLError:          # control characters, unbalanced quotes: not a number
+            value = text
         if self.tp is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         try:

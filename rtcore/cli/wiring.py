@@ -165,9 +165,22 @@ def build_plant(cfg: RtcoreConfig, scenario: Scenario, model: PumaArm, q0=None) 
                  counts_per_motor_rev=cfg.control.encoder_counts_per_motor_rev, seed=scenario.seed)
 
 
+# The largest path table a scenario may ask for (48 B a sample: 96 MB): 2000 s at 1 kHz.
+MAX_TRAJECTORY_SAMPLES = 2_000_000
+
+
 def nominal_trajectory(cfg: RtcoreConfig, scenario: Scenario) -> Trajectory:
-    p = scenario.path
-    return Trajectory.nominal(p.build(), cfg.timing.rate_hz, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
+    """The scenario's path at its nominal timing (``path.period_s``, then ``dwell_s`` at rest),
+    sampled at the control rate; a ConfigError naming the key when that is under 2 control
+    periods or over ``MAX_TRAJECTORY_SAMPLES`` samples."""
+    p, rate = scenario.path, cfg.timing.rate_hz
+    for key, seconds, least in (("path.period_s", p.period_s, 2), ("path.dwell_s", p.dwell_s, 0)):
+        n = seconds * rate
+        if not least <= n <= MAX_TRAJECTORY_SAMPLES:
+            raise ConfigError(scenario.source or scenario.name, key,
+                              f"{seconds:g} s is {n:.4g} control periods at {rate:g} Hz; a path takes "
+                              f"{least} to {MAX_TRAJECTORY_SAMPLES}")
+    return Trajectory.nominal(p.build(), rate, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
 
 
 def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):

@@ -101,8 +101,17 @@ class PathSpec:
     repeat: bool = spec(True, doc="repeat the path as a work cycle")
 
     def _validate(self, file, key):
-        if self.kind == "waypoints" and len(self.waypoints_deg) < 2:
-            raise ConfigError(file, f"{key}.waypoints_deg", "a waypoint path needs at least 2 points")
+        where = f"{key}.waypoints_deg" if key else "waypoints_deg"
+        if self.kind != "waypoints":
+            return
+        if len(self.waypoints_deg) < 2:
+            raise ConfigError(file, where, "a waypoint path needs at least 2 points")
+        if not np.all(np.abs(np.asarray(self.waypoints_deg, float)) <= 360.0):
+            raise ConfigError(file, where, "every angle must be finite and within +-360 deg")
+        try:
+            self.build()
+        except ValueError as exc:       # e.g. two points in a row the same
+            raise ConfigError(file, where, str(exc)) from None
 
     def build(self) -> Path:
         if self.kind == "bump":

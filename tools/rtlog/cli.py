@@ -300,6 +300,10 @@ def main(argv=None) -> int:
     except LogError as exc:
         print(f"rtlog: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ValueError as exc:
+        # Content that does not parse where a record is whole (metadata has no CRC): damage.
+        print(f"rtlog: {args.log}: damaged content: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except OSError as exc:
         print(f"rtlog: {exc.filename or ''}: {exc.strerror}", file=sys.stderr)
         return EXIT_USAGE
