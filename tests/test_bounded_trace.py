@@ -111,22 +111,26 @@ def test_tracking_figures_fold_in_any_split_as_over_the_whole_trace(cfg):
                {k: v for k, v in whole.items() if k != "rms_error_rad"}
 
 
-def test_the_largest_error_of_the_last_whole_work_cycle(cfg):
+def test_the_largest_error_of_the_last_rows_in_any_split(cfg):
     from rtcore.analysis.metrics import TrackingFigures, tracking_error
     from rtcore.cli.wiring import load_scenario, run_sim
 
     run = run_sim(cfg, load_scenario("paper-fault"), duration_s=5.0, make_sink=TraceBuffer)
     rows, lay = run.rows, run.loop.layout
-    size, origin = 700, 100
-    f = TrackingFigures(lay.columns, cfg.control.tolerance_rad).work_cycle(size, origin)
-    for i in range(0, len(rows), 512):
-        f.add_rows(rows[i:i + 512])
-    # 5000 cycles: windows [100, 800), ... the last whole one is [4300, 5000) (k = 4999 is its last).
-    want = np.abs(tracking_error(rows, lay))[4300:5000].max(axis=0).tolist()
-    assert f.last_work_cycle_max_rad == want
-    g = TrackingFigures(lay.columns, cfg.control.tolerance_rad).work_cycle(size, origin).add_rows(rows[:4999])
-    assert g.last_work_cycle_max_rad == np.abs(tracking_error(rows, lay))[3600:4300].max(axis=0).tolist()
-    assert TrackingFigures(lay.columns, (1, 1)).work_cycle(size).add_rows(rows[:699]).last_work_cycle_max_rad is None
+    abs_e = np.abs(tracking_error(rows, lay))
+    for split in (1, 333, 512, 5000):
+        f = TrackingFigures(lay.columns, cfg.control.tolerance_rad, tail_rows=700)
+        for i in range(0, 2000, split):
+            f.add_rows(rows[i:min(i + split, 2000)])
+        f.keep_tail(1500)          # a longer work cycle from here: the 700 rows kept stay
+        for i in range(2000, len(rows), split):
+            f.add_rows(rows[i:i + split])
+        for n in (1, 699, 700, 1500):
+            assert f.last_rows_max_rad(n) == abs_e[-n:].max(axis=0).tolist(), (split, n)
+        assert f.last_rows_max_rad(1501) is None
+    g = TrackingFigures(lay.columns, (1, 1), tail_rows=700).add_rows(rows[:300])
+    assert g.last_rows_max_rad(700) == abs_e[:300].max(axis=0).tolist()      # shorter than a cycle: all
+    assert TrackingFigures(lay.columns, (1, 1), tail_rows=700).last_rows_max_rad(700) is None
 
 
 def _report_figures(report: dict) -> dict:

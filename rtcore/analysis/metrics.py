@@ -25,12 +25,12 @@ class TrackingFigures:
 
     The tracking error is taken from the true angle where the record has one (simulation),
     else from the encoder's, as ``tracking_error``: both are folded until a row has a true
-    angle. ``work_cycle(cycles)`` also keeps the largest |e| per joint over each whole work
-    cycle, windows of ``cycles`` rows from ``origin_k`` (k = round(t_s / period_s));
-    ``last_work_cycle_max_rad`` is the last whole one's (None before one has passed).
+    angle. The |e| of the last ``tail_rows`` rows are kept (``keep_tail``, 32 B a row), for
+    ``last_rows_max_rad(n)``: the largest |e| per joint over the last n rows folded (the last
+    work cycle of a run, ``rtcore sim --json``'s ``max_abs_error_last_cycle_rad``).
     """
 
-    def __init__(self, columns, tolerance_rad, period_s: float = 1e-3):
+    def __init__(self, columns, tolerance_rad, period_s: float = 1e-3, tail_rows: int = 0):
         ix = {c: i for i, c in enumerate(columns)}
         self._ref = [ix["q2_ref_rad"], ix["q3_ref_rad"]]
         self._src = {"true": [ix["q2_true_rad"], ix["q3_true_rad"]],
@@ -45,13 +45,21 @@ class TrackingFigures:
         self._tau_max = None
         self._clamped = np.zeros(2, np.int64)
         self._clamped_cycles = 0
-        self._window = None                   # (cycles, origin_k) of the work cycle, or None
-        self._window_k = None                 # the index of the window being filled
-        self._window_max = {s: None for s in self._src}
-        self.last_work_cycle_max = {s: None for s in self._src}
+        self._tail = {s: np.zeros((0, 2)) for s in self._src}   # ring of |e|, row i at i % len
+        self.keep_tail(tail_rows)
 
-    def work_cycle(self, cycles: int, origin_k: int = 0) -> TrackingFigures:
-        self._window = (max(1, int(cycles)), int(origin_k))
+    def keep_tail(self, rows: int) -> TrackingFigures:
+        """Keep the |e| of at least the last ``rows`` rows from now on (the ring only grows: a
+        longer work cycle swapped in keeps the rows before it that are still kept)."""
+        rows = int(rows)
+        for src, ring in self._tail.items():
+            if rows > len(ring):
+                grown = np.full((rows, 2), np.nan)
+                if len(ring):
+                    old = min(self.cycles, len(ring))        # the last ``old`` rows, oldest first
+                    order = (np.arange(self.cycles - old, self.cycles)) % len(ring)
+                    grown[(np.arange(self.cycles - old, self.cycles)) % rows] = ring[order]
+                self._tail[src] = grown
         return self
 
     def add_rows(self, rows: np.ndarray) -> TrackingFigures:
@@ -59,7 +67,6 @@ class TrackingFigures:
             return self
         self.cycles += len(rows)
         ref = rows[:, self._ref]
-        k = np.rint(rows[:, self._t] / self.period_s).astype(np.int64) if self._window is not None else None
         for src, cols in self._src.items():
             if src == "meas" and self._true_seen:
                 continue          # the true angle counts from now on: the encoder's is not needed
@@ -68,8 +75,10 @@ class TrackingFigures:
                 self._true_seen = True
             e = ref - q
             self._err[src].add(e, self.tol)
-            if k is not None:
-                self._add_windows(src, k, np.abs(e))
+            ring = self._tail[src]
+            if len(ring):
+                take = min(len(rows), len(ring))
+                ring[np.arange(self.cycles - take, self.cycles) % len(ring)] = np.abs(e[-take:])
         tau = np.abs(rows[:, self._tau]).max(axis=0)
         self._tau_max = tau if self._tau_max is None else np.maximum(self._tau_max, tau)
         clamp = rows[:, self._clamp].astype(int)
@@ -77,29 +86,19 @@ class TrackingFigures:
         self._clamped += ((clamp & 1).sum(), ((clamp >> 1) & 1).sum())
         return self
 
-    def _add_windows(self, src: str, k: np.ndarray, abs_e: np.ndarray) -> None:
-        size, origin = self._window
-        w = (k - origin) // size
-        for win in np.unique(w[w >= 0]).tolist():
-            sel = w == win
-            m = abs_e[sel].max(axis=0)
-            cur = self._window_max[src]
-            if cur is not None and cur[0] == win:
-                m = np.maximum(cur[1], m)
-            self._window_max[src] = (win, m)
-            if (k[sel] == origin + (win + 1) * size - 1).any():      # its last cycle: whole
-                self.last_work_cycle_max[src] = m
-
     @property
     def error_source(self) -> str:
         """Which angle the tracking error is taken from: ``true`` where any row had one."""
         return "true" if self._true_seen else "meas"
 
-    @property
-    def last_work_cycle_max_rad(self) -> list[float] | None:
-        """max |e| per joint over the last whole work cycle (``work_cycle``); None if none passed."""
-        v = self.last_work_cycle_max[self.error_source]
-        return v.tolist() if v is not None else None
+    def last_rows_max_rad(self, n: int) -> list[float] | None:
+        """max |e| per joint over the last ``n`` rows folded (all of them if fewer; None if
+        none, or if ``n`` is more than the kept tail while more rows than that were folded)."""
+        n = min(int(n), self.cycles)
+        ring = self._tail[self.error_source]
+        if n <= 0 or n > len(ring):
+            return None
+        return ring[np.arange(self.cycles - n, self.cycles) % len(ring)].max(axis=0).tolist()
 
     def result(self) -> dict:
         e = self._err[self.error_source]

@@ -26,19 +26,29 @@ class RunFolds:
         from rtcore.analysis.metrics import TrackingFigures
         from rtcore.log.summary import RunFigures, SummarySpec
 
-        period_s = 1.0 / cfg.timing.rate_hz
-        self.tracking = TrackingFigures(loop.layout.columns, cfg.control.tolerance_rad, period_s)
-        traj = getattr(loop, "trajectory", None)
-        if traj is not None and traj.cycle_s > 0:
-            # The trajectory the run starts on repeats from its row loop_start.
-            self.tracking.work_cycle(round(traj.cycle_s / period_s), loop.traj_k0 + traj.loop_start)
+        self.loop = loop
+        self.rate_hz = cfg.timing.rate_hz
+        self.tracking = TrackingFigures(loop.layout.columns, cfg.control.tolerance_rad, 1.0 / self.rate_hz,
+                                        tail_rows=self.work_cycle_rows)
         self.figures = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
         self._result = None
 
+    @property
+    def work_cycle_rows(self) -> int:
+        """Rows in one work cycle of the trajectory in force (1 without one)."""
+        traj = getattr(self.loop, "trajectory", None)
+        return max(1, round(traj.cycle_s * self.rate_hz)) if traj is not None else 1
+
     def add_rows(self, rows) -> RunFolds:
+        self.tracking.keep_tail(self.work_cycle_rows)      # a swap may have brought a longer one
         self.tracking.add_rows(rows)
         self.figures.add_rows(rows)
         return self
+
+    def last_cycle_max_rad(self) -> list[float] | None:
+        """max |e| per joint over the run's last work cycle: its last ``cycle_s`` of the
+        trajectory in force at the end (the whole run if shorter)."""
+        return self.tracking.last_rows_max_rad(self.work_cycle_rows)
 
     def run_figures(self, loop, result=None) -> dict:
         """Detection, remedies, accommodation, the supervisor's decisions and the timing table,
