@@ -112,8 +112,9 @@ def test_found_a_control_character_as_a_number(capsys):
 
 
 def test_found_a_damaged_summary_record(fuzz_logs, tmp_path, capsys):
-    from rtcore.log.schemas import META_SUMMARY
     from rtcore.tools.rtlog.cli import main as rtlog_main
+
+    from rtcore.log.schemas import META_SUMMARY
 
     raw = bytearray(fuzz_logs[("zstd", False)])
     at = raw.index(b'{"', raw.index(META_SUMMARY.encode()))     # the record's JSON (no CRC covers it)
