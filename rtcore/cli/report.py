@@ -17,7 +17,7 @@ def fmt_pair(v, scale=1.0, fmt="{:.4g}") -> str:
 class RunFolds:
     """The figures of a run, folded from its rows as it goes (a ``BoundedTrace``'s fold, or one
     batch of a whole trace): the tracking and torque figures (``rtcore.analysis.metrics.
-    TrackingFigures``, with the largest error of each whole work cycle) and detection,
+    TrackingFigures``, with the |e| of the last work cycle's rows) and detection,
     remedies, accommodation and the timing table (``rtcore.log.summary.RunFigures``: the fold
     the log writer's summary, and so ``rtlog info``, makes of the same rows against the same
     ``SummarySpec``)."""
@@ -25,11 +25,14 @@ class RunFolds:
     def __init__(self, cfg, scenario, loop):
         from rtcore.analysis.metrics import TrackingFigures
         from rtcore.log.summary import RunFigures, SummarySpec
+        from rtcore.records import TRACE_KEEP_ROWS
 
         self.loop = loop
         self.rate_hz = cfg.timing.rate_hz
+        # The last 65536 rows' |e| at least (2 MB): a run that ends soon after a longer work
+        # cycle was swapped in still has the rows of the one before.
         self.tracking = TrackingFigures(loop.layout.columns, cfg.control.tolerance_rad, 1.0 / self.rate_hz,
-                                        tail_rows=self.work_cycle_rows)
+                                        tail_rows=max(self.work_cycle_rows, TRACE_KEEP_ROWS))
         self.figures = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
         self._result = None
 
@@ -96,10 +99,11 @@ def trace_note(run) -> str:
             f"is of all the cycles")
 
 
-def run_outcome(cfg, loop, rows, result) -> dict:
+def run_outcome(cfg, loop, folds: RunFolds, result) -> dict:
     """How the run ended for the robot (``rtcore sim --json``'s ``outcome``), judged on its
     last whole work cycle (the last ``cycle_s`` of the trajectory in force, or the run if
-    shorter): ``max_abs_error_last_cycle_rad`` per joint, and
+    shorter): ``max_abs_error_last_cycle_rad`` per joint (``RunFolds.last_cycle_max_rad``,
+    folded as the run went), and
 
     - ``stopped``: the supervisor's controlled stop (``outcome_reason`` says why), or a run
       that ended in a safe stop, a task error or deadline misses;
@@ -111,11 +115,9 @@ def run_outcome(cfg, loop, rows, result) -> dict:
     """
     import numpy as np
 
-    from rtcore.analysis.metrics import tracking_error
-
     rate = cfg.timing.rate_hz
-    n = max(1, min(len(rows), round(loop.trajectory.cycle_s * rate)))
-    last = np.abs(tracking_error(rows[-n:], loop.layout)).max(axis=0) if len(rows) else np.full(2, np.nan)
+    n = max(1, min(folds.tracking.cycles, folds.work_cycle_rows))
+    last = np.asarray(folds.last_cycle_max_rad() or (np.nan, np.nan), float)
     sup = loop.supervisor
     slowdown = sup.slowdown if sup is not None else 1.0
     inside = bool(np.all(last < np.asarray(cfg.control.tolerance_rad)))
@@ -158,7 +160,7 @@ def sim_report(run) -> dict:
     # delay (back inside the tolerance for at least one work cycle before the run ends), the
     # supervisor's decisions and each task's time over the cycles it ran and its overruns.
     out.update(folds.run_figures(run.loop, run.result))
-    out.update(run_outcome(cfg, run.loop, run.rows, run.result))
+    out.update(run_outcome(cfg, run.loop, folds, run.result))
     out["accommodation"] = run.loop.accommodation
     out["residuals"] = residual_crossings(run.loop, run.scenario.first_fault_s)
     sup = run.loop.supervisor
