@@ -207,7 +207,7 @@ def transcode(src: Path, dst: Path, compression: str, foreign: bool) -> None:
 
 
 def make_logs(tmp: Path) -> dict:
-    """A short paper-fault log as rtcore writes it (zstd), and the mcap library's copies of it
+    """A short paper-fault log as rtcore writes it (zstd, the fault at 0.01 s), and the mcap library's copies of it
     in each compression, with and without foreign channels: {(compression, foreign): bytes}
     (conftest's ``fuzz_logs``)."""
     from rtcore.cli.main import main
@@ -217,7 +217,9 @@ def make_logs(tmp: Path) -> dict:
             return f"<logs {sorted(self)}>"
 
     base = tmp / "base.mcap"
-    assert main(["sim", "--scenario", "paper-fault", "--duration", "0.3", "--log", str(base)]) == 0
+    scenario = tmp / "paper-fault.yaml"          # its fault inside the 0.3-s run (SCENARIOS)
+    scenario.write_text(yaml.safe_dump(SCENARIOS["paper-fault"]))
+    assert main(["sim", "--scenario", str(scenario), "--duration", "0.3", "--log", str(base)]) == 0
     out = Logs({("rtcore", False): base.read_bytes()})
     for compression in ("zstd", "lz4", "none"):
         for foreign in (False, True):

@@ -57,8 +57,9 @@ def _chunk_damage(raw: bytes, how: str) -> bytes:
     return bytes(b)
 
 
-@pytest.mark.parametrize("kind", [("rtcore", False), ("lz4", True), ("none", False)])
-@pytest.mark.parametrize("how", ["data", "compression", "length"])
+@pytest.mark.parametrize("kind, how", [(k, h) for k in (("rtcore", False), ("lz4", True), ("none", False))
+                                       for h in ("data", "compression", "length")
+                                       if not (k[0] == "none" and h == "compression")])   # no name to garble
 def test_found_damaged_chunks(kind, how, fuzz_logs, tmp_path, capsys):
     from rtcore.tools.rtlog.cli import main as rtlog_main
 

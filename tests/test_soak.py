@@ -39,17 +39,27 @@ def _run(tmp_path, label: str, argv: list[str]) -> tuple[dict, dict]:
     return r, report
 
 
-def _log_complete(path) -> dict:
-    """rtlog doctor (exit 0: the file is whole and indexed) and rtlog info of a log."""
+def _log_complete(path, *, lossy: bool = False) -> dict:
+    """rtlog doctor (exit 0: the file is whole and indexed, every record there) and rtlog info of
+    a log. ``lossy``: a wall-clock run's recorder drops rows when its writer falls behind (it
+    never makes the loop wait); the only problems doctor may name are those drops and the
+    sequence gaps they leave."""
     doctor = subprocess.run([_bin("rtlog"), "doctor", str(path), "--json"], capture_output=True, text=True,
                             check=False)
-    assert doctor.returncode == 0, doctor.stdout[-2000:]
+    report = json.loads(doctor.stdout)
     info = json.loads(subprocess.run([_bin("rtlog"), "info", str(path), "--json"], capture_output=True,
                                      text=True, check=True).stdout)
-    return {"doctor": json.loads(doctor.stdout), "info": info}
+    if lossy and doctor.returncode == 1:
+        print(f"{path.name}: rtlog doctor: {report['problems']}")
+        assert all("(ring full)" in p or "sequence gap" in p for p in report["problems"]), report["problems"]
+        assert info["missing_records"] == info["dropped"]["dropped_rows"]
+    else:
+        assert doctor.returncode == 0, doctor.stdout[-2000:]
+    assert report["truncated_at"] is None and info["indexed"]
+    return {"doctor": report, "info": info}
 
 
-def _soak(tmp_path, name: str, argv: list[str], long_s: int) -> tuple[dict, dict]:
+def _soak(tmp_path, name: str, argv: list[str], long_s: int, *, lossy: bool = False) -> tuple[dict, dict]:
     """``argv`` for 60 s, then for ``long_s``, each recording a log: the long run's report and
     its log's ``rtlog info`` (its peak RSS held against the 60-s run's)."""
     runs = {}
@@ -62,7 +72,7 @@ def _soak(tmp_path, name: str, argv: list[str], long_s: int) -> tuple[dict, dict
     print(f"{name}: peak RSS 60 s {short['peak_rss_mb']:.1f} MB, {long_s} s {long['peak_rss_mb']:.1f} MB "
           f"(+{growth:.1f} MB)")
     assert growth < RSS_GROWTH_MB
-    return report, _log_complete(tmp_path / f"{name}{long_s}.mcap")["info"]
+    return report, _log_complete(tmp_path / f"{name}{long_s}.mcap", lossy=lossy)["info"]
 
 
 def test_sim_for_an_hour_in_the_memory_of_a_minute(tmp_path):
@@ -75,7 +85,7 @@ def test_sim_for_an_hour_in_the_memory_of_a_minute(tmp_path):
 
 def test_the_daemon_for_ten_minutes_in_the_memory_of_one(tmp_path):
     report, info = _soak(tmp_path, "run", ["run", "--sim-plant", "--scenario", "nominal", "--status-interval", "0"],
-                         600)
+                         600, lossy=True)
     assert report["stop_reason"] == "requested" and report["trace"]["cycles"] >= 600_000
     print(f"run: deadline misses {report['executive']['deadline_misses']}; log {info['records']} records, "
           f"{info['missing_records']} missing, dropped {info['dropped']['dropped_rows']}")
