@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import subprocess
 import sys
 import uuid
@@ -278,7 +277,7 @@ def frames(draw):
         if what == "tpdo":
             cob, data = p.encode_tpdo(node, draw(st.integers(-(2 ** 31), 2 ** 31 - 1)),
                                       draw(st.integers(0, 0xFFFF)),
-                                      draw(st.sampled_from([0.0, 1.0, -90.0, 327.0, -327.68])))
+                                      draw(st.sampled_from([0, 1, -1000, 1000, 32767, -32768])))
         elif what == "heartbeat":
             cob, data = p.heartbeat_id(node), bytes([draw(st.sampled_from([0, 4, 5, 0x7F, 0x33, 0xFF]))])
         else:
@@ -294,9 +293,10 @@ def frames(draw):
 def test_random_frames_into_the_can_backend(bursts, can_world):
     """Bursts of random frames at random cycles, inside the TPDO window: the run completes or
     stops safely (never by a raising task) within its time, and every RPDO on the wire carries
-    a finite torque within the limits."""
+    a torque within the limits (per mille of the rated torque, an integer: no NaN reaches the wire)."""
     from rtcore.drivers.can import protocol as p
     from rtcore.drivers.can.backend import CanJointIO
+    from rtcore.drivers.can.sdo import eds_torque_scale
     from rtcore.sim_plant.drive import DriveSet, DriveSpec, InProcessDrives
 
     from rtcore.control.loop import ControlLoop
@@ -339,11 +339,13 @@ def test_random_frames_into_the_can_backend(bursts, can_world):
         assert result.reason in (StopReason.COMPLETED, StopReason.SAFE_STOP), result.detail
         if result.reason is StopReason.SAFE_STOP:
             assert result.detail
-        limit = {p.rpdo1_id(2): cfg.control.torque_limit_nm[0], p.rpdo1_id(3): cfg.control.torque_limit_nm[1]}
+        # The wire carries per mille of the drive's rated torque (its EDS): the limits in that unit.
+        wire = eds_torque_scale()
+        limit = {p.rpdo1_id(n): wire.to_permille(lim) for n, lim in zip((2, 3), cfg.control.torque_limit_nm)}
         rpdos = [(limit[m.arbitration_id], p.decode_rpdo(bytes(m.data))) for m in sent if m.arbitration_id in limit]
         assert len(rpdos) >= 2 * result.cycles
         for lim, rec in rpdos:
-            assert math.isfinite(rec.torque_nm) and abs(rec.torque_nm) <= lim
+            assert abs(rec.torque_permille) <= lim
     finally:
         if hal.started:
             hal.stop()
