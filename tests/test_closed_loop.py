@@ -15,6 +15,7 @@ from rtcore.cli.report import sim_report
 from rtcore.cli.wiring import load_scenario, run_sim
 from rtcore.control.loop import ControlLoop
 
+
 @pytest.fixture(scope="module")
 def cfg(cfg):
     """The controller on the nominal model (identification off): these hold Eq. 5 against a

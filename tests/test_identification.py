@@ -5,9 +5,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from rtcore.control.identification import identify, regressor, trial_samples
 from rtcore.sim_plant.model import BASE_PARAMETERS, Payload, PumaArm
 
+from rtcore.control.identification import identify, regressor, trial_samples
 from tests.rne_oracle import rne
 
 
@@ -107,6 +107,7 @@ def test_rtcore_commission_writes_the_model_rtcore_run_reads(tmp_path, monkeypat
     import dataclasses
 
     import yaml
+
     from rtcore.cli import main as cli
     from rtcore.cli import wiring
     from rtcore.config import load_config

@@ -33,9 +33,10 @@ def _delays(times, fault_s):
 
 
 def table(cfg, cal, tests, *, runs, test_runs, fault_scales, fault_time_s, seed=7000, progress=None) -> dict:
+    from rtcore.sim_plant.faults import FaultKind, FaultSpec
+
     from rtcore.cli import wiring
     from rtcore.cli.calibrate_cmd import calibrate, healthy_variants, with_thresholds
-    from rtcore.sim_plant.faults import FaultKind, FaultSpec
 
     cfg = dataclasses.replace(cfg, momentum_observer=dataclasses.replace(cfg.momentum_observer, enabled=True))
     if cal:
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
     if a.json:
         print(jsonout.dumps(res, indent=2))
         return 0
-    print(f"| path | robots | false alarms NN / observer / either | "
+    print("| path | robots | false alarms NN / observer / either | "
           + " | ".join(f"+{100 * (f - 1):.0f} % link 3 at {a.fault_time:g} s: NN / observer / either, "
                        "median / max ms" for f in scales) + " |")
     print("|---|---|---|" + "---|" * len(scales))

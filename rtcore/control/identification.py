@@ -85,7 +85,7 @@ def trial_samples(q_meas_rad, tau_nm, period_s: float, *, window_s: float, min_s
 
     q_meas_rad = np.asarray(q_meas_rad, float)
     tau_nm = np.asarray(tau_nm, float)
-    w = max(5, int(round(window_s / period_s)) | 1)
+    w = max(5, round(window_s / period_s) | 1)
     if len(q_meas_rad) < 3 * w:
         raise ValueError(f"a trial of {len(q_meas_rad)} samples is too short for a {w}-sample filter")
     kw = dict(window_length=w, polyorder=3, axis=0, mode="interp")
@@ -93,7 +93,7 @@ def trial_samples(q_meas_rad, tau_nm, period_s: float, *, window_s: float, min_s
     qd = savgol_filter(q_meas_rad, deriv=1, delta=period_s, **kw)
     qdd = savgol_filter(q_meas_rad, deriv=2, delta=period_s, **kw)
     tau = savgol_filter(tau_nm, deriv=0, **kw)
-    keep = slice(max(w, int(round(skip_s / period_s))), len(q) - w)
+    keep = slice(max(w, round(skip_s / period_s)), len(q) - w)
     q, qd, qdd, tau = q[keep], qd[keep], qdd[keep], tau[keep]
     return TrialSamples(q, qd, qdd, tau, np.abs(qd) >= min_speed_rad_s)
 
