@@ -276,3 +276,18 @@ def to_plain(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: to_plain(v) for k, v in obj.items()}
     return obj
+
+
+def load_named(cls: type, name_or_file: str | Path, folder: Path, what: str) -> Any:
+    """A shipped ``what`` by name (``folder``/NAME.yaml) or a YAML file path, parsed as the
+    dataclass ``cls`` with its ``source`` field set to the file (a reserved key in the file)."""
+    p = Path(name_or_file)
+    if p.suffix not in (".yaml", ".yml"):
+        p = folder / f"{name_or_file}.yaml"
+        if not p.exists():
+            shipped = ", ".join(sorted(q.stem for q in folder.glob("*.yaml")))
+            raise ConfigError(p, "", f"no {what} named {str(name_or_file)!r} (shipped: {shipped})")
+    data = load_yaml(p)
+    if "source" in data:
+        raise ConfigError(p, "source", "reserved key")
+    return dataclasses.replace(parse(cls, data, file=p), source=str(p))

@@ -32,11 +32,15 @@ ALLOWED = {
     "log": {"kernel", "config", "runtime", "analysis"},
     "drivers": {"kernel", "config", "runtime", "log"},
     "sim_plant": {"kernel", "config", "drivers"},
+    # Campaigns: the file, the Dask engine, the table and its statistics. What a run is
+    # (config, scenario, commissioning, report) is the cli's, handed to the engine.
+    "campaign": {"kernel", "sim_plant", "analysis"},
     "cli": {"kernel", "config", "fuzzy", "runtime", "planning", "control", "analysis", "log", "drivers",
-            "sim_plant"},
+            "sim_plant", "campaign"},
 }
 ALLOWED["tools"] = {*ALLOWED["cli"], "cli"}
-SUBPACKAGES = ("fuzzy", "runtime", "planning", "control", "analysis", "log", "cli", "drivers", "sim_plant", "tools")
+SUBPACKAGES = ("fuzzy", "runtime", "planning", "control", "analysis", "log", "cli", "drivers", "sim_plant", "tools",
+               "campaign")
 
 # A module longer than this states in its docstring why it is one module.
 MAX_LINES = 600

@@ -54,19 +54,17 @@ def add_parser(sub) -> None:
 
 
 def healthy_variants(scenario, runs: int, model_error: float, seed: int):
-    """The scenario without faults, ``runs`` times with seeded noise and model error."""
-    rng = np.random.default_rng(seed)
-    for i in range(runs):
-        u = rng.uniform(-model_error, model_error, 6)
-        plant = dataclasses.replace(
-            scenario.plant,
-            mass_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.mass_scale, u[:2])),
-            viscous_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.viscous_scale, u[2:4])),
-            coulomb_scale=tuple(float(m * (1 + d)) for m, d in zip(scenario.plant.coulomb_scale, u[4:6])),
-        )
-        yield dataclasses.replace(scenario, faults=(), plant=plant, seed=seed + i,
-                                  name=f"{scenario.name}-healthy-{i}")
+    """The scenario without faults, ``runs`` times with seeded noise and model error: the
+    healthy robots 0..runs-1 of a campaign (``rtcore.campaign.spec``: robot i's masses and
+    frictions scaled by the i-th row of uniform(-model_error, model_error) draws from
+    ``seed``, noise seed ``seed + i``)."""
+    from rtcore.campaign.spec import from_mapping
+    from rtcore.cli.campaign_runs import robot_scenario
 
+    campaign = from_mapping({"name": "calibrate", "seed": seed, "healthy_robots": runs,
+                             "factors": {"model_error": [model_error]}})
+    for record in campaign.runs():
+        yield robot_scenario(dataclasses.replace(scenario, faults=()), record)
 
 class ArmedResidualMax:
     """max |detection statistic_j| (the Edet columns: what is compared with delta) over the

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("rtcore.cli.plan_cmd", "time-optimal planning to a prescribed tolerance (Cahill's Steps 1-4)"),
     "calibrate": ("rtcore.cli.calibrate_cmd", "choose the fault-detection threshold from healthy runs"),
     "commission": ("rtcore.cli.commission_cmd", "identify the robot's own dynamics from a trial run"),
+    "campaign": ("rtcore.cli.campaign_cmd", "thousands of seeded runs on a Dask cluster, with statistics and plots"),
     "fault-tree": ("rtcore.cli.fault_tree_cmd",
                    "evaluate a fuzzy fault tree: top event, importance and ranking of its events"),
     "replay": ("rtcore.cli.replay_cmd", "replay a log's measurements through the controller and compare commands"),

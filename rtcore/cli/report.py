@@ -163,6 +163,13 @@ def sim_report(run) -> dict:
     out.update(run_outcome(cfg, run.loop, folds, run.result))
     out["accommodation"] = run.loop.accommodation
     out["residuals"] = residual_crossings(run.loop, run.scenario.first_fault_s)
+    est = run.loop.fault_estimator
+    if est is not None:
+        # What another threshold would have done, judged without re-running (rtcore campaign).
+        from rtcore.analysis.detection_stats import detection_statistics
+
+        out.update(detection_statistics(rows, layout, est.cfg.threshold_rad_s, est.armed_at_s,
+                                        run.scenario.first_fault_s, est.alarm_time_s))
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
         # What the cycle that swapped the new trajectory in cost (the estimate task swaps it),

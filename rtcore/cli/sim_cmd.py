@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from rtcore.cli.args import SECONDS, live_address
+from rtcore.cli.args import SECONDS, live_address, number
 from rtcore.cli.main import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from rtcore.cli.report import print_json, print_sim_summary, sim_report, trace_note
 from rtcore.config import load_config
@@ -20,8 +20,12 @@ def add_parser(sub) -> None:
         epilog="Exit status: 0 the run completed; 1 it ended in a safe stop or in the supervisor's "
                "controlled stop (a fault nothing accommodated); 2 usage or config error.")
     p.add_argument("--config", metavar="FILE", help="controller config (default: config/rtcore.yaml)")
-    p.add_argument("--scenario", metavar="NAME|FILE", default="nominal",
+    p.add_argument("--scenario", metavar="NAME|FILE",
                    help="shipped scenario name (config/scenarios/NAME.yaml) or a YAML file (default: nominal)")
+    p.add_argument("--campaign", metavar="FILE.yaml",
+                   help="re-run one run of a campaign (`rtcore campaign`): its config, scenario, robot, "
+                        "seed, fault and commissioning; with --run")
+    p.add_argument("--run", type=number(int, min=0), metavar="ID", help="the campaign run's id (run.id of its table)")
     p.add_argument("--duration", type=SECONDS, metavar="S", help="override the scenario's duration, s")
     p.add_argument("--trajectory", metavar="TRAJ",
                    help="run on a trajectory file written by `rtcore plan --out` (its gains too)")
@@ -55,14 +59,34 @@ def run(args) -> int:
     from rtcore.cli.wiring import load_scenario, planned_trajectory, run_end_s, run_sim
     from rtcore.planning.trajectory import Trajectory
 
-    cfg = load_config(args.config)
-    scenario = load_scenario(args.scenario)
-    run_end_s(scenario, args.duration)
-    if args.trajectory:
-        traj = Trajectory.load(args.trajectory)
-        kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
+    if (args.campaign is None) != (args.run is None):
+        print("rtcore sim: error: --campaign and --run go together (see --help)", file=sys.stderr)
+        return EXIT_USAGE
+    accommodation, priority, duration = not args.no_accommodation, args.priority, args.duration
+    if args.campaign is not None:
+        clash = [o for o, v in (("--config", args.config), ("--scenario", args.scenario),
+                                ("--trajectory", args.trajectory)) if v is not None]
+        if clash:
+            print(f"rtcore sim: error: --campaign names the run's own config and scenario; drop {clash[0]} "
+                  f"(see --help)", file=sys.stderr)
+            return EXIT_USAGE
+        from rtcore.cli.campaign_runs import campaign_run, commission, materialize
+
+        record = campaign_run(args.campaign, args.run)
+        cfg, scenario = materialize(record)
+        traj, kp, kv = commission(record)
+        accommodation = accommodation and record["accommodation"]
+        priority = priority or record["priority"]
+        duration = duration if duration is not None else record["duration_s"]
     else:
-        traj, kp, kv = planned_trajectory(cfg, scenario)
+        cfg = load_config(args.config)
+        scenario = load_scenario(args.scenario)
+        run_end_s(scenario, args.duration)
+        if args.trajectory:
+            traj = Trajectory.load(args.trajectory)
+            kp, kv = traj.metadata.get("kp"), traj.metadata.get("kv")
+        else:
+            traj, kp, kv = planned_trajectory(cfg, scenario)
     clock = None
     if args.live is not None and not args.wall_clock:
         print("rtcore sim: --live needs --wall-clock (a lockstep run is over before a viewer connects)",
@@ -72,9 +96,9 @@ def run(args) -> int:
         from rtcore.runtime.clock import WallClock
 
         clock = WallClock.from_timing(cfg.timing)
-    run = run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp,
-                      kv=kv, accommodation=not args.no_accommodation, priority=args.priority,
-                      backend=args.backend, clock=clock, live=args.live, on_loop=announce_live)
+    run = run_logged(run_sim, args.log, cfg, scenario, trajectory=traj, duration_s=duration, kp=kp,
+                     kv=kv, accommodation=accommodation, priority=priority, backend=args.backend,
+                     clock=clock, live=args.live, on_loop=announce_live)
     if run is None:
         return EXIT_USAGE
     report = sim_report(run)
@@ -88,10 +112,9 @@ def run(args) -> int:
 
         if scenario.faults:
             # The paper's Figs. 4-6 need the run with and the run without reconfiguration.
-            other = run_sim(cfg, scenario, trajectory=traj, duration_s=args.duration, kp=kp, kv=kv,
-                            accommodation=args.no_accommodation, priority=args.priority,
-                            backend=args.backend)
-            with_acc, without = (other, run) if args.no_accommodation else (run, other)
+            other = run_sim(cfg, scenario, trajectory=traj, duration_s=duration, kp=kp, kv=kv,
+                            accommodation=not accommodation, priority=priority, backend=args.backend)
+            with_acc, without = (run, other) if accommodation else (other, run)
             t_f = scenario.first_fault_s
             fault_figure(with_acc.rows, without.rows, run.loop.layout, cfg.control.tolerance_rad, t_f,
                          args.plot, title=_titled(f"rtcore sim --scenario {scenario.name} (cf. the paper's "

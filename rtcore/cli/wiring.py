@@ -12,17 +12,17 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, parse, spec
+from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, spec
 from rtcore.control.loop import ControlLoop
 from rtcore.drivers.base import create_backend
 from rtcore.planning.trajectory import PathSpec, Trajectory
 from rtcore.records import WALL_CLOCK_STEP_ROWS, BoundedTrace, RecordLayout
 from rtcore.runtime.clock import Clock, SimClock
 from rtcore.runtime.executive import Executive, RunResult
+from rtcore.schema import load_named
 from rtcore.sim_plant.faults import FaultSpec
 from rtcore.sim_plant.model import PumaArm
 from rtcore.sim_plant.plant import Plant, PlantSpec
@@ -78,16 +78,7 @@ def scenario_names() -> list[str]:
 
 def load_scenario(name_or_file: str | None) -> Scenario:
     """A shipped scenario by name (config/scenarios/NAME.yaml) or a YAML file path."""
-    name_or_file = name_or_file or "nominal"
-    p = Path(name_or_file)
-    if p.suffix not in (".yaml", ".yml"):
-        p = SCENARIO_DIR / f"{name_or_file}.yaml"
-        if not p.exists():
-            raise ConfigError(p, "", f"no scenario named {name_or_file!r} (shipped: {', '.join(scenario_names())})")
-    data = load_yaml(p)
-    if "source" in data:
-        raise ConfigError(p, "source", "reserved key")
-    return dataclasses.replace(parse(Scenario, data, file=p), source=str(p))
+    return load_named(Scenario, name_or_file or "nominal", SCENARIO_DIR, "scenario")
 
 
 def nominal_model(cfg: RtcoreConfig) -> PumaArm:
@@ -183,12 +174,13 @@ def nominal_trajectory(cfg: RtcoreConfig, scenario: Scenario) -> Trajectory:
     return Trajectory.nominal(p.build(), rate, p.period_s, repeat=p.repeat, dwell_s=p.dwell_s)
 
 
-def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario):
+def planned_trajectory(cfg: RtcoreConfig, scenario: Scenario, *, use_cache: bool = True):
     """(trajectory, kp, kv) the scenario runs on: its nominal timing with the configured gains,
-    or the planner's Step 4 trajectory with the Step 2 gains (``reference: planned``)."""
+    or the planner's Step 4 trajectory with the Step 2 gains (``reference: planned``;
+    ``use_cache``: ``plan_scenario``'s memo)."""
     if scenario.reference == "nominal":
         return nominal_trajectory(cfg, scenario), None, None
-    plan = plan_scenario(cfg, scenario)
+    plan = plan_scenario(cfg, scenario, use_cache=use_cache)
     return plan.trajectory, plan.kp, plan.kv
 
 
