@@ -27,7 +27,7 @@ def delay_figure(rows: list[dict], out_png: str | Path, title: str = "") -> bool
             dots = ax.plot(x, 1e3 * y, "o", alpha=0.5, ms=4, label=name)[0]
             never = np.isnan(y)
             if never.any():
-                top = np.nanmax(1e3 * y) * 1.1 if (~never).any() else 1.0
+                top = max(np.nanmax(1e3 * y) * 1.1, 1.0) if (~never).any() else 1.0
                 ax.plot(x[never], np.full(never.sum(), top), "x", color=dots.get_color())
             med = [(s, np.nanmedian(y[x == s])) for s in np.unique(x) if (~np.isnan(y[x == s])).any()]
             if med:

@@ -43,11 +43,30 @@ def flatten(obj, prefix: str = "", out: dict | None = None) -> dict:
     return out
 
 
+# Columns that are wall-clock measurements of the run, not results of the simulation: a
+# re-run (another worker, another load) gives other values. Everything else is a function
+# of the run's parameters.
+_MEASURED_NAMES = {"wall_time_s", "realtime_factor", "overrun_cycles", "replanning",
+                   "run.worker", "run.wall_s", "run.finished_at"}
+
+
+def measured(column: str) -> bool:
+    """Whether a column is a wall-clock measurement (task times, overruns, wall time, where
+    and when the run ran) rather than a result of the simulation."""
+    return (column in _MEASURED_NAMES or column.endswith(("_us", ".overruns"))
+            or "_us." in column)
+
+
+def _kind(v) -> type:
+    return bool if isinstance(v, bool) else float if isinstance(v, (int, float)) else type(v)
+
+
 def _column(values: list) -> pa.Array:
-    try:
-        return pa.array(values)
-    except (pa.ArrowInvalid, pa.ArrowTypeError):     # mixed kinds across runs: keep them as JSON
+    """One column: numbers, booleans or text, as arrow types them; values of mixed kinds
+    across runs (which arrow would coerce: True as 1.0) as JSON text."""
+    if len({_kind(v) for v in values if v is not None}) > 1:
         return pa.array([None if v is None else jsonout.dumps(v) for v in values], pa.string())
+    return pa.array(values)
 
 
 def to_table(rows: list[dict]) -> pa.Table:
@@ -56,6 +75,10 @@ def to_table(rows: list[dict]) -> pa.Table:
     for r in rows:
         names.update(dict.fromkeys(r))
     return pa.table({n: _column([r.get(n) for r in rows]) for n in names})
+
+
+class TableRefused(Exception):
+    """The output folder holds another campaign's runs, or runs not to be overwritten."""
 
 
 class Table:

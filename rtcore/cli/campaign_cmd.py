@@ -83,9 +83,9 @@ def software_version() -> str:
 class Reporter:
     """Progress on stderr: a line rewritten in place on a terminal, else one every 10 s."""
 
-    def __init__(self, name: str, stream=sys.stderr):
-        self.name, self.stream = name, stream
-        self.tty = stream.isatty()
+    def __init__(self, name: str, stream=None):
+        self.name, self.stream = name, stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty()
         self._last = 0.0
 
     def __call__(self, state, final: bool = False) -> None:
@@ -112,19 +112,19 @@ def campaign_records(file: str):
 def execute_campaign(campaign, records, out_dir: Path, *, scheduler=None, workers=None, resume=False,
                      in_flight=None, say=print, progress=None):
     """Run ``records`` (all or those not yet in ``out_dir``'s table); returns the table's rows.
-    A table of another campaign in ``out_dir``: ``ValueError``."""
+    A table of another campaign in ``out_dir``, or one without ``resume``: ``TableRefused``."""
     from rtcore.campaign.engine import Cluster, base_row, execute
-    from rtcore.campaign.table import Table
+    from rtcore.campaign.table import Table, TableRefused
     from rtcore.cli import campaign_runs
 
     table = Table(out_dir)
     before = table.rows()
     if before and not resume:
-        raise ValueError(f"{out_dir} already holds {len(before)} runs of a campaign: --resume to go on, "
+        raise TableRefused(f"{out_dir} already holds {len(before)} runs of a campaign: --resume to go on, "
                          f"or another --out")
     other = {r["run.campaign_digest"] for r in before.values()} - {campaign.digest}
     if other:
-        raise ValueError(f"{out_dir} holds the runs of another campaign (digest {min(other)}, "
+        raise TableRefused(f"{out_dir} holds the runs of another campaign (digest {min(other)}, "
                          f"this file's is {campaign.digest}): another --out")
     done = {rid for rid, r in before.items() if r["run.status"] == "ok"}
     version = software_version()
@@ -150,6 +150,7 @@ def execute_campaign(campaign, records, out_dir: Path, *, scheduler=None, worker
 
 def run(args) -> int:
     from rtcore.campaign import plots, summary
+    from rtcore.campaign.table import TableRefused
 
     campaign, records = campaign_records(args.file)
     out_dir = Path(args.out) if args.out else Path("out") / f"campaign-{campaign.name}"
@@ -161,7 +162,7 @@ def run(args) -> int:
         rows, table_path = execute_campaign(campaign, records, out_dir, scheduler=args.scheduler,
                                             workers=args.workers, resume=args.resume, in_flight=args.in_flight,
                                             say=say, progress=Reporter(campaign.name))
-    except ValueError as exc:
+    except TableRefused as exc:
         print(f"rtcore campaign: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:

@@ -1,0 +1,315 @@
+"""`rtcore campaign`: the file, its runs, the table, the statistics, and the Dask engine.
+
+The engine's tests run one small campaign (paper-fault cut to 4.3 s: two healthy robots and
+two link-3 mass faults on robot 0, so two commissionings) four ways: on a real ``dask
+scheduler`` with two ``dask worker`` processes on 127.0.0.1, on the default local cluster,
+with one of those workers killed in the middle, and interrupted (SIGINT) then resumed. Each
+gives the same table row for row, every column that is not a wall-clock measurement, and
+each row is what the run's own ``rtcore sim --campaign FILE --run ID --json`` reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from rtcore.campaign import summary
+from rtcore.campaign.spec import load_campaign
+from rtcore.campaign.table import Table, flatten, measured, read_table, to_table
+from rtcore.cli import main as cli
+from rtcore.config import ConfigError
+
+RTCORE = [sys.executable, "-m", "rtcore.cli.main"]
+
+SMALL = """\
+name: small
+scenario: paper-fault
+seed: 7
+duration_s: 4.3
+healthy_robots: 2
+fault_robots: 1
+faults:
+  kind: [link_mass]
+  link: [3]
+  scale: [1.15, 1.4]
+  time_s: [3.6]
+timeout_s: 120
+"""
+
+
+def _write(tmp_path, text, name="c.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# -- the file -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("text, key, words", [
+    (SMALL.replace("seed: 7", "seeds: 7"), "seeds", "unknown key"),
+    (SMALL.replace("[link_mass]", "[link_massive]"), "faults.kind[0]", "is not one of"),
+    (SMALL.replace("healthy_robots: 2", "healthy_robots: -1"), "healthy_robots", "below the minimum"),
+    (SMALL.replace("kind: [link_mass]", "kind: [torque_derating]"), "faults.scale", "derating factor"),
+    (SMALL + "factors:\n  config: [{estimator: {learnin_rate: 2}}]\n", "factors.config[0].estimator.learnin_rate",
+     "unknown key"),
+    (SMALL + "factors:\n  priority: [sometimes]\n", "factors.priority[0]", "is not one of"),
+])
+def test_a_bad_campaign_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, key, words):
+    p = _write(tmp_path, text)
+    assert cli.main(["campaign", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"{p}: {key}: " in err and words in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_runs_follow_from_the_file_and_a_faulted_run_is_its_healthy_robot_with_the_fault(tmp_path):
+    c = load_campaign(_write(tmp_path, SMALL))
+    runs = c.runs()
+    assert [r["run_id"] for r in runs] == [0, 1, 2, 3]
+    assert [r["kind"] for r in runs] == ["healthy", "healthy", "faulted", "faulted"]
+    assert [r["fault"] and r["fault"]["scale"] for r in runs] == [None, None, 1.15, 1.4]
+    assert runs == load_campaign(_write(tmp_path, SMALL, "again.yaml")).runs()     # the file alone
+    # Robot k: seed + k and the k-th draw of numpy's uniform(-e, e) from the campaign's seed,
+    # six at a time (what rtcore calibrate drew, one robot after another).
+    rng = np.random.default_rng(7)
+    draws = [rng.uniform(-0.05, 0.05, 6).tolist() for _ in range(2)]
+    assert [r["model_error_draw"] for r in runs] == [draws[0], draws[1], draws[0], draws[0]]
+    assert [r["seed"] for r in runs] == [7, 8, 7, 7]
+    more = load_campaign(_write(tmp_path, SMALL.replace("healthy_robots: 2", "healthy_robots: 5"), "more.yaml"))
+    assert [r["model_error_draw"] for r in more.runs()[:2]] == draws           # a longer campaign, the same robots
+
+
+def test_factors_cross_and_irrelevant_fault_keys_do_not(tmp_path):
+    text = SMALL.replace("kind: [link_mass]", "kind: [link_mass, viscous_friction]").replace(
+        "link: [3]", "link: [2, 3]\n  joint: [2, 3]") + "factors:\n  priority: [auto, dynamics]\n"
+    runs = load_campaign(_write(tmp_path, text)).runs()
+    faults = {json.dumps(r["fault"], sort_keys=True) for r in runs if r["fault"]}
+    # link_mass on links 2, 3 and viscous friction on joints 2, 3, each at two scales.
+    assert len(faults) == 8
+    assert len(runs) == 2 * (2 + 8)
+    assert {r["priority"] for r in runs} == {"auto", "dynamics"}
+
+
+# -- the table ------------------------------------------------------------------------------------
+def test_flatten_names_every_field_and_keeps_lists_of_records_as_json():
+    flat = flatten({"a": 1, "pair": [0.5, None], "nested": {"x": {"y": True}}, "events": [{"t": 1}],
+                    "names": ["dynamics"], "empty": [], "nan": float("nan")})
+    assert flat == {"a": 1, "pair.0": 0.5, "pair.1": None, "nested.x.y": True, "events": '[{"t": 1}]',
+                    "names": '["dynamics"]', "empty": "[]", "nan": None}
+
+
+def test_a_table_takes_the_union_of_the_rows_columns(tmp_path):
+    t = to_table([{"run.id": 0, "a": 1}, {"run.id": 1, "b": "x", "a": 2.5}, {"run.id": 2, "a": True}])
+    assert t.column_names == ["run.id", "a", "b"]
+    assert t.column("b").to_pylist() == [None, "x", None]
+    assert t.column("a").to_pylist() == ["1", "2.5", "true"]     # mixed kinds: JSON text, not a failure
+    table = Table(tmp_path)
+    table.write_row({"run.id": 3, "a": 1.0})
+    table.write_row({"run.id": 1, "a": 2.0})
+    table.write_row({"run.id": 1, "a": 3.0})                     # a run written again replaces its row
+    table.combine()
+    assert [(r["run.id"], r["a"]) for r in read_table(tmp_path)] == [(1, 3.0), (3, 1.0)]
+    assert not list(table.parts.glob("*.tmp"))
+
+
+# -- the statistics -------------------------------------------------------------------------------
+def _cp_oracle(k, n, a=0.05):
+    """Clopper-Pearson by its definition: the p at which the binomial tail is a/2, bisected."""
+    def solve(f):
+        lo, hi = 0.0, 1.0
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+        return (lo + hi) / 2
+    upper = 1.0 if k == n else solve(lambda p: binom.cdf(k, n, p) - a / 2)
+    lower = 0.0 if k == 0 else solve(lambda p: a / 2 - binom.sf(k - 1, n, p))
+    return lower, upper
+
+
+@pytest.mark.parametrize("k, n", [(0, 1000), (0, 20), (3, 1000), (7, 40), (20, 20)])
+def test_clopper_pearson_against_its_definition(k, n):
+    assert summary.clopper_pearson(k, n) == pytest.approx(_cp_oracle(k, n), abs=1e-9)
+
+
+def test_no_alarm_in_1000_runs_bounds_the_rate_below_0_37_percent():
+    assert summary.clopper_pearson(0, 1000)[1] == pytest.approx(1 - 0.025 ** (1 / 1000))
+    assert 0.00368 < summary.clopper_pearson(0, 1000)[1] < 0.00369
+
+
+def _row(kind, peak, alarm=None, passage=None, **kw):
+    r = {"run.status": "ok", "run.kind": kind, "run.fault_class": "healthy" if kind == "healthy" else "f",
+         "peak_detection_ratio_pre_fault": peak, "alarm_time_s": alarm, "stop_reason": "completed"}
+    for level, t in (passage or {}).items():
+        r[f"first_passage_after_fault_s.x{level:g}"] = t
+    return r | kw
+
+
+def test_the_sweep_counts_what_a_threshold_would_do_and_what_it_cannot_say():
+    rows = [_row("healthy", 0.4), _row("healthy", 0.9),
+            _row("healthy", 1.3, alarm=5.0, false_alarms=1),           # alarmed: unknown above 1.3
+            _row("faulted", 0.6, alarm=4.1, passage={0.25: 0.01, 0.5: 0.02, 0.7071: 0.03, 1: 0.05})]
+    sw = {w["threshold_scale"]: w for w in summary.sweep(rows)}
+    assert (sw[0.25]["healthy_alarms"], sw[0.25]["faulted_pre_fault_alarms"], sw[0.25]["detected"]) == (3, 1, 0)
+    assert (sw[0.5]["healthy_alarms"], sw[0.5]["faulted_pre_fault_alarms"]) == (2, 1)
+    w = sw[0.7071]
+    assert (w["healthy_alarms"], w["detected"], w["detection_delay_s"]["p50"]) == (2, 1, 0.03)
+    w = sw[1.0]
+    assert (w["healthy_alarms"], w["false_alarm_rate"], w["detected"]) == (1, 1 / 3, 1)
+    w = sw[2.0]
+    assert (w["healthy_alarms"], w["healthy_undetermined"], w["faulted_undetermined"]) == (0, 1, 1)
+    assert w["false_alarm_rate"] == 0.0 and w["false_alarm_rate_upper_95"] == summary.clopper_pearson(0, 2)[1]
+
+
+# -- the engine -----------------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(args, **kw):
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, **kw)
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    """A ``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1: (address, workers)."""
+    from distributed import Client
+
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    dask = [sys.executable, "-m", "dask"]
+    scheduler = _start([*dask, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+                        "--no-dashboard"])
+    workers = [_start([*dask, "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--no-dashboard"])
+               for _ in range(2)]
+    try:
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address, workers
+    finally:
+        for p in (*workers, scheduler):
+            _stop(p)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    return _write(tmp_path_factory.mktemp("campaign"), SMALL)
+
+
+def _results(rows):
+    """Each run's columns that the simulation decides (not wall-clock measurements), by id."""
+    return {r["run.id"]: {k: v for k, v in r.items() if not measured(k)} for r in rows}
+
+
+@pytest.fixture(scope="module")
+def reference(dask_cluster, small, tmp_path_factory):
+    """The small campaign through --scheduler on the two-worker cluster: its JSON and table."""
+    out = tmp_path_factory.mktemp("on-cluster")
+    r = subprocess.run([*RTCORE, "campaign", str(small), "--scheduler", dask_cluster[0], "--out", str(out),
+                        "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout), read_table(out)
+
+
+def test_a_campaign_on_a_dask_cluster_is_its_runs_own_rtcore_sim(reference, small, capsys):
+    result, rows = reference
+    assert {k: result[k] for k in ("runs", "completed", "failed", "healthy_runs")} == \
+        {"runs": 4, "completed": 4, "failed": 0, "healthy_runs": 2}
+    assert result["false_alarms"] == 0 and result["false_alarm_rate_upper_95"] == pytest.approx(
+        summary.clopper_pearson(0, 2)[1])
+    assert Path(result["table"]).is_file() and all(Path(p).is_file() for p in result["plots"])
+    assert [r["run.id"] for r in rows] == [0, 1, 2, 3]
+    assert {r["run.worker"] for r in rows} and all(r["run.status"] == "ok" for r in rows)
+    for row in rows:
+        assert row["run.command"] == f"rtcore sim --campaign {small} --run {row['run.id']}"
+        assert cli.main(row["run.command"].split()[1:] + ["--json"]) == 0
+        own = {k: v for k, v in flatten(json.loads(capsys.readouterr().out)).items() if not measured(k)}
+        assert len(own) > 50
+        assert {k: row[k] for k in own} == own, row["run.id"]
+    faulted = [r for r in rows if r["run.kind"] == "faulted"]
+    assert all(r["detected"] and r["param.fault.time_s"] == 3.6 for r in faulted)
+
+
+def test_the_default_local_cluster_gives_the_same_table(reference, small, tmp_path, capsys):
+    assert cli.main(["campaign", str(small), "--workers", "2", "--out", str(tmp_path), "--json",
+                     "--no-plots"]) == 0
+    assert json.loads(capsys.readouterr().out)["completed"] == 4
+    assert _results(read_table(tmp_path)) == _results(reference[1])
+
+
+def test_a_worker_killed_in_the_middle_loses_no_run_and_runs_none_twice(dask_cluster, reference, small, tmp_path):
+    address, workers = dask_cluster
+    proc = subprocess.Popen([*RTCORE, "campaign", str(small), "--scheduler", address, "--out", str(tmp_path),
+                             "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parts = tmp_path / "parts"
+    deadline = time.monotonic() + 120
+    while not list(parts.glob("run-*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    _stop(workers[1])                      # the nanny and its worker, mid-campaign
+    written_when_killed = len(list(parts.glob("run-*.parquet")))
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert written_when_killed < 4, "the campaign ended before the kill: nothing was tested"
+    rows = read_table(tmp_path)
+    assert [r["run.id"] for r in rows] == [0, 1, 2, 3]
+    assert _results(rows) == _results(reference[1])
+
+
+def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(reference, small, tmp_path):
+    proc = subprocess.Popen([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path),
+                             "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parts = tmp_path / "parts"
+    deadline = time.monotonic() + 120
+    while not list(parts.glob("run-*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    before = {r["run.id"]: r for r in Table(tmp_path).rows().values()}
+    assert 1 <= len(before) < 4, "the interrupt came after the last run: nothing was tested"
+    # Without --resume the folder is refused, not overwritten.
+    r = subprocess.run([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    r = subprocess.run([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path), "--resume",
+                        "--json", "--no-plots"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"({len(before)} already in" in r.stderr
+    rows = read_table(tmp_path)
+    assert [x["run.id"] for x in rows] == [0, 1, 2, 3]
+    after = {x["run.id"]: x for x in rows}
+    for rid, row in before.items():             # kept as written, not run again
+        assert after[rid]["run.finished_at"] == row["run.finished_at"]
+    assert _results(rows) == _results(reference[1])
+    other = _write(tmp_path.parent, SMALL.replace("seed: 7", "seed: 8"), "other.yaml")
+    r = subprocess.run([*RTCORE, "campaign", str(other), "--out", str(tmp_path), "--resume"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "another campaign" in r.stderr
+
+
+def test_a_run_over_its_time_limit_is_retried_once_and_kept_as_a_failed_row(tmp_path, capsys):
+    p = _write(tmp_path, "name: slow\nscenario: nominal\nduration_s: 2.0\nhealthy_robots: 2\ntimeout_s: 0.001\n")
+    rc = cli.main(["campaign", str(p), "--workers", "1", "--out", str(tmp_path / "out"), "--json", "--no-plots"])
+    result = json.loads(capsys.readouterr().out)
+    assert rc == 1 and (result["runs"], result["completed"], result["failed"]) == (2, 0, 2)
+    for row in read_table(tmp_path / "out"):
+        assert row["run.status"] == "failed" and row["run.attempts"] == 2
+        assert "RunTimeout: the run went on longer than its 0.001 s (timeout_s)" in row["run.error"]
+        assert row["run.first_error"] == row["run.error"]
+    assert [f["run"] for f in result["failures"]] == [0, 1]
