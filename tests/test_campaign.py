@@ -27,7 +27,6 @@ from rtcore.campaign import summary
 from rtcore.campaign.spec import load_campaign
 from rtcore.campaign.table import Table, flatten, measured, read_table, to_table
 from rtcore.cli import main as cli
-from rtcore.config import ConfigError
 
 RTCORE = [sys.executable, "-m", "rtcore.cli.main"]
 
@@ -43,6 +42,9 @@ faults:
   link: [3]
   scale: [1.15, 1.4]
   time_s: [3.6]
+# A coarser commissioning than the shipped one: a fifth of its time.
+factors:
+  config: [{planner: {trial_traversals: 1, margin_rounds: 0, grid_intervals: 100}}]
 timeout_s: 120
 """
 
@@ -59,9 +61,9 @@ def _write(tmp_path, text, name="c.yaml") -> Path:
     (SMALL.replace("[link_mass]", "[link_massive]"), "faults.kind[0]", "is not one of"),
     (SMALL.replace("healthy_robots: 2", "healthy_robots: -1"), "healthy_robots", "below the minimum"),
     (SMALL.replace("kind: [link_mass]", "kind: [torque_derating]"), "faults.scale", "derating factor"),
-    (SMALL + "factors:\n  config: [{estimator: {learnin_rate: 2}}]\n", "factors.config[0].estimator.learnin_rate",
+    (SMALL.replace("{planner:", "{estimator: {learnin_rate: 2}, planner:"), "factors.config[0].estimator.learnin_rate",
      "unknown key"),
-    (SMALL + "factors:\n  priority: [sometimes]\n", "factors.priority[0]", "is not one of"),
+    (SMALL.replace("factors:\n", "factors:\n  priority: [sometimes]\n"), "factors.priority[0]", "is not one of"),
 ])
 def test_a_bad_campaign_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, key, words):
     p = _write(tmp_path, text)
@@ -91,7 +93,7 @@ def test_runs_follow_from_the_file_and_a_faulted_run_is_its_healthy_robot_with_t
 
 def test_factors_cross_and_irrelevant_fault_keys_do_not(tmp_path):
     text = SMALL.replace("kind: [link_mass]", "kind: [link_mass, viscous_friction]").replace(
-        "link: [3]", "link: [2, 3]\n  joint: [2, 3]") + "factors:\n  priority: [auto, dynamics]\n"
+        "link: [3]", "link: [2, 3]\n  joint: [2, 3]").replace("factors:\n", "factors:\n  priority: [auto, dynamics]\n")
     runs = load_campaign(_write(tmp_path, text)).runs()
     faults = {json.dumps(r["fault"], sort_keys=True) for r in runs if r["fault"]}
     # link_mass on links 2, 3 and viscous friction on joints 2, 3, each at two scales.
@@ -222,7 +224,7 @@ def reference(dask_cluster, small, tmp_path_factory):
     """The small campaign through --scheduler on the two-worker cluster: its JSON and table."""
     out = tmp_path_factory.mktemp("on-cluster")
     r = subprocess.run([*RTCORE, "campaign", str(small), "--scheduler", dask_cluster[0], "--out", str(out),
-                        "--json"], capture_output=True, text=True, timeout=300)
+                        "--json"], capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout), read_table(out)
 
@@ -263,7 +265,7 @@ def test_a_worker_killed_in_the_middle_loses_no_run_and_runs_none_twice(dask_clu
         time.sleep(0.02)
     _stop(workers[1])                      # the nanny and its worker, mid-campaign
     written_when_killed = len(list(parts.glob("run-*.parquet")))
-    out, err = proc.communicate(timeout=300)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     assert written_when_killed < 4, "the campaign ended before the kill: nothing was tested"
     rows = read_table(tmp_path)
@@ -271,7 +273,7 @@ def test_a_worker_killed_in_the_middle_loses_no_run_and_runs_none_twice(dask_clu
     assert _results(rows) == _results(reference[1])
 
 
-def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(reference, small, tmp_path):
+def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(reference, small, tmp_path, capsys):
     proc = subprocess.Popen([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path),
                              "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     parts = tmp_path / "parts"
@@ -283,24 +285,22 @@ def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(refer
     assert proc.returncode == 130, err
     before = {r["run.id"]: r for r in Table(tmp_path).rows().values()}
     assert 1 <= len(before) < 4, "the interrupt came after the last run: nothing was tested"
-    # Without --resume the folder is refused, not overwritten.
-    r = subprocess.run([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "--resume" in r.stderr
-    r = subprocess.run([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path), "--resume",
-                        "--json", "--no-plots"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert f"({len(before)} already in" in r.stderr
+    # Without --resume the folder is refused, not overwritten; nor is another campaign resumed into it.
+    assert cli.main(["campaign", str(small), "--workers", "1", "--out", str(tmp_path)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    other = _write(tmp_path.parent, SMALL.replace("seed: 7", "seed: 8"), "other.yaml")
+    assert cli.main(["campaign", str(other), "--out", str(tmp_path), "--resume"]) == 2
+    assert "another campaign" in capsys.readouterr().err
+    assert cli.main(["campaign", str(small), "--workers", "1", "--out", str(tmp_path), "--resume", "--json",
+                     "--no-plots"]) == 0
+    out, err = capsys.readouterr()
+    assert f"({len(before)} already in" in err and json.loads(out)["completed"] == 4
     rows = read_table(tmp_path)
     assert [x["run.id"] for x in rows] == [0, 1, 2, 3]
     after = {x["run.id"]: x for x in rows}
     for rid, row in before.items():             # kept as written, not run again
         assert after[rid]["run.finished_at"] == row["run.finished_at"]
     assert _results(rows) == _results(reference[1])
-    other = _write(tmp_path.parent, SMALL.replace("seed: 7", "seed: 8"), "other.yaml")
-    r = subprocess.run([*RTCORE, "campaign", str(other), "--out", str(tmp_path), "--resume"],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "another campaign" in r.stderr
 
 
 def test_a_run_over_its_time_limit_is_retried_once_and_kept_as_a_failed_row(tmp_path, capsys):
@@ -313,3 +313,17 @@ def test_a_run_over_its_time_limit_is_retried_once_and_kept_as_a_failed_row(tmp_
         assert "RunTimeout: the run went on longer than its 0.001 s (timeout_s)" in row["run.error"]
         assert row["run.first_error"] == row["run.error"]
     assert [f["run"] for f in result["failures"]] == [0, 1]
+
+
+def test_the_shipped_campaigns_and_the_help_show_the_papers_question(capsys):
+    smoke = load_campaign("smoke").runs()
+    assert len(smoke) <= 12 and {r["kind"] for r in smoke} == {"healthy", "faulted"}
+    sweep = load_campaign("paper-mass-sweep").runs()
+    scales = sorted({r["fault"]["scale"] for r in sweep if r["fault"]})
+    assert scales[0] == 1.02 and scales[-1] == 1.50
+    assert {(r["fault"]["kind"], r["fault"]["link"]) for r in sweep if r["fault"]} == {("link_mass", 3)}
+    big = load_campaign("false-alarm-bound").runs()
+    assert sum(r["kind"] == "healthy" for r in big) == 1000 and sum(r["kind"] == "faulted" for r in big) == 200
+    assert cli.main(["campaign", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "paper-mass-sweep" in text and "scale: [1.02, 1.05" in text and "--scheduler" in text
