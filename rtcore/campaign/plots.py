@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from rtcore.analysis.plots import _pyplot, _save
-from rtcore.campaign.summary import Outcome, outcome
+from rtcore.campaign.summary import Detection, detection
 
 
 def delay_figure(rows: list[dict], out_png: str | Path, title: str = "") -> bool:
@@ -53,7 +53,7 @@ def peak_figure(rows: list[dict], summary: dict, out_png: str | Path, title: str
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     peaks = np.array([r["peak_detection_ratio_pre_fault"] for r in healthy])
-    alarmed = np.array([outcome(r) is not Outcome.QUIET for r in healthy])
+    alarmed = np.array([detection(r) is Detection.FALSE_ALARM for r in healthy])
     bins = np.geomspace(max(peaks.min(), 1e-3) / 1.1, max(peaks.max(), 4.0) * 1.1, 40)
     ax.hist([peaks[~alarmed], peaks[alarmed]], bins=bins, stacked=True, label=["no alarm", "alarm"],
             color=["tab:blue", "tab:red"], alpha=0.7)

@@ -3,7 +3,8 @@
 Counted over the runs that completed (``run.status = ok``):
 
 - per fault class (``run.fault_class``: kind, link or joint, profile, time): runs, detection
-  rate, detection and accommodation delay quantiles, outcomes (``Outcome``);
+  rate, detection and accommodation delay quantiles, the runs' outcomes (the report's
+  ``outcome``) and what the detector did (``Detection``), and the same per fault scale;
 - the false-alarm rate: healthy runs with an alarm / healthy runs, with its two-sided 95 %
   Clopper-Pearson interval (exact binomial: the beta distribution's 2.5 % and 97.5 % points);
 - the delta sweep: for each threshold ``k`` x delta of ``RATIO_LEVELS``, from the recorded
@@ -23,26 +24,31 @@ from rtcore.analysis.detection_stats import RATIO_LEVELS, level_key
 QUANTILES = (0.1, 0.5, 0.9)
 
 
-class Outcome(enum.Enum):
-    QUIET = "quiet"                          # healthy, no alarm
-    FALSE_ALARM = "false_alarm"              # an alarm on a healthy robot or before the fault
-    MISSED = "missed"                        # the fault never detected
-    ACCOMMODATED = "accommodated"            # detected, and back inside the tolerance
-    NOT_ACCOMMODATED = "not_accommodated"    # detected, never back inside the tolerance
-    STOPPED = "stopped"                      # the run stopped before its end (safe stop, error)
+class Detection(enum.Enum):
+    """What the detector did in a run (how the run ended for the robot is its report's
+    ``outcome``: healthy, accommodated, degraded, not_accommodated, stopped)."""
+
+    QUIET = "quiet"                # healthy robot, no alarm
+    FALSE_ALARM = "false_alarm"    # an alarm on a healthy robot, or before the fault
+    DETECTED = "detected"          # the fault detected, no alarm before it
+    MISSED = "missed"              # the fault never detected
 
 
-def outcome(row: dict) -> Outcome:
-    """What a completed run came to, from its report's columns."""
-    if row.get("stop_reason") not in ("completed", "requested"):
-        return Outcome.STOPPED
+def detection(row: dict) -> Detection:
+    """The detector's part in a completed run, from its report's columns."""
     if (row.get("false_alarms") or 0) > 0:
-        return Outcome.FALSE_ALARM
+        return Detection.FALSE_ALARM
     if row["run.kind"] == "healthy":
-        return Outcome.QUIET
-    if not row.get("detected"):
-        return Outcome.MISSED
-    return Outcome.ACCOMMODATED if row.get("accommodation_delay_s") is not None else Outcome.NOT_ACCOMMODATED
+        return Detection.QUIET
+    return Detection.DETECTED if row.get("detected") else Detection.MISSED
+
+
+def _counts(values) -> dict:
+    out: dict[str, int] = {}
+    for v in values:
+        key = v.value if isinstance(v, Detection) else str(v)
+        out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float | None, float | None]:
@@ -109,10 +115,8 @@ def by_fault_class(ok: list[dict]) -> dict:
         classes.setdefault(r["run.fault_class"], []).append(r)
     out = {}
     for name, rows in classes.items():
-        outcomes: dict[str, int] = {}
-        for r in rows:
-            outcomes[outcome(r).value] = outcomes.get(outcome(r).value, 0) + 1
-        entry = {"runs": len(rows), "outcomes": outcomes}
+        entry = {"runs": len(rows), "outcomes": _counts(r.get("outcome") for r in rows),
+                 "detection": _counts(detection(r) for r in rows)}
         if name != "healthy":
             det = sum(1 for r in rows if r.get("detected"))
             entry.update({"detected": det, "detection_rate": det / len(rows),
@@ -131,7 +135,7 @@ def _by_scale(rows: list[dict]) -> list[dict]:
         det = [r for r in at if r.get("detected")]
         out.append({"scale": s, "runs": len(at), "detected": len(det),
                     "detection_delay_s": _quantiles(r.get("detection_delay_s") for r in at),
-                    "accommodated": sum(1 for r in at if outcome(r) is Outcome.ACCOMMODATED),
+                    "outcomes": _counts(r.get("outcome") for r in at),
                     "accommodation_delay_s": _quantiles(r.get("accommodation_delay_s") for r in at)})
     return out
 
@@ -172,16 +176,18 @@ def text(summary: dict) -> str:
              f"false alarms: {s['false_alarms']} of {s['healthy_runs']} healthy runs"
              + ("" if hi is None else f" (rate <= {hi:.3g} at 95 %, Clopper-Pearson)")]
     for name, c in s["fault_classes"].items():
-        outcomes = ", ".join(f"{k} {v}" for k, v in sorted(c["outcomes"].items()))
+        outcomes = ", ".join(f"{k} {v}" for k, v in c["outcomes"].items())
         if name == "healthy":
-            lines.append(f"healthy: {c['runs']} runs: {outcomes}")
+            lines.append(f"healthy: {c['runs']} runs; detector: "
+                         f"{', '.join(f'{k} {v}' for k, v in c['detection'].items())}; outcomes: {outcomes}")
             continue
         lines.append(f"{name}: {c['runs']} runs, detected {c['detected']} ({100 * c['detection_rate']:.0f} %), "
                      f"delay {_fmt_q(c['detection_delay_s'])}, accommodation {_fmt_q(c['accommodation_delay_s'])}; "
-                     f"{outcomes}")
+                     f"outcomes: {outcomes}")
         for b in c["by_scale"]:
             lines.append(f"  scale {b['scale']:g}: detected {b['detected']}/{b['runs']}, delay "
-                         f"{_fmt_q(b['detection_delay_s'])}, accommodated {b['accommodated']}")
+                         f"{_fmt_q(b['detection_delay_s'])}; "
+                         f"{', '.join(f'{k} {v}' for k, v in b['outcomes'].items())}")
     lines.append("threshold sweep (delta x k): false-alarm rate [upper 95 %], detection delay p50, undetermined")
     for w in s["threshold_sweep"]:
         rate = w["false_alarm_rate"]

@@ -37,6 +37,7 @@ Exit status 0 when every run completed, 1 when some failed, 2 for a bad file or 
 from __future__ import annotations
 
 import argparse
+import signal
 import subprocess
 import sys
 import time
@@ -158,6 +159,12 @@ def run(args) -> int:
     def say(line):
         print(f"rtcore {line}", file=sys.stderr)
 
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    # SIGTERM (a service manager, kill) stops as Ctrl-C does: the runs in flight cancelled,
+    # the table combined from every row written.
+    before = signal.signal(signal.SIGTERM, stop)
     try:
         rows, table_path = execute_campaign(campaign, records, out_dir, scheduler=args.scheduler,
                                             workers=args.workers, resume=args.resume, in_flight=args.in_flight,
@@ -168,6 +175,8 @@ def run(args) -> int:
     except OSError as exc:
         print(f"rtcore campaign: cannot reach the scheduler {args.scheduler}: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        signal.signal(signal.SIGTERM, before)
     result = summary.summarize(rows)
     result.update(campaign=campaign.name, file=campaign.source, table=str(table_path),
                   campaign_digest=campaign.digest)

@@ -153,11 +153,17 @@ def run_record(record: dict, plan) -> dict:
 
 
 def check(records: list[dict], file) -> None:
-    """Build every run's config and scenario once, so that a bad override fails (``ConfigError``
-    naming ``file`` and the key) before any run."""
+    """Build every run's config and scenario once, so that a bad override, or a fault at or
+    after the run's end, fails (``ConfigError`` naming ``file`` and the key) before any run."""
+    from rtcore.cli.wiring import run_end_s
+
     seen = set()
     for r in records:
         key = (r["config_index"], r["threshold_scale"], r["noise_counts_rms"], str(r["fault"]))
         if key not in seen:
             seen.add(key)
-            materialize(r, file=file)
+            _, sc = materialize(r, file=file)
+            try:
+                run_end_s(sc, r["duration_s"], option="duration_s")
+            except ConfigError as exc:
+                raise ConfigError(file, "faults.time_s", exc.message) from None

@@ -72,10 +72,6 @@ def run_end_s(scenario: Scenario, duration_s: float | None = None, option: str =
     return end
 
 
-def scenario_names() -> list[str]:
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
-
-
 def load_scenario(name_or_file: str | None) -> Scenario:
     """A shipped scenario by name (config/scenarios/NAME.yaml) or a YAML file path."""
     return load_named(Scenario, name_or_file or "nominal", SCENARIO_DIR, "scenario")
