@@ -165,6 +165,7 @@ def test_the_sweep_counts_what_a_threshold_would_do_and_what_it_cannot_say():
     assert (sw[0.5]["healthy_alarms"], sw[0.5]["faulted_pre_fault_alarms"]) == (2, 1)
     w = sw[0.7071]
     assert (w["healthy_alarms"], w["detected"], w["detection_delay_s"]["p50"]) == (2, 1, 0.03)
+    assert w["by_fault_class"]["f"]["detected"] == 1 and w["by_fault_class"]["f"]["detection_delay_s"]["max"] == 0.03
     w = sw[1.0]
     assert (w["healthy_alarms"], w["false_alarm_rate"], w["detected"]) == (1, 1 / 3, 1)
     w = sw[2.0]

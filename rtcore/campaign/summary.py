@@ -88,24 +88,34 @@ def sweep(ok: list[dict]) -> list[dict]:
         h_alarm = sum(1 for r in healthy if (_peak_ratio(r) or 0.0) >= k)
         h_unknown = sum(1 for r in healthy if (_peak_ratio(r) or 0.0) < k and _alarmed(r))
         delays, missed, unknown, pre = [], 0, 0, 0
+        by_class: dict[str, dict] = {}
         for r in faulted:
+            c = by_class.setdefault(r["run.fault_class"], {"detected": 0, "missed": 0, "undetermined": 0,
+                                                           "pre_fault_alarms": 0, "delays": []})
             if (_peak_ratio(r) or 0.0) >= k:
                 pre += 1
+                c["pre_fault_alarms"] += 1
                 continue
             d = r.get(f"first_passage_after_fault_s.{level_key(k)}")
             if d is not None:
                 delays.append(d)
+                c["detected"] += 1
+                c["delays"].append(d)
             elif _alarmed(r):
                 unknown += 1
+                c["undetermined"] += 1
             else:
                 missed += 1
+                c["missed"] += 1
+        for c in by_class.values():
+            c["detection_delay_s"] = _quantiles(c.pop("delays"))
         determined = len(healthy) - h_unknown
         _, hi = clopper_pearson(h_alarm, determined)
         out.append({"threshold_scale": k, "healthy_alarms": h_alarm, "healthy_undetermined": h_unknown,
                     "false_alarm_rate": h_alarm / determined if determined else None,
                     "false_alarm_rate_upper_95": hi, "faulted_pre_fault_alarms": pre,
                     "detected": len(delays), "missed": missed, "faulted_undetermined": unknown,
-                    "detection_delay_s": _quantiles(delays)})
+                    "detection_delay_s": _quantiles(delays), "by_fault_class": by_class})
     return out
 
 
