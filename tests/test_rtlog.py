@@ -5,6 +5,7 @@ mcap library's own stream reader and chunk decoder run on the intact file."""
 import csv
 import hashlib
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -186,12 +187,10 @@ def test_export_csv_gives_the_rows_back(log, tmp_path):
     assert float(jrows[10]["position.joint3"]) == run.rows[100, i["q3_meas_rad"]]
 
 
-def test_export_parquet_without_pyarrow_says_how_to_install(log, tmp_path, capsys):
-    try:
-        import pyarrow  # noqa: F401
-        pytest.skip("pyarrow is installed")
-    except ImportError:
-        pass
+def test_export_parquet_without_pyarrow_says_how_to_install(log, tmp_path, capsys, monkeypatch):
+    # pyarrow is a dependency (rtcore campaign's tables); a user's environment may still lack it.
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
     _, path = log
     assert rtlog_main(["export", str(path), "--format", "parquet", "--out", str(tmp_path / "x.parquet")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
