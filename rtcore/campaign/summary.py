@@ -182,7 +182,9 @@ def text(summary: dict) -> str:
     """The summary as a few lines of text."""
     s = summary
     hi = s["false_alarm_rate_upper_95"]
-    lines = [f"{s['completed']} of {s['runs']} runs completed, {s['failed']} failed",
+    planned = s.get("planned_runs", s["runs"])
+    lines = [f"{s['completed']} of {s['runs']} runs completed, {s['failed']} failed"
+             + (f" ({planned - s['runs']} of the campaign's {planned} not run yet)" if planned > s["runs"] else ""),
              f"false alarms: {s['false_alarms']} of {s['healthy_runs']} healthy runs"
              + ("" if hi is None else f" (rate <= {hi:.3g} at 95 %, Clopper-Pearson)")]
     for name, c in s["fault_classes"].items():

@@ -62,6 +62,8 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="skip the runs already in DIR's table")
     p.add_argument("--in-flight", type=number(int, min=1), metavar="N",
                    help="runs submitted at a time (default: 2 x worker threads + 2)")
+    p.add_argument("--summary-only", action="store_true",
+                   help="run nothing: the summary and plots of the runs already in DIR's table")
     p.add_argument("--no-plots", action="store_true", help="write no PNG")
     p.add_argument("--json", action="store_true", help="print one JSON object (the summary)")
     p.set_defaults(func=run)
@@ -150,8 +152,7 @@ def execute_campaign(campaign, records, out_dir: Path, *, scheduler=None, worker
 
 
 def run(args) -> int:
-    from rtcore.campaign import plots, summary
-    from rtcore.campaign.table import TableRefused
+    from rtcore.campaign.table import Table, TableRefused
 
     campaign, records = campaign_records(args.file)
     out_dir = Path(args.out) if args.out else Path("out") / f"campaign-{campaign.name}"
@@ -162,6 +163,13 @@ def run(args) -> int:
     def stop(signum, frame):
         raise KeyboardInterrupt
 
+    if args.summary_only:
+        table = Table(out_dir)
+        rows = list(table.rows().values())
+        if not rows or {r["run.campaign_digest"] for r in rows} != {campaign.digest}:
+            print(f"rtcore campaign: {out_dir} holds no runs of this campaign", file=sys.stderr)
+            return EXIT_USAGE
+        return _summarize(args, campaign, out_dir, rows, table.combine())
     # SIGTERM (a service manager, kill) stops as Ctrl-C does: the runs in flight cancelled,
     # the table combined from every row written.
     before = signal.signal(signal.SIGTERM, stop)
@@ -177,9 +185,15 @@ def run(args) -> int:
         return EXIT_USAGE
     finally:
         signal.signal(signal.SIGTERM, before)
+    return _summarize(args, campaign, out_dir, rows, table_path)
+
+
+def _summarize(args, campaign, out_dir: Path, rows: list[dict], table_path: Path) -> int:
+    from rtcore.campaign import plots, summary
+
     result = summary.summarize(rows)
     result.update(campaign=campaign.name, file=campaign.source, table=str(table_path),
-                  campaign_digest=campaign.digest)
+                  campaign_digest=campaign.digest, planned_runs=len(campaign.runs()))
     if not args.no_plots:
         made = []
         if plots.delay_figure(rows, out_dir / "delay_vs_fault_size.png", title=f"campaign {campaign.name}"):
