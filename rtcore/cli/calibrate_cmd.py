@@ -66,6 +66,7 @@ def healthy_variants(scenario, runs: int, model_error: float, seed: int):
     for record in campaign.runs():
         yield robot_scenario(dataclasses.replace(scenario, faults=()), record)
 
+
 class ArmedResidualMax:
     """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
     armed part of a run, shape (2,), folded as the run goes (a ``BoundedTrace``'s fold): the

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, spec
+from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, spec
 from rtcore.control.loop import ControlLoop
 from rtcore.drivers.base import create_backend
 from rtcore.planning.trajectory import PathSpec, Trajectory
