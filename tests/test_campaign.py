@@ -328,3 +328,25 @@ def test_the_shipped_campaigns_and_the_help_show_the_papers_question(capsys):
     assert cli.main(["campaign", "--help"]) == 0
     text = capsys.readouterr().out
     assert "paper-mass-sweep" in text and "scale: [1.02, 1.05" in text and "--scheduler" in text
+
+
+def test_the_detection_statistic_folded_in_batches_is_the_whole_runs():
+    from rtcore.analysis.detection_stats import DetectionStatistics, detection_statistics
+    from rtcore.control.loop import ControlLoop
+    from rtcore.records import RecordLayout
+
+    layout = RecordLayout(ControlLoop.TASK_ORDER)
+    rng = np.random.default_rng(3)
+    rows = np.zeros((3000, len(layout.columns)))
+    rows[:, layout.index["t_s"]] = np.arange(3000) * 1e-3
+    rows[:, layout.index["Edet2_rad_s"]] = rng.normal(0, 0.01, 3000) * np.linspace(0.5, 3, 3000)
+    rows[:, layout.index["Edet3_rad_s"]] = rng.normal(0, 0.02, 3000)
+    whole = detection_statistics(rows, layout, (0.05, 0.08), 1.0, 2.0, 2.7)
+    fold = DetectionStatistics(layout, (0.05, 0.08), 2.0, lambda: 1.0, lambda: 2.7)
+    for i in range(0, 3000, 7):
+        fold.add_rows(rows[i:i + 7])
+    assert fold.result() == whole
+    assert whole["unperturbed_until_s"] == pytest.approx(2.7)
+    pre = np.abs(rows[1000:2000][:, [layout.index["Edet2_rad_s"], layout.index["Edet3_rad_s"]]]).max(axis=0)
+    assert whole["peak_detection_statistic_rad_s"] == pre.tolist()
+    assert any(v is not None for v in whole["first_passage_after_fault_s"].values())

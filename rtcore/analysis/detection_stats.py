@@ -31,9 +31,68 @@ def level_key(level: float) -> str:
     return f"x{level:g}"
 
 
+class DetectionStatistics:
+    """``detection_statistics`` folded batch by batch as the run goes (a ``BoundedTrace``'s
+    fold): ``armed_at_s()`` and ``alarm_time_s()`` are asked at each batch, which is folded
+    after its rows were put, so the estimator has armed (or alarmed) by then if it did at or
+    before the batch's last row."""
+
+    def __init__(self, layout, threshold_rad_s, fault_s: float | None, armed_at_s, alarm_time_s):
+        self._t = layout.index["t_s"]
+        self._e = [layout.index["Edet2_rad_s"], layout.index["Edet3_rad_s"]]
+        self._delta = np.asarray(threshold_rad_s, float)
+        self.fault_s = fault_s
+        self._armed_at, self._alarm_at = armed_at_s, alarm_time_s
+        self._peak = None
+        self._running = 0.0
+        self._until = None
+        self._passage = {k: None for k in RATIO_LEVELS}
+
+    def add_rows(self, rows: np.ndarray) -> None:
+        armed_at = self._armed_at()
+        if armed_at is None or len(rows) == 0:
+            return
+        t = rows[:, self._t]
+        window = t >= armed_at
+        alarm = self._alarm_at()
+        if alarm is not None:
+            window &= t <= alarm
+        if not window.any():
+            return
+        stat = np.abs(rows[:, self._e])
+        self._until = float(t[window][-1])
+        fault = self.fault_s
+        pre = window & (t < fault) if fault is not None else window
+        if pre.any():
+            peak = stat[pre].max(axis=0)
+            self._peak = peak if self._peak is None else np.maximum(self._peak, peak)
+        if fault is not None:
+            post = window & (t >= fault)
+            if post.any():
+                running = np.maximum.accumulate(np.maximum((stat[post] / self._delta).max(axis=1), self._running))
+                t_post = t[post]
+                for k, v in self._passage.items():
+                    if v is None:
+                        i = int(np.searchsorted(running, k))    # running is non-decreasing
+                        if i < len(running):
+                            self._passage[k] = float(t_post[i] - fault)
+                self._running = float(running[-1])
+
+    def result(self) -> dict:
+        out = {"armed_at_s": self._armed_at(), "peak_detection_statistic_rad_s": None,
+               "peak_detection_ratio_pre_fault": None, "unperturbed_until_s": self._until}
+        if self._peak is not None:
+            out["peak_detection_statistic_rad_s"] = self._peak.tolist()
+            out["peak_detection_ratio_pre_fault"] = float((self._peak / self._delta).max())
+        if self.fault_s is not None:
+            out["first_passage_after_fault_s"] = {level_key(k): v for k, v in self._passage.items()}
+        return out
+
+
 def detection_statistics(rows: np.ndarray, layout, threshold_rad_s, armed_at_s: float | None,
                          fault_s: float | None, alarm_time_s: float | None) -> dict:
-    """The run's detection statistic over its unperturbed window (module docstring).
+    """The run's detection statistic over its unperturbed window (module docstring), from
+    all its rows at once.
 
     ``rows``: the run's records, shape (cycles, columns) of ``layout``; ``threshold_rad_s``:
     delta_j, shape (2,); ``armed_at_s``: when the estimator armed (None: never);
@@ -44,33 +103,6 @@ def detection_statistics(rows: np.ndarray, layout, threshold_rad_s, armed_at_s: 
     ``unperturbed_until_s`` (the window's last sample) and, with a fault,
     ``first_passage_after_fault_s`` (level name -> s after the fault, or None).
     """
-    out = {"armed_at_s": armed_at_s, "peak_detection_statistic_rad_s": None,
-           "peak_detection_ratio_pre_fault": None, "unperturbed_until_s": None}
-    if fault_s is not None:
-        out["first_passage_after_fault_s"] = {level_key(k): None for k in RATIO_LEVELS}
-    if armed_at_s is None or len(rows) == 0:
-        return out
-    t = layout.col(rows, "t_s")
-    stat = np.abs(layout.pair(rows, "Edet", "rad_s"))
-    window = t >= armed_at_s
-    if alarm_time_s is not None:
-        window &= t <= alarm_time_s
-    if not window.any():
-        return out
-    out["unperturbed_until_s"] = float(t[window][-1])
-    pre = window & (t < fault_s) if fault_s is not None else window
-    if pre.any():
-        peak = stat[pre].max(axis=0)
-        out["peak_detection_statistic_rad_s"] = peak.tolist()
-        out["peak_detection_ratio_pre_fault"] = float((peak / np.asarray(threshold_rad_s)).max())
-    if fault_s is not None:
-        post = window & (t >= fault_s)
-        if post.any():
-            ratio = (stat[post] / np.asarray(threshold_rad_s)).max(axis=1)
-            running = np.maximum.accumulate(ratio)
-            t_post = t[post]
-            for k in RATIO_LEVELS:
-                i = int(np.searchsorted(running, k))        # running is non-decreasing
-                if i < len(running):
-                    out["first_passage_after_fault_s"][level_key(k)] = float(t_post[i] - fault_s)
-    return out
+    fold = DetectionStatistics(layout, threshold_rad_s, fault_s, lambda: armed_at_s, lambda: alarm_time_s)
+    fold.add_rows(rows)
+    return fold.result()

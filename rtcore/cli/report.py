@@ -23,6 +23,7 @@ class RunFolds:
     ``SummarySpec``)."""
 
     def __init__(self, cfg, scenario, loop):
+        from rtcore.analysis.detection_stats import DetectionStatistics
         from rtcore.analysis.metrics import TrackingFigures
         from rtcore.log.summary import RunFigures, SummarySpec
         from rtcore.records import TRACE_KEEP_ROWS
@@ -34,6 +35,11 @@ class RunFolds:
         self.tracking = TrackingFigures(loop.layout.columns, cfg.control.tolerance_rad, 1.0 / self.rate_hz,
                                         tail_rows=max(self.work_cycle_rows, TRACE_KEEP_ROWS))
         self.figures = RunFigures(loop.layout.columns, SummarySpec.from_run(cfg, scenario, loop))
+        est = loop.fault_estimator
+        # What another threshold would have done, judged without re-running (rtcore campaign).
+        self.detection = None if est is None else DetectionStatistics(
+            loop.layout, est.cfg.threshold_rad_s, scenario.first_fault_s,
+            lambda: est.armed_at_s, lambda: est.alarm_time_s)
         self._result = None
 
     @property
@@ -46,6 +52,8 @@ class RunFolds:
         self.tracking.keep_tail(self.work_cycle_rows)      # a swap may have brought a longer one
         self.tracking.add_rows(rows)
         self.figures.add_rows(rows)
+        if self.detection is not None:
+            self.detection.add_rows(rows)
         return self
 
     def last_cycle_max_rad(self) -> list[float] | None:
@@ -163,13 +171,8 @@ def sim_report(run) -> dict:
     out.update(run_outcome(cfg, run.loop, folds, run.result))
     out["accommodation"] = run.loop.accommodation
     out["residuals"] = residual_crossings(run.loop, run.scenario.first_fault_s)
-    est = run.loop.fault_estimator
-    if est is not None:
-        # What another threshold would have done, judged without re-running (rtcore campaign).
-        from rtcore.analysis.detection_stats import detection_statistics
-
-        out.update(detection_statistics(rows, layout, est.cfg.threshold_rad_s, est.armed_at_s,
-                                        run.scenario.first_fault_s, est.alarm_time_s))
+    if folds.detection is not None:
+        out.update(folds.detection.result())
     sup = run.loop.supervisor
     if run.loop.replanned_at_s is not None:
         # What the cycle that swapped the new trajectory in cost (the estimate task swaps it),
