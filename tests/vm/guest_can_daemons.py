@@ -471,8 +471,12 @@ def case_canopen_run() -> dict:
 # calibrated in the guest at this rate and on this path (rtcore calibrate, 10 healthy
 # robots). In process (rtcore run --sim-plant, host): detected 80 ms after the fault,
 # reconfigured at the first supervise, the error inside the widened tolerance.
+# The supervisor's fallback (slowdown, then a controlled stop: issue 17) is off: under TCG
+# most periods miss, the arm cannot track at any speed, and what this case holds is the
+# detection and the first remedy over the bus (tests/test_fallback.py holds the fallback).
 PAPER_FAULT_25HZ = {"control": {"tolerance_rad": [0.03, 0.02]},
-                    "estimator": {"fault_learning_rate": 5.0}}
+                    "estimator": {"fault_learning_rate": 5.0},
+                    "supervisor": {"fallback": {"slowdown_factors": [], "stop_within_s": None}}}
 
 
 def case_paper_fault() -> dict:
