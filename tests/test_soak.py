@@ -14,6 +14,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from rtcore.tools.peak_rss import measure
@@ -83,9 +84,26 @@ def test_sim_for_an_hour_in_the_memory_of_a_minute(tmp_path):
     assert info["dropped"]["dropped_rows"] == 0
 
 
+def _memory_soak_config(tmp_path) -> str:
+    """The shipped config with the deadline safe stop out of reach: this soak measures memory
+    and the log, and a busy CI host missing ten periods in a row is not what it is about (the
+    deadline rule has its fake-clock tests and the benchmark)."""
+    import yaml
+
+    config_dir = Path(__file__).resolve().parents[1] / "config"
+    data = yaml.safe_load((config_dir / "rtcore.yaml").read_text())
+    data["control"]["robot"] = str(config_dir / data["control"].get("robot", "puma560.yaml"))
+    if data.get("estimator", {}).get("threshold_file"):
+        data["estimator"]["threshold_file"] = str(config_dir / data["estimator"]["threshold_file"])
+    data["timing"]["max_consecutive_misses"] = 1 << 30
+    path = tmp_path / "soak.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
 def test_the_daemon_for_ten_minutes_in_the_memory_of_one(tmp_path):
-    report, info = _soak(tmp_path, "run", ["run", "--sim-plant", "--scenario", "nominal", "--status-interval", "0"],
-                         600, lossy=True)
+    report, info = _soak(tmp_path, "run", ["run", "--sim-plant", "--scenario", "nominal", "--status-interval", "0",
+                                           "--config", _memory_soak_config(tmp_path)], 600, lossy=True)
     assert report["stop_reason"] == "requested" and report["trace"]["cycles"] >= 600_000
     print(f"run: deadline misses {report['executive']['deadline_misses']}; log {info['records']} records, "
           f"{info['missing_records']} missing, dropped {info['dropped']['dropped_rows']}")
