@@ -377,7 +377,7 @@ class Supervisor:
         rising, _ = self._trend()
         if inside is not None and t_s - inside >= cfg.early_settle_s and not rising \
                 and t_s - self._applied_at >= cfg.early_settle_s:
-            self._verdict_text = f"for {t_s - inside:.2f} s and not rising"
+            self._verdict_text = f"for {min(t_s - inside, t_s - self._applied_at):.2f} s since it took effect, not rising"
             return True
         if self._evidently_failing(t_s) and t_s - self._applied_at >= cfg.early_fail_s:
             self._verdict_text = f"outside for {t_s - self._outside_since:.2f} s and not falling"
