@@ -1,14 +1,14 @@
 """The generalized momentum observer against an arm integrated here, with a known external
 torque: its residual follows K/(s+K) (first order) or K^2/(s+K)^2 (second order) of it."""
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.model import PumaArm
+
 from rtcore.config import MomentumObserverConfig
 from rtcore.control.momentum_observer import MomentumObserver
-from rtcore.sim_plant.model import PumaArm
 
 DT = 1e-3
 K = 30.0
@@ -21,11 +21,11 @@ def _drive(obs, arm, tau_ext, n, *, qd0=(0.5, 0.4), tau=(0.0, 0.0), t_ext=0.2, v
     q = np.array([0.1, 0.2])
     qd = np.array(qd0, float)
     out_t, out_r, out_e = [], [], []
+    applied = (0.0, 0.0)                 # nothing applied before the first sample
     for k in range(n):
         t = k * DT
         vs = vs_of(t, qd) if vs_of else qd
-        obs.step(tuple(q), tuple(qd), applied, t, 1, tuple(vs), row_of(k) if row_of else -1) if k else \
-            obs.step(tuple(q), tuple(qd), (0.0, 0.0), t, 1, tuple(vs), row_of(k) if row_of else -1)
+        obs.step(tuple(q), tuple(qd), applied, t, 1, tuple(vs), row_of(k) if row_of else -1)
         out_t.append(t)
         out_r.append(obs.residual_nm)
         out_e.append(obs.excess_nm)
@@ -33,9 +33,9 @@ def _drive(obs, arm, tau_ext, n, *, qd0=(0.5, 0.4), tau=(0.0, 0.0), t_ext=0.2, v
         ext = np.asarray(tau_ext) if t >= t_ext else np.zeros(2)
         h = DT / 100
         for _ in range(100):
-            def f(x):
+            def f(x):  # called within this iteration only: the loop's applied and ext are the ones meant
                 qq, vv = x[:2], x[2:]
-                return np.concatenate([vv, arm.forward_dynamics(qq, vv, np.asarray(applied) + ext)])
+                return np.concatenate([vv, arm.forward_dynamics(qq, vv, np.asarray(applied) + ext)])  # noqa: B023
             x = np.concatenate([q, qd])
             k1 = f(x); k2 = f(x + h / 2 * k1); k3 = f(x + h / 2 * k2); k4 = f(x + h * k3)
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
@@ -76,7 +76,7 @@ def test_the_bound_covers_a_coulomb_reversal_the_reference_announces(arm):
                                  ambiguous_samples=2, ambiguous_speed_rad_s=0.0)
     obs = MomentumObserver(cfg, DT, arm)
     # Decelerating from +0.05 rad/s: a constant torque below gravity compensation.
-    t, r, e = _drive(obs, arm, (0.0, 0.0), 300, qd0=(0.05, 0.05), tau=(-20.0, -10.0), t_ext=9.0,
+    _t, r, e = _drive(obs, arm, (0.0, 0.0), 300, qd0=(0.05, 0.05), tau=(-20.0, -10.0), t_ext=9.0,
                      vs_of=lambda t, qd: qd - 0.02 * np.sign(qd))
     assert np.abs(r).max() > 0.3            # the friction jump shows in r ...
     assert e.max() < 0.02                   # ... and the bound holds it
@@ -97,7 +97,7 @@ def test_per_row_baseline_removes_a_repeating_disturbance_and_keeps_a_new_one(ar
         t = k * DT
         # A kinematically frozen arm (q, qd constant) whose momentum balance misses
         # periodic(k) N m, then 1 N m more from 0.7 s: feed p' = 0 with tau = n - ext.
-        m11, m12, m22, n2, n3 = arm.dynamics_f(*q, *qd, *qd)
+        _m11, _m12, _m22, n2, n3 = arm.dynamics_f(*q, *qd, *qd)
         ext = periodic(k) + (1.0 if t >= 0.7 else 0.0)
         mask = obs.step(q, qd, (n2 - ext, n3 - ext), t, 1, qd, k % 100)
         if mask and alarm is None:

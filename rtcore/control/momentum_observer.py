@@ -230,8 +230,8 @@ class MomentumObserver:
 
 
 def _raise_to(mx: list, e2: float, e3: float) -> None:
-    """A running per-joint maximum, in place."""
-    if e2 > mx[0]:
+    """A running per-joint maximum, in place (branches, not max(): a call fewer per cycle)."""
+    if e2 > mx[0]:  # noqa: PLR1730
         mx[0] = e2
-    if e3 > mx[1]:
+    if e3 > mx[1]:  # noqa: PLR1730
         mx[1] = e3
