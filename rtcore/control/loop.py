@@ -134,6 +134,7 @@ class ControlLoop:
         self.replanned = False
         self.slowed = False
         self.replan_pending = False
+        self._pending_slowdown = False    # the plan in flight is the fallback's time scaling
         self.replanned_at_s: float | None = None
         self.slowed_at_s: float | None = None
         self.supervisor_stop: str | None = None    # the supervisor's reason for a controlled stop
@@ -300,6 +301,7 @@ class ControlLoop:
             self.replanner.request(k, self.q, self.qd, remedy.available_torque_nm, self,
                                    slowdown=remedy.slowdown)
             self.replan_pending = True
+            self._pending_slowdown = kind is RemedyKind.SLOWDOWN
 
     def _swap_in(self, k: int, swap: Trajectory) -> None:
         """Swapped in between cycles. The plan starts where the robot was when it was asked
@@ -309,7 +311,7 @@ class ControlLoop:
         waited = k - self.replanner.requested_at
         j = swap.nearest_row(self.meas.position_rad, self.qd, min(rest, 2 * waited + 20))
         self.trajectory, self.traj_k0 = swap, k - j
-        if "slowdown" in swap.metadata:
+        if self._pending_slowdown:     # what was asked for, not what the plan's metadata inherited
             self.slowed = True
             self.slowed_at_s = k * self.period_s
         else:
