@@ -415,8 +415,7 @@ class Supervisor:
             return None
         if self._no_speed_fits:
             return self._stop(t_s, f"{reason}; no speed fits the torque left ({self._no_speed_fits})", new)
-        late = fb.stop_within_s is not None and t_s - self._failed_at >= fb.stop_within_s
-        if self._slowdown_step < len(fb.slowdown_factors) and not late:
+        if self._slowdown_step < len(fb.slowdown_factors) and not self._stop_due(t_s):
             factor = fb.slowdown_factors[self._slowdown_step]
             self._slowdown_step += 1
             relative = factor / self.slowdown
@@ -433,11 +432,14 @@ class Supervisor:
             return None
         return self._stop(t_s, reason, new)
 
+    def _stop_due(self, t_s: float) -> bool:
+        """``stop_within_s`` has passed since the second remedy failed."""
+        within = self._fallback.stop_within_s
+        return within is not None and self._failed_at is not None and t_s - self._failed_at >= within
+
     def _stop_if_late(self, t_s: float, new: list) -> Remedy | None:
-        fb = self._fallback
-        if fb.stop_within_s is not None and self._failed_at is not None \
-                and t_s - self._failed_at >= fb.stop_within_s and self._inside_since is None:
-            return self._stop(t_s, f"the error is still outside the tolerance {fb.stop_within_s:g} s "
+        if self._stop_due(t_s) and self._inside_since is None:
+            return self._stop(t_s, f"the error is still outside the tolerance {self._fallback.stop_within_s:g} s "
                                    f"after the second remedy failed", new)
         return None
 
