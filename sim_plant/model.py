@@ -19,14 +19,15 @@ two-link arm whose centres of mass are offset inside each link:
     g   = g0 (m2 [R(q2) c2]_x + m3 [R(q2) L + R(q2+q3) c3]_x,  m3 [R(q2+q3) c3]_x)
     f_i = B_i G_i^2 q_i' + |G_i| Tc_i(sign q_i')  (asymmetric Coulomb, none at q' = 0)
 
-The hot path works on Python floats (two joints: a 2x2 solve by hand is an order
-of magnitude faster than numpy's). The test suite holds this form against the
-Robotics Toolbox oracle and a recursive Newton-Euler written independently.
+The hot path is the compiled kernels of ``rtcore.compiled.dynamics`` on the arm's folded
+constants (``ArmConstants``; two joints: a 2x2 solve by hand). The test suite holds this
+form against the Robotics Toolbox oracle and a recursive Newton-Euler written independently.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -159,68 +160,28 @@ def blend(base: ArmConstants, others, weights) -> ArmConstants:
 
 
 def hot_path(constants: ArmConstants):
-    """``(dynamics_f, accel_f)``: Eq. 1's terms as two closures over folded constants.
+    """``(dynamics_f, accel_f)``: Eq. 1's terms at these constants, the compiled kernels
+    (``rtcore.compiled.dynamics``) bound to them.
 
     ``dynamics_f(q2, q3, qd2, qd3, vs2, vs3) -> (M11, M12, M22, n2, n3)``: M(q)
     (armature included) and n(q, q') in one evaluation; the Coulomb term takes its
     sign from (vs2, vs3) (pass q' for the physical friction, see ``bias_torque_f``).
-    ``accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0) -> (q2'', q3'')``: M^-1 (tau - n)
-    with the physical friction, by the closed-form 2x2 inverse; ``t_s`` is ignored (the
-    arm is time-invariant) and is there so that the plant's faulted, time-dependent
-    dynamics share the signature.
-
-    The controller calls the first once a cycle, the plant's RK4 the second four times
-    a period: constants in closure cells with the parameter products folded (m3 a2 c3,
-    g0 m3 c3, ...) cost about half the interpreted operations of attribute loads. The
-    two share their first lines on purpose: ``accel_f`` calling ``dynamics_f`` would add a
-    frame to every RK4 stage (tests/test_model.py checks one against the other).
+    ``accel_f(q2, q3, qd2, qd3, tau2, tau3) -> (q2'', q3'')``: M^-1 (tau - n) with the
+    physical friction, by the closed-form 2x2 inverse.
     With c the COM offsets in the links' planes, mh = m3 a2 (c3x cos q3 - c3y sin q3):
         M11 = k11 + 2 mh,  M12 = k12 + mh,  M22 = k22
         n2 = g2 + b2 q2' - hn q3' (2 q2' + q3') + coulomb,  n3 = hn q2'^2 + g3 + b3 q3' + coulomb
     with hn = m3 a2 (c3x sin q3 + c3y cos q3) and g2, g3 the gravity torques.
     """
-    k11, k12, k22, ax, ay, g2x, g2y, g3x, g3y, b2, b3, cp2, cp3, cn2, cn3 = constants
-    sin, cos = math.sin, math.cos
+    from rtcore.compiled import dynamics, entry
 
-    def dynamics_f(q2, q3, qd2, qd3, vs2, vs3):
-        s3, k3 = sin(q3), cos(q3)
-        mh = ax * k3 - ay * s3
-        hn = ax * s3 + ay * k3
-        q23 = q2 + q3
-        g3 = g3x * cos(q23) - g3y * sin(q23)
-        n2 = g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3)
-        n3 = hn * qd2 * qd2 + g3 + b3 * qd3
-        if vs2 > 0.0:
-            n2 += cp2
-        elif vs2 < 0.0:
-            n2 += cn2
-        if vs3 > 0.0:
-            n3 += cp3
-        elif vs3 < 0.0:
-            n3 += cn3
-        return k11 + mh + mh, k12 + mh, k22, n2, n3
+    k = constants_array(constants)
+    return functools.partial(entry(dynamics.dynamics), k), functools.partial(entry(dynamics.accel), k)
 
-    def accel_f(q2, q3, qd2, qd3, tau2, tau3, t_s=0.0):
-        s3, k3 = sin(q3), cos(q3)
-        mh = ax * k3 - ay * s3
-        hn = ax * s3 + ay * k3
-        q23 = q2 + q3
-        g3 = g3x * cos(q23) - g3y * sin(q23)
-        r2 = tau2 - (g2x * cos(q2) - g2y * sin(q2) + g3 + b2 * qd2 - hn * qd3 * (qd2 + qd2 + qd3))
-        r3 = tau3 - (hn * qd2 * qd2 + g3 + b3 * qd3)
-        if qd2 > 0.0:
-            r2 -= cp2
-        elif qd2 < 0.0:
-            r2 -= cn2
-        if qd3 > 0.0:
-            r3 -= cp3
-        elif qd3 < 0.0:
-            r3 -= cn3
-        m11, m12 = k11 + mh + mh, k12 + mh
-        det = m11 * k22 - m12 * m12
-        return (k22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
 
-    return dynamics_f, accel_f
+def constants_array(constants: ArmConstants) -> np.ndarray:
+    """The constants as the kernels take them: float64 (15,)."""
+    return np.array(constants, dtype=float)
 
 
 class PumaArm:

@@ -19,12 +19,15 @@ of the joint in turn.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from rtcore.sim_plant.faults import FaultKind, FaultSpec
-from rtcore.sim_plant.model import PumaArm, RobotParams, blend, hot_path
+from rtcore.compiled import dynamics as kernels
+from rtcore.compiled import entry
+from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
+from rtcore.sim_plant.model import PumaArm, RobotParams, constants_array
 from rtcore.sim_plant.sensors import Encoder, SensorSpec
 
 from rtcore.schema import spec
@@ -74,10 +77,9 @@ class Plant:
         self._arm = PumaArm(healthy)
         self.faults = tuple(faults)
         self._param_faults = tuple(f for f in self.faults if f.changes_dynamics)
-        self._fault_constants = tuple(PumaArm(_apply_fault(healthy, f)).constants for f in self._param_faults)
-        self._fault_arms = tuple(hot_path(k)[0] for k in self._fault_constants)
         self._derating = [f for f in self.faults if not f.changes_dynamics]
-        self._accel = self._make_accel()
+        self._kernel_args = _kernel_arms(healthy, self._param_faults)
+        self._period = functools.partial(entry(kernels.period), *self._kernel_args)
         rng = np.random.default_rng(seed)
         cpr = [counts_per_motor_rev * abs(lk.gear_ratio) for lk in nominal.links]
         self.encoders = tuple(Encoder(c, float(rng.uniform(-0.5, 0.5)), sensors.noise_counts_rms, rng)
@@ -87,6 +89,7 @@ class Plant:
         self.q = [float(q0_rad[0]), float(q0_rad[1])]
         self.qd = [0.0, 0.0]
         self.torque_applied = (0.0, 0.0)
+        self._x = np.zeros(5)          # (t, q2, q3, v2, v3): the period kernel's state
 
     @property
     def arm(self) -> PumaArm:
@@ -104,51 +107,18 @@ class Plant:
             lim[j] *= 1.0 - f.gamma(t_s) * (1.0 - f.scale)
         return lim[0], lim[1]
 
-    def _make_accel(self):
-        """q'' of the real robot at (q, q', tau, t): the healthy arm's closure itself when no
-        fault changes the dynamics, else that of the one arm whose parameters are the healthy
-        ones plus every active fault's change weighted by its gamma_i(t) (Eqs. 3-4, see
-        ``faults``). While the gammas sit at 0 or 1 (abrupt faults, and incipient ones before
-        and long after their time) that arm's closure is built once per weight vector and
-        kept; while an incipient fault's gamma is strictly between 0 and 1, M and n of the
-        blended arm are formed at each stage from those of the healthy and the single-fault
-        arms (both linear in the constants, ``model.ArmConstants``) and solved."""
-        healthy = self._arm.accel_f
-        if not self._param_faults:
-            return healthy
-        gammas = tuple(f.gamma for f in self._param_faults)
-        arms = (self._arm.dynamics_f,) + self._fault_arms
-        closures = {}
-
-        def one_arm(w):
-            f = closures[w] = hot_path(blend(self._arm.constants, self._fault_constants, w))[1]
-            return f
-
-        # Before the first fault the healthy arm, once every gamma is 1 the arm with all the
-        # changes: two comparisons instead of the gammas on most stages of a run.
-        first_s = min(f.time_s for f in self._param_faults)
-        settled_s = max(f.settled_s for f in self._param_faults)
-        settled = one_arm((1.0,) * len(gammas))
-
-        def accel(q2, q3, qd2, qd3, tau2, tau3, t):
-            if t < first_s:
-                return healthy(q2, q3, qd2, qd3, tau2, tau3)
-            if t >= settled_s:
-                return settled(q2, q3, qd2, qd3, tau2, tau3)
-            w = tuple([gamma(t) for gamma in gammas])
-            f = closures.get(w)
-            if f is None:
-                if w.count(0.0) + w.count(1.0) < len(w):
-                    return _blended_accel(arms, (1.0 - sum(w),) + w, q2, q3, qd2, qd3, tau2, tau3)
-                f = one_arm(w)
-            return f(q2, q3, qd2, qd3, tau2, tau3)
-
-        return accel
-
     def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3, t_s) -> tuple[float, float]:
         """q'' of the real robot at time ``t_s``, every fault active then included, rad/s^2
-        (the function the RK4 integrates; the drive limits are ``step``'s)."""
-        return self._accel(q2, q3, qd2, qd3, tau2, tau3, t_s)
+        (what the RK4 integrates; the drive limits are ``step``'s)."""
+        arms, times, taus, first_s, settled_s, work = self._kernel_args
+        if t_s < first_s:
+            k = arms[0]
+        elif t_s >= settled_s:
+            k = work[1]
+        else:
+            k = np.empty(15)
+            kernels.blended(arms, times, taus, float(t_s), k)
+        return entry(kernels.accel)(k, q2, q3, qd2, qd3, tau2, tau3)
 
     def step(self, tau_cmd_nm) -> None:
         """Apply a drive torque command for one control period (saturated to the drive limits)."""
@@ -156,20 +126,11 @@ class Plant:
         tau2 = min(max(float(tau_cmd_nm[0]), -lim2), lim2)
         tau3 = min(max(float(tau_cmd_nm[1]), -lim3), lim3)
         self.torque_applied = (tau2, tau3)
-        q2, q3 = self.q
-        v2, v3 = self.qd
-        t = self.t_s
-        n = self._steps
-        x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / n, n)
-        # A velocity that changes sign inside the period switches the Coulomb term there:
-        # redo the period in finer steps so the switch is resolved (RK4 is first order across it).
-        if (x[2] > 0.0) != (v2 > 0.0) or (x[3] > 0.0) != (v3 > 0.0):
-            m = self._steps * self.spec.switch_substeps
-            x = self._rk4(t, q2, q3, v2, v3, tau2, tau3, self.period_s / m, m)
-        q2, q3, v2, v3 = x
-        t += self.period_s
-        if not (math.isfinite(q2) and math.isfinite(q3) and math.isfinite(v2) and math.isfinite(v3)):
-            raise FloatingPointError(f"plant state diverged at t = {t:.4f} s")
+        x = self._x
+        x[0], x[1], x[2], x[3], x[4] = self.t_s, self.q[0], self.q[1], self.qd[0], self.qd[1]
+        if not self._period(x, tau2, tau3, self.period_s, self._steps, self.spec.switch_substeps):
+            raise FloatingPointError(f"plant state diverged at t = {self.t_s + self.period_s:.4f} s")
+        t, q2, q3, v2, v3 = x.tolist()
         self.q = [q2, q3]
         self.qd = [v2, v3]
         self.t_s = t
@@ -181,27 +142,6 @@ class Plant:
 
     def set_rng_state(self, state: dict) -> None:
         self._rng.bit_generator.state = state
-
-    def _rk4(self, t, q2, q3, v2, v3, tau2, tau3, h, n):
-        """n classical RK4 steps of size h under constant torque; returns (q2, q3, v2, v3)."""
-        acc = self._accel
-        hh = 0.5 * h
-        h6 = h / 6.0
-        for _ in range(n):
-            th = t + hh
-            k12, k13 = acc(q2, q3, v2, v3, tau2, tau3, t)
-            p2, p3 = v2 + hh * k12, v3 + hh * k13
-            k22, k23 = acc(q2 + hh * v2, q3 + hh * v3, p2, p3, tau2, tau3, th)
-            w2, w3 = v2 + hh * k22, v3 + hh * k23
-            k32, k33 = acc(q2 + hh * p2, q3 + hh * p3, w2, w3, tau2, tau3, th)
-            u2, u3 = v2 + h * k32, v3 + h * k33
-            t += h
-            k42, k43 = acc(q2 + h * w2, q3 + h * w3, u2, u3, tau2, tau3, t)
-            q2 += h6 * (v2 + 2.0 * p2 + 2.0 * w2 + u2)
-            q3 += h6 * (v3 + 2.0 * p3 + 2.0 * w3 + u3)
-            v2 += h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
-            v3 += h6 * (k13 + 2.0 * k23 + 2.0 * k33 + k43)
-        return q2, q3, v2, v3
 
     def sample(self) -> PlantSample:
         e2, e3 = self.encoders
@@ -218,21 +158,21 @@ class Plant:
                            q_meas, tau, self.torque_limit_at(self.t_s))
 
 
-def _blended_accel(arms, weights, q2, q3, qd2, qd3, tau2, tau3):
-    """M^-1 (tau - n) with M = sum_i w_i M_i and n = sum_i w_i n_i over the arms'
-    ``dynamics_f`` (Coulomb signs from q'): the arm at the weighted constants, since M and n
-    are linear in them."""
-    m11 = m12 = m22 = n2 = n3 = 0.0
-    for w, dyn in zip(weights, arms):
-        a11, a12, a22, b2, b3 = dyn(q2, q3, qd2, qd3, qd2, qd3)
-        m11 += w * a11
-        m12 += w * a12
-        m22 += w * a22
-        n2 += w * b2
-        n3 += w * b3
-    r2, r3 = tau2 - n2, tau3 - n3
-    det = m11 * m22 - m12 * m12
-    return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+def _kernel_arms(healthy: RobotParams, param_faults) -> tuple:
+    """The leading arguments of ``rtcore.compiled.dynamics.period`` for this arm and its
+    parameter faults: the constants (1 + m, 15) of the healthy arm and of each fault's change
+    alone, the faults' times and time constants (0: abrupt), the time of the first and the
+    time from which every gamma is 1 (inf, inf without faults), and the work rows (2, 15), the
+    second the all-faults arm's constants."""
+    arms = np.array([constants_array(PumaArm(healthy).constants)]
+                    + [constants_array(PumaArm(_apply_fault(healthy, f)).constants) for f in param_faults])
+    times = np.array([f.time_s for f in param_faults], dtype=float)
+    taus = np.array([f.tau_s if f.profile is Profile.INCIPIENT else 0.0 for f in param_faults], dtype=float)
+    first_s = min((f.time_s for f in param_faults), default=math.inf)
+    settled_s = max((f.settled_s for f in param_faults), default=math.inf)
+    work = np.zeros((2, 15))
+    kernels.blended(arms, times, taus, math.inf, work[1])
+    return arms, times, taus, first_s, settled_s, work
 
 
 def _apply_fault(params: RobotParams, f: FaultSpec) -> RobotParams:

@@ -23,24 +23,26 @@ ROOTS = {"rtcore": "rtcore", "drivers": "rtcore.drivers", "sim_plant": "rtcore.s
 # data package; ``config`` is rtcore.config, the typed configuration of every section.
 ALLOWED = {
     "kernel": set(),
+    # The per-cycle maths as numba kernels: numbers and arrays in, nothing of rtcore's.
+    "compiled": {"kernel"},
     "fuzzy": {"kernel"},
     "config": {"kernel", "fuzzy"},
     "runtime": {"kernel", "config"},
     "analysis": {"kernel", "config"},
     "planning": {"kernel", "config", "analysis"},
-    "control": {"kernel", "config", "fuzzy", "runtime", "planning"},
+    "control": {"kernel", "config", "fuzzy", "runtime", "planning", "compiled"},
     "log": {"kernel", "config", "runtime", "analysis"},
     "drivers": {"kernel", "config", "runtime", "log"},
-    "sim_plant": {"kernel", "config", "drivers"},
+    "sim_plant": {"kernel", "config", "drivers", "compiled"},
     # Campaigns: the file, the Dask engine, the table and its statistics. What a run is
     # (config, scenario, commissioning, report) is the cli's, handed to the engine.
     "campaign": {"kernel", "sim_plant", "analysis"},
     "cli": {"kernel", "config", "fuzzy", "runtime", "planning", "control", "analysis", "log", "drivers",
-            "sim_plant", "campaign"},
+            "sim_plant", "campaign", "compiled"},
 }
 ALLOWED["tools"] = {*ALLOWED["cli"], "cli"}
 SUBPACKAGES = ("fuzzy", "runtime", "planning", "control", "analysis", "log", "cli", "drivers", "sim_plant", "tools",
-               "campaign")
+               "campaign", "compiled")
 
 # A module longer than this states in its docstring why it is one module.
 MAX_LINES = 600

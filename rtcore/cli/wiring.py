@@ -290,7 +290,7 @@ def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
     model's on that trajectory (never less: a drive's limit is not traded for a learned
     guess). A function s (G,) -> (G, 2), or None without learned weights or a path
     parameter in the trajectory."""
-    from rtcore.control.estimator import NNFaultEstimator, fill_inputs
+    from rtcore.control.estimator import NNFaultEstimator
 
     traj = req.trajectory
     ec = cfg.estimator
@@ -303,7 +303,6 @@ def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
     order = np.argsort(s_rows, kind="stable")
     s_sorted = s_rows[order]
     ref_sorted = np.hstack([traj.q, traj.qd, traj.qdd])[first:][order]
-    x = [0.0] * ec.n_inputs
 
     def extra(s):
         s = np.asarray(s, float)
@@ -311,8 +310,7 @@ def learned_torque(cfg: RtcoreConfig, path, model: PumaArm, req):
         ref = np.column_stack([np.interp(s, s_sorted, ref_sorted[:, j]) for j in range(6)])
         out = np.empty((len(s), 2))
         for i in range(len(s)):
-            fill_inputs(x, ec.inputs, q[i], ref[i, 2:4], ref[i], None, ec.sign_width_rad_s)
-            b2, b3 = est.output_at(x)
+            b2, b3 = est.output_at_state(q[i], ref[i, 2:4], ref[i])
             m11, m12, m22 = model.mass_matrix_f(float(q[i, 0]), float(q[i, 1]))
             out[i] = (-(m11 * b2 + m12 * b3), -(m12 * b2 + m22 * b3))
         # Trusted only where it asks for more torque than the model does on the trajectory in

@@ -10,6 +10,10 @@ from typing import Protocol
 
 
 class DynamicsModel(Protocol):
+    constants: tuple[float, ...]
+    """The 15 constants of Eq. 1's closed form (``rtcore.sim_plant.model.ArmConstants``'
+    order): what the compiled controller evaluates M and n from."""
+
     def mass_matrix_f(self, q2: float, q3: float) -> tuple[float, float, float]:
         """(M11, M12, M22) of the symmetric 2x2 mass matrix."""
 

@@ -19,7 +19,7 @@ import operator
 
 from rtcore.config import RtcoreConfig
 from rtcore.control.controller import ComputedTorqueController
-from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator, fill_inputs
+from rtcore.control.estimator import ALARM, LEARNING, Detection, NNFaultEstimator
 from rtcore.control.momentum_observer import MomentumObserver
 from rtcore.control.state_filter import JointStateFilter
 from rtcore.control.supervisor import RemedyKind
@@ -37,6 +37,8 @@ from rtcore.runtime.executive import Executive, OverrunPolicy, Task
 
 _NAN2 = (math.nan, math.nan)
 _ZERO2 = (0.0, 0.0)
+_ZERO6 = (0.0,) * 6
+_DETECTION = tuple(Detection)       # the kernel's state number -> the member
 _LAST_NS = operator.attrgetter("last_ns")
 _NS_TO_US = (1e-3).__mul__
 
@@ -95,6 +97,10 @@ class ControlLoop:
         c = cfg.control
         self.controller = ComputedTorqueController(model, kp or c.kp, kv or c.kv, c.torque_limit_nm)
         self.state_filter = JointStateFilter(self.period_s, rad_per_count, c.state_filter)
+        # The compiled steps the tasks call (rtcore.compiled): the filter's, and the
+        # controller's M and n that the estimator's Eq. 24 reads a cycle later.
+        self._filter_step = self.state_filter._step
+        self._model_out = self.controller.model_out
         self.layout = RecordLayout(self.TASK_ORDER)
         self._row = compile_row(self.layout, (*_RECORD_SOURCES, (tuple(f"{n}_us" for n in self.TASK_ORDER), "*task_us")),
                                 _RECORD_ARGS, {"_NAN2": _NAN2})
@@ -152,8 +158,6 @@ class ControlLoop:
         self._tau_sent_prev = _ZERO2
         self._clamped_prev = (False, False)
         self.supervisor_events = []
-        self._raw_inputs = [0.0] * (cfg.estimator.n_inputs)
-        self._inputs, self._sign_width = cfg.estimator.inputs, cfg.estimator.sign_width_rad_s
         for residual in (self.fault_estimator, self.momentum_observer):
             if residual is not None:
                 residual.set_work_cycle(trajectory.samples if trajectory.repeat else None, trajectory.loop_start + 1)
@@ -194,13 +198,12 @@ class ControlLoop:
         if self._k_prev >= 0 and k - self._k_prev > n and (j := k - n - self.traj_k0) >= 0:
             then = self.trajectory.lookup(j)[1]
         self._k_prev = k
-        q, qd, qdd = self.state_filter.update(m.position_rad[0], m.position_rad[1], r, n, then)
-        if m.velocity_rad_s is not None:
-            # An ideal velocity sensor: use it, and the encoder angle unfiltered.
-            q, qd = m.position_rad, m.velocity_rad_s
-        else:
-            q = m.position_rad
-        self.q, self.qd, self.qdd = q, qd, qdd
+        p = m.position_rad
+        _, _, w2, w3, b2, b3 = self._filter_step(p[0], p[1], r, True, n, then or _ZERO6, then is not None)
+        self.qdd = (b2, b3)
+        # The encoder angle unfiltered; with an ideal velocity sensor, its velocity.
+        self.q = p
+        self.qd = (w2, w3) if m.velocity_rad_s is None else m.velocity_rad_s
 
     def _detect(self, k: int) -> None:
         if self.holding:
@@ -234,33 +237,31 @@ class ControlLoop:
         return band is None or (abs(qd[0] - r[2]) <= band and abs(qd[1] - r[3]) <= band)
 
     def _estimate_fault(self, k: int) -> None:
-        est = self.fault_estimator
         m = self.meas
-        tau_act = m.torque_actual_nm
-        x = self._raw_inputs
-        fill_inputs(x, self._inputs, self.q, self.qd, self.ref, tau_act, self._sign_width)
-        # Since the last sample the drives applied tau_act from the state the controller saw then.
-        out = est.step(self.qd, x, self.controller.model_accel(*tau_act), k * self.period_s,
-                       self.ref_index, m.sample_periods, self._on_reference())
-        self.residual = out.residual_rad_s
-        self.residual_detect = est.residual_lp
+        q, qd, tau_act = self.q, self.qd, m.torque_actual_nm
+        # Since the last sample the drives applied tau_act from the state the controller saw
+        # then (its M and n, controller.model_out): Eq. 24's model acceleration.
+        e2, e3, b2, b3, f2, f3, mask, det, alarm_t = self.fault_estimator.cycle(
+            self._model_out, q[0], q[1], qd[0], qd[1], self.ref, tau_act[0], tau_act[1], k * self.period_s,
+            self.ref_index, m.sample_periods)
+        self.residual = (e2, e3)
+        self.residual_detect = (f2, f3)
         # Bits 0-1: |Edet_j| >= delta_j once armed (before, the threshold means nothing); bit 2: alarm.
-        state = out.state
-        over = out.over_threshold_mask if state is not LEARNING else 0
+        state = self.detection = _DETECTION[int(det)]
+        over = int(mask) if state is not LEARNING else 0
         if over and self.nn_crossing_s is None:
             self.nn_crossing_s = k * self.period_s
         self.alarm_mask = over | ((state is ALARM) << 2)
-        self.detection = state
         if state is ALARM:
             if self.alarm_time_s is None:
-                self.alarm_time_s = out.alarm_time_s
-                self._event("alarm", t_s=out.alarm_time_s, residual_rad_s=list(self.residual_detect),
+                self.alarm_time_s = alarm_t
+                self._event("alarm", t_s=alarm_t, residual_rad_s=list(self.residual_detect),
                             threshold_rad_s=list(self.threshold))
             if self.accommodation and self.supervisor is None and not self.reconfigured:
                 self._reconfigure(k)
         # Eq. 27 cancels the learned fault once reconfigured; before, eta is only recorded.
-        self.beta_hat = out.beta_hat_rad_s2
-        self.eta = out.beta_hat_rad_s2 if self.reconfigured else _ZERO2
+        self.beta_hat = (b2, b3)
+        self.eta = self.beta_hat if self.reconfigured else _ZERO2
 
     def _reconfigure(self, k: int) -> None:
         self.reconfigured = True
