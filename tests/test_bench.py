@@ -387,9 +387,9 @@ def test_cycle_opcodes_counts_each_cycle_alike():
     for c4, c8 in ((four.whole, eight.whole), (four.compute, eight.compute)):
         assert c4["rtcore/control/loop.py:_write"] > 0
         assert c8["rtcore/control/loop.py:_write"] == 2 * c4["rtcore/control/loop.py:_write"]
-    assert {"rtcore/control/loop.py:_read", "rtcore/control/loop.py:_control", "sim_plant/model.py:accel_f"} <= set(four.whole)
+    assert {"rtcore/control/loop.py:_read", "rtcore/control/loop.py:_control", "sim_plant/plant.py:step"} <= set(four.whole)
     # The plant moves between cycles (drivers/sim.py): in the whole cycle, not in its compute.
-    assert four.compute["sim_plant/model.py:accel_f"] == 0 < four.whole["sim_plant/model.py:accel_f"]
+    assert four.compute["sim_plant/plant.py:step"] == 0 < four.whole["sim_plant/plant.py:step"]
     assert {"rtcore/control/loop.py:_read", "rtcore/control/loop.py:_record"} <= set(four.compute)
     assert four.compute.total() < four.whole.total()
     with pytest.raises(SystemExit):

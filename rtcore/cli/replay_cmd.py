@@ -135,7 +135,7 @@ def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
 
         def lookup(self, k: int):
             i = min(k, self._n - 1)
-            return (self._shape.index(k) if self._shape is not None else i), self._table[i].tolist()
+            return (self._shape.index(k) if self._shape is not None else i), tuple(self._table[i].tolist())
 
     return RecordedReference()
 
