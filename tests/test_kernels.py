@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rtcore.sim_plant.faults import FaultSpec
+from rtcore.sim_plant.model import PumaArm
+from rtcore.sim_plant.plant import Plant, PlantSpec
+from rtcore.sim_plant.sensors import SensorSpec
 
 from rtcore import compiled
 from rtcore.cli.wiring import build_plant, load_scenario, nominal_model
 from rtcore.config import load_config
 from rtcore.schema import parse
-from rtcore.sim_plant.faults import FaultSpec
-from rtcore.sim_plant.model import PumaArm
-from rtcore.sim_plant.plant import Plant, PlantSpec
-from rtcore.sim_plant.sensors import SensorSpec
 
 GOLDEN = np.load(Path(__file__).parent / "data" / "cycle_golden.npz")
 ATOL = 1e-12
@@ -136,3 +136,82 @@ def test_estimator_is_the_recorded_one():
     assert {0, 1, 2} <= set(rows[:, 19].astype(int)), "the recording spans learning, armed and alarm"
     np.testing.assert_array_equal(got[:, 4:6], rows[:, 20:22])                 # mask, state: exactly
     np.testing.assert_allclose(got, rows[:, 16:26], rtol=0.0, atol=ATOL)
+
+
+def test_a_lockstep_run_compiles_nothing():
+    """Every kernel is compiled (or loaded) before the loop: a run, its first cycle included,
+    starts no compilation, and no kernel gains a signature."""
+    from rtcore.cli.wiring import planned_trajectory, run_sim
+
+    compiled.load()
+    cfg, sc = load_config(), load_scenario("paper-fault")
+    traj, kp, kv = planned_trajectory(cfg, sc)
+    before = {d: len(d.signatures) for d in compiled.kernels()}
+    with compiled.compile_events() as seen:
+        run = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv, duration_s=4.2)
+    assert run.loop.alarm_time_s is not None            # the alarm's path ran too
+    assert seen.count == 0
+    assert {d: len(d.signatures) for d in compiled.kernels()} == before
+
+
+_COLD_START = """
+import json, sys
+from rtcore import compiled
+from rtcore.cli.wiring import load_scenario, run_sim
+from rtcore.config import load_config
+with compiled.compile_events() as seen:
+    at_loop = []
+    run_sim(load_config(), load_scenario("nominal"), duration_s=0.2, on_loop=lambda loop: at_loop.append(seen.count))
+print(json.dumps({"report": compiled.load().as_dict(), "at_loop": at_loop[0], "after": seen.count}))
+"""
+
+
+def test_a_cold_cache_compiles_at_start_up_and_never_in_the_loop(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    runs = []
+    for _ in range(2):                      # cold, then warm from the same cache
+        out = subprocess.run([sys.executable, "-c", _COLD_START], env=env, capture_output=True, text=True,
+                             timeout=600, check=True)
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    cold, warm = runs
+    n = sum(len(sigs) for _, sigs in compiled._KERNELS)
+    assert cold["report"]["compiled"] == n and cold["report"]["cache"] == "cold"
+    assert warm["report"]["loaded_from_cache"] == n and warm["report"]["compiled"] == 0
+    for r in runs:
+        assert r["at_loop"] == r["after"]               # nothing compiled once the loop was built
+    assert any((tmp_path / "cache").rglob("*.nbi"))
+
+
+def test_a_read_only_install_caches_in_the_users_directory():
+    """A user who cannot write beside the sources (an install owned by root): numba keeps the
+    cache in the user's cache directory, and the kernels load."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        pytest.skip("needs root and setpriv to run as an unprivileged user")
+    import tempfile
+
+    top = Path(tempfile.mkdtemp(prefix="rtcore-ro-"))        # pytest's tmp_path is root's alone (0700)
+    os.chmod(top, 0o755)
+    home = top / "home"
+    home.mkdir()
+    shutil.chown(home, "nobody")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_"))}
+    env["HOME"] = str(home)
+    out = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-c",
+                          "from rtcore import compiled; r = compiled.load(); print(r.compiled + r.loaded_from_cache)"],
+                         env=env, capture_output=True, text=True, timeout=600, cwd=home)
+    try:
+        assert out.returncode == 0, out.stderr
+        assert int(out.stdout.split()[-1]) == sum(len(s) for _, s in compiled._KERNELS)
+        assert any((home / ".cache" / "numba").rglob("*.nbi")), "the cache went to the user's directory"
+    finally:
+        shutil.rmtree(top, ignore_errors=True)

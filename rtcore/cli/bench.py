@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from rtcore import compiled
 from rtcore.cli.bench_baseline import (
     Baseline,
     BaselineProcess,
@@ -446,6 +447,11 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "wake_later_than_period": count_over(stats.wake_latency_us, t.period_ns / 1000.0),
         "response_time_us": figures(stats.response_time_us),
         "cycle_compute_us": figures(stats.cycle_compute_us),
+        # The first cycle against the run's p99: no kernel compiles in it (rtcore.compiled).
+        "first_cycle_compute_us": (float(run.loop.layout.col(run.rows[:1], "compute_us")[0])
+                                   if recording == "trace" and stats.cycles else None),
+        # What loading the compiled kernels cost this process at start-up (a cold cache compiles).
+        "kernels": compiled.load().as_dict(),
         # The HAL's simulated hardware, run after each cycle (the sim backend's physics).
         "between_cycles_us": figures(stats.between_cycles_us),
         # The executive folding a batch of raw times into the histograms (a series a slack).

@@ -329,6 +329,18 @@ def _realtime_session(cfg, log):
     return RealtimeSession(cfg.timing.realtime)
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc/self/stat's start time against
+    CLOCK_BOOTTIME, to the kernel's clock tick), None where that cannot be read: the start-up
+    time ``rtcore run`` reports when its first cycle is released, interpreter and imports included."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def run(args) -> int:
     log = Log(fmt=getattr(args, "log_format", "text"))
     log.capture_python_logging()
@@ -462,6 +474,9 @@ def _run(args, log, service: Service) -> int:
         log(f"error: {exc}; exit {EXIT_USAGE}", event="startup_failed", level="error", exit_status=EXIT_USAGE)
         return EXIT_USAGE
     loop, executive = ctl.loop, ctl.executive
+    kernels = ctl.kernels
+    log(f"kernels: {kernels.loaded_from_cache} loaded from numba's cache, {kernels.compiled} compiled "
+        f"({kernels.as_dict()['cache']} cache), {kernels.seconds:.2f} s", event="kernels", **kernels.as_dict())
     if args.live is not None:
         log(f"live view on ws://{args.live[0]}:{ctl.recorder.live_port}", event="live", port=ctl.recorder.live_port)
     monitor.loop = loop
@@ -530,6 +545,8 @@ def _run(args, log, service: Service) -> int:
                 f"SIGINT/SIGTERM stops (to rest, hold {cfg.bus.stop_hold_cycles} cycles, then disable)",
                 event="running", duration_s=args.duration, hold_cycles=cfg.bus.stop_hold_cycles)
             t_run = time.perf_counter()
+            report["startup_s"] = process_age_s()
+            report["kernels"] = kernels.as_dict()
             result = ctl.run(start_hal=False)
             code = _finish(cfg, hal, loop, monitor, result, log, report, trace)
     finally:

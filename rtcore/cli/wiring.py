@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtcore import compiled
+from rtcore.compiled import LoadReport
 from rtcore.config import CONFIG_DIR, ConfigError, RtcoreConfig, load_yaml, spec
 from rtcore.control.loop import ControlLoop
 from rtcore.drivers.base import create_backend
@@ -354,6 +356,8 @@ class Controller:
     replanner: object | None = None
     recorder: object | None = None
     started: bool = False
+    # What loading the compiled kernels cost at start-up (rtcore.compiled.load).
+    kernels: LoadReport | None = None
 
     def start(self) -> None:
         """Start the replanner's worker. Under the wall clock it is a forked process: start it
@@ -408,6 +412,9 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
     ``on_warning``: the executive's overrun warnings (the daemon logs them).
     ``trace``: a ``BoundedTrace`` the sink puts rows into (``sink`` itself if it is one),
     folded in the executive's slack, a few rows at a time under a wall clock."""
+    # Every kernel compiled or loaded from the cache now, before any drive is enabled: the
+    # loop never compiles (rtcore.compiled).
+    kernels = compiled.load()
     if model is None:
         model = load_identified_model(cfg) if cfg.identification.enabled else nominal_model(cfg)
     supervisor, replanner = build_supervision(cfg, scenario, model, clock, priority)
@@ -430,7 +437,7 @@ def build_controller(cfg: RtcoreConfig, scenario: Scenario, hal, clock: Clock, *
         recorder = start_run_log(log_path, cfg, scenario, loop, backend=backend, extra=extra, live=live)
         if hasattr(hal, "frame_sink"):  # the CAN backend: its raw frames on /rtcore/can
             hal.frame_sink = recorder
-    return Controller(loop, executive, replanner, recorder)
+    return Controller(loop, executive, replanner, recorder, kernels=kernels)
 
 
 @dataclass

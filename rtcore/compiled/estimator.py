@@ -212,7 +212,7 @@ def cycle(params, state, theta, base_sum, base_n, xs, hs, back, model_out,
     _inputs(params, xs, q2, q3, qd2, qd3, ref, tau2, tau3)
     am2, am3 = model_accel(model_out, tau2, tau3)
     band = params[BAND]
-    on_ref = band != band or (abs(qd2 - ref[2]) <= band and abs(qd3 - ref[3]) <= band)   # nan: no band
+    on_ref = math.isnan(band) or (abs(qd2 - ref[2]) <= band and abs(qd3 - ref[3]) <= band)   # nan: no band
     return _step(params, state, theta, base_sum, base_n, xs, hs, back, qd2, qd3, am2, am3, t_s, row, periods, on_ref)
 
 

@@ -145,12 +145,12 @@ class NNFaultEstimator:
     @property
     def alarm_time_s(self) -> float | None:
         t = float(self._state[K.ALARM_T])
-        return None if t != t else t
+        return None if math.isnan(t) else t
 
     @property
     def armed_at_s(self) -> float | None:
         t = float(self._state[K.ARMED_T])
-        return None if t != t else t
+        return None if math.isnan(t) else t
 
     @property
     def w(self) -> list[float] | None:
@@ -307,7 +307,7 @@ class NNFaultEstimator:
             qd_rad_s[0], qd_rad_s[1], accel_model_prev_rad_s2[0], accel_model_prev_rad_s2[1], t_s, row, periods,
             on_reference)
         return EstimatorOutput((e2, e3), (b2, b3), int(mask), Detection(int(det)),
-                               None if alarm_t != alarm_t else alarm_t)
+                               None if math.isnan(alarm_t) else alarm_t)
 
     @property
     def delta_now(self) -> tuple[float, float]:
