@@ -24,12 +24,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from rtcore.compiled import dynamics as kernels
-from rtcore.compiled import entry
 from rtcore.sim_plant.faults import FaultKind, FaultSpec, Profile
 from rtcore.sim_plant.model import PumaArm, RobotParams, constants_array
 from rtcore.sim_plant.sensors import Encoder, SensorSpec
 
+from rtcore.compiled import dynamics as kernels
+from rtcore.compiled import entry
 from rtcore.schema import spec
 
 

@@ -208,7 +208,7 @@ def test_a_read_only_install_caches_in_the_users_directory():
     env["HOME"] = str(home)
     out = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-c",
                           "from rtcore import compiled; r = compiled.load(); print(r.compiled + r.loaded_from_cache)"],
-                         env=env, capture_output=True, text=True, timeout=600, cwd=home)
+                         env=env, capture_output=True, text=True, timeout=600, cwd=home, check=False)
     try:
         assert out.returncode == 0, out.stderr
         assert int(out.stdout.split()[-1]) == sum(len(s) for _, s in compiled._KERNELS)

@@ -28,12 +28,13 @@ def _row6(r):
 
 
 def record_run(scenario_name: str, duration_s: float, components) -> dict[str, np.ndarray]:
+    from rtcore.sim_plant.plant import Plant
+
     from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
     from rtcore.config import load_config
     from rtcore.control.controller import ComputedTorqueController
     from rtcore.control.estimator import NNFaultEstimator
     from rtcore.control.state_filter import JointStateFilter
-    from rtcore.sim_plant.plant import Plant
 
     calls = {}      # (component, id of the instance) -> rows: planning's simulations use others
 
@@ -88,12 +89,13 @@ def record_run(scenario_name: str, duration_s: float, components) -> dict[str, n
 def incipient_plant_case() -> dict[str, np.ndarray]:
     """A plant with an incipient link-3 mass fault (tau 0.3 s) and an abrupt joint-2 viscous
     fault, stepped 1500 periods on seeded torques (sign changes included)."""
-    from rtcore.config import load_config
-    from rtcore.schema import parse
     from rtcore.sim_plant.faults import FaultSpec
     from rtcore.sim_plant.model import PumaArm
     from rtcore.sim_plant.plant import Plant, PlantSpec
     from rtcore.sim_plant.sensors import SensorSpec
+
+    from rtcore.config import load_config
+    from rtcore.schema import parse
 
     cfg = load_config()
     nominal = PumaArm.from_yaml().params
