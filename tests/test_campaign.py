@@ -1,11 +1,13 @@
 """`rtcore campaign`: the file, its runs, the table, the statistics, and the Dask engine.
 
 The engine's tests run one small campaign (paper-fault cut to 4.3 s: two healthy robots and
-two link-3 mass faults on robot 0, so two commissionings) four ways: on a real ``dask
-scheduler`` with two ``dask worker`` processes on 127.0.0.1, on the default local cluster,
-with one of those workers killed in the middle, and interrupted (SIGINT) then resumed. Each
-gives the same table row for row, every column that is not a wall-clock measurement, and
-each row is what the run's own ``rtcore sim --campaign FILE --run ID --json`` reports.
+two link-3 mass faults on robot 0, so two commissionings) on a real ``dask scheduler`` with
+two ``dask worker`` processes on 127.0.0.1 and on the default local cluster, and on each of
+them with a worker killed in the middle, and interrupted (SIGINT) then resumed. Each gives
+the same table row for row, every column that is not a wall-clock measurement, and each row
+is what the run's own ``rtcore sim --campaign FILE --run ID --json`` reports. ``rtcore
+calibrate`` on that cluster gives the thresholds of its runs computed here, one after
+another, from their whole traces.
 """
 
 from __future__ import annotations
@@ -256,52 +258,105 @@ def test_the_default_local_cluster_gives_the_same_table(reference, small, tmp_pa
     assert _results(read_table(tmp_path)) == _results(reference[1])
 
 
-def test_a_worker_killed_in_the_middle_loses_no_run_and_runs_none_twice(dask_cluster, reference, small, tmp_path):
-    address, workers = dask_cluster
-    proc = subprocess.Popen([*RTCORE, "campaign", str(small), "--scheduler", address, "--out", str(tmp_path),
-                             "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    parts = tmp_path / "parts"
+def _wait_for_a_finished_run(proc, parts: Path) -> None:
     deadline = time.monotonic() + 120
     while not list(parts.glob("run-*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
-    _stop(workers[1])                      # the nanny and its worker, mid-campaign
-    written_when_killed = len(list(parts.glob("run-*.parquet")))
+
+
+def _where(cluster: str, dask_cluster) -> list[str]:
+    """The options of a campaign on the default local cluster (two workers) or on the
+    module's ``dask scheduler`` cluster."""
+    return ["--workers", "2"] if cluster == "local" else ["--scheduler", dask_cluster[0]]
+
+
+def _kill_a_busy_worker(address: str) -> str:
+    """SIGKILL a worker process that is running a task (its pid as the worker itself says,
+    ``Client.run``); its nanny starts another. Returns the task it ran."""
+    from distributed import Client
+
+    with Client(address, timeout="20s") as c:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            busy = {w: keys for w, keys in c.processing().items() if keys}
+            if busy:
+                worker, keys = next(iter(busy.items()))
+                os.kill(c.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+                return keys[0]
+            time.sleep(0.02)
+    raise AssertionError("no worker was running a task")
+
+
+def _no_run_lost_or_repeated(out: Path, reference_rows) -> list[dict]:
+    """The table after the campaign: each run once, all there, each row the run's own result
+    (less how many tries it took: a try lost with its worker is recorded as the row's error)."""
+    rows = read_table(out)
+    assert [r["run.id"] for r in rows] == [0, 1, 2, 3]
+    assert sorted(p.name for p in (out / "parts").glob("run-*.parquet")) == [f"run-{i:06d}.parquet" for i in range(4)]
+
+    def result(rows):
+        return {i: {k: v for k, v in r.items() if k not in ("run.attempts", "run.error")}
+                for i, r in _results(rows).items()}
+
+    assert result(rows) == result(reference_rows)
+    return rows
+
+
+@pytest.mark.parametrize("cluster", ["local", "scheduler"])
+def test_a_worker_killed_in_the_middle_loses_no_run_and_runs_none_twice(dask_cluster, reference, small, tmp_path,
+                                                                        cluster):
+    proc = subprocess.Popen([*RTCORE, "campaign", str(small), *_where(cluster, dask_cluster), "--out", str(tmp_path),
+                             "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if cluster == "local":
+        line = ""
+        while " scheduler " not in line and proc.poll() is None:
+            line = proc.stderr.readline()            # the campaign's first line names its scheduler
+        address = line.split(" scheduler ", 1)[1].split(",", 1)[0]
+    _wait_for_a_finished_run(proc, tmp_path / "parts")
+    written_when_killed = len(list((tmp_path / "parts").glob("run-*.parquet")))
+    if cluster == "local":
+        killed_task = _kill_a_busy_worker(address)
+    else:
+        _stop(dask_cluster[1][1])                   # the nanny and its worker, for good
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     assert written_when_killed < 4, "the campaign ended before the kill: nothing was tested"
-    rows = read_table(tmp_path)
-    assert [r["run.id"] for r in rows] == [0, 1, 2, 3]
-    assert _results(rows) == _results(reference[1])
+    rows = _no_run_lost_or_repeated(tmp_path, reference[1])
+    if cluster == "local":
+        # What the dead worker ran (a run, or a commissioning its robot's runs wait for) is
+        # the failure that is retried: its run's row says so.
+        retried = [r for r in rows if r["run.attempts"] == 2]
+        assert retried and all("KilledWorker" in r["run.error"] for r in retried), (killed_task, err)
+        assert all(r["run.attempts"] == 1 and r["run.error"] is None for r in rows if r not in retried)
 
 
-def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(reference, small, tmp_path, capsys):
-    proc = subprocess.Popen([*RTCORE, "campaign", str(small), "--workers", "1", "--out", str(tmp_path),
-                             "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    parts = tmp_path / "parts"
-    deadline = time.monotonic() + 120
-    while not list(parts.glob("run-*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
+@pytest.mark.parametrize("cluster", ["local", "scheduler"])
+def test_an_interrupted_campaign_resumes_without_losing_or_repeating_a_run(dask_cluster, reference, small, tmp_path,
+                                                                          capsys, cluster):
+    where = ["--workers", "1"] if cluster == "local" else _where(cluster, dask_cluster)
+    proc = subprocess.Popen([*RTCORE, "campaign", str(small), *where, "--out", str(tmp_path), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_a_finished_run(proc, tmp_path / "parts")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     before = {r["run.id"]: r for r in Table(tmp_path).rows().values()}
     assert 1 <= len(before) < 4, "the interrupt came after the last run: nothing was tested"
     # Without --resume the folder is refused, not overwritten; nor is another campaign resumed into it.
-    assert cli.main(["campaign", str(small), "--workers", "1", "--out", str(tmp_path)]) == 2
+    assert cli.main(["campaign", str(small), *where, "--out", str(tmp_path)]) == 2
     assert "--resume" in capsys.readouterr().err
     other = _write(tmp_path.parent, SMALL.replace("seed: 7", "seed: 8"), "other.yaml")
     assert cli.main(["campaign", str(other), "--out", str(tmp_path), "--resume"]) == 2
     assert "another campaign" in capsys.readouterr().err
-    assert cli.main(["campaign", str(small), "--workers", "1", "--out", str(tmp_path), "--resume", "--json",
+    assert cli.main(["campaign", str(small), *where, "--out", str(tmp_path), "--resume", "--json",
                      "--no-plots"]) == 0
     out, err = capsys.readouterr()
     assert f"({len(before)} already in" in err and json.loads(out)["completed"] == 4
-    rows = read_table(tmp_path)
-    assert [x["run.id"] for x in rows] == [0, 1, 2, 3]
+    rows = _no_run_lost_or_repeated(tmp_path, reference[1])
     after = {x["run.id"]: x for x in rows}
     for rid, row in before.items():             # kept as written, not run again
         assert after[rid]["run.finished_at"] == row["run.finished_at"]
-    assert _results(rows) == _results(reference[1])
+    assert all(x["run.attempts"] == 1 for x in rows)
 
 
 def test_a_run_over_its_time_limit_is_retried_once_and_kept_as_a_failed_row(tmp_path, capsys):
@@ -350,3 +405,53 @@ def test_the_detection_statistic_folded_in_batches_is_the_whole_runs():
     pre = np.abs(rows[1000:2000][:, [layout.index["Edet2_rad_s"], layout.index["Edet3_rad_s"]]]).max(axis=0)
     assert whole["peak_detection_statistic_rad_s"] == pre.tolist()
     assert any(v is not None for v in whole["first_passage_after_fault_s"].values())
+
+
+# -- rtcore calibrate as a campaign ----------------------------------------------------------------
+def _sequential_calibration(cfg, scenarios, *, runs, seed, duration_s):
+    """Per run, in this process, from its whole trace: max |Edet_j| over the rows from the
+    estimator's arming on, whether it was baselined, the observer's max plain and baselined
+    excess (rtcore calibrate's figures, not its code)."""
+    from rtcore.cli import wiring
+    from rtcore.cli.calibrate_cmd import healthy_variants, quiet_config
+
+    quiet = quiet_config(cfg)
+    peaks, baselined, excess = [], [], []
+    for base in scenarios:
+        for sc in healthy_variants(base, runs, 0.05, seed):
+            traj, kp, kv = wiring.planned_trajectory(quiet, sc)
+            run = wiring.run_sim(quiet, sc, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s)
+            rows, index, est = run.rows, run.loop.layout.index, run.loop.fault_estimator
+            assert len(rows) == round(duration_s * cfg.timing.rate_hz)        # every cycle's row
+            armed = rows[:, index["t_s"]] >= est.armed_at_s
+            peaks.append(np.abs(rows[armed][:, [index["Edet2_rad_s"], index["Edet3_rad_s"]]]).max(axis=0).tolist())
+            baselined.append(est._base_n is not None)
+            obs = run.loop.momentum_observer
+            excess.append(list(obs.max_excess_nm) + list(obs.max_baselined_excess_nm))
+    return peaks, baselined, np.array(excess)
+
+
+def test_calibrate_on_a_dask_cluster_gives_the_thresholds_of_its_runs_one_after_another(dask_cluster, capsys):
+    from rtcore.cli.wiring import load_scenario
+    from rtcore.config import load_config
+    from rtcore.schema import CONFIG_DIR
+
+    config = CONFIG_DIR / "anypath.yaml"            # the momentum observer on, beside the NN estimator
+    # A repeating path (the NN statistic baselined) and one that is not (the plain statistic).
+    names = ["paper-fault", "waypoints-once"]
+    assert cli.main(["calibrate", "--config", str(config), *[a for n in names for a in ("--scenario", n)],
+                     "--runs", "2", "--duration", "3.5", "--seed", "40", "--scheduler", dask_cluster[0],
+                     "--json"]) == 0
+    out, err = capsys.readouterr()
+    got = json.loads(out)
+    assert "calibrate: healthy run 4/4" in err
+    peaks, baselined, excess = _sequential_calibration(
+        load_config(config, require_thresholds=False), [load_scenario(n) for n in names], runs=2, seed=40,
+        duration_s=3.5)
+    assert baselined == [True, True, False, False]
+    assert got["per_run_max_abs_residual_rad_s"] == peaks and got["per_run_baselined"] == baselined
+    assert got["threshold_rad_s"] == (1.5 * np.max(peaks[:2], axis=0)).tolist()
+    assert got["per_run_momentum_max_excess_nm"] == excess[:, :2].tolist()
+    assert got["momentum_threshold_nm"] == (1.5 * excess[:, :2].max(axis=0)).tolist()
+    assert got["momentum_baseline_threshold_nm"] == (1.5 * excess[:, 2:].max(axis=0)).tolist()
+    assert np.all(excess[:2, 2:] > 0.0)             # the repeating path's baselined excess was judged

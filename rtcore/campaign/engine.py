@@ -135,6 +135,10 @@ class Cluster:
         return getattr(self.client, "dashboard_link", None)
 
     @property
+    def scheduler_address(self) -> str:
+        return self.client.scheduler.address
+
+    @property
     def threads(self) -> int:
         return max(1, sum(self.client.nthreads().values()))
 

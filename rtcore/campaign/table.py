@@ -116,6 +116,17 @@ class Table:
         return self.path
 
 
+class MemoryTable:
+    """A campaign's rows kept in memory, by id, for a command whose own output is not the
+    table (``rtcore calibrate``: its thresholds file); ``write_row`` as ``Table``'s."""
+
+    def __init__(self):
+        self.by_id: dict[int, dict] = {}
+
+    def write_row(self, row: dict) -> None:
+        self.by_id[row["run.id"]] = row
+
+
 def read_table(path: str | Path) -> list[dict]:
     """A campaign table's rows (``runs.parquet``, or a folder holding one)."""
     p = Path(path)

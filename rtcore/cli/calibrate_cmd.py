@@ -8,10 +8,13 @@ simulation of the robotic system". The procedure, repeatable from the command:
    error drawn uniformly within +-``--model-error`` (link masses, viscous and Coulomb
    friction, per joint; relative to the scenario's own robot, which already differs from
    the model), from a seeded generator; each such robot is commissioned as
-   the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot);
-3. record max |detection statistic_j| per joint once the estimator is armed (runs with a
-   per-row baseline for threshold_rad_s, the others for plain_threshold_rad_s) and, with
-   the momentum observer enabled, its max excess (plain and baselined);
+   the scenario says (a planned scenario: Cahill's Steps 1-4 on that robot). The runs are
+   the healthy robots of a campaign (``rtcore campaign``), Dask tasks on a local cluster
+   (--workers, default the core count) or an existing one (--scheduler);
+3. record max |detection statistic_j| per joint once the estimator is armed (each run's
+   ``peak_detection_statistic_rad_s``; runs with a per-row baseline for threshold_rad_s,
+   the others for plain_threshold_rad_s) and, with the momentum observer enabled, its max
+   excess (plain and baselined);
 4. delta_j = margin * max over the runs.
 
 Several --scenario: each is run --runs times and the deltas cover them all. The result goes
@@ -31,6 +34,7 @@ import yaml
 
 from rtcore import jsonout
 from rtcore.cli.args import COUNT, SECONDS, number
+from rtcore.cli.main import EXIT_FAILED, EXIT_USAGE
 from rtcore.config import load_config
 
 
@@ -48,6 +52,9 @@ def add_parser(sub) -> None:
     p.add_argument("--margin", type=number(float, gt=0.0), default=1.5, help="delta = margin * max |E| (default: 1.5)")
     p.add_argument("--seed", type=number(int, min=0), default=1000, help="first seed of the runs (default: 1000)")
     p.add_argument("--duration", type=SECONDS, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--workers", type=COUNT, metavar="N",
+                   help="worker processes of the local Dask cluster (default: the core count)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing Dask cluster, tcp://HOST:8786")
     p.add_argument("--out", metavar="FILE", help="write the thresholds YAML here (default: print only)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -67,78 +74,136 @@ def healthy_variants(scenario, runs: int, model_error: float, seed: int):
         yield robot_scenario(dataclasses.replace(scenario, faults=()), record)
 
 
-class ArmedResidualMax:
-    """max |detection statistic_j| (the Edet columns: what is compared with delta) over the
-    armed part of a run, shape (2,), folded as the run goes (a ``BoundedTrace``'s fold): the
-    rows from the sample the estimator armed at on (arm_after_s, or later when the baseline
-    had rows to cover). A row is folded after it was put, so the estimator has armed by then
-    if it armed at or before that row."""
-
-    def __init__(self, loop):
-        self.loop = loop
-        self._t = loop.layout.index["t_s"]
-        self._e = [loop.layout.index["Edet2_rad_s"], loop.layout.index["Edet3_rad_s"]]
-        self.max_abs = None
-        self.last_t_s = 0.0
-
-    def add_rows(self, rows) -> None:
-        self.last_t_s = float(rows[-1, self._t])
-        est = self.loop.fault_estimator
-        armed_at = est.armed_at_s if est is not None else None
-        if armed_at is None:
-            return
-        armed = rows[:, self._t] >= armed_at
-        if armed.any():
-            m = np.abs(rows[armed][:, self._e]).max(axis=0)
-            self.max_abs = m if self.max_abs is None else np.maximum(self.max_abs, m)
-
-    def result(self) -> np.ndarray:
-        if self.max_abs is None:
-            raise ValueError(f"the fault estimator never armed in the {self.last_t_s:.3f}-s "
-                             f"run (it arms after estimator.arm_after_s, once its per-row baseline covers "
-                             f"the work cycle): give a longer --duration")
-        return self.max_abs
+# A calibration run has no wall-clock limit (a campaign's timeout_s): a long --duration is asked for.
+NO_TIME_LIMIT_S = 1e9
 
 
-def max_residual(run) -> np.ndarray:
-    """``ArmedResidualMax`` of a run (its trace's fold, or its rows folded now)."""
-    for fold in getattr(run.trace, "folds", ()):
-        if isinstance(fold, ArmedResidualMax):
-            run.trace.flush()
-            return fold.result()
-    fold = ArmedResidualMax(run.loop)
-    fold.add_rows(run.rows)
-    return fold.result()
+def quiet_config(cfg):
+    """``cfg`` with thresholds so large that nothing trips: every run sees the healthy
+    residuals only (an alarm would make the supervisor act, and the run another one)."""
+    return dataclasses.replace(
+        cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9), plain_threshold_rad_s=(1e9, 1e9)),
+        momentum_observer=dataclasses.replace(cfg.momentum_observer, threshold_nm=(1e9, 1e9),
+                                              baseline_threshold_nm=(1e9, 1e9)))
+
+
+def _changed(plain: dict, base: dict) -> dict:
+    """The keys of ``plain`` (a config as ``to_plain`` gives it) whose values differ from
+    ``base``'s, nested as a campaign's ``factors.config`` override."""
+    out = {}
+    for k, v in plain.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            sub = _changed(v, base[k])
+            if sub:
+                out[k] = sub
+        elif k not in base or base[k] != v:
+            out[k] = v
+    return out
+
+
+def _shipped_or_path(source: str, folder: Path) -> str:
+    """A file as a run record names it: a shipped one by name (each worker's own install
+    has it), another by its absolute path."""
+    p = Path(source).resolve()
+    return p.stem if p.parent == folder.resolve() else str(p)
+
+
+def calibration_records(cfg, scenarios, *, runs: int, model_error: float, seed: int,
+                        duration_s: float | None) -> list[dict]:
+    """The calibration as campaign runs: for each scenario (loaded from its file), the
+    healthy robots 0..runs-1 of a campaign with ``seed`` and ``model_error`` (as
+    ``healthy_variants``), under ``quiet_config(cfg)``: ``cfg``'s file with what differs from
+    it as the runs' config override. Run ids follow the scenarios, then the robots.
+    A config or scenario that its file and the override do not give back: ``ValueError``."""
+    from rtcore.campaign.spec import from_mapping
+    from rtcore.cli import campaign_runs
+    from rtcore.cli.wiring import SCENARIO_DIR, load_scenario
+    from rtcore.config import DEFAULT_CONFIG, to_plain
+
+    quiet = quiet_config(cfg)
+    config = "" if not cfg.source or Path(cfg.source).resolve() == DEFAULT_CONFIG.resolve() else str(
+        Path(cfg.source).resolve())
+    base = load_config(config or None, require_thresholds=False)
+    over = _changed(to_plain(quiet), to_plain(base))
+    over.pop("source", None)
+    records = []
+    for sc in scenarios:
+        name = _shipped_or_path(sc.source, SCENARIO_DIR)
+        if dataclasses.replace(load_scenario(name), source=sc.source) != sc:
+            raise ValueError(f"scenario {sc.name} differs from its file {sc.source}: calibrate a scenario file")
+        campaign = from_mapping({"name": "calibrate", "scenario": name, "config": config, "seed": seed,
+                                 "duration_s": duration_s, "healthy_robots": runs, "timeout_s": NO_TIME_LIMIT_S,
+                                 "factors": {"model_error": [model_error], "config": [over]}})
+        for r in campaign.runs():
+            records.append(dict(r, run_id=len(records)))
+    if records and campaign_runs.run_config(records[0]) != quiet:
+        raise ValueError(f"the controller config differs from its file {cfg.source} in a way a "
+                         f"config override does not carry")
+    return records
+
+
+class RunFailed(Exception):
+    """A calibration run failed (raised, or lost its worker) twice."""
+
+
+def _pair(row: dict, name: str) -> list[float]:
+    """A per-joint figure of a run's row (``rtcore.campaign.table.flatten``: ``name.0``, ``name.1``)."""
+    return [row[f"{name}.0"], row[f"{name}.1"]]
+
+
+def healthy_figures(row: dict, record: dict) -> tuple[list[float], bool, list[float] | None]:
+    """What the calibration takes of a healthy run's row: max |Edet_j| per joint over its
+    armed part (``peak_detection_statistic_rad_s``: without a fault or an alarm, every armed
+    row), whether that statistic was baselined, and the momentum observer's max excess,
+    plain then baselined, (4,) N m (None: no observer)."""
+    if row["run.status"] != "ok":
+        raise RunFailed(f"healthy run {row['run.id']} (robot {record['robot']}, seed {record['seed']}) "
+                        f"failed: {row['run.error']}")
+    if row.get("peak_detection_statistic_rad_s.0") is None:
+        raise ValueError(f"the fault estimator never armed in the {row['duration_s']:g}-s run (it arms after "
+                         f"estimator.arm_after_s, once its per-row baseline covers the work cycle): give a "
+                         f"longer --duration")
+    momentum = None
+    if "residuals.momentum_observer.max_excess_nm.0" in row:
+        momentum = (_pair(row, "residuals.momentum_observer.max_excess_nm")
+                    + _pair(row, "residuals.momentum_observer.max_baselined_excess_nm"))
+    return _pair(row, "peak_detection_statistic_rad_s"), row["residuals.nn_estimator.baselined"], momentum
 
 
 def calibrate(cfg, scenario, *, runs=20, model_error=0.05, margin=1.5, seed=1000, duration_s=None,
-              progress=None) -> dict:
+              progress=None, workers=None, scheduler=None, say=None) -> dict:
     """``scenario``: one Scenario or a list of them (each run ``runs`` times, seeds from
-    ``seed`` on for each). With the momentum observer enabled its delta is calibrated from the
-    same runs (max excess over its own arming time)."""
-    from rtcore.cli.wiring import planned_trajectory, run_sim
+    ``seed`` on for each). The runs are a campaign's (``calibration_records``), on a local
+    cluster of ``workers`` processes (default: the core count) or the Dask cluster at
+    ``scheduler``; ``progress(done, total)`` after each. With the momentum observer enabled
+    its delta is calibrated from the same runs (max excess over its own arming time).
+    A run that failed twice: ``RunFailed``; one in which the estimator never armed: ``ValueError``."""
+    from rtcore.campaign.engine import Cluster, execute
+    from rtcore.campaign.table import MemoryTable
+    from rtcore.cli import campaign_runs
 
     scenarios = list(scenario) if isinstance(scenario, (list, tuple)) else [scenario]
+    records = calibration_records(cfg, scenarios, runs=runs, model_error=model_error, seed=seed,
+                                  duration_s=duration_s)
+    table = MemoryTable()
+    cluster = Cluster.connect(scheduler, workers)
+    try:
+        if say is not None:
+            say(f"{len(records)} healthy runs on {cluster.threads} worker threads, scheduler "
+                f"{cluster.scheduler_address}, dashboard {cluster.dashboard}")
+        execute(records, cluster=cluster, table=table, run_fn=campaign_runs.run_record,
+                plan_fn=campaign_runs.commission_on_worker, plan_key=campaign_runs.plan_key,
+                row_of=lambda r: {"run.id": r["run_id"]},
+                progress=None if progress is None else lambda state: progress(state.finished, state.total))
+    finally:
+        cluster.close()
     maxima, momentum, baselined = [], [], []
-    # Thresholds this large never trip, so every run sees the healthy residuals only.
-    quiet = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, threshold_rad_s=(1e9, 1e9),
-                                                                                plain_threshold_rad_s=(1e9, 1e9)),
-                                momentum_observer=dataclasses.replace(cfg.momentum_observer, threshold_nm=(1e9, 1e9),
-                                                                      baseline_threshold_nm=(1e9, 1e9)))
-    total = runs * len(scenarios)
-    for base in scenarios:
-        for sc in healthy_variants(base, runs, model_error, seed):
-            trajectory, kp, kv = planned_trajectory(quiet, sc)
-            run = run_sim(quiet, sc, trajectory=trajectory, kp=kp, kv=kv,
-                          duration_s=duration_s if duration_s is not None else sc.duration_s,
-                          on_loop=lambda loop: loop.sink.folds.append(ArmedResidualMax(loop)))
-            maxima.append(max_residual(run).tolist())
-            baselined.append(run.loop.fault_estimator._base_n is not None)
-            obs = run.loop.momentum_observer
-            if obs is not None:
-                momentum.append(list(obs.max_excess_nm) + list(obs.max_baselined_excess_nm))
-            if progress:
-                progress(len(maxima), total)
+    for r in records:
+        peak, judged, excess = healthy_figures(table.by_id[r["run_id"]], r)
+        maxima.append(peak)
+        baselined.append(judged)
+        if excess is not None:
+            momentum.append(excess)
     # The NN statistic where a per-row baseline was judged (a repeating path) and where none
     # was (the plain statistic: threshold_rad_s too when no run had a baseline).
     per_run = np.array(maxima)
@@ -195,12 +260,19 @@ def run(args) -> int:
     def progress(i, n):
         print(f"\rcalibrate: healthy run {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
 
+    def say(line):
+        print(f"rtcore calibrate: {line}", file=sys.stderr, flush=True)
+
     try:
         result = calibrate(cfg, scenario, runs=args.runs, model_error=args.model_error, margin=args.margin,
-                           seed=args.seed, duration_s=args.duration, progress=progress)
-    except ValueError as exc:
+                           seed=args.seed, duration_s=args.duration, progress=progress, workers=args.workers,
+                           scheduler=args.scheduler, say=say)
+    except (ValueError, RunFailed) as exc:
         print(f"rtcore calibrate: {', '.join(s.name for s in scenario)}: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE if isinstance(exc, ValueError) else EXIT_FAILED
+    except OSError as exc:
+        print(f"rtcore calibrate: cannot reach the scheduler {args.scheduler}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     result["command"] = "rtcore " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("rtcore") else "rtcore calibrate"
     result["date"] = datetime.date.today().isoformat()
     if args.out:

@@ -139,7 +139,7 @@ def execute_campaign(campaign, records, out_dir: Path, *, scheduler=None, worker
     cluster = Cluster.connect(scheduler, workers)
     try:
         say(f"campaign {campaign.name}: {len(records)} runs ({len(done)} already in {table.path.parent}), "
-            f"{cluster.threads} worker threads, dashboard {cluster.dashboard}")
+            f"{cluster.threads} worker threads, scheduler {cluster.scheduler_address}, dashboard {cluster.dashboard}")
         state = execute(records, cluster=cluster, table=table, run_fn=campaign_runs.run_record,
                         plan_fn=campaign_runs.commission_on_worker, plan_key=campaign_runs.plan_key,
                         row_of=row_of, progress=progress, in_flight=in_flight, done_ids=done)

@@ -203,19 +203,26 @@ def sim_report(run) -> dict:
 def residual_crossings(loop, fault_s: float | None) -> dict:
     """Each residual's first crossing of its threshold, side by side: the NN estimator's
     statistic (once armed) and the momentum observer's excess (once armed), with the delay
-    after the first fault (negative: before it, a false alarm)."""
+    after the first fault (negative: before it, a false alarm), and what ``rtcore calibrate``
+    takes of a healthy run besides ``peak_detection_statistic_rad_s``: whether the NN
+    statistic was baselined, and the observer's largest plain and baselined excess, N m."""
     def entry(t_s):
         return {"first_crossing_s": t_s,
                 "delay_s": None if t_s is None or fault_s is None else t_s - fault_s}
 
     out = {}
-    if loop.fault_estimator is not None:
-        out["nn_estimator"] = entry(loop.nn_crossing_s)
+    est = loop.fault_estimator
+    if est is not None:
+        # baselined: the statistic was E less its per-row healthy mean (held against
+        # threshold_rad_s), else the plain one (plain_threshold_rad_s): which delta rtcore
+        # calibrate sets from this run.
+        out["nn_estimator"] = dict(entry(loop.nn_crossing_s), baselined=est._base_n is not None)
     obs = loop.momentum_observer
     if obs is not None:
         out["momentum_observer"] = dict(entry(obs.alarm_time_s), order=obs.cfg.order,
                                         threshold_nm=list(obs.threshold_nm),
-                                        max_excess_nm=list(obs.max_excess_nm))
+                                        max_excess_nm=list(obs.max_excess_nm),
+                                        max_baselined_excess_nm=list(obs.max_baselined_excess_nm))
     return out
 
 
