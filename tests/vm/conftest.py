@@ -52,6 +52,26 @@ def _unavailable(reason: str):
     pytest.skip(msg)
 
 
+# The compiled kernels' cache for the guest (rtcore.compiled): built on the host for numba's
+# generic x86-64 target, so that code compiled here runs on the CPU qemu emulates, and shared
+# writable (--rw) so that numba accepts it as a cache directory. Compiling under TCG instead
+# would take minutes per process.
+GENERIC_CACHE = REPO / "tools" / "vm" / "cache" / "numba-generic"
+GENERIC_ENV = {"NUMBA_CPU_NAME": "generic", "NUMBA_CACHE_DIR": str(GENERIC_CACHE)}
+
+
+def _generic_kernel_cache() -> list[str]:
+    """Load (compile the first time) every kernel on the host into GENERIC_CACHE; the runner's
+    arguments that hand it to the guest."""
+    GENERIC_CACHE.mkdir(parents=True, exist_ok=True)
+    out = subprocess.run([sys.executable, "-c", "from rtcore import compiled; print(compiled.load())"],
+                         env=dict(os.environ, **GENERIC_ENV), capture_output=True, text=True, timeout=900,
+                         check=False)
+    assert out.returncode == 0, f"building the generic kernel cache failed:\n{out.stderr[-3000:]}"
+    sys.stderr.write(f"vm: kernels for the guest in {GENERIC_CACHE}: {out.stdout.strip()}\n")
+    return ["--rw", str(GENERIC_CACHE), *(a for k, v in GENERIC_ENV.items() for a in ("--env", f"{k}={v}"))]
+
+
 @pytest.fixture(scope="session")
 def run_in_vm():
     """A function run_in_vm(*command, timeout=..., args=[...]) -> VMResult.
@@ -75,10 +95,11 @@ def run_in_vm():
         last = [ln for ln in prep.output.splitlines() if "run_in_vm:" in ln]
         _unavailable(last[-1] if last else prep.output.strip()[-500:])
     assert prep.returncode == 0, f"run_in_vm.py --prepare failed:\n{prep.output}"
+    kernels = _generic_kernel_cache()
 
     def run(*command: str, timeout: float = 300, args: tuple[str, ...] = ()) -> VMResult:
         return _stream(
-            [sys.executable, str(RUNNER), "--timeout", str(timeout), *args, "--", *command],
+            [sys.executable, str(RUNNER), "--timeout", str(timeout), *kernels, *args, "--", *command],
             timeout=timeout + 60,
         )
 

@@ -144,6 +144,10 @@ def test_nominal_run_and_operator_stop(vm):
         else:
             assert s["bus"][key] == n, key
     assert s["bus"]["foreign"] == 0
+    # The guest loaded every kernel from the host's generic-CPU cache (conftest): nothing
+    # compiled under TCG.
+    assert s["kernels"]["compiled"] == 0 and s["kernels"]["loaded_from_cache"] > 0, s["kernels"]
+    print(f"nominal: kernels {s['kernels']}, start-up {s['startup_s']:.1f} s")
     print(f"nominal: longest silence of a drive {_longest_silence(c.frames)} cycles; "
           f"{s['bus']['late_tpdo']} late TPDOs, {s['bus']['missed_tpdo']} missed")
     missed = _missed_fraction(s)
