@@ -558,3 +558,15 @@ def test_slack_work_raising_stops_safely_and_says_where():
     res = ex.run(max_cycles=10)
     assert res.reason is StopReason.TASK_ERROR and res.last_cycle == 1
     assert "after cycle 1: slack raised ValueError: fold failed" in res.detail
+
+
+@pytest.mark.parametrize("cycles", [3, 700])          # within the first batch of 512, and past it
+def test_the_first_cycles_compute_is_kept_apart(cycles):
+    """cycle 0's compute is reported on its own (the compiled kernels' promise: the first cycle
+    is no slower than the rest), whether or not its batch was folded before the run ended."""
+    ex, _s, _ = make(lambda s: [s.task("read", _at({0}, 400 * US, 100 * US)), s.task("write", 50 * US)])
+    ex.run(max_cycles=cycles)
+    st = ex.stats
+    assert st.first_cycle_compute_us == 450.0
+    assert st.cycle_compute_us.hi == 450.0 and st.cycle_compute_us.lo == 150.0
+    assert st.as_dict()["first_cycle_compute_us"] == 450.0

@@ -448,8 +448,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         "response_time_us": figures(stats.response_time_us),
         "cycle_compute_us": figures(stats.cycle_compute_us),
         # The first cycle against the run's p99: no kernel compiles in it (rtcore.compiled).
-        "first_cycle_compute_us": (float(run.loop.layout.col(run.rows[:1], "compute_us")[0])
-                                   if recording == "trace" and stats.cycles else None),
+        "first_cycle_compute_us": stats.first_cycle_compute_us,
         # What loading the compiled kernels cost this process at start-up (a cold cache compiles).
         "kernels": compiled.load().as_dict(),
         # The HAL's simulated hardware, run after each cycle (the sim backend's physics).

@@ -326,6 +326,11 @@ def print_summary(r: dict) -> None:
             print(_row(f"  baseline ({b['name']})", b["wake_latency_us"]))
     print(_row("response time", r["response_time_us"]))
     print(_row("cycle compute", r["cycle_compute_us"]))
+    if r.get("first_cycle_compute_us") is not None:
+        k = r["kernels"]
+        print(f"  first cycle's compute {r['first_cycle_compute_us']:.1f} us (p99 of the run "
+              f"{r['cycle_compute_us']['p99']:.1f}); kernels: {k['loaded_from_cache']} loaded from the cache, "
+              f"{k['compiled']} compiled, {k['seconds']:.2f} s at start-up")
     if r["between_cycles_us"]["count"]:
         print(_row("between cycles", r["between_cycles_us"]) + "  (the simulated plant, after each cycle)")
     if r["accounting_us"]["count"]:

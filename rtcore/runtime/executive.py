@@ -141,10 +141,12 @@ class ExecutiveStats:
     overruns: int = 0                   # task runs over budget, all tasks
     warnings: int = 0
     warnings_suppressed: int = 0
+    first_cycle_compute_us: float | None = None     # cycle 0's compute (None: no cycle ran)
 
     def as_dict(self) -> dict:
         return {
             "cycles": self.cycles,
+            "first_cycle_compute_us": self.first_cycle_compute_us,
             "deadline_misses": self.deadline_misses,
             "skipped_periods": self.skipped_periods,
             "longest_miss_streak": self.longest_miss_streak,
@@ -402,6 +404,8 @@ class Executive:
                     self.consecutive_misses = 0
         finally:
             batch.flush(b)
+        if batch.first_row is not None:
+            stats.first_cycle_compute_us = batch.first_row[1 + 2] / 1000.0     # series 2: the compute
         stats.cycles = ran
         reason, detail = self._stop
         if reason in SAFE_STOP_REASONS and self.on_safe_stop is not None:

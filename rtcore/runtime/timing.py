@@ -231,7 +231,7 @@ class SampleBatch:
     """
 
     __slots__ = ("_acc", "_arrays", "_current", "_fold_all", "_fold_next", "_fold_view", "_views",
-                 "capacity", "histograms", "pending", "rows", "stride")
+                 "capacity", "first_row", "histograms", "pending", "rows", "stride")
 
     def __init__(self, histograms, capacity: int = 512):
         if capacity < 1:
@@ -248,6 +248,9 @@ class SampleBatch:
         self.pending = False
         self._fold_view = self._fold_all = None
         self._fold_next = 0
+        # The first row ever stored (mask, then the series' samples), kept when its array is
+        # folded: the first cycle's times against the run's percentiles.
+        self.first_row: tuple[int, ...] | None = None
 
     def full(self) -> array.array:
         """The current array is full: schedule it for folding, return the other one. (What
@@ -255,6 +258,8 @@ class SampleBatch:
         self._finish()
         i = self._current
         view, fresh = self._views[i][:self.capacity], self._arrays[1 - i]
+        if self.first_row is None:
+            self.first_row = tuple(int(v) for v in view[0])
         # The new state in one statement, no call inside it: a signal handler that raises
         # (Ctrl-C) cannot leave the array both scheduled and current, to be folded twice.
         self._fold_view, self._fold_next, self._fold_all, self.rows, self._current, self.pending = (
@@ -285,6 +290,8 @@ class SampleBatch:
         then the accumulated bin counts go into the histograms."""
         self._finish()
         if base:
+            if self.first_row is None:
+                self.first_row = tuple(int(v) for v in self._views[self._current][0])
             self._schedule(self._views[self._current], base // self.stride)
             self._finish()
         for h, tally in zip(self.histograms, self._acc):
