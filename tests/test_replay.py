@@ -180,3 +180,68 @@ def test_the_lockstep_replay_of_a_late_run_reproduces_its_state_estimate(tmp_pat
     assert r["cycles"] == len(run.rows)
     assert "qd2_est_rad_s" not in r["first_difference_by_column"]
     assert "qd3_est_rad_s" not in r["first_difference_by_column"]
+
+
+def test_a_streamed_log_gives_the_rows_read_whole_from_any_row(fault_log, monkeypatch):
+    """open_log's batches are read_log's rows, in order, from any row on (its seek table)."""
+    import numpy as np
+
+    from rtcore.log import reader
+    from rtcore.log.reader import open_log
+
+    _, path = fault_log
+    whole = read_log(path).rows
+    monkeypatch.setattr(reader, "STREAM_BATCH_ROWS", 256)
+    log = open_log(path)
+    assert log.cycles == len(whole) == 4000 and len(log.seek) > 4
+    assert log.layout.columns == read_log(path).layout.columns
+    for start in (0, 1, 255, 256, 1999, 3999, 4000):
+        got = [(first, rows) for first, rows in log.batches(start)]
+        assert [f for f, _ in got] == sorted(f for f, _ in got) and (not got or got[0][0] == start)
+        rows = np.concatenate([r for _, r in got]) if got else np.empty((0, whole.shape[1]))
+        assert np.array_equal(rows, whole[start:], equal_nan=True)
+
+
+def test_the_replay_holds_a_bounded_window_of_the_log(cfg, tmp_path, monkeypatch):
+    """A replay reads its log as it goes: the recorded rows held at once (the backend's and the
+    comparison's, which lags by at most the trace's ring) stay far below the log's length."""
+    from rtcore.drivers import mcap_replay
+
+    from rtcore.log import reader
+    from rtcore.records import TRACE_PENDING_ROWS
+
+    sc = dict(FAULT_SCENARIO, name="longer", duration_s=12.0, faults=[])
+    path = tmp_path / "longer.mcap"
+    run_sim(cfg, parse(Scenario, sc), log_path=path)
+    monkeypatch.setattr(reader, "STREAM_BATCH_ROWS", 64)
+    held = [0]
+    pull = mcap_replay._Feed.pull
+
+    def counting_pull(feed):
+        got = pull(feed)
+        batches = {id(rows): len(rows) for r in feed.readers for _, rows in r._held}
+        held[0] = max(held[0], sum(batches.values()))
+        return got
+
+    monkeypatch.setattr(mcap_replay._Feed, "pull", counting_pull)
+    r = replay(path)
+    assert r["identical"] and r["cycles"] == r["recorded_cycles"] == 12000
+    # The ring's 4096 rows, and the batches at its two ends (64 rows each, to a chunk's end).
+    assert 0 < held[0] <= TRACE_PENDING_ROWS + 1024 < 12000 / 2
+
+
+def test_a_replanned_run_replays_exactly(tmp_path, capsys):
+    """The supervisor's replan is reproduced: the recorded reference from the swap on (read from
+    the log at the swap) is what the replay's replanner gives, so every command is the recorded one."""
+    import numpy as np
+
+    from rtcore.records import Mode
+
+    path = tmp_path / "derating.mcap"
+    assert rtcore_main(["sim", "--scenario", "derating", "--log", str(path), "--json"]) == 0
+    assert strict_json.loads(capsys.readouterr().out)["replanned_at_s"] is not None
+    r = replay(path)
+    assert r["identical"] and r["max_abs_torque_diff_nm"] == 0.0 and r["cycles"] == 7000
+    assert r["replayed"]["first_mode_change_t_s"] == r["recorded"]["first_mode_change_t_s"] is not None
+    data = read_log(path)
+    assert Mode.REPLANNED in set(np.nan_to_num(data.layout.col(data.rows, "mode")).astype(int).tolist())

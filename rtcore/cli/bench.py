@@ -41,7 +41,7 @@ from rtcore.cli.bench_baseline import (
     pool_histograms,
 )
 from rtcore.config import RtcoreConfig
-from rtcore.records import TraceBuffer
+from rtcore.records import BoundedTrace, TraceBuffer
 from rtcore.runtime.clock import WallClock
 from rtcore.runtime.executive import ExecutiveStats
 from rtcore.runtime.realtime import RealtimeSession
@@ -106,7 +106,8 @@ def lockstep_run(cfg: RtcoreConfig, scenario, *, duration_s: float, cpus: tuple[
     ``cpus``, the collector off when ``timing.realtime.gc_disable`` (as in the wall-clock
     loop): the executive's stats of the code's cost with warm caches. ``recording``: into
     the in-memory TraceBuffer (a lockstep run cannot use the MCAP recorder's lossy ring: it
-    outruns the writer), else none. ``reference``: (trajectory, kp, kv) as the wall-clock run's."""
+    outruns the writer; ``duration_s`` is at most LOCKSTEP_REFERENCE_MAX_S, so its rows are
+    at most 60 000), else none. ``reference``: (trajectory, kp, kv) as the wall-clock run's."""
     from rtcore.cli.wiring import run_sim
 
     traj, kp, kv = reference
@@ -323,7 +324,8 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
     """Run the controller on the WallClock for ``duration_s`` and measure a baseline beside it.
 
     ``recording``: "mcap" (the MCAP recorder writing ``log_path`` from its writer process,
-    rows dropped rather than waited for), "trace" (the in-memory TraceBuffer) or None (off).
+    rows dropped rather than waited for), "trace" (in memory: a ``BoundedTrace``, constant
+    memory for any duration, as ``rtcore run`` without a log) or None (off).
     ``on_setup`` is called with the real-time session once it is in force, just before
     the first cycle (to print its items); ``on_loop`` is ``run_sim``'s. ``lockstep``: run
     the same cycles back to back before and after (``lockstep_reference``; sim backend only).
@@ -392,7 +394,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
 
     try:
         run = run_sim(cfg, scenario, trajectory=traj, kp=kp, kv=kv, duration_s=duration_s, backend=backend, clock=clock,
-                      make_sink=TraceBuffer if recording == "trace" else None,
+                      make_sink=BoundedTrace if recording == "trace" else None,
                       log_path=log_path if recording == "mcap" else None, around_run=around_run,
                       on_loop=install, live=live if recording == "mcap" else None)
         decisions.finish()
@@ -417,7 +419,7 @@ def run_bench(cfg: RtcoreConfig, scenario, *, duration_s: float, backend: str = 
         rec = {"recorder": f"McapRecorder (writer process) -> {log_path}",
                "dropped": int(sink.dropped_rows), "log_bytes": Path(log_path).stat().st_size}
     elif recording == "trace":
-        rec = {"recorder": "TraceBuffer (in memory)", "dropped": sink.dropped}
+        rec = {"recorder": "BoundedTrace (in memory)", "dropped": sink.dropped, "trace": sink.describe()}
     else:
         rec = {"recorder": "off", "dropped": 0}
     rec.update(on=recording is not None, rows=stats.cycles - rec["dropped"] if recording else 0)

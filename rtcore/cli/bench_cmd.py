@@ -30,7 +30,7 @@ what it does:
   (SCHED_FIFO, affinity, mlockall, timer slack, /dev/cpu_dma_latency, gc) applied as far
   as permitted; each step is reported as granted / refused (errno) / not requested.
   Recording is on unless --no-log: the MCAP recorder (writer process) when available,
-  else the in-memory TraceBuffer; the output says which.
+  else an in-memory BoundedTrace (constant memory for any --duration); the output says which.
 
   In parallel, on the CPUs not used by the loop, it measures a baseline: cyclictest
   (Debian package rt-tests) when installed, else the same executive running a task that
@@ -180,7 +180,7 @@ def run(args) -> int:
     if args.live_client and args.live is None:
         return _fail("--live-client connects to --live: give --live [HOST:]PORT (0: any free port)")
     recording, log_path, temporary = _recording(args)
-    what = {None: "off", "trace": "TraceBuffer (in memory: rtcore/log/ is not installed)",
+    what = {None: "off", "trace": "BoundedTrace (in memory: rtcore/log/ is not installed)",
             "mcap": f"MCAP recorder -> {log_path}{' (temporary)' if temporary else ''}"}[recording]
 
     def show_setup(session):

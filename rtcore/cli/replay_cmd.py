@@ -110,16 +110,19 @@ def _drop_keys_faults_do_not_take(faults) -> None:
                 del f[k]
 
 
-def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
-    """The recorded reference as the loop's trajectory: ``row(k)`` is recorded row k; the work
-    cycle's shape (samples, repeat, loop_start), which the estimator's per-row baseline
-    indexes, is the recorded trajectory's."""
+def _recorded_reference(rows, ref_cols: list[int], rate_hz: float, shape: dict | None):
+    """The recorded reference as the loop's trajectory: ``row(k)`` is recorded row k (of ``rows``,
+    the replay backend's ``RecordedRows``: the loop looks up the row the backend has just
+    served, or the one before); the work cycle's shape (samples, repeat, loop_start), which
+    the estimator's per-row baseline indexes, is the recorded trajectory's."""
     from rtcore.planning.trajectory import Trajectory
 
     class RecordedReference(Trajectory):
         def __init__(self):
-            super().__init__(rate_hz, ref[:, 0:2], ref[:, 2:4], ref[:, 4:6], repeat=False,
-                             metadata={"recorded_reference": True})
+            # Not Trajectory's arrays: the rows are read from the log as the replay reaches them.
+            self.rate_hz, self.repeat, self.loop_start, self.s = rate_hz, False, 0, None
+            self.metadata = {"recorded_reference": True}
+            self._n = len(rows)
             self._shape = None
             if shape and shape.get("samples", 0) >= 2:
                 n = int(shape["samples"])
@@ -135,20 +138,51 @@ def _recorded_reference(ref: np.ndarray, rate_hz: float, shape: dict | None):
 
         def lookup(self, k: int):
             i = min(k, self._n - 1)
-            return (self._shape.index(k) if self._shape is not None else i), self._table[i].tolist()
+            return (self._shape.index(k) if self._shape is not None else i), rows.row(i)[ref_cols].tolist()
 
     return RecordedReference()
 
 
-def _recorded_tail(ref: np.ndarray, rate_hz: float, latency_cycles: int):
-    """A replanner's plan function that returns the recorded reference from the swap cycle on."""
+def _recorded_tail(data, ref_cols: list[int], rate_hz: float, latency_cycles: int):
+    """A replanner's plan function that returns the recorded reference from the swap cycle on,
+    read from the log as the loop reaches it (a trajectory of its own rows, from the log's
+    batch that holds the swap cycle)."""
+    from rtcore.drivers.mcap_replay import RecordedRows
     from rtcore.planning.trajectory import Trajectory
 
+    n = data.cycles
+
+    class RecordedTail(Trajectory):
+        def __init__(self, k: int):
+            self.rate_hz, self.repeat, self.loop_start, self.s = rate_hz, False, 0, None
+            self.metadata = {"recorded_from_cycle": k}
+            self._k, self._n = k, n - k
+            self._log_rows = RecordedRows(data.batches(k), n)
+            self._rest = None
+            self._last = k
+
+        def lookup(self, j: int):
+            if j >= self._n:          # past the end: the last angles at rest (Trajectory's)
+                if self._rest is None:
+                    q = RecordedRows(data.batches(n - 1), n).row(n - 1)[ref_cols[:2]]
+                    self._rest = (float(q[0]), float(q[1]), 0.0, 0.0, 0.0, 0.0)
+                return self._n - 1, self._rest
+            i = self._k + j
+            row = tuple(self._log_rows.row(i)[ref_cols].tolist())
+            # The loop looks up its cycle's row, and the previous cycle's at most.
+            self._log_rows.forget_before(min(i, self._last))
+            self._last = i
+            return j, row
+
+        def nearest_row(self, q_rad, qd_rad_s, rows: int | None = None, horizon_s: float = 0.02) -> int:
+            m = min(rows or self._n, self._n)
+            ref = self._log_rows.rows(self._k, self._k + m)[:, ref_cols]
+            dq = ref[:, 0:2] - np.asarray(q_rad, float)
+            dv = (ref[:, 2:4] - np.asarray(qd_rad_s, float)) * horizon_s
+            return int(np.argmin((dq ** 2).sum(axis=1) + (dv ** 2).sum(axis=1)))
+
     def plan(req):
-        k = min(req.cycle + latency_cycles, len(ref) - 2)
-        tail = ref[k:]
-        return Trajectory(rate_hz, tail[:, 0:2], tail[:, 2:4], tail[:, 4:6], repeat=False,
-                          metadata={"recorded_from_cycle": k})
+        return RecordedTail(min(req.cycle + latency_cycles, n - 2))
 
     return plan
 
@@ -192,7 +226,8 @@ class _RunFigures:
 class _Comparison:
     """The replayed rows against the recorded ones, folded as the replay goes (a
     ``BoundedTrace``'s fold): row i of the replay ran at cycle k = t_s * rate and is compared
-    with recorded row k (replayed rows past the recording are not)."""
+    with recorded row k (replayed rows past the recording are not). ``rec_rows``: a
+    ``RecordedRows`` reader of its own, forgotten as compared."""
 
     def __init__(self, layout, rec_rows, rec_layout, rate_hz: float, tolerance_nm: float, cfg):
         self.lay, self.rec_rows, self.rec_layout = layout, rec_rows, rec_layout
@@ -215,7 +250,8 @@ class _Comparison:
             return self
         self.cycles += len(rows)
         self.replayed.add_rows(rows)
-        rec = self.rec_rows[at]
+        rec = self.rec_rows.take(at)
+        self.rec_rows.forget_before(int(at[-1]))
         tau_new, tau_old = lay.pair(rows, "tau", "nm"), rec_layout.pair(rec, "tau", "nm")
         diff = np.abs(tau_new - tau_old)
         self.max_diff = np.fmax(self.max_diff, np.fmax.reduce(diff, axis=0))
@@ -250,13 +286,16 @@ class _Comparison:
 
 def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: float = 0.0, out_log=None,
            progress=None) -> dict:
-    """Replay ``log_path`` and return the comparison report (see ``rtcore replay --help``)."""
+    """Replay ``log_path`` and return the comparison report (see ``rtcore replay --help``).
+    The log is read as the replay goes (``rtcore.log.reader.open_log``), in constant memory for
+    any length: once for its metadata and size, once to check and sum up the recorded rows
+    (before the run: a damaged message is refused before any is replayed), then for the replay."""
     from rtcore.cli import wiring
     from rtcore.config import load_config
-    from rtcore.log.reader import read_log
+    from rtcore.log.reader import open_log
     from rtcore.log.schemas import META_RUN
 
-    data = read_log(log_path, progress=progress)
+    data = open_log(log_path, progress=progress)
     with contextlib.ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rtcore-replay-")))
         if config is None:
@@ -273,16 +312,32 @@ def replay(log_path, *, config=None, speed: float | None = None, tolerance_nm: f
                        tolerance_nm=tolerance_nm, out_log=out_log)
 
 
+def _recorded_figures(data, cfg) -> tuple[dict, int]:
+    """The recorded run's figures (``_RunFigures``) and its sequence gaps, from every row of the
+    log, batch by batch; every row's span checked (HalError) and every message decoded (LogError)."""
+    from rtcore.drivers.mcap_replay import check_spans
+
+    lay = data.layout
+    figures, gaps, last_seq = _RunFigures(lay, cfg), 0, None
+    for first, rows in data.batches():
+        check_spans(rows, lay.columns, first)
+        figures.add_rows(rows)
+        seq = lay.col(rows, "seq")
+        gaps += int(np.count_nonzero(np.diff(seq if last_seq is None else np.r_[last_seq, seq]) != 1))
+        last_seq = seq[-1] if len(seq) else last_seq
+    return figures.result(), gaps
+
+
 def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, out_log) -> dict:
     from rtcore.cli import wiring
     from rtcore.control.loop import ControlLoop
     from rtcore.drivers.base import create_backend
-    from rtcore.drivers.mcap_replay import reference_rows
+    from rtcore.drivers.mcap_replay import RecordedRows, check_columns, reference_columns
     from rtcore.log.schemas import META_RUN
     from rtcore.records import BoundedTrace, RecordLayout
 
-    rec_rows, rec_layout = data.rows, data.layout
-    n = len(rec_rows)
+    rec_layout = data.layout
+    n = data.cycles
     run_meta = data.metadata.get(META_RUN, {})
     accommodation = data.meta_json(META_RUN, "accommodation", True)
     velocity_sensor = bool(data.meta_json(META_RUN, "velocity_sensor", False))
@@ -291,13 +346,17 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
         raise ValueError(f"the log was recorded at {rate:g} Hz, the config runs at {cfg.timing.rate_hz:g} Hz")
     if n < 2:
         raise ValueError(f"{log_path}: the log has {n} cycle(s); replay needs at least 2")
-    ref = reference_rows(rec_rows, rec_layout.columns)
-    traj = _recorded_reference(ref, rate, data.meta_json(META_RUN, "trajectory"))
-    hal = create_backend("replay", rows=rec_rows, columns=rec_layout.columns,
+    ref_cols = reference_columns(rec_layout.columns)
+    check_columns(rec_layout.columns)
+    recorded, gaps = _recorded_figures(data, cfg)
+    rows = RecordedRows(data.batches(), n)
+    traj = _recorded_reference(rows, ref_cols, rate, data.meta_json(META_RUN, "trajectory"))
+    comparison_rows = rows.reader()
+    hal = create_backend("replay", rows=rows, columns=rec_layout.columns,
                          torque_limit_nm=cfg.control.torque_limit_nm, velocity_sensor=velocity_sensor)
     clock = WallClock.from_timing(cfg.timing) if speed else SimClock()
     layout = RecordLayout(ControlLoop.TASK_ORDER)
-    comparison = _Comparison(layout, rec_rows, rec_layout, rate, tolerance_nm, cfg)
+    comparison = _Comparison(layout, comparison_rows, rec_layout, rate, tolerance_nm, cfg)
     # The replayed rows are folded into the comparison as the replay goes; none is kept (no figure).
     trace = BoundedTrace(layout, n + 1, keep_rows=2, folds=[comparison])
     ctl = wiring.build_controller(
@@ -308,7 +367,7 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
     loop, executive = ctl.loop, ctl.executive
     if ctl.replanner is not None:
         # The reference is an input: a replan swaps in the recorded reference from the swap on.
-        ctl.replanner.plan = _recorded_tail(ref, rate, ctl.replanner.latency_cycles)
+        ctl.replanner.plan = _recorded_tail(data, ref_cols, rate, ctl.replanner.latency_cycles)
     if speed:
         # Paced: releases every period / speed of wall time; the loop's own time stays k * period.
         executive.period_ns = max(1, round(cfg.timing.period_ns / speed))
@@ -327,9 +386,9 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
         "cycles": m,
         "recorded_cycles": n,
         **{k: v for k, v in compared.items() if k != "cycles"},
-        "recorded": _RunFigures(rec_layout, cfg).add_rows(rec_rows).result(),
+        "recorded": recorded,
         "replayed": comparison.replayed.result(),
-        "sequence_gaps": int(np.count_nonzero(np.diff(rec_layout.col(rec_rows, "seq")) != 1)),
+        "sequence_gaps": gaps,
         "stop_reason": result.reason.value,
         "stop_detail": result.detail,
         "gains": {"kp": list(loop.controller.kp), "kv": list(loop.controller.kv)},

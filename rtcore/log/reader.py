@@ -4,6 +4,7 @@ gives back every complete chunk (the indexed reader needs the summary at the fil
 
 from __future__ import annotations
 
+import bisect
 import io
 import json
 import math
@@ -43,8 +44,9 @@ class RawRecord:
     body: bytes | None          # None: the record is cut off (truncated file)
 
 
-def iter_raw_records(path) -> Iterator[RawRecord]:
-    """Every top-level MCAP record in file order, framing only (opcode, length, body).
+def iter_raw_records(path, start: int = 8) -> Iterator[RawRecord]:
+    """Every top-level MCAP record in file order from byte ``start`` (a record's offset; 8: the
+    first), framing only (opcode, length, body).
 
     Stops at the end of the file or at a record cut off by it (yielded with ``body=None``).
     Raises LogError for a missing, empty or non-MCAP file."""
@@ -65,7 +67,8 @@ def iter_raw_records(path) -> Iterator[RawRecord]:
                 yield RawRecord(0, -1, 8, None)
                 return
             raise LogError(f"{path}: not an MCAP file (bad magic bytes)")
-        off = 8
+        off = max(8, start)
+        fh.seek(off)
         while off < size:
             head = fh.read(9)
             if len(head) < 9:
@@ -114,10 +117,12 @@ def parse_record(rec: RawRecord):
 
 
 _COMPRESSIONS = ("", "zstd", "lz4")          # MCAP's chunk compressions
+_MESSAGE_HEAD = struct.Struct("<HIQQ")         # a Message's channel id, sequence, log and publish time
 
 
-def chunk_records(chunk, *, partial: bool = False):
-    """(records, complete) inside a chunk: Schema, Channel and Message objects.
+def chunk_records(chunk, *, partial: bool = False, channel_id: int | None = None):
+    """(records, complete) inside a chunk: Schema, Channel and Message objects (with
+    ``channel_id``, only that channel's messages: the others are skipped unparsed).
 
     A complete chunk is decompressed and its CRC checked by the mcap library's own
     ``get_chunk_data_stream`` (ValueError on a mismatch, a failed decompression or a
@@ -157,14 +162,18 @@ def chunk_records(chunk, *, partial: bool = False):
         opcode, length = struct.unpack_from("<BQ", data, off)
         if off + 9 + length > n:
             return out, False
-        body = data[off + 9: off + 9 + length]
-        s = ReadDataStream(io.BytesIO(body))
-        if opcode == 0x05:
-            out.append(Message.read(s, length))
-        elif opcode == 0x03:
-            out.append(Schema.read(s))
-        elif opcode == 0x04:
-            out.append(Channel.read(s))
+        if opcode == 0x05 and length >= _MESSAGE_HEAD.size:
+            # Message's fixed fields unpacked here: mcap's reader takes ~4x as long, and a
+            # replay reads its log three times.
+            channel, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, off + 9)
+            if channel_id is None or channel == channel_id:
+                out.append(Message(channel_id=channel, sequence=sequence, log_time=log_time,
+                                   publish_time=publish_time,
+                                   data=data[off + 9 + _MESSAGE_HEAD.size: off + 9 + length]))
+        elif opcode in (0x03, 0x04, 0x05):
+            s = ReadDataStream(io.BytesIO(data[off + 9: off + 9 + length]))
+            out.append(Message.read(s, length) if opcode == 0x05 else
+                       Schema.read(s) if opcode == 0x03 else Channel.read(s))
         off += 9 + length
     return out, off == n
 
@@ -206,23 +215,37 @@ def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=N
     """Read ``path`` front to back (works on a cut-off file): schemas, channels, metadata,
     attachments; every message of ``topics`` (None: all) goes to ``on_message(channel, message, schema)``.
     ``partial``: also salvage complete messages of a chunk cut off by the end of the file."""
+    res = ScanResult()
+    want = None if topics is None else set(topics)
+    for _offset, ch, msg in scan_messages(path, res, partial=partial, progress=progress):
+        if on_message is not None and (want is None or ch.topic in want):
+            on_message(ch, msg, res.schemas.get(ch.schema_id))
+    return res
+
+
+def scan_messages(path, res: ScanResult, *, start: int = 8, partial: bool = True, progress=None,
+                  channel_id: int | None = None) -> Iterator[tuple[int, object, object]]:
+    """(record offset, channel, message) of every message (``channel_id``: of that channel)
+    from byte ``start`` on, in file order (a chunk's messages with the chunk's offset); the
+    schemas, channels, metadata, attachments and header met go into ``res`` (``scan``'s
+    reading, one record at a time). A message of a channel not (yet) known is skipped.
+    LogError on a damaged record."""
     from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 
-    res = ScanResult()
     size = Path(path).stat().st_size if Path(path).exists() else 0
-    want = None if topics is None else set(topics)
 
-    def handle(obj):
+    def handle(offset, obj):
         if isinstance(obj, Schema):
             res.schemas[obj.id] = obj
         elif isinstance(obj, Channel):
             res.channels[obj.id] = obj
-        elif isinstance(obj, Message) and on_message is not None:
+        elif isinstance(obj, Message):
             ch = res.channels.get(obj.channel_id)
-            if ch is not None and (want is None or ch.topic in want):
-                on_message(ch, obj, res.schemas.get(ch.schema_id))
+            if ch is not None:
+                return offset, ch, obj
+        return None
 
-    for rec in iter_raw_records(path):
+    for rec in iter_raw_records(path, start):
         if progress is not None:
             progress(rec.offset, size)
         if rec.body is None:
@@ -231,22 +254,27 @@ def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=N
                 ch = partial_chunk(rec, path)
                 if ch is not None:
                     try:
-                        salvaged = chunk_records(ch, partial=True)[0]
+                        salvaged = chunk_records(ch, partial=True, channel_id=channel_id)[0]
                     except Exception:  # noqa: BLE001  (any decoding failure of the cut-off chunk)
                         salvaged = []          # the cut-off chunk gives nothing back
                     for obj in salvaged:
-                        handle(obj)
+                        if (m := handle(rec.offset, obj)) is not None:
+                            yield m
             break
+        if channel_id is not None and (rec.opcode == 0x07 or (
+                rec.opcode == 0x05 and len(rec.body) >= 2 and struct.unpack_from("<H", rec.body)[0] != channel_id)):
+            continue            # a message index, or another channel's message: not parsed
         try:
             obj = parse_record(rec)
-            inner = chunk_records(obj)[0] if isinstance(obj, Chunk) else None
+            inner = chunk_records(obj, channel_id=channel_id)[0] if isinstance(obj, Chunk) else None
         except Exception as exc:  # noqa: BLE001  (whatever mcap's parsers or a decompressor raise on bad bytes)
             raise LogError(f"{path}: damaged record (opcode 0x{rec.opcode:02x}) at byte {rec.offset}: "
                            f"{type(exc).__name__}: {exc} (rtlog doctor names the damage, rtlog recover "
                            f"keeps the rest)") from None
         if inner is not None:
             for o in inner:
-                handle(o)
+                if (m := handle(rec.offset, o)) is not None:
+                    yield m
             res.complete_chunks += 1
         elif isinstance(obj, Metadata):
             res.metadata[obj.name] = dict(obj.metadata)
@@ -254,9 +282,8 @@ def scan(path, *, topics=None, on_message=None, partial: bool = True, progress=N
             res.attachments.append(obj)
         elif isinstance(obj, Header):
             res.header = obj
-        else:
-            handle(obj)
-    return res
+        elif (m := handle(rec.offset, obj)) is not None:
+            yield m
 
 
 class LoggedLayout(RecordLayout):
@@ -268,16 +295,10 @@ class LoggedLayout(RecordLayout):
         self.index = {c: i for i, c in enumerate(self.columns)}
 
 
-@dataclass
-class LogData:
-    """A log's cycles as rows (the recorded layout), its metadata and events."""
+class _LogMetadata:
+    """What a read log says of itself (``metadata``: name -> {key: value})."""
 
-    path: Path
-    rows: np.ndarray
-    layout: LoggedLayout
     metadata: dict
-    events: list
-    scan: ScanResult
 
     def meta_json(self, record: str, key: str, default=None):
         v = self.metadata.get(record, {}).get(key)
@@ -293,30 +314,54 @@ class LogData:
         return json.loads(s) if s else None
 
 
-def decode_cycles(schema, datas, columns) -> np.ndarray:
-    """/rtcore/cycle messages as rows of the record ``columns``: rtcore_msgs/msg/Cycle (CDR,
-    the layout's fixed encoding, or any Cycle definition through mcap_ros2 by field name) or
-    the JSON rows of logs written before it (NaN for a column a message lacks)."""
-    datas = list(datas)
+@dataclass
+class LogData(_LogMetadata):
+    """A log's cycles as rows (the recorded layout), its metadata and events."""
+
+    path: Path
+    rows: np.ndarray
+    layout: LoggedLayout
+    metadata: dict
+    events: list
+    scan: ScanResult
+
+
+def cycle_decoder(schema, columns):
+    """``decode(datas) -> rows``: /rtcore/cycle messages as rows of the record ``columns``:
+    rtcore_msgs/msg/Cycle (CDR, the layout's fixed encoding, or any Cycle definition through
+    mcap_ros2 by field name) or the JSON rows of logs written before it (NaN for a column a
+    message lacks). Built once for a log's schema, called batch by batch."""
     columns = list(columns)
-    if not datas:
-        return np.empty((0, len(columns)))
+    empty = np.empty((0, len(columns)))
     if schema is not None and schema.encoding == "ros2msg":
         cc = CycleCdr(columns)
         if schema.data.decode(errors="replace") == cc.msgdef:
-            return cc.decode(datas)
+            return lambda datas: cc.decode(datas) if datas else empty
         decode = ros2_decoder(schema.name, schema.data.decode())
         fields = [field_name(c) for c in columns]
-        out = np.full((len(datas), len(columns)), np.nan)
-        for i, d in enumerate(datas):
-            m = decode(d)
-            out[i] = [getattr(m, f, math.nan) for f in fields]
-        return out
-    rows = []
-    for d in datas:
-        obj = json.loads(d)
-        rows.append([math.nan if obj.get(c) is None else obj[c] for c in columns])
-    return np.array(rows, dtype=np.float64).reshape(len(rows), len(columns))
+
+        def generic(datas):
+            out = np.full((len(datas), len(columns)), np.nan)
+            for i, d in enumerate(datas):
+                m = decode(d)
+                out[i] = [getattr(m, f, math.nan) for f in fields]
+            return out
+
+        return generic
+
+    def from_json(datas):
+        rows = []
+        for d in datas:
+            obj = json.loads(d)
+            rows.append([math.nan if obj.get(c) is None else obj[c] for c in columns])
+        return np.array(rows, dtype=np.float64).reshape(len(rows), len(columns))
+
+    return from_json
+
+
+def decode_cycles(schema, datas, columns) -> np.ndarray:
+    """/rtcore/cycle messages as rows of the record ``columns`` (``cycle_decoder``)."""
+    return cycle_decoder(schema, columns)(list(datas))
 
 
 def decode_events(schema, datas) -> list[dict]:
@@ -336,8 +381,27 @@ def message_columns(schema, first_data: bytes) -> list[str] | None:
     return list(json.loads(first_data))
 
 
+_DECODE_ERRORS = (ValueError, TypeError, KeyError, IndexError, AttributeError, EOFError, struct.error)
+# AttributeError: a JSON message that is not an object (no .get)
+
+
+def _logged_layout(path, res: ScanResult, schema, first_data: bytes | None) -> LoggedLayout:
+    """The recorded layout: the rtcore.layout metadata's, else what the first cycle message names."""
+    layout_meta = res.metadata.get(META_LAYOUT)
+    if layout_meta is None and first_data is None:
+        raise LogError(f"{path}: no rtcore records (no {META_LAYOUT} metadata and no {TOPIC_CYCLE} messages)")
+    try:
+        cols = json.loads(layout_meta["columns"]) if layout_meta else message_columns(schema, first_data)
+    except _DECODE_ERRORS as exc:
+        raise LogError(f"{path}: a {TOPIC_CYCLE} message does not decode: {exc}") from None
+    tasks = json.loads(layout_meta["task_names"]) if layout_meta else \
+        [c[:-3] for c in cols if c.endswith("_us") and c not in ("wake_latency_us", "compute_us")]
+    return LoggedLayout(cols, tasks)
+
+
 def read_log(path, *, progress=None) -> LogData:
-    """All ``/rtcore/cycle`` rows of a log (tolerant of a cut-off file), plus metadata and events."""
+    """All ``/rtcore/cycle`` rows of a log (tolerant of a cut-off file), plus metadata and events.
+    The rows of a log of any length without holding them all: ``open_log``."""
     path = Path(path)
     cycles: list[bytes] = []
     events: list[bytes] = []
@@ -351,16 +415,86 @@ def read_log(path, *, progress=None) -> LogData:
         (cycles if ch.topic == TOPIC_CYCLE else events).append(msg.data)
 
     res = scan(path, topics=(TOPIC_CYCLE, TOPIC_EVENTS), on_message=on_message, progress=progress)
-    layout_meta = res.metadata.get(META_LAYOUT)
-    if layout_meta is None and not cycles:
-        raise LogError(f"{path}: no rtcore records (no {META_LAYOUT} metadata and no {TOPIC_CYCLE} messages)")
-    cols = json.loads(layout_meta["columns"]) if layout_meta else message_columns(schemas.get(TOPIC_CYCLE), cycles[0])
-    tasks = json.loads(layout_meta["task_names"]) if layout_meta else \
-        [c[:-3] for c in cols if c.endswith("_us") and c not in ("wake_latency_us", "compute_us")]
+    layout = _logged_layout(path, res, schemas.get(TOPIC_CYCLE), cycles[0] if cycles else None)
     try:
-        rows = decode_cycles(schemas.get(TOPIC_CYCLE), cycles, cols)
+        rows = decode_cycles(schemas.get(TOPIC_CYCLE), cycles, layout.columns)
         evs = decode_events(schemas.get(TOPIC_EVENTS), events)
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError, EOFError, struct.error) as exc:
-        # AttributeError: a JSON message that is not an object (no .get)
+    except _DECODE_ERRORS as exc:
         raise LogError(f"{path}: a {TOPIC_CYCLE} or {TOPIC_EVENTS} message does not decode: {exc}") from None
-    return LogData(path, rows, LoggedLayout(cols, tasks), res.metadata, evs, res)
+    return LogData(path, rows, layout, res.metadata, evs, res)
+
+
+# Cycles a LogStream batch holds at least (the last record's rest too): 1024 rows of ~50
+# columns, 0.4 MB; a batch is decoded at once, in the read task of a replay that reaches it.
+STREAM_BATCH_ROWS = 1024
+
+
+@dataclass
+class LogStream(_LogMetadata):
+    """A log's cycles read again batch by batch, never all held (``open_log``): its metadata,
+    recorded layout and number of cycles, and where each batch of ``STREAM_BATCH_ROWS`` cycles
+    starts in the file (``seek``: (record offset, index of its first cycle)), so ``batches(i)``
+    starts at the record that holds cycle i."""
+
+    path: Path
+    layout: LoggedLayout
+    metadata: dict
+    cycles: int
+    scan: ScanResult
+    channel_id: int | None
+    seek: list
+
+    def batches(self, start: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        """(index of the first cycle, rows (n, width) in the recorded layout) from cycle
+        ``start`` on, in order; LogError (naming the file) on a message that does not decode."""
+        if self.channel_id is None:
+            return
+        i = max(0, bisect.bisect_right([c for _, c in self.seek], start) - 1)
+        from_offset, first = self.seek[i] if self.seek else (8, 0)
+        res = ScanResult(schemas=dict(self.scan.schemas), channels=dict(self.scan.channels))
+        schema = res.schemas.get(res.channels[self.channel_id].schema_id) if self.channel_id in res.channels else None
+        decode = cycle_decoder(schema, self.layout.columns)
+        datas: list[bytes] = []
+        last_offset = None
+
+        def batch():
+            try:
+                rows = decode(datas)
+            except _DECODE_ERRORS as exc:
+                raise LogError(f"{self.path}: a {TOPIC_CYCLE} message does not decode: {exc}") from None
+            skip = max(0, start - first)
+            return first + skip, rows[skip:]
+
+        for offset, _ch, msg in scan_messages(self.path, res, start=from_offset, channel_id=self.channel_id):
+            if offset != last_offset and len(datas) >= STREAM_BATCH_ROWS:
+                if first + len(datas) > start:
+                    yield batch()
+                first += len(datas)
+                datas = []
+            last_offset = offset
+            datas.append(msg.data)
+        if datas and first + len(datas) > start:
+            yield batch()
+
+
+def open_log(path, *, progress=None) -> LogStream:
+    """A log's metadata, layout and number of cycles, read once without holding its rows
+    (tolerant of a cut-off file, as ``read_log``); its rows then come from ``batches``."""
+    path = Path(path)
+    res = ScanResult()
+    channel = first_data = None
+    cycles = 0
+    seek: list[tuple[int, int]] = []
+    last_offset = None
+    for offset, ch, msg in scan_messages(path, res, progress=progress):
+        if ch.topic != TOPIC_CYCLE or channel not in (None, ch.id):
+            continue            # another channel on the topic (another program's): not the record
+        if channel is None:
+            channel, first_data = ch.id, msg.data
+        if offset != last_offset and (not seek or cycles - seek[-1][1] >= STREAM_BATCH_ROWS):
+            seek.append((offset, cycles))
+        last_offset = offset
+        cycles += 1
+    schema = res.schemas.get(res.channels[channel].schema_id) if channel is not None else None
+    layout = _logged_layout(path, res, schema, first_data)
+    return LogStream(path, layout, res.metadata, cycles, res, channel, seek)
