@@ -35,6 +35,9 @@ REFERENCE_COLUMNS = ("q2_ref_rad", "q3_ref_rad", "qd2_ref_rad_s", "qd3_ref_rad_s
                      "qdd3_ref_rad_s2")
 
 
+READ_AHEAD_ROWS = 512       # rows ``ReplayJointIO.read_ahead`` keeps ready: two batches of a log
+
+
 class _Feed:
     """One pass over the batches, shared by the readers of a ``RecordedRows`` family: each
     batch is decoded once and handed to every reader, which holds it until it forgets it."""
@@ -112,6 +115,11 @@ class RecordedRows:
         first = parts[0][0]
         block = parts[0][1] if len(parts) == 1 else np.concatenate([r for _, r in parts])
         return block[index - first]
+
+    def read_ahead(self, i: int) -> bool:
+        """Read the next batch if the rows held end before row ``i``; whether it did."""
+        held = self._held
+        return (not held or held[-1][0] + len(held[-1][1]) < min(i, self.count)) and self._feed.pull()
 
     def forget_before(self, i: int) -> None:
         """Rows before ``i`` will not be asked for again: the batches wholly before it go."""
@@ -199,6 +207,12 @@ class ReplayJointIO(JointIO):
             # Periods the rows up to each span (summed, so that a read that skips rows spans theirs too).
             list(itertools.accumulate(spans)))
         self._periods_before, self._first, self._end = before, first, first + len(rows)
+
+    def read_ahead(self) -> bool:
+        """Read the next batch of rows if fewer than ``READ_AHEAD_ROWS`` are held past the one
+        served last; whether it did (an executive's ``slack``: a paced replay reads its log
+        there, not in the read task)."""
+        return self._rows.read_ahead(self.k + READ_AHEAD_ROWS)
 
     def _start(self) -> None:
         if self._first != self._rewind[0]:

@@ -192,6 +192,7 @@ def test_a_streamed_log_gives_the_rows_read_whole_from_any_row(fault_log, monkey
     _, path = fault_log
     whole = read_log(path).rows
     monkeypatch.setattr(reader, "STREAM_BATCH_ROWS", 256)
+    monkeypatch.setattr(reader, "SEEK_ROWS", 256)
     log = open_log(path)
     assert log.cycles == len(whole) == 4000 and len(log.seek) > 4
     assert log.layout.columns == read_log(path).layout.columns
@@ -214,6 +215,7 @@ def test_the_replay_holds_a_bounded_window_of_the_log(cfg, tmp_path, monkeypatch
     path = tmp_path / "longer.mcap"
     run_sim(cfg, parse(Scenario, sc), log_path=path)
     monkeypatch.setattr(reader, "STREAM_BATCH_ROWS", 64)
+    monkeypatch.setattr(mcap_replay, "READ_AHEAD_ROWS", 128)
     held = [0]
     pull = mcap_replay._Feed.pull
 
@@ -226,7 +228,8 @@ def test_the_replay_holds_a_bounded_window_of_the_log(cfg, tmp_path, monkeypatch
     monkeypatch.setattr(mcap_replay._Feed, "pull", counting_pull)
     r = replay(path)
     assert r["identical"] and r["cycles"] == r["recorded_cycles"] == 12000
-    # The ring's 4096 rows, and the batches at its two ends (64 rows each, to a chunk's end).
+    # The ring's 4096 rows, the batches at its two ends (64 rows each, to a chunk's end) and
+    # those read ahead.
     assert 0 < held[0] <= TRACE_PENDING_ROWS + 1024 < 12000 / 2
 
 

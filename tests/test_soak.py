@@ -1,11 +1,12 @@
 """Soaks (issue 23, slow): memory does not grow with a run's length, and the log of a long run
 is complete and indexed.
 
-``rtcore sim --duration 3600 --log`` (lockstep, every cycle recorded losslessly) and ``rtcore
-run --sim-plant --duration 600 --log`` (the daemon on the wall clock, the in-process CAN
-drives), each against a 60-s run of the same command: peak RSS (``rtcore.tools.peak_rss``,
+``rtcore sim --duration 3600 --log`` (lockstep, every cycle recorded losslessly), ``rtcore
+replay`` of that log (read as the replay goes) and ``rtcore run --sim-plant --duration 600
+--log`` (the daemon on the wall clock, the in-process CAN drives), each against the same
+command for 60 s (the replay: of the 60-s sim's log): peak RSS (``rtcore.tools.peak_rss``,
 the largest process of the run's tree) within 50 MB. The figures are printed (``-s``) for
-docs/results.md. Nice'd: they take ~15 min together on the 2-core development machine.
+docs/results.md. Nice'd: they take ~20 min together on the 2-core development machine.
 """
 
 from __future__ import annotations
@@ -60,28 +61,52 @@ def _log_complete(path, *, lossy: bool = False) -> dict:
     return {"doctor": report, "info": info}
 
 
+def _growth(name: str, runs: dict, long_s: int) -> float:
+    """Peak RSS of the ``long_s`` run less the 60-s run's (``runs``: seconds -> ``_run``'s), printed."""
+    short, long = runs[60][0], runs[long_s][0]
+    growth = long["peak_rss_mb"] - short["peak_rss_mb"]
+    print(f"{name}: peak RSS 60 s {short['peak_rss_mb']:.1f} MB, {long_s} s {long['peak_rss_mb']:.1f} MB "
+          f"(+{growth:.1f} MB)")
+    return growth
+
+
 def _soak(tmp_path, name: str, argv: list[str], long_s: int, *, lossy: bool = False) -> tuple[dict, dict]:
-    """``argv`` for 60 s, then for ``long_s``, each recording a log: the long run's report and
-    its log's ``rtlog info`` (its peak RSS held against the 60-s run's)."""
+    """``argv`` for 60 s, then for ``long_s``, each recording a log (``tmp_path / f"{name}{s}.mcap"``):
+    the long run's report and its log's ``rtlog info`` (its peak RSS held against the 60-s run's)."""
     runs = {}
     for seconds in (60, long_s):
         log = tmp_path / f"{name}{seconds}.mcap"
         runs[seconds] = _run(tmp_path, f"{name}{seconds}", [_bin("rtcore"), *argv, "--duration", str(seconds),
                                                             "--log", str(log), "--json"])
-    (short, _), (long, report) = runs[60], runs[long_s]
-    growth = long["peak_rss_mb"] - short["peak_rss_mb"]
-    print(f"{name}: peak RSS 60 s {short['peak_rss_mb']:.1f} MB, {long_s} s {long['peak_rss_mb']:.1f} MB "
-          f"(+{growth:.1f} MB)")
-    assert growth < RSS_GROWTH_MB
-    return report, _log_complete(tmp_path / f"{name}{long_s}.mcap", lossy=lossy)["info"]
+    assert _growth(name, runs, long_s) < RSS_GROWTH_MB
+    return runs[long_s][1], _log_complete(tmp_path / f"{name}{long_s}.mcap", lossy=lossy)["info"]
 
 
-def test_sim_for_an_hour_in_the_memory_of_a_minute(tmp_path):
-    report, info = _soak(tmp_path, "sim", ["sim"], 3600)
+@pytest.fixture(scope="module")
+def sim_hour(tmp_path_factory):
+    """The sim soak: the hour's report, its log's rtlog info, and the directory of both logs."""
+    tmp = tmp_path_factory.mktemp("sim_soak")
+    report, info = _soak(tmp, "sim", ["sim"], 3600)
+    return report, info, tmp
+
+
+def test_sim_for_an_hour_in_the_memory_of_a_minute(sim_hour):
+    report, info, _ = sim_hour
     assert report["cycles"] == 3_600_000 and report["stop_reason"] == "completed"
     assert report["trace"]["complete"] is False and report["trace"]["kept_cycles"] <= report["trace"]["keep_rows"]
     assert info["indexed"] and info["records"] == 3_600_000 and info["missing_records"] == 0
     assert info["dropped"]["dropped_rows"] == 0
+
+
+def test_the_replay_of_an_hour_in_the_memory_of_a_minute(sim_hour):
+    """The hour's log replayed: every cycle, every command the recorded one."""
+    _, _, tmp = sim_hour
+    runs = {s: _run(tmp, f"replay{s}", [_bin("rtcore"), "replay", str(tmp / f"sim{s}.mcap"), "--json"])
+            for s in (60, 3600)}
+    assert _growth("replay", runs, 3600) < RSS_GROWTH_MB
+    report = runs[3600][1]
+    assert report["identical"] and report["cycles"] == report["recorded_cycles"] == 3_600_000
+    assert report["stop_reason"] == "requested" and report["sequence_gaps"] == 0
 
 
 def _memory_soak_config(tmp_path) -> str:

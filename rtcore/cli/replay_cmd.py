@@ -365,6 +365,9 @@ def _replay(data, cfg, model, kp, kv, *, log_path, config, speed, tolerance_nm, 
         log_path=out_log, backend="replay",
         log_extra={"replay_of": str(log_path), "velocity_sensor": velocity_sensor} if out_log else None)
     loop, executive = ctl.loop, ctl.executive
+    # The log is read in the slack too, ahead of the rows the loop needs (on the wall clock,
+    # the read task then rarely decodes a batch itself).
+    executive.slack = lambda: trace.fold_step() or hal.read_ahead()
     if ctl.replanner is not None:
         # The reference is an input: a replan swaps in the recorded reference from the swap on.
         ctl.replanner.plan = _recorded_tail(data, ref_cols, rate, ctl.replanner.latency_cycles)

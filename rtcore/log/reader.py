@@ -424,15 +424,16 @@ def read_log(path, *, progress=None) -> LogData:
     return LogData(path, rows, layout, res.metadata, evs, res)
 
 
-# Cycles a LogStream batch holds at least (the last record's rest too): 1024 rows of ~50
-# columns, 0.4 MB; a batch is decoded at once, in the read task of a replay that reaches it.
-STREAM_BATCH_ROWS = 1024
+# Cycles a LogStream batch holds at least (the rest of its last record too): a chunk of
+# rtcore's (~300 cycles), decoded in ~1 ms, in the slack of a paced replay.
+STREAM_BATCH_ROWS = 256
+SEEK_ROWS = 1024                # cycles between two entries of a LogStream's seek table, at least
 
 
 @dataclass
 class LogStream(_LogMetadata):
     """A log's cycles read again batch by batch, never all held (``open_log``): its metadata,
-    recorded layout and number of cycles, and where each batch of ``STREAM_BATCH_ROWS`` cycles
+    recorded layout and number of cycles, and where every ``SEEK_ROWS``-th cycle or so
     starts in the file (``seek``: (record offset, index of its first cycle)), so ``batches(i)``
     starts at the record that holds cycle i."""
 
@@ -491,7 +492,7 @@ def open_log(path, *, progress=None) -> LogStream:
             continue            # another channel on the topic (another program's): not the record
         if channel is None:
             channel, first_data = ch.id, msg.data
-        if offset != last_offset and (not seek or cycles - seek[-1][1] >= STREAM_BATCH_ROWS):
+        if offset != last_offset and (not seek or cycles - seek[-1][1] >= SEEK_ROWS):
             seek.append((offset, cycles))
         last_offset = offset
         cycles += 1
