@@ -174,23 +174,6 @@ def test_bench_without_recording_or_baseline(capsys):
     assert r["lockstep_reference"] is None and r["compute_wall_to_lockstep"] is None
 
 
-def test_bench_without_the_log_package_records_into_a_bounded_trace(capsys, monkeypatch):
-    """Without rtcore/log/ the bench records in memory, into the BoundedTrace that sim and run
-    use (at most TRACE_KEEP_ROWS rows kept for any --duration), every row put."""
-    import importlib.util
-
-    from rtcore.records import TRACE_KEEP_ROWS
-
-    find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "rtcore.log.writer" else find_spec(name, *a))
-    rc, r, _ = _bench_json(capsys, "--duration", "0.2", "--baseline", "none", "--no-lockstep")
-    rec = r["recording"]
-    assert rc == 0 and rec["recorder"] == "BoundedTrace (in memory)" and rec["dropped"] == 0
-    assert rec["trace"]["cycles"] == rec["rows"] == r["cycles"] > 0
-    assert rec["trace"]["complete"] and rec["trace"]["keep_rows"] <= TRACE_KEEP_ROWS
-
-
 def test_bench_summary_is_printed(capsys):
     assert cli.main(["bench", "--duration", "0.2", "--no-log", "--baseline", "none"]) == 0
     out = capsys.readouterr().out

@@ -1,7 +1,7 @@
 """Constant memory for any duration (issue 23): the BoundedTrace sink keeps at most its
 ``keep_rows`` rows, thinned uniformly over the run, and folds every row into the run's
 figures as the run goes; a run longer than it keeps reports the same figures as the same run
-recorded whole (TraceBuffer), and says what it kept."""
+recorded whole (TraceBuffer), and says what it kept; the bench's in-memory recording is one."""
 
 from __future__ import annotations
 
@@ -207,3 +207,22 @@ def test_replay_compares_every_cycle_without_keeping_the_replayed_trace(tmp_path
     assert r["identical"] is True and r["cycles"] == r["recorded_cycles"] == 5000
     assert r["recorded"] == r["replayed"] and r["replayed"]["first_alarm_t_s"] is not None
     assert r["max_abs_torque_diff_nm"] == 0.0 and r["rms_torque_diff_nm"] == [0.0, 0.0]
+
+
+def test_bench_without_the_log_package_records_into_a_bounded_trace(capsys, monkeypatch):
+    """Without rtcore/log/ the bench records in memory, into the BoundedTrace that sim and run
+    use (at most TRACE_KEEP_ROWS rows kept for any --duration), every row put."""
+    import importlib.util
+
+    from rtcore.cli.main import main
+    from rtcore.records import TRACE_KEEP_ROWS
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "rtcore.log.writer" else find_spec(name, *a))
+    assert main(["bench", "--json", "--duration", "0.2", "--baseline", "none", "--no-lockstep"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    rec = r["recording"]
+    assert rec["recorder"] == "BoundedTrace (in memory)" and rec["dropped"] == 0
+    assert rec["trace"]["cycles"] == rec["rows"] == r["cycles"] > 0
+    assert rec["trace"]["complete"] and rec["trace"]["keep_rows"] <= TRACE_KEEP_ROWS
