@@ -33,8 +33,10 @@ TORQUE_NM = {2: 300 * 0.03, 3: -200 * 0.03}  # guest_canopen_master.TORQUE_PERMI
 @pytest.fixture(scope="module")
 def vm(run_in_vm, tmp_path_factory):
     out = tmp_path_factory.mktemp("can_daemons_vm")
+    # 2 GB: each daemon process maps numba's LLVM (rtcore.compiled) besides numpy and scipy,
+    # and four of them (logger, sim-plant, rtcore run, the guest) run at once.
     res = run_in_vm(sys.executable, str(GUEST), timeout=1800,
-                    args=("--cpus", "2", "--results-dir", str(out)))
+                    args=("--cpus", "2", "--memory", "2048", "--results-dir", str(out)))
     assert res.returncode == 0, f"guest failed (exit {res.returncode}):\n{res.output[-5000:]}"
     lines = [ln for ln in res.output.splitlines() if ln.startswith("CAN-DAEMONS-RESULT ")]
     assert lines, f"no CAN-DAEMONS-RESULT line:\n{res.output[-5000:]}"
