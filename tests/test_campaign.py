@@ -407,6 +407,32 @@ def test_the_detection_statistic_folded_in_batches_is_the_whole_runs():
     assert any(v is not None for v in whole["first_passage_after_fault_s"].values())
 
 
+def test_the_pre_fault_ratio_is_to_the_delta_the_statistic_was_held_against():
+    """On a path without a per-row baseline the estimator holds Edet against
+    plain_threshold_rad_s: the report's ratio (and so the campaign's delta sweep) is to that
+    delta, not to threshold_rad_s."""
+    import dataclasses
+
+    from rtcore.cli.report import sim_report
+    from rtcore.cli.wiring import load_scenario, planned_trajectory, run_sim
+    from rtcore.config import load_config
+
+    base = load_config()
+    cfg = dataclasses.replace(base, estimator=dataclasses.replace(
+        base.estimator, plain_threshold_rad_s=tuple(4.0 * d for d in base.estimator.threshold_rad_s),
+        judge_without_baseline=True))
+    for name, baselined in (("waypoints-once", False), ("paper-fault", True)):
+        sc = dataclasses.replace(load_scenario(name), faults=())
+        traj, kp, kv = planned_trajectory(cfg, sc)
+        run = run_sim(cfg, sc, trajectory=traj, kp=kp, kv=kv)
+        est, report = run.loop.fault_estimator, sim_report(run)
+        assert (est._base_n is not None) is baselined
+        delta = np.array(cfg.estimator.threshold_rad_s if baselined else cfg.estimator.plain_threshold_rad_s)
+        peak = np.array(report["peak_detection_statistic_rad_s"])
+        assert peak.shape == (2,) and report["alarm_time_s"] is None
+        assert report["peak_detection_ratio_pre_fault"] == pytest.approx(float((peak / delta).max()), rel=1e-12)
+
+
 # -- rtcore calibrate as a campaign ----------------------------------------------------------------
 def _sequential_calibration(cfg, scenarios, *, runs, seed, duration_s):
     """Per run, in this process, from its whole trace: max |Edet_j| over the rows from the

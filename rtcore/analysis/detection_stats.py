@@ -40,7 +40,13 @@ class DetectionStatistics:
     def __init__(self, layout, threshold_rad_s, fault_s: float | None, armed_at_s, alarm_time_s):
         self._t = layout.index["t_s"]
         self._e = [layout.index["Edet2_rad_s"], layout.index["Edet3_rad_s"]]
-        self._delta = np.asarray(threshold_rad_s, float)
+        # delta_j, (2,), or a callable giving the delta in force (the estimator's delta_now:
+        # threshold_rad_s on a baselined path, plain_threshold_rad_s on one without a
+        # baseline), asked at each batch; the window ends at the first alarm, before any
+        # remedy could swap the path and so change it.
+        self._delta_of = threshold_rad_s if callable(threshold_rad_s) else (
+            lambda d=np.asarray(threshold_rad_s, float): d)
+        self._delta = np.asarray(self._delta_of(), float)
         self.fault_s = fault_s
         self._armed_at, self._alarm_at = armed_at_s, alarm_time_s
         self._peak = None
@@ -52,6 +58,8 @@ class DetectionStatistics:
         armed_at = self._armed_at()
         if armed_at is None or len(rows) == 0:
             return
+        if self._until is None:             # the window's first rows: the delta it is judged by
+            self._delta = np.asarray(self._delta_of(), float)
         t = rows[:, self._t]
         window = t >= armed_at
         alarm = self._alarm_at()
@@ -95,7 +103,7 @@ def detection_statistics(rows: np.ndarray, layout, threshold_rad_s, armed_at_s: 
     all its rows at once.
 
     ``rows``: the run's records, shape (cycles, columns) of ``layout``; ``threshold_rad_s``:
-    delta_j, shape (2,); ``armed_at_s``: when the estimator armed (None: never);
+    delta_j, shape (2,) (the one the statistic was held against); ``armed_at_s``: when the estimator armed (None: never);
     ``fault_s``: the first fault's time (None: a healthy robot); ``alarm_time_s``: the
     first alarm (None: none). Returns ``armed_at_s``, ``peak_detection_statistic_rad_s``
     (max |Edet_j| per joint over the window's pre-fault rows; shape (2,); None when never

@@ -38,7 +38,7 @@ class RunFolds:
         est = loop.fault_estimator
         # What another threshold would have done, judged without re-running (rtcore campaign).
         self.detection = None if est is None else DetectionStatistics(
-            loop.layout, est.cfg.threshold_rad_s, scenario.first_fault_s,
+            loop.layout, lambda: est.delta_now, scenario.first_fault_s,
             lambda: est.armed_at_s, lambda: est.alarm_time_s)
         self._result = None
 
