@@ -44,8 +44,8 @@ class DetectionStatistics:
         # threshold_rad_s on a baselined path, plain_threshold_rad_s on one without a
         # baseline), asked at each batch; the window ends at the first alarm, before any
         # remedy could swap the path and so change it.
-        self._delta_of = threshold_rad_s if callable(threshold_rad_s) else (
-            lambda d=np.asarray(threshold_rad_s, float): d)
+        fixed = None if callable(threshold_rad_s) else np.asarray(threshold_rad_s, float)
+        self._delta_of = threshold_rad_s if fixed is None else (lambda: fixed)
         self._delta = np.asarray(self._delta_of(), float)
         self.fault_s = fault_s
         self._armed_at, self._alarm_at = armed_at_s, alarm_time_s
