@@ -206,8 +206,13 @@ def test_a_read_only_install_caches_in_the_users_directory():
     shutil.chown(home, "nobody")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_"))}
     env["HOME"] = str(home)
-    out = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-c",
-                          "from rtcore import compiled; r = compiled.load(); print(r.compiled + r.loaded_from_cache)"],
+    as_nobody = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-c"]
+    probe = subprocess.run([*as_nobody, "import rtcore.compiled"], env=env, capture_output=True, text=True,
+                           timeout=300, cwd=home, check=False)
+    if probe.returncode != 0:
+        shutil.rmtree(top, ignore_errors=True)
+        pytest.skip(f"the checkout or its interpreter is not readable by nobody: {probe.stderr.strip()[-200:]}")
+    out = subprocess.run([*as_nobody, "from rtcore import compiled; r = compiled.load(); print(r.compiled + r.loaded_from_cache)"],
                          env=env, capture_output=True, text=True, timeout=600, cwd=home, check=False)
     try:
         assert out.returncode == 0, out.stderr
