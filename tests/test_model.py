@@ -53,8 +53,8 @@ def test_matches_3d_rne_over_random_states(arm, variant):
 
 @pytest.mark.parametrize("payload_kg", [None, 3.0])
 def test_forward_inverts_inverse(arm, payload_kg):
-    # forward_dynamics is its own closure (accel_f), inverse_dynamics goes through dynamics_f:
-    # two codings of Eq. 1, checked against each other, at rest (no Coulomb term) too.
+    # forward_dynamics solves M q'' = tau - n (the accel kernel), inverse_dynamics forms
+    # M q'' + n: each undoes the other, at rest (no Coulomb term) too.
     model = PumaArm(arm.params.scaled(mass_scale=(1.1, 0.9), coulomb_scale=(1.0, 2.0),
                                       payload_kg=payload_kg))
     rng = np.random.default_rng(3)

@@ -15,7 +15,7 @@ from numba import float64 as f8
 from numba import int64, types
 
 from rtcore.compiled import kernel
-from rtcore.compiled.dynamics import dynamics
+from rtcore.compiled.dynamics import dynamics, solve2
 
 ROW = types.UniTuple(f8, 6)
 
@@ -55,7 +55,4 @@ def update(k, gains, model_out, clamp_counts, q2, q3, w2, w3, ref, eta2, eta3):
 @kernel(types.UniTuple(f8, 2)(f8[::1], f8, f8))
 def model_accel(model_out, tau2, tau3):
     """M^-1 (tau - n) at the state of the last ``update`` (its ``model_out``), rad/s^2."""
-    m11, m12, m22 = model_out[0], model_out[1], model_out[2]
-    r2, r3 = tau2 - model_out[3], tau3 - model_out[4]
-    det = m11 * m22 - m12 * m12
-    return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+    return solve2(model_out[0], model_out[1], model_out[2], tau2 - model_out[3], tau3 - model_out[4])

@@ -47,27 +47,18 @@ def dynamics(k, q2, q3, qd2, qd3, vs2, vs3):
     return k[0] + mh + mh, k[1] + mh, k[2], n2, n3
 
 
+@inner
+def solve2(m11, m12, m22, r2, r3):
+    """M^-1 r for the symmetric 2x2 M = [[m11, m12], [m12, m22]], by the closed-form inverse."""
+    det = m11 * m22 - m12 * m12
+    return (m22 * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+
+
 @kernel(types.UniTuple(f8, 2)(K, f8, f8, f8, f8, f8, f8))
 def accel(k, q2, q3, qd2, qd3, tau2, tau3):
-    """q'' = M^-1 (tau - n) with the physical friction (signs from q'), by the 2x2 inverse."""
-    s3, k3 = math.sin(q3), math.cos(q3)
-    mh = k[3] * k3 - k[4] * s3
-    hn = k[3] * s3 + k[4] * k3
-    q23 = q2 + q3
-    g3 = k[7] * math.cos(q23) - k[8] * math.sin(q23)
-    r2 = tau2 - (k[5] * math.cos(q2) - k[6] * math.sin(q2) + g3 + k[9] * qd2 - hn * qd3 * (qd2 + qd2 + qd3))
-    r3 = tau3 - (hn * qd2 * qd2 + g3 + k[10] * qd3)
-    if qd2 > 0.0:
-        r2 -= k[11]
-    elif qd2 < 0.0:
-        r2 -= k[13]
-    if qd3 > 0.0:
-        r3 -= k[12]
-    elif qd3 < 0.0:
-        r3 -= k[14]
-    m11, m12 = k[0] + mh + mh, k[1] + mh
-    det = m11 * k[2] - m12 * m12
-    return (k[2] * r2 - m12 * r3) / det, (m11 * r3 - m12 * r2) / det
+    """q'' = M^-1 (tau - n) with the physical friction (the Coulomb signs from q')."""
+    m11, m12, m22, n2, n3 = dynamics(k, q2, q3, qd2, qd3, qd2, qd3)
+    return solve2(m11, m12, m22, tau2 - n2, tau3 - n3)
 
 
 @kernel(types.void(KS, f8[::1], f8[::1], f8, f8[::1]))
