@@ -133,7 +133,6 @@ class NNFaultEstimator:
         s[K.ALARM_T] = math.nan
         s[K.ARMED_T] = math.nan if self.cfg.arm_after_s > 0 else 0.0
         s[K.BASE_TRAVERSED] = math.inf
-        s[K.RESID:K.RESID + 2] = 0.0
         self._base_sum, self._base_n_arr = np.zeros((2, 0)), np.zeros(0, dtype=np.int64)
         self._bind()
 
@@ -205,11 +204,6 @@ class NNFaultEstimator:
     def _base_n(self):
         """The per-row baseline's sample counts (rows,), None without a baseline."""
         return self._base_n_arr if self._state[K.BASE_ON] else None
-
-    def _rows_missing_baseline(self) -> int:
-        """Repeating rows of the work cycle with no healthy mean yet."""
-        s = self._state
-        return len(self._base_n_arr) - int(s[K.BASE_FIRST]) - int(s[K.BASE_COVERED])
 
     def set_work_cycle(self, rows: int | None, first_repeating_row: int = 1) -> None:
         """The reference has ``rows`` rows, of which ``first_repeating_row`` .. rows - 1 repeat
