@@ -110,15 +110,7 @@ class Plant:
     def forward_dynamics_f(self, q2, q3, qd2, qd3, tau2, tau3, t_s) -> tuple[float, float]:
         """q'' of the real robot at time ``t_s``, every fault active then included, rad/s^2
         (what the RK4 integrates; the drive limits are ``step``'s)."""
-        arms, times, taus, first_s, settled_s, work = self._kernel_args
-        if t_s < first_s:
-            k = arms[0]
-        elif t_s >= settled_s:
-            k = work[1]
-        else:
-            k = np.empty(15)
-            kernels.blended(arms, times, taus, float(t_s), k)
-        return entry(kernels.accel)(k, q2, q3, qd2, qd3, tau2, tau3)
+        return entry(kernels.accel_at)(*self._kernel_args, t_s, q2, q3, qd2, qd3, tau2, tau3)
 
     def step(self, tau_cmd_nm) -> None:
         """Apply a drive torque command for one control period (saturated to the drive limits)."""

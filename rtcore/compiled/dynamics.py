@@ -93,6 +93,12 @@ def _arm_at(arms, fault_time_s, fault_tau_s, first_s, settled_s, t_s, work):
     return work[0]
 
 
+@kernel(types.UniTuple(f8, 2)(KS, f8[::1], f8[::1], f8, f8, f8[:, ::1], f8, f8, f8, f8, f8, f8, f8))
+def accel_at(arms, fault_time_s, fault_tau_s, first_s, settled_s, work, t_s, q2, q3, qd2, qd3, tau2, tau3):
+    """q'' of the plant's arm at ``t_s`` (``_arm_at``: every fault active then), the arguments as ``rk4``'s."""
+    return accel(_arm_at(arms, fault_time_s, fault_tau_s, first_s, settled_s, t_s, work), q2, q3, qd2, qd3, tau2, tau3)
+
+
 @kernel(types.UniTuple(f8, 4)(KS, f8[::1], f8[::1], f8, f8, f8[:, ::1], f8, f8, f8, f8, f8, f8, f8, f8, int64))
 def rk4(arms, fault_time_s, fault_tau_s, first_s, settled_s, work, t, q2, q3, v2, v3, tau2, tau3, h, n):
     """n classical RK4 steps of size h from time t under constant torque; (q2, q3, v2, v3)
